@@ -1,0 +1,132 @@
+"""Rigid-body geometry in VIFT's conventions, plus the KITTI camera <-> REP-103 base-frame mapping.
+
+Pose 6-vectors are ``[rx, ry, rz, tx, ty, tz]`` (radians, metres) with ``R = Rz(rz) @ Ry(ry) @ Rx(rx)``, as in
+Visual-Selective-VIO and VIFT. All numpy functions broadcast over leading dimensions and return float64.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+# Camera optical axes (x right, y down, z forward) expressed in REP-103 base axes (x forward, y left, z up):
+# base x = cam z, base y = -cam x, base z = -cam y. The default extrinsic is this pure rotation (no offset).
+R_BASE_CAMERA_KITTI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+T_BASE_CAMERA_KITTI = np.eye(4)
+T_BASE_CAMERA_KITTI[:3, :3] = R_BASE_CAMERA_KITTI
+T_BASE_CAMERA_KITTI.setflags(write=False)
+
+
+def euler_to_matrix(euler: np.ndarray) -> np.ndarray:
+    """Euler angles ``[rx, ry, rz]`` (..., 3) to rotation matrices (..., 3, 3), ``R = Rz @ Ry @ Rx``."""
+    e = np.asarray(euler, dtype=np.float64)
+    cx, cy, cz = np.cos(e[..., 0]), np.cos(e[..., 1]), np.cos(e[..., 2])
+    sx, sy, sz = np.sin(e[..., 0]), np.sin(e[..., 1]), np.sin(e[..., 2])
+    rot = np.empty(e.shape[:-1] + (3, 3))
+    rot[..., 0, 0] = cz * cy
+    rot[..., 0, 1] = cz * sy * sx - sz * cx
+    rot[..., 0, 2] = cz * sy * cx + sz * sx
+    rot[..., 1, 0] = sz * cy
+    rot[..., 1, 1] = sz * sy * sx + cz * cx
+    rot[..., 1, 2] = sz * sy * cx - cz * sx
+    rot[..., 2, 0] = -sy
+    rot[..., 2, 1] = cy * sx
+    rot[..., 2, 2] = cy * cx
+    return rot
+
+
+def matrix_to_euler(rot: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) to ``[rx, ry, rz]`` (..., 3), upstream's ``euler_from_matrix``.
+
+    ``ry = atan2(-R20, hypot(R00, R10))``, ``rx = atan2(R21, R22)``, ``rz = atan2(R10, R00)``; at gimbal lock
+    (``hypot < 1e-6``) ``rz = 0`` and ``rx`` absorbs the remaining rotation.
+    """
+    r = np.asarray(rot, dtype=np.float64)
+    cy = np.hypot(r[..., 0, 0], r[..., 1, 0])
+    singular = cy < 1e-6
+    ry = np.arctan2(-r[..., 2, 0], cy)
+    rx = np.where(singular, np.arctan2(-r[..., 1, 2], r[..., 1, 1]), np.arctan2(r[..., 2, 1], r[..., 2, 2]))
+    rz = np.where(singular, 0.0, np.arctan2(r[..., 1, 0], r[..., 0, 0]))
+    return np.stack([rx, ry, rz], axis=-1)
+
+
+def pose6_to_matrix(pose: np.ndarray) -> np.ndarray:
+    """``[rx, ry, rz, tx, ty, tz]`` (..., 6) to homogeneous transforms (..., 4, 4)."""
+    p = np.asarray(pose, dtype=np.float64)
+    out = np.zeros(p.shape[:-1] + (4, 4))
+    out[..., :3, :3] = euler_to_matrix(p[..., :3])
+    out[..., :3, 3] = p[..., 3:]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def matrix_to_pose6(transform: np.ndarray) -> np.ndarray:
+    """Homogeneous transforms (..., 4, 4) (or (..., 3, 4)) to ``[rx, ry, rz, tx, ty, tz]`` (..., 6)."""
+    t = np.asarray(transform, dtype=np.float64)
+    return np.concatenate([matrix_to_euler(t[..., :3, :3]), t[..., :3, 3]], axis=-1)
+
+
+def invert_se3(transform: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms (..., 4, 4) using ``R^T``."""
+    t = np.asarray(transform, dtype=np.float64)
+    rot_t = np.swapaxes(t[..., :3, :3], -1, -2)
+    out = np.zeros(t.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rot_t
+    out[..., :3, 3] = -np.einsum('...ij,...j->...i', rot_t, t[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def relative_poses(absolute: np.ndarray) -> np.ndarray:
+    """Consecutive relative transforms ``inv(T_i) @ T_{i+1}`` (N-1, 4, 4) of absolute poses (N, 4, 4)."""
+    a = np.asarray(absolute, dtype=np.float64)
+    return invert_se3(a[:-1]) @ a[1:]
+
+
+def chain_poses(relative: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    """Absolute poses (M+1, 4, 4) from relative 6-vectors (M, 6): ``T_{k+1} = T_k @ M(pose_k)`` (VIFT path_accu)."""
+    steps = pose6_to_matrix(np.asarray(relative, dtype=np.float64).reshape(-1, 6))
+    out = np.empty((len(steps) + 1, 4, 4))
+    out[0] = np.eye(4) if start is None else start
+    for k, step in enumerate(steps):
+        out[k + 1] = out[k] @ step
+    return out
+
+
+def matrix_to_quaternion(rot: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) to unit quaternions (..., 4) in ROS order ``(x, y, z, w)``, ``w >= 0``."""
+    r = np.asarray(rot, dtype=np.float64)
+    quat = Rotation.from_matrix(r.reshape(-1, 3, 3)).as_quat()
+    quat *= np.where(quat[:, 3:] < 0, -1.0, 1.0)
+    return quat.reshape(r.shape[:-2] + (4,))
+
+
+def quaternion_to_matrix(quat: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) ``(x, y, z, w)`` (normalised here) to rotation matrices (..., 3, 3)."""
+    q = np.asarray(quat, dtype=np.float64)
+    return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+
+
+def camera_to_base(camera_poses: np.ndarray, t_base_camera: np.ndarray = T_BASE_CAMERA_KITTI) -> np.ndarray:
+    """Re-express camera-frame poses (N, 4, 4) (KITTI ``T_cam0_camk``) as ``odom -> base_link`` poses.
+
+    ``odom`` is ``base_link`` at the first frame: ``T_odom_base = T_base_cam @ T_cam @ inv(T_base_cam)``.
+    """
+    return t_base_camera @ np.asarray(camera_poses, dtype=np.float64) @ invert_se3(t_base_camera)
+
+
+def base_to_camera(base_poses: np.ndarray, t_base_camera: np.ndarray = T_BASE_CAMERA_KITTI) -> np.ndarray:
+    """Inverse of :func:`camera_to_base`: ``odom -> base_link`` poses back to the KITTI camera convention."""
+    return invert_se3(t_base_camera) @ np.asarray(base_poses, dtype=np.float64) @ t_base_camera
+
+
+def euler_to_matrix_torch(euler: torch.Tensor) -> torch.Tensor:
+    """Differentiable ``[rx, ry, rz]`` (..., 3) to rotation matrices (..., 3, 3), ``R = Rz @ Ry @ Rx``."""
+    cx, cy, cz = torch.cos(euler[..., 0]), torch.cos(euler[..., 1]), torch.cos(euler[..., 2])
+    sx, sy, sz = torch.sin(euler[..., 0]), torch.sin(euler[..., 1]), torch.sin(euler[..., 2])
+    rows = [
+        cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx,
+        sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx,
+        -sy, cy * sx, cy * cx,
+    ]
+    return torch.stack(rows, dim=-1).reshape(euler.shape[:-1] + (3, 3))
