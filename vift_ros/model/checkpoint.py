@@ -1,0 +1,256 @@
+"""Loading the published weights (Visual-Selective-VIO encoder file, VIFT Lightning checkpoint) and our own format.
+
+Files are read with ``torch.load(weights_only=True)``: a file that needs arbitrary unpickling (which can run code from
+the file) is refused unless the caller passes ``allow_pickle=True``. Every key problem is reported by name.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+import types
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from vift_ros.model.vift import VIFT, VIFTConfig
+
+FORMAT = 'vift_ros.checkpoint'
+VERSION = 1
+ENCODER_PREFIX = 'Feature_net.'
+POSE_PREFIX = 'net.'
+MAX_LISTED = 20
+
+
+class CheckpointError(Exception):
+    """A weight file is missing, unreadable, unsafe to unpickle, or does not fit the model."""
+
+
+def default_model_path() -> Path:
+    """The packaged default checkpoint, ``vift_ros/models/default.pt``."""
+    return Path(__file__).resolve().parents[1] / 'models' / 'default.pt'
+
+
+class _Unavailable:
+    """Stands in for a pickled class or function that cannot be imported here (e.g. VIFT's ``src.*`` objects in
+    a Lightning checkpoint's ``hyper_parameters``); it accepts and discards whatever the pickle gives it."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        pass
+
+    def __setstate__(self, state: Any) -> None:
+        pass
+
+
+class _TolerantUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        try:
+            return super().find_class(module, name)
+        except (ImportError, AttributeError):
+            return type(name, (_Unavailable,), {'__module__': module})
+
+
+_TOLERANT_PICKLE = types.SimpleNamespace(__name__='pickle', Unpickler=_TolerantUnpickler, load=pickle.load)
+
+
+def _read(path: str | os.PathLike, what: str, allow_pickle: bool) -> Any:
+    """torch.load on CPU, weights only unless ``allow_pickle``; every failure becomes a CheckpointError."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f'{what} not found: {path}')
+    try:
+        if allow_pickle:
+            return torch.load(path, map_location='cpu', weights_only=False, pickle_module=_TOLERANT_PICKLE)
+        return torch.load(path, map_location='cpu', weights_only=True)
+    except pickle.UnpicklingError as error:
+        if allow_pickle or 'weights only' not in str(error).lower():
+            raise CheckpointError(f'{what} {path} is not a readable torch file: {error}') from error
+        try:
+            needs = ', '.join(torch.serialization.get_unsafe_globals_in_checkpoint(path)) or 'Python objects'
+        except Exception:  # legacy (non-zip) files cannot be disassembled; the error text still names the global
+            needs = str(error).split('WeightsUnpickler error:')[-1].strip().splitlines()[0]
+        raise CheckpointError(
+            f'{what} {path} needs arbitrary unpickling ({needs}), which can run code from the file, so it is '
+            'refused. If you trust this file, pass allow_pickle=True (Lightning checkpoints typically pickle '
+            "optimizer / scheduler objects in 'hyper_parameters'; classes that cannot be imported here are then "
+            'replaced by inert placeholders, only the tensors are used).') from error
+    except Exception as error:
+        raise CheckpointError(f'{what} {path} is not a readable torch file ({type(error).__name__}: {error})') from error
+
+
+def _check_and_load(module: nn.Module, state: Mapping[str, Any], prefix: str, source: str, hint: str = '') -> None:
+    """Strict load that first names every missing, unexpected, non-tensor or wrongly shaped key (with ``prefix``)."""
+    expected = module.state_dict()
+    problems = [f'missing {prefix}{key} (expected shape {tuple(value.shape)})'
+                for key, value in expected.items() if key not in state]
+    problems += [f'unexpected {prefix}{key}' + (f' (shape {tuple(value.shape)})' if torch.is_tensor(value) else '')
+                 for key, value in state.items() if key not in expected]
+    for key, value in state.items():
+        if key not in expected:
+            continue
+        if not torch.is_tensor(value):
+            problems.append(f'{prefix}{key} is not a tensor (got {type(value).__name__})')
+        elif value.shape != expected[key].shape:
+            problems.append(f'{prefix}{key} has shape {tuple(value.shape)}, expected {tuple(expected[key].shape)}')
+    if problems:
+        listed = problems[:MAX_LISTED] + ([f'... and {len(problems) - MAX_LISTED} more']
+                                          if len(problems) > MAX_LISTED else [])
+        raise CheckpointError(f'{source} does not fit the model ({len(problems)} problems){hint}:\n  '
+                              + '\n  '.join(listed))
+    module.load_state_dict(state, strict=True)
+
+
+def _seeded_model(config: VIFTConfig, seed: int = 0) -> VIFT:
+    """A model with reproducible random weights, without touching the caller's RNG state."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return VIFT(config)
+
+
+def _encoder_state(raw: Any, path: str, config: VIFTConfig) -> tuple[dict[str, Any], str]:
+    """The ``Feature_net.*`` entries of a VSVIO state dict (prefix removed) and the outer prefix that was stripped."""
+    if not isinstance(raw, Mapping):
+        raise CheckpointError(f'Visual-Selective-VIO encoder file {path} holds a {type(raw).__name__}, '
+                              'expected a state dict')
+    stripped = ''
+    if not any(key.startswith(ENCODER_PREFIX) for key in raw) and any(
+            key.startswith('module.' + ENCODER_PREFIX) for key in raw):
+        stripped = 'module.'
+        raw = {key[len(stripped):]: value for key, value in raw.items() if key.startswith(stripped)}
+    state = {key[len(ENCODER_PREFIX):]: value for key, value in raw.items() if key.startswith(ENCODER_PREFIX)}
+    if not state:
+        shown = ', '.join(list(map(str, raw))[:8])
+        raise CheckpointError(f'Visual-Selective-VIO encoder file {path} has no {ENCODER_PREFIX}* keys '
+                              f'(first keys: {shown})')
+    if config.modality == 'inertial':
+        state = {key: value for key, value in state.items() if key.startswith('inertial_encoder.')}
+    return state, stripped
+
+
+def _pose_state(raw: Any, path: str) -> dict[str, Any]:
+    """The ``net.*`` entries (prefix removed) of a VIFT Lightning checkpoint's ``state_dict`` (or of a bare one)."""
+    if isinstance(raw, Mapping) and isinstance(raw.get('state_dict'), Mapping):
+        raw = raw['state_dict']
+    state = {key[len(POSE_PREFIX):]: value for key, value in raw.items()
+             if isinstance(key, str) and key.startswith(POSE_PREFIX)} if isinstance(raw, Mapping) else {}
+    if not state:
+        raise CheckpointError(f"VIFT checkpoint {path} has no 'state_dict' with {POSE_PREFIX}* keys")
+    return state
+
+
+def load_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLike | None = None, *, window: int = 10,
+                  allow_pickle: bool = False, config: VIFTConfig | None = None) -> VIFT:
+    """VIFT in eval mode from Visual-Selective-VIO's encoder file and, optionally, a VIFT Lightning checkpoint.
+
+    The 79 ``Feature_net.*`` keys are loaded strictly (other keys of the file, e.g. ``Pose_net.*``, ``Policy_net.*``,
+    are ignored; an outer ``module.`` prefix is stripped with a warning). The checkpoint's ``state_dict`` must hold
+    exactly the pose transformer's ``net.*`` keys (other modules' keys are ignored). Without ``pose_path`` the pose transformer keeps seeded random
+    weights (``metadata['random_pose_net']``). ``window`` is 10: official checkpoints were trained on 10 latents.
+    ``config`` overrides the paper dimensions (e.g. an ablation with another ``dim_feedforward``).
+    """
+    config = config or VIFTConfig.paper(window=window)
+    model = _seeded_model(config)
+    encoder_raw = _read(encoder_path, 'Visual-Selective-VIO encoder file', allow_pickle)
+    encoder_state, stripped = _encoder_state(encoder_raw, str(encoder_path), config)
+    if stripped:
+        warnings.warn(f"{encoder_path}: keys carry an outer 'module.' prefix (a DataParallel save); stripped it",
+                      stacklevel=2)
+    _check_and_load(model.feature_net, encoder_state, ENCODER_PREFIX, f'encoder file {encoder_path}')
+    metadata: dict[str, Any] = {'source': 'official', 'encoder': str(encoder_path), 'encoder_prefix_stripped':
+                                stripped, 'pose': None, 'random': False, 'random_pose_net': pose_path is None}
+    if pose_path is not None:
+        pose_raw = _read(pose_path, 'VIFT checkpoint', allow_pickle)
+        hint = ' (pass config=VIFTConfig.paper(...) with the dimensions it was trained with)'
+        _check_and_load(model.pose_net, _pose_state(pose_raw, str(pose_path)), POSE_PREFIX,
+                        f'VIFT checkpoint {pose_path}', hint)
+        metadata['pose'] = str(pose_path)
+        if isinstance(pose_raw, Mapping):
+            metadata.update({key: pose_raw[key] for key in ('epoch', 'global_step')
+                             if isinstance(pose_raw.get(key), int)})
+    model.metadata = metadata
+    return model.eval()
+
+
+def _plain(value: Any, where: str) -> Any:
+    """``value`` as types that load with weights_only (numpy and paths converted); anything else is an error."""
+    if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if isinstance(value, Mapping):
+        return {key: _plain(item, f'{where}[{key!r}]') for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(item, f'{where}[{i}]') for i, item in enumerate(value))
+    raise TypeError(f'{where} is a {type(value).__name__}; checkpoint metadata may hold only numbers, strings, '
+                    'bools, None, tensors, lists and dicts')
+
+
+def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str, Any] | None = None) -> Path:
+    """Write ``model`` (config, weights, ``model.metadata`` updated by ``metadata``) to one file, atomically."""
+    path = Path(path)
+    payload = {
+        'format': FORMAT,
+        'version': VERSION,
+        'config': model.config.to_dict(),
+        'state_dict': {key: value.detach().cpu() for key, value in model.state_dict().items()},
+        'metadata': _plain({**model.metadata, **(metadata or {})}, 'metadata'),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
+    try:
+        with os.fdopen(handle, 'wb') as stream:
+            torch.save(payload, stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu') -> VIFT:
+    """A model saved by ``save_checkpoint``, in eval mode on ``device``."""
+    raw = _read(path, 'checkpoint', allow_pickle=False)
+    if not isinstance(raw, Mapping) or raw.get('format') != FORMAT:
+        raise CheckpointError(f"{path} is not a vift_ros checkpoint (no 'format': {FORMAT!r} marker); for "
+                              'Visual-Selective-VIO / VIFT files use load_official')
+    version = raw.get('version')
+    if not isinstance(version, int) or not 1 <= version <= VERSION:
+        raise CheckpointError(f'{path} has format version {version!r}; this vift_ros reads versions 1..{VERSION}')
+    for key, kind in (('config', Mapping), ('state_dict', Mapping), ('metadata', Mapping)):
+        if not isinstance(raw.get(key), kind):
+            raise CheckpointError(f"{path}: '{key}' is missing or not a dict (got {type(raw.get(key)).__name__})")
+    try:
+        config = VIFTConfig.from_dict(dict(raw['config']))
+    except (TypeError, ValueError) as error:
+        raise CheckpointError(f"{path}: invalid 'config': {error}") from error
+    model = VIFT(config)
+    _check_and_load(model, raw['state_dict'], '', f'checkpoint {path}')
+    model.metadata = {**raw['metadata'], 'checkpoint': str(path)}
+    return model.to(device).eval()
+
+
+def load_model(spec: str | os.PathLike, device: str | torch.device = 'cpu') -> VIFT:
+    """``'random'``: paper-size model with seeded (seed 0) random weights, ``metadata['random'] = True``;
+    ``'default'``: the packaged ``default_model_path()``; anything else: a path to a ``save_checkpoint`` file."""
+    if spec == 'random':
+        model = _seeded_model(VIFTConfig.paper())
+        model.metadata = {'source': 'random', 'random': True, 'seed': 0}
+        return model.to(device).eval()
+    if spec == 'default':
+        path = default_model_path()
+        if not path.is_file():
+            raise CheckpointError(f'no packaged default model at {path} yet: pass a checkpoint path, or '
+                                  "'random' for untrained weights")
+        return load_checkpoint(path, device)
+    return load_checkpoint(spec, device)
