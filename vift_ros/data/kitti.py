@@ -1,0 +1,368 @@
+"""KITTI odometry reader: times, calibration, ground-truth poses, Visual-Selective-VIO IMU files and images.
+
+Layout (``root`` is the folder that holds ``sequences/``)::
+
+    sequences/XX/{image_0,image_1,image_2,image_3}/NNNNNN.png   times.txt   calib.txt
+    poses/XX.txt                                                   12 floats per line, 3x4 row-major camera-0 pose
+    imus/XX.mat                                                    ``imu_data_interp`` (10*(N-1)+1, 6), row 10*i = frame i
+
+Everything but the images is read when a :class:`KittiSequence` is opened (a few MB at most) and the counts are
+checked then; images are listed but decoded one at a time by :meth:`KittiSequence.load_image`.
+"""
+from __future__ import annotations
+
+import re
+import struct
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import scipy.io
+
+from vift_ros.geometry import matrix_to_pose6, relative_poses
+
+IMU_KEY = 'imu_data_interp'
+IMU_ROWS_PER_FRAME = 10
+CAMERAS = ('image_0', 'image_1', 'image_2', 'image_3')
+_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+_IMAGE_NAME = re.compile(r'^\d+\.png$')
+
+
+class KittiDataError(ValueError):
+    """A KITTI file or folder is missing, unreadable, malformed, or disagrees with the others."""
+
+
+def _data_lines(path: Path, what: str) -> Iterator[tuple[int, list[str]]]:
+    """Yield ``(line_number, fields)`` of a text file; trailing blank lines are allowed, inner ones are not."""
+    path = Path(path)
+    if not path.is_file():
+        raise KittiDataError(f'{what} file not found: {path}')
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise KittiDataError(f'cannot read {what} file {path}: {err}') from err
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise KittiDataError(f'{what} file is empty: {path}')
+    for number, line in enumerate(lines, start=1):
+        fields = line.split()
+        if not fields:
+            raise KittiDataError(f'{path}:{number}: blank line inside the {what} file')
+        yield number, fields
+
+
+def _floats(path: Path, number: int, fields: list[str], expected: int, what: str) -> list[float]:
+    if len(fields) != expected:
+        raise KittiDataError(f'{path}:{number}: expected {expected} values in the {what} file, got {len(fields)}')
+    try:
+        values = [float(f) for f in fields]
+    except ValueError as err:
+        raise KittiDataError(f'{path}:{number}: not a number in the {what} file ({err})') from err
+    if not np.all(np.isfinite(values)):
+        raise KittiDataError(f'{path}:{number}: non-finite value in the {what} file')
+    return values
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    """Frame times (N,) float64 seconds from a KITTI ``times.txt`` (one strictly increasing value per line)."""
+    path = Path(path)
+    times = np.array([_floats(path, n, f, 1, 'times')[0] for n, f in _data_lines(path, 'times')])
+    steps = np.diff(times)
+    if np.any(steps <= 0):
+        bad = int(np.argmax(steps <= 0)) + 2
+        raise KittiDataError(f'{path}:{bad}: times must increase strictly ({times[bad - 2]} then {times[bad - 1]})')
+    return times
+
+
+def read_poses(path: str | Path) -> np.ndarray:
+    """Absolute camera-0 poses (N, 4, 4) float64 from a KITTI ``poses/XX.txt`` (12 row-major values per line)."""
+    path = Path(path)
+    rows = [_floats(path, n, f, 12, 'poses') for n, f in _data_lines(path, 'poses')]
+    poses = np.zeros((len(rows), 4, 4))
+    poses[:, :3, :] = np.asarray(rows).reshape(-1, 3, 4)
+    poses[:, 3, 3] = 1.0
+    return poses
+
+
+def read_calib(path: str | Path) -> dict[str, np.ndarray]:
+    """3x4 matrices of a KITTI ``calib.txt``: ``{'P0': (3, 4), ..., 'Tr': (3, 4)}``.
+
+    Lines are ``KEY: 12 values``; keys with another number of values are skipped. Unlabelled lines of 12 values (as
+    some copies ship them) are named ``P0``, ``P1``, ... in order.
+    """
+    path = Path(path)
+    calib: dict[str, np.ndarray] = {}
+    unlabelled = 0
+    for number, fields in _data_lines(path, 'calib'):
+        if fields[0].endswith(':'):
+            key, values = fields[0][:-1], fields[1:]
+            if len(values) != 12:
+                continue
+        else:
+            key, values = f'P{unlabelled}', fields
+            unlabelled += 1
+        calib[key] = np.asarray(_floats(path, number, values, 12, 'calib')).reshape(3, 4)
+    return calib
+
+
+def read_imu_mat(path: str | Path, key: str = IMU_KEY) -> np.ndarray:
+    """IMU rows (M, 6) float64 ``[ax, ay, az, wx, wy, wz]`` from a Visual-Selective-VIO ``imus/XX.mat``."""
+    path = Path(path)
+    if not path.is_file():
+        raise KittiDataError(f'IMU file not found: {path}')
+    try:
+        content = scipy.io.loadmat(path, variable_names=[key])
+        present = [name for name, _, _ in scipy.io.whosmat(path)]
+    except NotImplementedError as err:  # MATLAB v7.3 (HDF5)
+        raise KittiDataError(f'{path}: MATLAB v7.3 files are not supported, save it with -v7 ({err})') from err
+    except (scipy.io.matlab.MatReadError, ValueError, TypeError, OSError) as err:
+        raise KittiDataError(f'{path}: not a readable MATLAB file ({err})') from err
+    if key not in content:
+        raise KittiDataError(f'{path}: no variable {key!r} (variables: {", ".join(present) or "none"})')
+    imu = np.asarray(content[key])
+    if imu.ndim != 2 or imu.shape[1] != 6 or not np.issubdtype(imu.dtype, np.number):
+        raise KittiDataError(f'{path}: {key!r} must be a numeric (M, 6) array, got {imu.dtype} {imu.shape}')
+    imu = imu.astype(np.float64)
+    bad_rows = np.flatnonzero(~np.all(np.isfinite(imu), axis=1))
+    if bad_rows.size:
+        raise KittiDataError(f'{path}: non-finite IMU value in row {bad_rows[0]} '
+                             f'({bad_rows.size} bad row(s)): {imu[bad_rows[0]].tolist()}')
+    return imu
+
+
+def imu_rows_for(num_frames: int) -> int:
+    """IMU rows that cover ``num_frames`` frames: ``10*(N-1)+1`` (10 per interval plus the shared endpoint)."""
+    return IMU_ROWS_PER_FRAME * (num_frames - 1) + 1
+
+
+def png_header(path: Path, check_crc: bool = False) -> tuple[int, int, int, int]:
+    """``(width, height, bit_depth, colour_type)`` of a PNG; with ``check_crc`` every chunk's CRC and IEND are checked.
+
+    Raises :class:`KittiDataError` for a missing, truncated or corrupt file.
+    """
+    try:
+        data = path.read_bytes() if check_crc else path.open('rb').read(33)
+    except OSError as err:
+        raise KittiDataError(f'cannot read image {path}: {err}') from err
+    if data[:8] != _PNG_SIGNATURE or data[12:16] != b'IHDR' or len(data) < 33:
+        raise KittiDataError(f'not a PNG image: {path}')
+    width, height, depth, colour = struct.unpack('>IIBB', data[16:26])
+    if check_crc:
+        offset = 8
+        while True:
+            if offset + 12 > len(data):
+                raise KittiDataError(f'truncated PNG image (no IEND chunk): {path}')
+            (length,) = struct.unpack('>I', data[offset:offset + 4])
+            end = offset + 8 + length
+            if end + 4 > len(data):
+                raise KittiDataError(f'truncated PNG image (chunk at byte {offset} runs past the end): {path}')
+            (crc,) = struct.unpack('>I', data[end:end + 4])
+            if zlib.crc32(data[offset + 4:end]) != crc:
+                kind = data[offset + 4:offset + 8].decode('latin-1')
+                raise KittiDataError(f'corrupt PNG image (CRC mismatch in {kind} chunk at byte {offset}): {path}')
+            if data[offset + 4:offset + 8] == b'IEND':
+                break
+            offset = end + 4
+    return width, height, depth, colour
+
+
+def _parse_frames(frames: slice | tuple[int, int] | None, count: int) -> range:
+    if frames is None:
+        return range(count)
+    if isinstance(frames, tuple):
+        frames = slice(*frames)
+    if not isinstance(frames, slice) or frames.step not in (None, 1):
+        raise KittiDataError(f'frames must be a contiguous slice or (start, stop), got {frames!r}')
+    selected = range(count)[frames]
+    if len(selected) < 1:
+        raise KittiDataError(f'frames {frames.start}:{frames.stop} select no frame of the {count} in the sequence')
+    return selected
+
+
+class KittiSequence:
+    """One KITTI odometry sequence: times, optional ground truth, IMU and calibration, images loaded lazily.
+
+    ``camera`` picks the image folder (``image_0``/``image_1`` grey, ``image_2``/``image_3`` colour); ``None`` or a
+    sequence without any image folder gives an image-less (inertial-only) sequence. ``imu_path`` is a ``.mat`` file
+    or a folder holding ``XX.mat`` (default ``root/imus/XX.mat``; absent -> ``imu is None``). ``frames`` selects a
+    contiguous range of frames (``slice`` or ``(start, stop)``) after all counts are checked on the whole sequence.
+    """
+
+    def __init__(self, root: str | Path, sequence: str | int, camera: str | None = 'image_2',
+                 imu_path: str | Path | None = None, frames: slice | tuple[int, int] | None = None) -> None:
+        self.root = Path(root)
+        self.sequence = f'{sequence:02d}' if isinstance(sequence, int) else str(sequence)
+        if camera is not None and camera not in CAMERAS:
+            raise KittiDataError(f'unknown camera {camera!r}; expected one of {", ".join(CAMERAS)} or None')
+        self.sequence_dir = self.root / 'sequences' / self.sequence
+        if not self.sequence_dir.is_dir():
+            sequences = self.root / 'sequences'
+            found = sorted(p.name for p in sequences.iterdir() if p.is_dir()) if sequences.is_dir() else []
+            raise KittiDataError(f'sequence folder not found: {self.sequence_dir} '
+                                 f'(sequences there: {", ".join(found) or "none"})')
+        self.times_path = self.sequence_dir / 'times.txt'
+        self.calib_path = self.sequence_dir / 'calib.txt'
+        self.poses_path = self.root / 'poses' / f'{self.sequence}.txt'
+        self.imu_path = self._imu_file(imu_path)
+
+        times = read_times(self.times_path)
+        count = len(times)
+        self.calib: dict[str, np.ndarray] = read_calib(self.calib_path) if self.calib_path.is_file() else {}
+        self.camera, image_paths = self._list_images(camera)
+        poses = read_poses(self.poses_path) if self.poses_path.is_file() else None
+        imu = read_imu_mat(self.imu_path) if self.imu_path is not None else None
+        self._check_counts(count, image_paths, poses, imu)
+
+        selected = _parse_frames(frames, count)
+        self.first_frame = selected.start
+        stop = selected.stop
+        self.times = times[selected.start:stop]
+        self.image_paths = image_paths[selected.start:stop] if image_paths else []
+        self.poses = poses[selected.start:stop] if poses is not None else None
+        self.imu = (imu[IMU_ROWS_PER_FRAME * selected.start:IMU_ROWS_PER_FRAME * (stop - 1) + 1]
+                    if imu is not None else None)
+        self._header = png_header(self.image_paths[0]) if self.image_paths else None
+
+    def _imu_file(self, imu_path: str | Path | None) -> Path | None:
+        if imu_path is None:
+            default = self.root / 'imus' / f'{self.sequence}.mat'
+            return default if default.is_file() else None
+        path = Path(imu_path)
+        if path.is_dir():
+            path = path / f'{self.sequence}.mat'
+        if not path.is_file():
+            raise KittiDataError(f'IMU file not found: {path}')
+        return path
+
+    def _list_images(self, camera: str | None) -> tuple[str | None, list[Path]]:
+        if camera is None:
+            return None, []
+        folder = self.sequence_dir / camera
+        if not folder.is_dir():
+            available = [c for c in CAMERAS if (self.sequence_dir / c).is_dir()]
+            if not available:
+                return None, []
+            raise KittiDataError(f'image folder not found: {folder} (cameras there: {", ".join(available)})')
+        paths = sorted(p for p in folder.iterdir() if p.suffix == '.png')
+        if not paths:
+            raise KittiDataError(f'no PNG images in {folder}')
+        for index, path in enumerate(paths):
+            if not _IMAGE_NAME.match(path.name) or int(path.stem) != index:
+                raise KittiDataError(f'image numbering broken in {folder}: expected frame {index:06d}.png, '
+                                     f'found {path.name}')
+        return camera, paths
+
+    def _check_counts(self, count: int, image_paths: list[Path], poses: np.ndarray | None,
+                      imu: np.ndarray | None) -> None:
+        if image_paths and len(image_paths) != count:
+            raise KittiDataError(f'{len(image_paths)} images in {image_paths[0].parent} but {count} times in '
+                                 f'{self.times_path}')
+        if poses is not None and len(poses) != count:
+            raise KittiDataError(f'{len(poses)} poses in {self.poses_path} but {count} times in {self.times_path}')
+        if imu is not None and len(imu) != imu_rows_for(count):
+            raise KittiDataError(f'{len(imu)} IMU rows in {self.imu_path} but {count} frames need '
+                                 f'10*({count}-1)+1 = {imu_rows_for(count)}')
+
+    @property
+    def num_frames(self) -> int:
+        """Frames in the (selected part of the) sequence."""
+        return len(self.times)
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    @property
+    def has_images(self) -> bool:
+        """Whether the sequence has an image folder for the chosen camera."""
+        return bool(self.image_paths)
+
+    @property
+    def encoding(self) -> str | None:
+        """ROS encoding of :meth:`load_image`'s output: ``'mono8'`` for grey PNGs, ``'rgb8'`` otherwise."""
+        if self._header is None:
+            return None
+        return 'mono8' if self._header[3] == 0 else 'rgb8'
+
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """``(width, height)`` of the first image, from its PNG header."""
+        return None if self._header is None else self._header[:2]
+
+    @property
+    def projection(self) -> np.ndarray:
+        """The chosen camera's 3x4 rectified projection matrix ``P<k>`` from ``calib.txt``."""
+        if self.camera is None:
+            raise KittiDataError(f'sequence {self.sequence} has no camera selected, so no projection matrix')
+        key = 'P' + self.camera[-1]
+        if not self.calib_path.is_file():
+            raise KittiDataError(f'calibration file not found: {self.calib_path} (needed for {key} of {self.camera})')
+        if key not in self.calib:
+            raise KittiDataError(f'{self.calib_path} has no {key} for camera {self.camera} '
+                                 f'(keys: {", ".join(self.calib) or "none"})')
+        return self.calib[key]
+
+    def load_image(self, index: int) -> np.ndarray:
+        """Image ``index`` as uint8: (H, W) for grey PNGs, (H, W, 3) RGB for colour ones (alpha dropped)."""
+        if not self.image_paths:
+            raise KittiDataError(f'sequence {self.sequence} in {self.root} has no images')
+        if not -self.num_frames <= index < self.num_frames:
+            raise IndexError(f'frame {index} out of range for {self.num_frames} frames')
+        path = self.image_paths[index]
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise KittiDataError(f'unreadable image: {path}')
+        if image.dtype != np.uint8:
+            raise KittiDataError(f'{path}: expected an 8-bit image, got {image.dtype}')
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+        return image
+
+    def imu_interval(self, index: int) -> np.ndarray:
+        """The 11 IMU rows (11, 6) of the interval from frame ``index`` to ``index + 1`` (both endpoints)."""
+        if self.imu is None:
+            raise KittiDataError(f'sequence {self.sequence} has no IMU file')
+        if not 0 <= index < self.num_frames - 1:
+            raise IndexError(f'interval {index} out of range for {self.num_frames} frames')
+        start = IMU_ROWS_PER_FRAME * index
+        return self.imu[start:start + IMU_ROWS_PER_FRAME + 1]
+
+    def relative_poses(self) -> np.ndarray:
+        """Ground-truth relative poses (N-1, 6) ``[rx, ry, rz, tx, ty, tz]`` in camera frame i (VIFT's targets)."""
+        if self.poses is None:
+            raise KittiDataError(f'ground-truth poses not found: {self.poses_path}')
+        return matrix_to_pose6(relative_poses(self.poses))
+
+    def validate(self, *, require: tuple[str, ...] = (), decode_images: bool = False) -> None:
+        """Check everything up front; raise :class:`KittiDataError` naming the first problem.
+
+        ``require`` lists parts that must exist: ``'images'``, ``'poses'``, ``'imu'``, ``'calib'``. When the sequence
+        has images, the camera's projection matrix must be in ``calib.txt`` and every PNG must be whole (chunk CRCs
+        and IEND) with the size and colour type of the first; ``decode_images`` also decodes each one.
+        """
+        unknown = set(require) - {'images', 'poses', 'imu', 'calib'}
+        if unknown:
+            raise ValueError(f'unknown parts in require: {sorted(unknown)}')
+        if 'images' in require and not self.image_paths:
+            raise KittiDataError(f'no image folder {self.camera or "image_*"} in {self.sequence_dir}')
+        if 'poses' in require and self.poses is None:
+            raise KittiDataError(f'ground-truth poses not found: {self.poses_path}')
+        if 'imu' in require and self.imu is None:
+            raise KittiDataError(f'IMU file not found: {self.root / "imus" / f"{self.sequence}.mat"}')
+        if 'calib' in require and not self.calib_path.is_file():
+            raise KittiDataError(f'calibration file not found: {self.calib_path}')
+        if not self.image_paths:
+            return
+        _ = self.projection  # raises when the camera's P matrix is missing
+        first = png_header(self.image_paths[0], check_crc=True)
+        for index, path in enumerate(self.image_paths):
+            header = png_header(path, check_crc=True)
+            if header[0:2] != first[0:2] or header[3] != first[3]:
+                raise KittiDataError(f'{path}: {header[0]}x{header[1]} colour type {header[3]} differs from '
+                                     f'{first[0]}x{first[1]} colour type {first[3]} of {self.image_paths[0].name}')
+            if header[2] != 8:
+                raise KittiDataError(f'{path}: expected an 8-bit PNG, got bit depth {header[2]}')
+            if decode_images:
+                self.load_image(index)
