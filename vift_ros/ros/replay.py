@@ -1,0 +1,364 @@
+"""vift_replay: play a rosbag2 (sqlite3 or MCAP) through rclpy publishers, a stand-in for ``ros2 bag play``.
+
+Messages are published as the CDR bytes stored in the bag (no re-serialization), each topic with the QoS its recorder
+offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
+
+- ``--rate R`` (default 1): the recorded relative timing scaled by R.
+- ``--lockstep``: as fast as the node can go, deterministically. For each frame message (``--lockstep-topic``,
+  default the bag's Image topic, else its Odometry topic) every message stamped up to the frame is published first,
+  then the frame, then the replay waits until ``--odom-topic`` carries an Odometry with the frame's header stamp
+  (bounded by ``--lockstep-timeout``). The first frame produces no odometry and is not waited for. An inertial-only
+  node steps on the IMU, so the same rule holds: IMU up to each frame stamp, then wait for that stamp on /odom.
+
+Before the first message it waits (bounded by ``--wait-for-subscribers``) until the topics in ``--wait-topics``
+(default: the Image and Imu topics played) have matched subscribers, and in lockstep for a publisher on the odometry
+topic, so nothing is lost to discovery.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import struct
+import sys
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.duration import Duration
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
+from tqdm import tqdm
+
+from vift_ros.bag.reader import BagMessage, BagReadError, iter_messages, topic_infos
+from vift_ros.ros.conversions import NS_PER_S, ns_to_stamp, stamp_to_ns
+
+IMAGE_TYPE = 'sensor_msgs/msg/Image'
+IMU_TYPE = 'sensor_msgs/msg/Imu'
+ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
+
+
+class ReplayError(RuntimeError):
+    """The bag cannot be replayed as asked."""
+
+
+@dataclass
+class ReplayOptions:
+    """What to play and how; see ``vift_replay --help``."""
+
+    bag: Path
+    rate: float = 1.0
+    lockstep: bool = False
+    clock: bool = False
+    topics: list[str] | None = None
+    start: float = 0.0
+    duration: float | None = None
+    wait_for_subscribers: float = 10.0
+    wait_topics: list[str] | None = None
+    odom_topic: str = '/odom'
+    lockstep_topic: str | None = None
+    lockstep_timeout: float = 30.0
+    progress: bool = True
+
+
+@dataclass
+class ReplaySummary:
+    """What was played; in lockstep also the node's per-frame latency (frame publish -> odometry receipt)."""
+
+    published: dict[str, int] = field(default_factory=dict)
+    skipped_topics: dict[str, str] = field(default_factory=dict)
+    unmatched_topics: list[str] = field(default_factory=list)
+    wall_s: float = 0.0
+    frames: int = 0
+    frames_answered: int = 0
+    lockstep_timeouts: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+
+    def format(self) -> str:
+        lines = [f'published {sum(self.published.values())} messages in {self.wall_s:.2f} s']
+        lines += [f'  {topic}: {count}' for topic, count in self.published.items()]
+        lines += [f'  skipped {topic}: {why}' for topic, why in self.skipped_topics.items()]
+        if self.unmatched_topics:
+            lines.append(f'  no subscriber matched in time: {", ".join(self.unmatched_topics)}')
+        if self.frames:
+            lines.append(f'  lockstep: {self.frames} frames, {self.frames_answered} answered, '
+                         f'{self.lockstep_timeouts} timed out')
+        if self.latencies_s:
+            lat = np.asarray(self.latencies_s) * 1e3
+            lines.append(f'  frame -> odometry latency: mean {lat.mean():.1f} ms, p95 {np.percentile(lat, 95):.1f} ms; '
+                         f'{len(lat) / self.wall_s:.2f} frames/s end to end')
+        return '\n'.join(lines)
+
+
+def header_stamp_ns(rawdata: bytes) -> int:
+    """Header stamp (ns) of a CDR message whose first field is a std_msgs/Header, read without deserializing."""
+    if len(rawdata) < 12:
+        raise ValueError(f'CDR message of {len(rawdata)} bytes is too short for a header')
+    endian = '<' if rawdata[1] & 1 else '>'
+    sec, nanosec = struct.unpack_from(endian + 'iI', rawdata, 4)
+    return sec * NS_PER_S + nanosec
+
+
+def message_class(msgtype: str) -> type:
+    """The rclpy message class of ``pkg/msg/Type``; ImportError when the package is not installed."""
+    package, _, name = msgtype.split('/')
+    module = importlib.import_module(f'{package}.msg')
+    return getattr(module, name)
+
+
+def qos_from_bag(offered: list[Qos], msgtype: str) -> QoSProfile:
+    """The rclpy QoS of the first profile the recorder offered; default KEEP_LAST RELIABLE VOLATILE."""
+    depth = 1000 if msgtype == IMU_TYPE else 10
+    if not offered:
+        return QoSProfile(depth=depth)
+    q = offered[0]
+    profile = QoSProfile(depth=max(int(q.depth), 1) if q.history != QosHistory.KEEP_ALL else depth)
+    profile.history = HistoryPolicy.KEEP_ALL if q.history == QosHistory.KEEP_ALL else HistoryPolicy.KEEP_LAST
+    profile.reliability = (ReliabilityPolicy.BEST_EFFORT if q.reliability == QosReliability.BEST_EFFORT
+                           else ReliabilityPolicy.RELIABLE)
+    profile.durability = (DurabilityPolicy.TRANSIENT_LOCAL if q.durability == QosDurability.TRANSIENT_LOCAL
+                          else DurabilityPolicy.VOLATILE)
+    return profile
+
+
+class _OdomWaiter:
+    """Records the receipt time of every Odometry stamp on a topic; lets the replay wait for one stamp."""
+
+    def __init__(self, node: Node, topic: str) -> None:
+        self._cond = threading.Condition()
+        self._seen: dict[int, float] = {}
+        self.subscription = node.create_subscription(Odometry, topic, self._on_odom, QoSProfile(depth=100))
+
+    def _on_odom(self, msg: Odometry) -> None:
+        with self._cond:
+            self._seen[stamp_to_ns(msg.header.stamp)] = time.monotonic()
+            self._cond.notify_all()
+
+    def wait(self, stamp_ns: int, timeout_s: float) -> float | None:
+        """Receipt time (monotonic) of the odometry with ``stamp_ns``, or None after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while stamp_ns not in self._seen:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self._seen.pop(stamp_ns)
+
+
+class BagReplayer:
+    """Publishes a bag on ``node``; :meth:`run` plays it once and returns a :class:`ReplaySummary`."""
+
+    def __init__(self, node: Node, options: ReplayOptions) -> None:
+        self.node = node
+        self.options = options
+        if options.rate <= 0:
+            raise ReplayError(f'--rate must be positive, got {options.rate}')
+        try:
+            infos = topic_infos(options.bag)
+        except BagReadError as err:
+            raise ReplayError(str(err)) from None
+        wanted = options.topics or list(infos)
+        missing = [t for t in wanted if t not in infos]
+        if missing:
+            raise ReplayError(f'{options.bag}: no topic {", ".join(missing)} (bag has {", ".join(infos) or "none"})')
+        self.summary = ReplaySummary()
+        self._counts = {topic: info.count for topic, info in infos.items()}
+        self.publishers = {}
+        self.msgtypes = {}
+        for topic in wanted:
+            info = infos[topic]
+            try:
+                cls = message_class(info.msgtype)
+            except (ImportError, AttributeError, ValueError):
+                self.summary.skipped_topics[topic] = f'message type {info.msgtype} is not installed'
+                continue
+            self.publishers[topic] = node.create_publisher(cls, topic, qos_from_bag(info.offered_qos, info.msgtype))
+            self.msgtypes[topic] = info.msgtype
+        if not self.publishers:
+            raise ReplayError(f'{options.bag}: nothing to play ({self.summary.skipped_topics})')
+        self.frame_topic = self._frame_topic() if options.lockstep else None
+        self.clock_pub = None
+        if options.clock:
+            from rosgraph_msgs.msg import Clock
+            self.clock_pub = node.create_publisher(Clock, '/clock', 10)
+        self.odom = _OdomWaiter(node, options.odom_topic) if options.lockstep else None
+
+    def _frame_topic(self) -> str:
+        if self.options.lockstep_topic:
+            if self.options.lockstep_topic not in self.publishers:
+                raise ReplayError(f'--lockstep-topic {self.options.lockstep_topic} is not played')
+            return self.options.lockstep_topic
+        for wanted in (IMAGE_TYPE, ODOMETRY_TYPE):
+            for topic, msgtype in self.msgtypes.items():
+                if msgtype == wanted:
+                    return topic
+        raise ReplayError('--lockstep needs an Image or Odometry topic to pace on (or --lockstep-topic)')
+
+    def wait_for_subscribers(self) -> None:
+        """Wait, bounded, until the sensor topics have subscribers (and, in lockstep, /odom has a publisher)."""
+        topics = self.options.wait_topics
+        if topics is None:
+            topics = [t for t, m in self.msgtypes.items() if m in (IMAGE_TYPE, IMU_TYPE)]
+        deadline = time.monotonic() + self.options.wait_for_subscribers
+        while True:
+            unmatched = [t for t in topics if t in self.publishers and self.publishers[t].get_subscription_count() == 0]
+            if self.odom is not None and self.node.count_publishers(self.options.odom_topic) == 0:
+                unmatched.append(f'{self.options.odom_topic} (no publisher)')
+            if not unmatched or time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
+        self.summary.unmatched_topics = unmatched
+        if unmatched:
+            self.node.get_logger().warning(f'no subscriber matched within {self.options.wait_for_subscribers} s on: '
+                                           f'{", ".join(unmatched)}; playing anyway')
+
+    def _selected(self) -> Iterator[BagMessage]:
+        start_ns = first_ns = None
+        for msg in iter_messages(self.options.bag, list(self.publishers)):
+            if first_ns is None:
+                first_ns = msg.timestamp_ns
+                start_ns = first_ns + int(self.options.start * NS_PER_S)
+            if msg.timestamp_ns < start_ns:
+                continue
+            if self.options.duration is not None and msg.timestamp_ns > start_ns + self.options.duration * NS_PER_S:
+                return
+            yield msg
+
+    def _publish(self, msg: BagMessage) -> None:
+        if self.clock_pub is not None:
+            from rosgraph_msgs.msg import Clock
+            self.clock_pub.publish(Clock(clock=ns_to_stamp(msg.timestamp_ns)))
+        self.publishers[msg.topic].publish(msg.rawdata)
+        self.summary.published[msg.topic] = self.summary.published.get(msg.topic, 0) + 1
+
+    def run(self) -> ReplaySummary:
+        """Play the bag once."""
+        started = time.monotonic()
+        self.wait_for_subscribers()
+        messages = self._selected()
+        whole_bag = self.options.start == 0 and self.options.duration is None
+        total = sum(self._counts[t] for t in self.publishers) if whole_bag else None
+        bar = tqdm(total=total, unit='msg', disable=not self.options.progress, desc='vift_replay')
+        if self.options.lockstep:
+            self._run_lockstep(messages, bar)
+        else:
+            self._run_timed(messages, bar)
+        bar.close()
+        for pub in self.publishers.values():
+            pub.wait_for_all_acked(Duration(seconds=2.0))
+        self.summary.wall_s = time.monotonic() - started
+        return self.summary
+
+    def _run_timed(self, messages: Iterable[BagMessage], bar: tqdm) -> None:
+        t0_bag = t0_wall = None
+        for msg in messages:
+            if t0_bag is None:
+                t0_bag, t0_wall = msg.timestamp_ns, time.monotonic()
+            delay = t0_wall + (msg.timestamp_ns - t0_bag) / NS_PER_S / self.options.rate - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            self._publish(msg)
+            bar.update()
+
+    def _run_lockstep(self, messages: Iterable[BagMessage], bar: tqdm) -> None:
+        held: BagMessage | None = None  # a frame waiting for the messages stamped up to it
+        for msg in messages:
+            if held is not None and msg.timestamp_ns > held.timestamp_ns:
+                self._publish_frame(held)
+                bar.update()
+                held = None
+            if msg.topic == self.frame_topic:
+                held = msg
+                continue
+            self._publish(msg)
+            bar.update()
+        if held is not None:
+            self._publish_frame(held)
+            bar.update()
+
+    def _publish_frame(self, frame: BagMessage) -> None:
+        stamp = header_stamp_ns(frame.rawdata)
+        self._publish(frame)
+        published = time.monotonic()
+        self.summary.frames += 1
+        if self.summary.frames == 1:
+            return
+        answered = self.odom.wait(stamp, self.options.lockstep_timeout)
+        if answered is None:
+            self.summary.lockstep_timeouts += 1
+            self.node.get_logger().warning(f'lockstep: no {self.options.odom_topic} for frame stamp {stamp} ns within '
+                                           f'{self.options.lockstep_timeout} s; continuing')
+            return
+        self.summary.frames_answered += 1
+        self.summary.latencies_s.append(answered - published)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='vift_replay', formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__.split('\n\n')[0],
+        epilog='Examples:\n  vift_replay bags/kitti_06 --rate 2 --clock\n'
+               '  vift_replay bags/kitti_06 --lockstep --summary-json replay.json')
+    parser.add_argument('bag', type=Path, help='rosbag2 folder (sqlite3 or MCAP storage)')
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument('--rate', type=float, default=1.0, help='playback speed factor (default 1)')
+    pace.add_argument('--lockstep', action='store_true',
+                      help='publish each frame after the messages stamped up to it, then wait for its odometry')
+    parser.add_argument('--clock', action='store_true', help='publish /clock with each message time (use_sim_time)')
+    parser.add_argument('--topics', nargs='+', metavar='TOPIC', help='play only these topics (default all)')
+    parser.add_argument('--start', type=float, default=0.0, metavar='S', help='skip the first S seconds of the bag')
+    parser.add_argument('--duration', type=float, metavar='D', help='play at most D seconds')
+    parser.add_argument('--wait-for-subscribers', type=float, default=10.0, metavar='S',
+                        help='wait up to S seconds for matched subscribers before the first message (default 10)')
+    parser.add_argument('--wait-topics', nargs='+', metavar='TOPIC',
+                        help='topics that must have a subscriber (default: the Image and Imu topics played)')
+    parser.add_argument('--odom-topic', default='/odom', help='odometry topic waited for in lockstep')
+    parser.add_argument('--lockstep-topic', help='frame topic of lockstep (default: the Image, else Odometry topic)')
+    parser.add_argument('--lockstep-timeout', type=float, default=30.0, metavar='S',
+                        help='longest wait for one frame\'s odometry (default 30)')
+    parser.add_argument('--summary-json', type=Path, metavar='PATH', help='also write the summary as JSON')
+    parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``vift_replay``."""
+    args = build_parser().parse_args(argv)
+    options = ReplayOptions(
+        bag=args.bag, rate=args.rate, lockstep=args.lockstep, clock=args.clock, topics=args.topics, start=args.start,
+        duration=args.duration, wait_for_subscribers=args.wait_for_subscribers, wait_topics=args.wait_topics,
+        odom_topic=args.odom_topic, lockstep_topic=args.lockstep_topic, lockstep_timeout=args.lockstep_timeout,
+        progress=not args.quiet)
+    rclpy.init(args=['vift_replay'])
+    node = Node('vift_replay')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    try:
+        replayer = BagReplayer(node, options)
+        spinner.start()
+        summary = replayer.run()
+    except ReplayError as err:
+        print(f'vift_replay: error: {err}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print(summary.format())
+    if args.summary_json:
+        args.summary_json.write_text(json.dumps(asdict(summary), indent=2))
+    return 0 if summary.lockstep_timeouts == 0 else 1
+
+
+if __name__ == '__main__':
+    sys.exit(main())
