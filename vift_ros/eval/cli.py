@@ -12,7 +12,6 @@ from pathlib import Path
 
 
 from vift_ros.eval.metrics import ALIGN_MODES, METRIC_KEYS, METRIC_UNITS, Evaluation, evaluate_detailed
-from vift_ros.eval.plot import plot_trajectories
 from vift_ros.eval.trajectory import FORMATS, TrajectoryError, atomic_write_bytes, match_frames, read_times, \
     read_trajectory
 
@@ -81,6 +80,8 @@ def evaluate_files(gt_path: str | os.PathLike, est_path: str | os.PathLike, *, a
     if json_path is not None:
         write_json(json_path, result.to_json())
     if plot_path is not None:
+        from vift_ros.eval.plot import plot_trajectories  # matplotlib only when a plot is asked for
+
         plot_trajectories(gt.poses, (est.poses[est_index], gt_index), plot_path, stamps=stamps,
                           title=title or f'{Path(est_path).name} vs {Path(gt_path).name}', est_label=est_label)
     return result

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from evo.core.geometry import GeometryException, umeyama_alignment
+from scipy.spatial.transform import Rotation
 
 from vift_ros.geometry import matrix_to_pose6
 
@@ -100,6 +101,12 @@ def trajectory_distances(poses: np.ndarray) -> np.ndarray:
 def _rotation_angle(rot: np.ndarray) -> np.ndarray:
     """Angle (rad) of rotation matrices (..., 3, 3), devkit ``rotationError``."""
     return np.arccos(np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+
+
+def _rotation_angle_log(rot: np.ndarray) -> np.ndarray:
+    """Angle (rad) of the rotation vector of (..., 3, 3) matrices (scipy, as evo): unlike ``arccos`` of the trace,
+    not biased by the slightly non-orthonormal rotations of 6-digit pose files at per-frame angles."""
+    return Rotation.from_matrix(rot.reshape(-1, 3, 3)).magnitude().reshape(rot.shape[:-2])
 
 
 def kitti_segment_errors(gt: np.ndarray, est: np.ndarray, lengths: tuple[float, ...] = KITTI_LENGTHS,
@@ -195,7 +202,7 @@ def _consecutive(frames: np.ndarray) -> np.ndarray:
 def rpe(gt: np.ndarray, est: np.ndarray, est_frames: np.ndarray | None = None) -> tuple[float, float]:
     """Per-frame relative pose error: mean ``||t(E)||`` (m) and mean ``angle(R(E))`` (deg) over consecutive frames.
 
-    ``E = inv(inv(G_k) G_k+1) @ inv(P_k) P_k+1`` (evo's RPE with delta 1 frame, and kitti-odom-eval's).
+    ``E = inv(inv(G_k) G_k+1) @ inv(P_k) P_k+1``, the angle from the rotation vector: evo's RPE with delta 1 frame.
     """
     gt = _check_poses(gt, 'gt')
     est = _check_poses(est, 'est')
@@ -207,7 +214,7 @@ def rpe(gt: np.ndarray, est: np.ndarray, est_frames: np.ndarray | None = None) -
     rel_est = np.linalg.inv(est[pairs]) @ est[pairs + 1]
     error = np.linalg.inv(rel_gt) @ rel_est
     return (float(np.mean(np.linalg.norm(error[:, :3, 3], axis=1))),
-            float(np.degrees(np.mean(_rotation_angle(error[:, :3, :3])))))
+            float(np.degrees(np.mean(_rotation_angle_log(error[:, :3, :3])))))
 
 
 def evaluate_detailed(gt: np.ndarray, est: np.ndarray, align: str = 'none',

@@ -67,8 +67,12 @@ def plot_trajectories(gt: np.ndarray, est: Series | None, out_png: str | os.Path
         marks = marker_frames(stamps, marker_every_s)
     distance = trajectory_distances(gt)
 
-    fig = Figure(figsize=(7.0, 9.0), dpi=120, layout='constrained')
-    top, side = fig.subplots(2, 1, height_ratios=(3.0, 1.3))
+    points = np.concatenate([poses[:, :3, 3] for poses, _ in series.values()])
+    extent = np.ptp(points[:, [0, 2]], axis=0) + 1e-6
+    top_height = float(np.clip(6.0 * extent[1] / extent[0], 2.5, 8.0))  # top view close to its data aspect
+    side_height = 2.6
+    fig = Figure(figsize=(7.0, top_height + side_height + 1.2), dpi=120, layout='constrained')
+    top, side = fig.subplots(2, 1, height_ratios=(top_height, side_height))
     for k, (name, (poses, frames)) in enumerate(series.items()):
         style = GT_STYLE if k == 0 else dict(color=COLORS[(k - 1) % len(COLORS)], linewidth=1.3)
         x, y, z = poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3]

@@ -107,7 +107,7 @@ def _kitti_from_rows(data: np.ndarray, lines: np.ndarray, path: Path, rot_tol: f
         index = data[:, 0]
         bad = np.flatnonzero((index != np.round(index)) | (index < 0))
         if bad.size:
-            raise TrajectoryError(f'{path}:{lines[bad[0]]}: frame index {index[bad[0]]!r} is not a non-negative '
+            raise TrajectoryError(f'{path}:{lines[bad[0]]}: frame index {index[bad[0]]:.9g} is not a non-negative '
                                   'integer (13-column KITTI lines start with the frame index)')
         frames = index.astype(np.int64)
         _check_increasing(frames, lines, path, 'frame index')
@@ -146,8 +146,8 @@ def _check_increasing(values: np.ndarray, lines: np.ndarray, path: Path, what: s
     bad = np.flatnonzero(np.diff(values) <= 0)
     if bad.size:
         k = bad[0] + 1
-        raise TrajectoryError(f'{path}:{lines[k]}: {what} {values[k]!r} does not increase '
-                              f'(previous line {lines[k - 1]}: {values[k - 1]!r})')
+        raise TrajectoryError(f'{path}:{lines[k]}: {what} {values[k]:.9g} does not increase '
+                              f'(previous line {lines[k - 1]}: {values[k - 1]:.9g})')
 
 
 def read_times(path: str | os.PathLike) -> np.ndarray:
