@@ -5,6 +5,9 @@ frames, ``est_frames`` (M,) gives the ground-truth row of every estimated pose (
 :func:`vift_ros.eval.trajectory.match_frames`; the metrics then use only what both trajectories have, like
 kitti-odom-eval: a segment needs its first and last frame, a relative pose two consecutive frames, ATE the common
 frames. Ground-truth distances always come from the complete ground truth.
+
+The segment metric follows the devkit line by line, in float64 where the devkit accumulates distances in float32
+(on KITTI 05 that moves t_rel in the sixth significant digit, through a few last-frame ties).
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ METRIC_UNITS = {'t_rel': '%', 'r_rel': 'deg/100m', 't_rmse': 'm', 'r_rmse': 'deg
                 'rpe_r': 'deg'}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SegmentErrors:
     """Per-segment KITTI errors in devkit units (``t_err`` = ||t_E||/L, ``r_err`` = angle(R_E)/L in rad/m)."""
 
@@ -48,7 +51,7 @@ class SegmentErrors:
         return float(np.mean(self.r_err) * (180.0 / np.pi) * 100.0) if len(self) else float('nan')
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Evaluation:
     """All metrics of one estimate, with what they were computed on."""
 
@@ -75,7 +78,8 @@ def _check_poses(poses: np.ndarray, name: str) -> np.ndarray:
     if p.ndim != 3 or p.shape[1:] != (4, 4):
         raise ValueError(f'{name} must have shape (N, 4, 4), got {p.shape}')
     if not np.isfinite(p).all():
-        raise ValueError(f'{name} has non-finite values (first at pose {np.flatnonzero(~np.isfinite(p).all((1, 2)))[0]})')
+        first = np.flatnonzero(~np.isfinite(p).all(axis=(1, 2)))[0]
+        raise ValueError(f'{name} has non-finite values (first at pose {first})')
     return p
 
 
@@ -161,7 +165,7 @@ def relative_rmse(gt_rel6: np.ndarray, est_rel6: np.ndarray) -> tuple[float, flo
 
 
 def umeyama(gt: np.ndarray, est: np.ndarray, with_scale: bool) -> tuple[np.ndarray, float]:
-    """Least-squares ``S = [s R | t]`` (returned as (4, 4) rigid ``[R | t]`` and ``s``) mapping est onto gt positions."""
+    """Umeyama ``p_gt ~ s R p_est + t`` on the positions: returns ``[R | t]`` (4, 4) and ``s``."""
     try:
         rot, trans, scale = umeyama_alignment(est[:, :3, 3].T, gt[:, :3, 3].T, with_scale)
     except GeometryException as exc:

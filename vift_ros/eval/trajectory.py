@@ -29,7 +29,7 @@ class TrajectoryError(ValueError):
     """A trajectory file or array that cannot be used, with the file and line (or index) at fault."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Trajectory:
     """Absolute poses with optional frame indices (KITTI 13-column files) or stamps in seconds (TUM files)."""
 
