@@ -33,7 +33,9 @@ def test_chain_inverts_relative_on_real_ground_truth(gray51_root):
     poses = read_poses(gray51_root / 'poses' / '06.txt')
     rel6 = g.matrix_to_pose6(g.relative_poses(poses))
     rebuilt = g.chain_poses(rel6)
-    np.testing.assert_allclose(rebuilt, g.invert_se3(poses[0]) @ poses, atol=1e-9)
+    # KITTI rotations are stored to ~7 digits and not exactly orthonormal: Euler round trips agree to ~2e-6.
+    np.testing.assert_allclose(rebuilt, g.invert_se3(poses[0]) @ poses, atol=1e-5)
+    assert not np.allclose(rebuilt[-1], np.eye(4), atol=1.0)  # the 51 frames really move
 
 
 def test_quaternion_round_trip_and_sign():
