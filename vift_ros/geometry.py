@@ -5,9 +5,13 @@ Visual-Selective-VIO and VIFT. All numpy functions broadcast over leading dimens
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:  # torch is imported lazily so that tools which never touch a network start fast
+    import torch
 
 # Camera optical axes (x right, y down, z forward) expressed in REP-103 base axes (x forward, y left, z up):
 # base x = cam z, base y = -cam x, base z = -cam y. The default extrinsic is this pure rotation (no offset).
@@ -122,6 +126,8 @@ def base_to_camera(base_poses: np.ndarray, t_base_camera: np.ndarray = T_BASE_CA
 
 def euler_to_matrix_torch(euler: torch.Tensor) -> torch.Tensor:
     """Differentiable ``[rx, ry, rz]`` (..., 3) to rotation matrices (..., 3, 3), ``R = Rz @ Ry @ Rx``."""
+    import torch
+
     cx, cy, cz = torch.cos(euler[..., 0]), torch.cos(euler[..., 1]), torch.cos(euler[..., 2])
     sx, sy, sz = torch.sin(euler[..., 0]), torch.sin(euler[..., 1]), torch.sin(euler[..., 2])
     rows = [
