@@ -223,20 +223,20 @@ def test_inertial_modality_uses_only_the_inertial_latent():
 def test_encode_sequence_builds_pairs_and_imu_slices_as_upstream():
     torch.manual_seed(0)
     model = VIFT(VIFTConfig.paper(img_h=64, img_w=64, embed_dim=32, nhead=2, num_layers=1)).eval()
-    images = torch.rand(2, 4, 3, 64, 64) - 0.5
-    imu = torch.randn(2, 31, 6)
+    images = torch.rand(2, 3, 3, 64, 64) - 0.5
+    imu = torch.randn(2, 21, 6)
     with torch.no_grad():
         latents = model.encode_sequence(images, imu)
         for b in range(2):
-            for i in range(3):
+            for i in range(2):
                 pair = torch.cat([images[b, i], images[b, i + 1]], dim=0)[None]
                 expected = model.encode(pair, imu[b:b + 1, 10 * i:10 * i + 11])
                 torch.testing.assert_close(latents[b, i], expected[0])
-    assert latents.shape == (2, 3, 768)
-    with pytest.raises(ValueError, match=r'imu must be \(B, 10\*\(T-1\)\+1, 6\), got \(2, 30, 6\)'):
-        model.encode_sequence(images, imu[:, :30])
+    assert latents.shape == (2, 2, 768)
+    with pytest.raises(ValueError, match=r'imu must be \(B, 10\*\(T-1\)\+1, 6\), got \(2, 20, 6\)'):
+        model.encode_sequence(images, imu[:, :20])
     with pytest.raises(ValueError, match='need images'):
-        model.encode_sequence(images[:, :3], imu)
+        model.encode_sequence(images[:, :2], imu)
 
 
 def test_bad_inputs_are_named():

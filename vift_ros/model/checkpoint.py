@@ -7,24 +7,26 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import tempfile
 import types
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
-from vift_ros.model.vift import VIFT, VIFTConfig
+from vift_ros.model.vift import VIFT, VIFTConfig, build_pose_net
 
 FORMAT = 'vift_ros.checkpoint'
 VERSION = 1
 ENCODER_PREFIX = 'Feature_net.'
 POSE_PREFIX = 'net.'
 MAX_LISTED = 20
+ModuleT = TypeVar('ModuleT', bound=nn.Module)
 
 
 class CheckpointError(Exception):
@@ -68,15 +70,16 @@ def _read(path: str | os.PathLike, what: str, allow_pickle: bool) -> Any:
             return torch.load(path, map_location='cpu', weights_only=False, pickle_module=_TOLERANT_PICKLE)
         return torch.load(path, map_location='cpu', weights_only=True)
     except pickle.UnpicklingError as error:
-        if allow_pickle or 'weights only' not in str(error).lower():
-            raise CheckpointError(f'{what} {path} is not a readable torch file: {error}') from error
-        try:
-            needs = ', '.join(torch.serialization.get_unsafe_globals_in_checkpoint(path)) or 'Python objects'
-        except Exception:  # legacy (non-zip) files cannot be disassembled; the error text still names the global
-            needs = str(error).split('WeightsUnpickler error:')[-1].strip().splitlines()[0]
+        unsafe = re.findall(r'Unsupported global: GLOBAL (\S+)', str(error))
+        if allow_pickle or not unsafe:
+            raise CheckpointError(f'{what} {path} is not a readable torch file ({error})') from error
+        try:  # every unsafe global of a zip checkpoint, not only the first one
+            unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(path) or unsafe
+        except Exception:  # legacy (non-zip) files cannot be disassembled
+            pass
         raise CheckpointError(
-            f'{what} {path} needs arbitrary unpickling ({needs}), which can run code from the file, so it is '
-            'refused. If you trust this file, pass allow_pickle=True (Lightning checkpoints typically pickle '
+            f'{what} {path} needs arbitrary unpickling ({", ".join(unsafe)}), which can run code from the file, so it '
+            'is refused. If you trust this file, pass allow_pickle=True (Lightning checkpoints typically pickle '
             "optimizer / scheduler objects in 'hyper_parameters'; classes that cannot be imported here are then "
             'replaced by inert placeholders, only the tensors are used).') from error
     except Exception as error:
@@ -84,7 +87,9 @@ def _read(path: str | os.PathLike, what: str, allow_pickle: bool) -> Any:
 
 
 def _check_and_load(module: nn.Module, state: Mapping[str, Any], prefix: str, source: str, hint: str = '') -> None:
-    """Strict load that first names every missing, unexpected, non-tensor or wrongly shaped key (with ``prefix``)."""
+    """Strict load that first names every missing, unexpected, non-tensor or wrongly shaped key (with ``prefix``).
+
+    ``module`` may live on the meta device: the loaded tensors (cast to the module's dtypes) become its parameters."""
     expected = module.state_dict()
     problems = [f'missing {prefix}{key} (expected shape {tuple(value.shape)})'
                 for key, value in expected.items() if key not in state]
@@ -102,13 +107,20 @@ def _check_and_load(module: nn.Module, state: Mapping[str, Any], prefix: str, so
                                           if len(problems) > MAX_LISTED else [])
         raise CheckpointError(f'{source} does not fit the model ({len(problems)} problems){hint}:\n  '
                               + '\n  '.join(listed))
-    module.load_state_dict(state, strict=True)
+    module.load_state_dict({key: value.to(dtype=expected[key].dtype).contiguous() for key, value in state.items()},
+                           strict=True, assign=True)
 
 
-def _seeded_model(config: VIFTConfig, seed: int = 0) -> VIFT:
-    """A model with reproducible random weights, without touching the caller's RNG state."""
+def _seeded(build: Callable[[], ModuleT], seed: int = 0) -> ModuleT:
+    """``build()`` with reproducible random weights, leaving the caller's RNG state untouched."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
+        return build()
+
+
+def _unmaterialised(config: VIFTConfig) -> VIFT:
+    """The model's structure on the meta device (no memory, no init), to be filled by ``_check_and_load``."""
+    with torch.device('meta'):
         return VIFT(config)
 
 
@@ -154,17 +166,19 @@ def load_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLike 
     ``config`` overrides the paper dimensions (e.g. an ablation with another ``dim_feedforward``).
     """
     config = config or VIFTConfig.paper(window=window)
-    model = _seeded_model(config)
     encoder_raw = _read(encoder_path, 'Visual-Selective-VIO encoder file', allow_pickle)
     encoder_state, stripped = _encoder_state(encoder_raw, str(encoder_path), config)
+    pose_raw = None if pose_path is None else _read(pose_path, 'VIFT checkpoint', allow_pickle)
     if stripped:
         warnings.warn(f"{encoder_path}: keys carry an outer 'module.' prefix (a DataParallel save); stripped it",
                       stacklevel=2)
+    model = _unmaterialised(config)
     _check_and_load(model.feature_net, encoder_state, ENCODER_PREFIX, f'encoder file {encoder_path}')
     metadata: dict[str, Any] = {'source': 'official', 'encoder': str(encoder_path), 'encoder_prefix_stripped':
                                 stripped, 'pose': None, 'random': False, 'random_pose_net': pose_path is None}
-    if pose_path is not None:
-        pose_raw = _read(pose_path, 'VIFT checkpoint', allow_pickle)
+    if pose_path is None:
+        model.pose_net = _seeded(lambda: build_pose_net(config))
+    else:
         hint = ' (pass config=VIFTConfig.paper(...) with the dimensions it was trained with)'
         _check_and_load(model.pose_net, _pose_state(pose_raw, str(pose_path)), POSE_PREFIX,
                         f'VIFT checkpoint {pose_path}', hint)
@@ -234,7 +248,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu')
         config = VIFTConfig.from_dict(dict(raw['config']))
     except (TypeError, ValueError) as error:
         raise CheckpointError(f"{path}: invalid 'config': {error}") from error
-    model = VIFT(config)
+    model = _unmaterialised(config)
     _check_and_load(model, raw['state_dict'], '', f'checkpoint {path}')
     model.metadata = {**raw['metadata'], 'checkpoint': str(path)}
     return model.to(device).eval()
@@ -244,7 +258,7 @@ def load_model(spec: str | os.PathLike, device: str | torch.device = 'cpu') -> V
     """``'random'``: paper-size model with seeded (seed 0) random weights, ``metadata['random'] = True``;
     ``'default'``: the packaged ``default_model_path()``; anything else: a path to a ``save_checkpoint`` file."""
     if spec == 'random':
-        model = _seeded_model(VIFTConfig.paper())
+        model = _seeded(lambda: VIFT(VIFTConfig.paper()))
         model.metadata = {'source': 'random', 'random': True, 'seed': 0}
         return model.to(device).eval()
     if spec == 'default':

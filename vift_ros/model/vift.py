@@ -206,6 +206,12 @@ class PoseTransformer(nn.Module):
         return self.fc2(self.transformer_encoder(tokens, mask=mask, is_causal=True))
 
 
+def build_pose_net(config: VIFTConfig) -> PoseTransformer:
+    """The pose transformer of ``config`` (input: one latent of ``config.latent_dim``)."""
+    return PoseTransformer(config.latent_dim, config.embed_dim, config.num_layers, config.nhead,
+                           config.dim_feedforward, config.dropout)
+
+
 class VIFT(nn.Module):
     """VIFT: per frame pair ``encode`` -> latent, per window of latents ``poses`` -> relative poses.
 
@@ -218,8 +224,7 @@ class VIFT(nn.Module):
         self.config = config or VIFTConfig.paper()
         visual = self.config.modality == 'visual_inertial'
         self.feature_net: FeatureNet | InertialFeatureNet = (FeatureNet if visual else InertialFeatureNet)(self.config)
-        self.pose_net = PoseTransformer(self.config.latent_dim, self.config.embed_dim, self.config.num_layers,
-                                        self.config.nhead, self.config.dim_feedforward, self.config.dropout)
+        self.pose_net = build_pose_net(self.config)
         self.metadata: dict[str, Any] = {}
 
     @property
