@@ -1,0 +1,145 @@
+"""VIFT's offline test protocol on a whole sequence, and the same sequence fed through :class:`StreamingVIO`.
+
+``run_vift_protocol`` follows VIFT's ``KITTI_tester_latent.test_one_path`` with ``use_history_in_eval`` (the paper
+setting) over ``data_partition``'s windows (VIFT_FACTS §4 "Inference"):
+
+- the sequence is cut into windows of ``window + 1`` images with stride ``window`` (consecutive windows share one
+  image); the last window holds whatever is left (2 to ``window + 1`` images), as ``data_partition`` does;
+- the first window's latents are the history; all its outputs are kept;
+- for every latent of a later window the history is rolled left by one, the latent written at its end, the
+  transformer run on the full history, and only its last output kept.
+
+Each frame pair is encoded exactly once. N images give N-1 relative poses.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from vift_ros.inference.preprocess import infer_encoding, preprocess_image
+from vift_ros.inference.streaming import StreamingVIO, imu_tensor, resolve_device
+
+ImageGetter = Callable[[int], torch.Tensor]
+
+
+def vift_partitions(num_frames: int, window: int) -> list[tuple[int, int]]:
+    """``(start, stop)`` image ranges of VIFT's ``data_partition``: windows of ``window + 1`` images, stride
+    ``window``, and a last window with the rest (``while start + window + 1 < N``)."""
+    if num_frames < 2:
+        raise ValueError(f'a sequence needs at least 2 frames, got {num_frames}')
+    parts, start = [], 0
+    while start + window + 1 < num_frames:
+        parts.append((start, start + window + 1))
+        start += window
+    parts.append((start, num_frames))
+    return parts
+
+
+def _image_getter(images: Any, size: tuple[int, int]) -> tuple[int, ImageGetter]:
+    """Frame count and a loader of preprocessed frames for a KittiSequence-like object (``load_image`` and
+    ``num_frames``; its ``encoding`` is used when present), a (N, 3, H, W) tensor of preprocessed frames, or a
+    sequence of raw uint8 arrays (encoding by shape)."""
+    if hasattr(images, 'load_image'):
+        encoding = getattr(images, 'encoding', None)
+
+        def load(i: int) -> torch.Tensor:
+            raw = images.load_image(i)
+            return preprocess_image(raw, encoding or infer_encoding(raw), size)
+
+        return int(images.num_frames), load
+    if isinstance(images, torch.Tensor):
+        if images.ndim != 4 or tuple(images.shape[1:]) != (3, *size):
+            raise ValueError(f'preprocessed images must be (N, 3, {size[0]}, {size[1]}), got {tuple(images.shape)}')
+        return len(images), lambda i: images[i].to(torch.float32)
+    if isinstance(images, Sequence) or isinstance(images, np.ndarray):
+        return len(images), lambda i: preprocess_image(images[i], infer_encoding(images[i]), size)
+    raise ValueError(f'images must be a KittiSequence-like loader, a tensor or a sequence of arrays, got '
+                     f'{type(images).__name__}')
+
+
+def _sequence_inputs(model: torch.nn.Module, images: Any, imu: np.ndarray) -> tuple[int, ImageGetter | None, torch.Tensor]:
+    """Check images against the IMU rows: returns (N, image loader or None for inertial models, imu tensor)."""
+    config = model.config
+    per_interval = config.imu_len - 1
+    rows = np.asarray(imu).shape[0] if np.asarray(imu).ndim == 2 else 0
+    if config.modality == 'visual_inertial':
+        if images is None:
+            raise ValueError('the visual-inertial model needs images, got None')
+        num_frames, getter = _image_getter(images, (config.img_h, config.img_w))
+    else:
+        if rows < 1 or (rows - 1) % per_interval:
+            raise ValueError(f'IMU must have {per_interval}*(N-1)+1 rows, got shape {np.asarray(imu).shape}')
+        num_frames, getter = (rows - 1) // per_interval + 1, None
+    if num_frames < 2:
+        raise ValueError(f'a sequence needs at least 2 frames, got {num_frames}')
+    expected = per_interval * (num_frames - 1) + 1
+    return num_frames, getter, imu_tensor(imu, expected, f'imu of {num_frames} frames ({per_interval}*(N-1)+1 rows)')
+
+
+@torch.inference_mode()
+def run_vift_protocol(model: torch.nn.Module, images: Any, imu: np.ndarray, window: int | None = None,
+                      device: str | torch.device = 'cpu', progress: bool = False) -> np.ndarray:
+    """Relative poses (N-1, 6) float64 ``[rx, ry, rz, tx, ty, tz]`` of a sequence by VIFT's test protocol.
+
+    ``images``: a KittiSequence-like loader (frames loaded one at a time), raw uint8 arrays, preprocessed frames
+    (N, 3, H, W), or ``None`` for inertial models (N from the IMU). ``imu`` (10*(N-1)+1, 6), row 10*i at frame i.
+    ``window`` is in latents (default ``model.config.window``).
+    """
+    window = int(model.config.window if window is None else window)
+    if window < 1:
+        raise ValueError(f'window must be at least 1 latent, got {window}')
+    dev = resolve_device(device)
+    model = model.to(dev).eval()
+    num_frames, load, imu_rows = _sequence_inputs(model, images, imu)
+    per_interval = model.config.imu_len - 1
+    imu_windows = imu_rows.unfold(0, model.config.imu_len, per_interval).transpose(1, 2).to(dev)  # (N-1, 11, 6)
+
+    outputs: list[torch.Tensor] = []
+    history: torch.Tensor | None = None
+    cached: tuple[int, torch.Tensor] | None = None  # the window boundary image, shared by consecutive windows
+    bar = tqdm(total=num_frames - 1, unit='pair', disable=not progress, desc='VIFT protocol')
+    for start, stop in vift_partitions(num_frames, window):
+        pairs = None
+        if load is not None:
+            frames = [cached[1] if cached and cached[0] == i else load(i).to(dev) for i in range(start, stop)]
+            cached = (stop - 1, frames[-1])
+            stacked = torch.stack(frames)
+            pairs = torch.cat((stacked[:-1], stacked[1:]), dim=1)
+        latents = model.encode(pairs, imu_windows[start:stop - 1]).unsqueeze(0)  # (1, P, D)
+        if history is None:
+            history = latents
+            outputs.append(model.poses(history)[0])
+        else:
+            for j in range(latents.shape[1]):
+                history = torch.roll(history, -1, dims=1)
+                history[:, -1] = latents[:, j]
+                outputs.append(model.poses(history)[0, -1:])
+        bar.update(stop - 1 - start)
+    bar.close()
+    return torch.cat(outputs).double().cpu().numpy()
+
+
+def run_streaming(model: torch.nn.Module, images: Any, imu: np.ndarray, stamps: np.ndarray | None = None,
+                  window: int | None = None, device: str | torch.device = 'cpu', progress: bool = False) -> np.ndarray:
+    """Relative poses (N-1, 6) of a sequence fed frame by frame through :class:`StreamingVIO`.
+
+    Same inputs as :func:`run_vift_protocol`; ``stamps`` (N,) default to 0, 1, 2, ... seconds.
+    """
+    engine = StreamingVIO(model, window=window, device=device)
+    num_frames, load, imu_rows = _sequence_inputs(engine.model, images, imu)
+    if stamps is None:
+        stamps = np.arange(num_frames, dtype=np.float64)
+    if len(stamps) != num_frames:
+        raise ValueError(f'{len(stamps)} stamps for {num_frames} frames')
+    per_interval = engine.imu_len - 1
+    rel_poses = []
+    for i in tqdm(range(num_frames), unit='frame', disable=not progress, desc='StreamingVIO'):
+        interval = imu_rows[per_interval * (i - 1):per_interval * i + 1] if i else None
+        result = engine.push(stamps[i], imu=interval, image=load(i) if load is not None else None)
+        if result is not None:
+            rel_poses.append(result.rel_pose)
+    return np.stack(rel_poses)
