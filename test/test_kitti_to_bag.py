@@ -212,7 +212,8 @@ def _corrupt_png_data(path: Path) -> None:
         offset += 12 + struct.unpack('>I', data[offset:offset + 4])[0]
     length = struct.unpack('>I', data[offset:offset + 4])[0]
     data[offset + 8:offset + 8 + length] = bytes(length)
-    data[offset + 8 + length:offset + 12 + length] = struct.pack('>I', zlib.crc32(bytes(data[offset + 4:offset + 8 + length])))
+    crc = zlib.crc32(bytes(data[offset + 4:offset + 8 + length]))
+    data[offset + 8 + length:offset + 12 + length] = struct.pack('>I', crc)
     path.unlink()
     path.write_bytes(bytes(data))
 

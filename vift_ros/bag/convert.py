@@ -97,8 +97,9 @@ class ConversionSummary:
                  f'IMU {self.imu_source}']
         width = max(len(t) for t in self.message_counts)
         lines += [f'  {topic:<{width}}  {count:>7d} msgs' for topic, count in self.message_counts.items()]
-        lines.append(f'  duration {self.duration_s:.3f} s (start {self.start_ns} ns), size {self.size_bytes / 1e6:.1f} MB,'
-                     f' took {self.elapsed_s:.2f} s ({self.frames_per_s:.1f} frames/s)')
+        lines.append(f'  duration {self.duration_s:.3f} s (start {self.start_ns} ns), '
+                     f'size {self.size_bytes / 1e6:.1f} MB, took {self.elapsed_s:.2f} s '
+                     f'({self.frames_per_s:.1f} frames/s)')
         lines += [f'  note: {note}' for note in self.notes]
         return '\n'.join(lines)
 
@@ -390,7 +391,8 @@ def _image_msg(stamp_ns: int, image: np.ndarray, encoding: str | None, frame_id:
 def _camera_info_msg(stamp_ns: int, projection: np.ndarray, image: np.ndarray, frame_id: str):
     roi = RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
     return _types[topics.CAMERA_INFO_TYPE](
-        header=_header(stamp_ns, frame_id), height=image.shape[0], width=image.shape[1], distortion_model='plumb_bob', d=np.zeros(5),
+        header=_header(stamp_ns, frame_id), height=image.shape[0], width=image.shape[1],
+        distortion_model='plumb_bob', d=np.zeros(5),
         k=np.ascontiguousarray(projection[:, :3], dtype=np.float64).ravel(), r=np.eye(3).ravel(),
         p=np.ascontiguousarray(projection, dtype=np.float64).ravel(), binning_x=0, binning_y=0, roi=roi)
 
