@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io
-import yaml
 from bag_fixtures import kitti_copy, write_raw_drive
+from ruamel.yaml import YAML
 
 from vift_ros.bag import cli, convert
 from vift_ros.bag.convert import DEFAULT_START_TIME_NS, ConversionError, ConversionOptions, convert_kitti
@@ -47,7 +47,7 @@ def test_counts_metadata_and_qos(converted) -> None:
                                       '/imu/data': 501, '/ground_truth/odom': 51}
     assert len(data.images) == len(data.image_stamps) == len(data.camera_info_stamps) == 51
     assert data.imu.shape == (501, 6) and data.gt_poses.shape == (51, 4, 4) and data.tf_static_count == 1
-    meta = yaml.safe_load((summary.path / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    meta = YAML(typ='safe').load((summary.path / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert meta['version'] == 9 and meta['storage_identifier'] == summary.storage
     assert meta['message_count'] == 655
     infos = topic_infos(summary.path)
