@@ -93,7 +93,7 @@ def test_load_official_loads_the_published_key_layout(source_model, official_fil
     assert not model.training and model.config.window == 10
     expected = source_model.state_dict()
     loaded = model.state_dict()
-    assert loaded.keys() == expected.keys()
+    assert loaded.keys() == expected.keys() and all(v.device.type == 'cpu' for v in loaded.values())
     assert all(torch.equal(loaded[k], expected[k]) for k in expected)
     assert model.feature_net.conv1[1].num_batches_tracked.item() == 1234
     latents = torch.randn(1, 10, 768)
@@ -303,3 +303,14 @@ def test_load_model_default_and_path(tmp_path, monkeypatch):
     assert load_model('default').metadata['name'] == 'packaged'
     assert load_model(str(missing)).metadata['name'] == 'packaged'
     assert checkpoint_module.default_model_path is not None
+
+
+def test_inertial_config_takes_only_the_inertial_encoder_from_the_vsvio_file(shapes_only_encoder, tmp_path):
+    encoder = tmp_path / 'enc.model'
+    state = dict(shapes_only_encoder)
+    state['Feature_net.inertial_encoder.proj.bias'] = torch.arange(256.0)
+    torch.save(state, encoder)
+    model = load_official(encoder, config=VIFTConfig.inertial(window=10))
+    assert model.latent_dim == 256 and torch.equal(model.feature_net.inertial_encoder.proj.bias, torch.arange(256.0))
+    assert {key.split('.')[0] for key in model.state_dict()} == {'feature_net', 'pose_net'}
+    assert not any('conv1' in key for key in model.state_dict())

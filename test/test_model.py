@@ -129,7 +129,8 @@ def inertial_encoder_by_hand(state: dict[str, torch.Tensor], imu: torch.Tensor) 
         x = F.batch_norm(x, state[f'{p}{norm}.running_mean'], state[f'{p}{norm}.running_var'],
                          state[f'{p}{norm}.weight'], state[f'{p}{norm}.bias'], training=False, eps=1e-5)
         x = F.leaky_relu(x, 0.1)
-    return F.linear(x.reshape(x.shape[0], -1), state['inertial_encoder.proj.weight'], state['inertial_encoder.proj.bias'])
+    proj = 'inertial_encoder.proj.'
+    return F.linear(x.reshape(x.shape[0], -1), state[proj + 'weight'], state[proj + 'bias'])
 
 
 def test_encode_matches_a_functional_recomputation(paper_model, pair_and_imu):

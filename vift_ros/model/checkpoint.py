@@ -83,7 +83,8 @@ def _read(path: str | os.PathLike, what: str, allow_pickle: bool) -> Any:
             "optimizer / scheduler objects in 'hyper_parameters'; classes that cannot be imported here are then "
             'replaced by inert placeholders, only the tensors are used).') from error
     except Exception as error:
-        raise CheckpointError(f'{what} {path} is not a readable torch file ({type(error).__name__}: {error})') from error
+        raise CheckpointError(f'{what} {path} is not a readable torch file '
+                              f'({type(error).__name__}: {error})') from error
 
 
 def _check_and_load(module: nn.Module, state: Mapping[str, Any], prefix: str, source: str, hint: str = '') -> None:
@@ -160,10 +161,11 @@ def load_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLike 
     """VIFT in eval mode from Visual-Selective-VIO's encoder file and, optionally, a VIFT Lightning checkpoint.
 
     The 79 ``Feature_net.*`` keys are loaded strictly (other keys of the file, e.g. ``Pose_net.*``, ``Policy_net.*``,
-    are ignored; an outer ``module.`` prefix is stripped with a warning). The checkpoint's ``state_dict`` must hold
-    exactly the pose transformer's ``net.*`` keys (other modules' keys are ignored). Without ``pose_path`` the pose transformer keeps seeded random
-    weights (``metadata['random_pose_net']``). ``window`` is 10: official checkpoints were trained on 10 latents.
-    ``config`` overrides the paper dimensions (e.g. an ablation with another ``dim_feedforward``).
+    are ignored; an outer ``module.`` prefix is stripped with a warning). The checkpoint's ``state_dict`` (or a bare
+    state dict) must hold exactly the pose transformer's ``net.*`` keys; keys of other modules are ignored. Without
+    ``pose_path`` the pose transformer keeps seeded random weights (``metadata['random_pose_net']``). ``window`` is
+    10: official checkpoints were trained on 10 latents. ``config`` replaces the paper dimensions and ``window``
+    (e.g. an ablation with another ``dim_feedforward``, or ``VIFTConfig.inertial``).
     """
     config = config or VIFTConfig.paper(window=window)
     encoder_raw = _read(encoder_path, 'Visual-Selective-VIO encoder file', allow_pickle)

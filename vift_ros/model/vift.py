@@ -266,7 +266,7 @@ class VIFT(nn.Module):
         return self.encode(pairs, imu_windows).reshape(batch, steps, self.latent_dim)
 
     def poses(self, latents: torch.Tensor) -> torch.Tensor:
-        """Relative poses (B, S, 6) [rx, ry, rz, tx, ty, tz] of latents (B, S, latent_dim); output s sees inputs <= s."""
+        """Relative poses (B, S, 6) [rx, ry, rz, tx, ty, tz] of latents (B, S, latent_dim); pose s sees latents <= s."""
         if latents.ndim != 3 or latents.shape[2] != self.latent_dim:
             raise ValueError(f'latents must be (B, S, {self.latent_dim}), got {tuple(latents.shape)}')
         return self.pose_net(latents)
