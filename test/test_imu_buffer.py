@@ -133,5 +133,8 @@ def test_bounded_by_time_and_prune_keeps_interpolation_anchor() -> None:
     buffer.prune(t)
     assert buffer.first_stamp <= t < buffer.stamps[1]
     assert buffer.interval_samples(t, int(stamps[-1])).shape == (11, 6)
+    buffer.discard_after(t)
+    assert buffer.last_stamp <= t and len(buffer) == 1
+    assert buffer.add(t + 1, [0, 0, 9.81], [0, 0, 0])  # the stream may go on from there
     buffer.clear()
     assert len(buffer) == 0 and buffer.first_stamp is None

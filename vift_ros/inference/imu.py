@@ -138,6 +138,11 @@ class ImuBuffer:
         if keep_from > 0:
             self._start += keep_from
 
+    def discard_after(self, t_ns: int) -> None:
+        """Drop samples stamped after ``t_ns`` (the stream's clock jumped back to before them)."""
+        stamps = self._stamps[self._start:self._end]
+        self._end = self._start + int(np.searchsorted(stamps, t_ns, side='right'))
+
     def clear(self) -> None:
         """Forget every sample (counters are kept)."""
         self._start = self._end = 0

@@ -70,6 +70,7 @@ class NodeConfig:
     model_path: str = _param('default', "checkpoint: 'default' (the packaged model), a file path, or 'random' "
                                         "(seeded random paper-size weights: tests and benchmarks only)")
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
+    num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores)')
     image_topic: str = _param('/camera/image_raw', 'sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)')
     imu_topic: str = _param('/imu/data', 'sensor_msgs/Imu input (linear_acceleration with gravity, angular_velocity)')
     odom_topic: str = _param('/odom', 'nav_msgs/Odometry output, one per processed frame after the first')
@@ -115,6 +116,8 @@ class NodeConfig:
         for name in ('image_queue_depth', 'imu_queue_depth', 'max_queue', 'path_max_size', 'imu_samples_per_step'):
             if getattr(self, name) < 1:
                 raise bad(name, 'an integer >= 1')
+        if self.num_threads < 0:
+            raise bad('num_threads', '0 (torch default) or a positive integer')
         if self.window_size < 0:
             raise bad('window_size', '0 (checkpoint value) or a positive integer')
         for name in ('imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap', 'diagnostics_period',
@@ -190,6 +193,8 @@ class VIFTNode(Node):
         self.config = self._declare_parameters()
         self._log_parameters()
         device = _resolve_device(self.config.device)
+        if self.config.num_threads:
+            torch.set_num_threads(self.config.num_threads)
         self.model, self.engine = self._load_engine(device)
         self.inertial = self.model.config.modality == 'inertial'
         self._t_base_camera = extrinsic_to_matrix(self.config.camera_extrinsic)
@@ -312,8 +317,12 @@ class VIFTNode(Node):
         with self._cond:
             last = self._imu.last_stamp
             if last is not None and last - stamp > self.config.max_frame_gap * NS_PER_S:
-                self._restart_inputs(f'IMU time jumped back {(last - stamp) / 1e9:.3f} s')
                 self._imu.clear()
+                reason = f'IMU time jumped back {(last - stamp) / 1e9:.3f} s'
+                if self.inertial:  # the IMU is the frame clock
+                    self._restart_inputs(reason)
+                else:
+                    self.get_logger().warning(f'{reason}: IMU buffer cleared')
             self._last_input['imu'] = time.monotonic()
             self._stats.imu += 1
             self._period.imu += 1
@@ -345,6 +354,7 @@ class VIFTNode(Node):
             if last is not None and stamp <= last:
                 if last - stamp > self.config.max_frame_gap * NS_PER_S:
                     self._restart_inputs(f'image time jumped back {(last - stamp) / 1e9:.3f} s')
+                    self._imu.discard_after(stamp)  # IMU of the old timeline; the new one may be in already
                 else:
                     self._count_drop('duplicate stamp' if stamp == last else 'out-of-order stamp')
                     return

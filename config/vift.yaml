@@ -1,0 +1,32 @@
+# vift_node parameters: ros2 run vift_ros vift_node --ros-args --params-file config/vift.yaml
+# Every key is a declared parameter (see README, section "node"); values shown are the defaults.
+# Floats must be written with a decimal point (0.0, not 0): ROS parameters are typed.
+vift_node:
+  ros__parameters:
+    model_path: default          # packaged model; a checkpoint path; or 'random' (tests/benchmarks only)
+    device: auto                 # auto | cpu | cuda
+    num_threads: 0               # torch CPU threads, 0 = torch default
+    image_topic: /camera/image_raw
+    imu_topic: /imu/data
+    odom_topic: /odom
+    odom_frame: odom
+    base_frame: base_link
+    # Camera optical frame in base_link [x, y, z, qx, qy, qz, qw]; default: KITTI camera looking forward.
+    camera_extrinsic: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
+    image_qos: sensor_data       # sensor_data (best effort: works with any publisher) | reliable
+    image_queue_depth: 5
+    imu_qos: reliable            # reliable | sensor_data (needed for best-effort IMU drivers)
+    imu_queue_depth: 1000
+    window_size: 0               # 0 = from the checkpoint
+    imu_buffer_sec: 10.0
+    max_imu_wait: 0.5
+    max_imu_gap: 0.05
+    max_frame_gap: 0.5
+    imu_samples_per_step: 10     # inertial-only checkpoints: IMU messages per step
+    max_queue: 5
+    pose_covariance_diagonal: [0.001, 0.001, 0.001, 1.0e-05, 1.0e-05, 1.0e-05]
+    twist_covariance_diagonal: [0.04, 0.04, 0.04, 0.001, 0.001, 0.001]
+    warmup_covariance_scale: 100.0
+    publish_tf: true
+    path_max_size: 1024
+    diagnostics_period: 1.0

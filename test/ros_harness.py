@@ -1,0 +1,175 @@
+"""Helpers for the ROS tests: a spinning rclpy context with collecting subscribers, KITTI streams, child processes.
+
+Use only inside tests that take the ``ros_domain`` fixture (own ROS_DOMAIN_ID, localhost discovery).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from PIL import Image as PILImage
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from scipy.io import loadmat
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+T0_NS = 1_317_384_000 * 1_000_000_000  # a 2011 epoch stamp, as in real KITTI drives
+
+
+class Collector:
+    """Messages received on one subscription, with a blocking wait."""
+
+    def __init__(self) -> None:
+        self.messages: list = []
+        self._cond = threading.Condition()
+
+    def __call__(self, msg) -> None:
+        with self._cond:
+            self.messages.append(msg)
+            self._cond.notify_all()
+
+    def wait_for(self, count: int, timeout: float = 30.0, what: str = 'messages') -> list:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while len(self.messages) < count:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f'got {len(self.messages)} of {count} {what} within {timeout} s')
+                self._cond.wait(left)
+            return list(self.messages)
+
+    def wait_until(self, predicate, timeout: float = 30.0, what: str = 'a matching message'):
+        """First message (newest first) satisfying ``predicate``."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for msg in reversed(self.messages):
+                    if predicate(msg):
+                        return msg
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise AssertionError(f'no {what} within {timeout} s ({len(self.messages)} received)')
+                self._cond.wait(min(left, 0.2))
+
+
+class Harness:
+    """A private rclpy context spinning a test node (and any node added) in a background thread."""
+
+    def __init__(self) -> None:
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.node = Node('harness', context=self.context)
+        self.executor.add_node(self.node)
+        self._nodes: list[Node] = []
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def subscribe(self, msg_type, topic: str, qos=100) -> Collector:
+        collector = Collector()
+        self.node.create_subscription(msg_type, topic, collector, qos)
+        return collector
+
+    def add(self, node: Node) -> Node:
+        self._nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def start_vift(self, **params):
+        """An in-process VIFTNode with the given parameter overrides."""
+        from vift_ros.ros.node import VIFTNode
+        overrides = [Parameter(name, value=value) for name, value in params.items()]
+        return self.add(VIFTNode(context=self.context, parameter_overrides=overrides))
+
+    def call(self, client, request, timeout: float = 10.0):
+        assert client.wait_for_service(timeout_sec=timeout), f'service {client.srv_name} not available'
+        future = client.call_async(request)
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            assert time.monotonic() < deadline, f'service {client.srv_name} did not answer'
+            time.sleep(0.01)
+        return future.result()
+
+    def close(self) -> None:
+        for node in self._nodes:
+            self.executor.remove_node(node)
+            node.destroy_node()
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def wait_matched(publisher, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while publisher.get_subscription_count() == 0:
+        assert time.monotonic() < deadline, f'no subscriber matched {publisher.topic_name} within {timeout} s'
+        time.sleep(0.02)
+
+
+@dataclass
+class KittiStream:
+    """The first frames of a real KITTI sequence: frame stamps, grey images, IMU stamps and rows (row 10 i at frame i)."""
+
+    frame_ns: np.ndarray
+    images: list[np.ndarray]
+    imu_ns: np.ndarray
+    imu: np.ndarray
+
+    def imu_between(self, after_ns: int | None, upto_ns: int) -> range:
+        """Indices of IMU samples with ``after < stamp <= upto``."""
+        lo = 0 if after_ns is None else int(np.searchsorted(self.imu_ns, after_ns, side='right'))
+        hi = int(np.searchsorted(self.imu_ns, upto_ns, side='right'))
+        return range(lo, hi)
+
+
+def kitti_stream(gray51_root: Path, frames: int, sequence: str = '06') -> KittiStream:
+    seq = gray51_root / 'sequences' / sequence
+    times = np.loadtxt(seq / 'times.txt')[:frames]
+    frame_ns = T0_NS + np.round(times * 1e9).astype(np.int64)
+    images = [np.array(PILImage.open(seq / 'image_0' / f'{i:06d}.png').convert('L')) for i in range(frames)]
+    imu = loadmat(gray51_root / 'imus' / f'{sequence}.mat')['imu_data_interp'][:10 * (frames - 1) + 1]
+    steps = np.arange(10, dtype=np.int64)
+    inner = frame_ns[:-1, None] + (np.diff(frame_ns)[:, None] * steps) // 10
+    imu_ns = np.concatenate([inner.ravel(), frame_ns[-1:]])
+    return KittiStream(frame_ns, images, imu_ns, imu)
+
+
+def start_process(*args: str, log: Path) -> subprocess.Popen:
+    """A console script of the venv (``vift_node``, ...) with the test's ROS environment, output to ``log``."""
+    handle = open(log, 'wb')
+    return subprocess.Popen([str(BIN / args[0]), *args[1:]], stdout=handle, stderr=subprocess.STDOUT,
+                            env={**os.environ, 'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
+
+
+def wait_for_log(log: Path, text: str, proc: subprocess.Popen, timeout: float = 60.0) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        content = log.read_text(errors='replace') if log.exists() else ''
+        if text in content:
+            return content
+        if proc.poll() is not None:
+            raise AssertionError(f'{proc.args[0]} exited with {proc.returncode} before logging {text!r}:\n{content}')
+        time.sleep(0.1)
+    raise AssertionError(f'{text!r} not logged within {timeout} s:\n{log.read_text(errors="replace")}')
+
+
+def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> int:
+    """SIGINT, then SIGKILL after ``timeout``; returns the exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode

@@ -1,0 +1,335 @@
+"""vift_node over real DDS: inputs and QoS, IMU resampling and gating, resets, bad input, parameters, start-up errors.
+
+Nodes run in-process (a private rclpy context per test) unless the test is about the executable. Models are small
+real VIFT networks saved to checkpoints: the inertial-only variant, and the visual-inertial one at 64x128 input.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import rclpy.qos
+import torch
+import yaml
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry, Path
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image, Imu
+from std_srvs.srv import Trigger
+
+from ros_harness import Harness, T0_NS, kitti_stream, start_process, stop_process, wait_for_log, wait_matched
+from vift_ros.geometry import base_to_camera, chain_poses
+from vift_ros.inference import run_streaming
+from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
+from vift_ros.ros.conversions import ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
+from vift_ros.ros.node import NodeConfig, parameter_table
+
+BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+@pytest.fixture(scope='module')
+def inertial_ckpt(tmp_path_factory):
+    torch.manual_seed(1)
+    return str(save_checkpoint(tmp_path_factory.mktemp('models') / 'inertial.pt', VIFT(VIFTConfig.inertial()),
+                               {'note': 'random inertial-only test model'}))
+
+
+@pytest.fixture(scope='module')
+def visual_ckpt(tmp_path_factory):
+    torch.manual_seed(2)
+    return str(save_checkpoint(tmp_path_factory.mktemp('models') / 'visual.pt',
+                               VIFT(VIFTConfig.paper(img_h=64, img_w=128)), {'note': 'random small visual model'}))
+
+
+@pytest.fixture
+def ros(ros_domain):
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+@pytest.fixture(scope='module')
+def stream(gray51_root):
+    return kitti_stream(gray51_root, 8)
+
+
+def _diag_values(array: DiagnosticArray) -> dict[str, str]:
+    return {kv.key: kv.value for kv in array.status[0].values}
+
+
+class Sensors:
+    """Publishers of one test: images (QoS chosen by the test) and a reliable IMU."""
+
+    def __init__(self, ros: Harness, image_qos=BEST_EFFORT) -> None:
+        self.image = ros.node.create_publisher(Image, '/camera/image_raw', image_qos)
+        self.imu = ros.node.create_publisher(Imu, '/imu/data', QoSProfile(depth=1000))
+
+    def imu_samples(self, stamps, rows) -> None:
+        for stamp, row in zip(stamps, rows):
+            self.imu.publish(numpy_to_imu(int(stamp), row[:3], row[3:]))
+
+    def frame(self, stream, k: int, stamp_offset_ns: int = 0, imu: bool = True) -> None:
+        if imu:
+            prev = stream.frame_ns[k - 1] if k else None
+            idx = stream.imu_between(prev, stream.frame_ns[k])
+            self.imu_samples(stream.imu_ns[idx] + stamp_offset_ns, stream.imu[idx])
+        self.image.publish(numpy_to_image(stream.images[k], 'mono8', int(stream.frame_ns[k]) + stamp_offset_ns,
+                                          'camera_optical'))
+
+
+def test_best_effort_images_give_one_odometry_per_frame(ros, visual_ckpt, stream) -> None:
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1)
+    odom = ros.subscribe(Odometry, '/odom')
+    path = ros.subscribe(Path, '/vift_node/path')
+    sensors = Sensors(ros, image_qos=BEST_EFFORT)
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    for k in range(5):
+        sensors.frame(stream, k)
+        if k:
+            odom.wait_for(k, what='odometry')
+    msgs = odom.wait_for(4)
+    assert [stamp_to_ns(m.header.stamp) for m in msgs] == stream.frame_ns[1:5].tolist()
+    for n, m in enumerate(msgs, start=1):
+        assert (m.header.frame_id, m.child_frame_id) == ('odom', 'base_link')
+        pose_cov = np.asarray(m.pose.covariance).reshape(6, 6)
+        twist_cov = np.asarray(m.twist.covariance).reshape(6, 6)
+        for cov, diag in ((pose_cov, np.array(NodeConfig().pose_covariance_diagonal) * n),
+                          (twist_cov, np.array(NodeConfig().twist_covariance_diagonal))):
+            assert np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0)
+            np.testing.assert_allclose(np.diag(cov), diag * NodeConfig().warmup_covariance_scale)  # window filling
+            assert np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
+        q = m.pose.pose.orientation
+        assert abs(np.linalg.norm([q.x, q.y, q.z, q.w]) - 1) < 1e-9
+        twist = m.twist.twist
+        assert np.all(np.isfinite([twist.linear.x, twist.linear.y, twist.linear.z, twist.angular.z]))
+    last_path = path.wait_until(lambda p: len(p.poses) == 4, what='path of 4 poses')
+    assert last_path.header.frame_id == 'odom'
+    # The ROS layer adds no numeric change: same poses as StreamingVIO offline on the same frames and IMU rows.
+    model = load_checkpoint(visual_ckpt)
+    torch.set_num_threads(1)
+    expected = chain_poses(run_streaming(model, stream.images[:5], stream.imu[:41], stream.frame_ns[:5] / 1e9))[1:]
+    got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in msgs]))
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) -> None:
+    node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1)
+    pushed = []
+    original = node.engine.push
+
+    def spy(stamp, imu=None, image=None, encoding=None):
+        pushed.append((stamp, None if imu is None else np.array(imu)))
+        return original(stamp, imu=imu, image=image, encoding=encoding)
+
+    node.engine.push = spy
+    odom = ros.subscribe(Odometry, '/odom')
+    sensors = Sensors(ros)
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    # 200 Hz IMU, offset 2.5 ms from the frame stamps, with a smooth signal per channel.
+    imu_ns = np.arange(stream.frame_ns[0] - 20_000_000, stream.frame_ns[3] + 20_000_000, 5_000_000) + 2_500_000
+    t = (imu_ns - imu_ns[0]) / 1e9
+    rows = np.stack([np.sin(3 * t + c) + c for c in range(6)], axis=1)
+    for k in range(4):
+        sel = (imu_ns <= stream.frame_ns[k] + 10_000_000) & (imu_ns > (stream.frame_ns[k - 1] + 10_000_000 if k else 0))
+        sensors.imu_samples(imu_ns[sel], rows[sel])
+        sensors.image.publish(numpy_to_image(stream.images[k], 'mono8', int(stream.frame_ns[k])))
+        if k:
+            odom.wait_for(k)
+    assert pushed[0][1] is None and len(pushed) == 4
+    for k in range(1, 4):
+        t0, t1 = int(stream.frame_ns[k - 1]), int(stream.frame_ns[k])
+        query = np.array([j * (t1 - t0) / 10 for j in range(11)])  # ns after t0 (absolute ns overflow float64)
+        by_hand = np.stack([np.interp(query, (imu_ns - t0).astype(float), rows[:, c]) for c in range(6)], axis=1)
+        assert pushed[k][0] == pytest.approx(t1 / 1e9, abs=1e-6)  # float64 ulp at 1.3e9 s is 2.4e-7
+        np.testing.assert_allclose(pushed[k][1], by_hand, atol=1e-12)
+
+
+def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_ckpt, stream) -> None:
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_imu_wait=0.4, diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros)
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    sensors.frame(stream, 0)
+    sensors.frame(stream, 1, imu=False)  # image first
+    time.sleep(0.25)
+    assert odom.messages == []
+    idx = stream.imu_between(stream.frame_ns[0], stream.frame_ns[1])
+    sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])  # IMU arrives within max_imu_wait
+    assert stamp_to_ns(odom.wait_for(1)[0].header.stamp) == stream.frame_ns[1]
+    sensors.frame(stream, 2, imu=False)  # its IMU never comes: dropped after max_imu_wait, window restarts
+    status = diag.wait_until(lambda a: 'IMU timeout: 1' in _diag_values(a)['drops'], what='IMU timeout drop')
+    assert _diag_values(status)['resets'] == 'IMU timeout: 1'
+    time.sleep(0.3)
+    assert len(odom.messages) == 1
+
+
+def test_backwards_time_jump_restarts_the_trajectory(ros, visual_ckpt, stream) -> None:
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_frame_gap=0.3, diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros)
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    for loop in range(2):  # a looping bag: the same 5 frames twice
+        for k in range(5):
+            sensors.frame(stream, k)
+            if k:
+                odom.wait_for(4 * loop + k)
+    first, second = odom.messages[:4], odom.messages[4:]
+    assert [m.header.stamp for m in first] == [m.header.stamp for m in second]
+    for a, b in zip(first, second):
+        np.testing.assert_allclose(odometry_to_matrix(b)[1], odometry_to_matrix(a)[1], atol=1e-9)
+    status = diag.wait_until(lambda a: 'jumped back' in a.status[0].message, what='time-jump reset status')
+    assert status.status[0].message.startswith('degraded') and status.status[0].level == DiagnosticStatus.WARN
+    assert 'image time jumped back 0.4' in _diag_values(status)['resets']
+
+
+def test_reset_service_restarts_window_and_trajectory(ros, inertial_ckpt, stream) -> None:
+    ros.start_vift(model_path=inertial_ckpt, device='cpu', num_threads=1)
+    odom = ros.subscribe(Odometry, '/odom')
+    sensors = Sensors(ros)
+    wait_matched(sensors.imu)
+    sensors.imu_samples(stream.imu_ns[:31], stream.imu[:31])  # steps at samples 0, 10, 20, 30
+    odom.wait_for(3)
+    response = ros.call(ros.node.create_client(Trigger, '/vift_node/reset'), Trigger.Request())
+    assert response.success
+    sensors.imu_samples(stream.imu_ns[31:71], stream.imu[31:71])  # steps at 40 (new first frame), 50, 60, 70
+    after = odom.wait_for(6)[3:]
+    assert [stamp_to_ns(m.header.stamp) for m in after] == stream.imu_ns[[50, 60, 70]].tolist()
+    expected = chain_poses(run_streaming(load_checkpoint(inertial_ckpt), None, stream.imu[40:71]))[1:]
+    got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in after]))
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_inertial_model_steps_on_the_imu_and_reports_diagnostics(ros, inertial_ckpt, stream) -> None:
+    ros.start_vift(model_path=inertial_ckpt, device='cpu', num_threads=1, window_size=3, diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    waiting = diag.wait_until(lambda a: True, what='diagnostics')
+    assert waiting.status[0].message.startswith('waiting for data')
+    assert ros.node.count_subscribers('/camera/image_raw') == 0  # images are not used
+    sensors = Sensors(ros)
+    wait_matched(sensors.imu)
+    sensors.imu_samples(stream.imu_ns[:61], stream.imu[:61])
+    msgs = odom.wait_for(6)
+    assert [stamp_to_ns(m.header.stamp) for m in msgs] == stream.imu_ns[10:61:10].tolist()
+    warm = [np.asarray(m.pose.covariance)[0] / (n + 1) for n, m in enumerate(msgs)]
+    np.testing.assert_allclose(warm[:2], 100 * 1e-3)  # window of 3 filling: scaled
+    np.testing.assert_allclose(warm[2:], 1e-3)
+    status = diag.wait_until(lambda a: a.status[0].message == 'tracking' and _diag_values(a)['frames_published'] == '6',
+                             what='tracking status')
+    values = _diag_values(status)
+    assert values['dropped_frames'] == '0' and float(values['inference_latency_ms_mean']) > 0
+    assert values['modality'] == 'inertial'
+
+
+def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> None:
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2, image_qos='reliable',
+                   image_queue_depth=20)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    for k in range(3):
+        bad = numpy_to_image(stream.images[k], 'mono8', int(stream.frame_ns[k]))
+        bad.encoding = '16UC1'
+        sensors.image.publish(bad)
+    sensors.frame(stream, 0)
+    sensors.frame(stream, 1)
+    sensors.image.publish(numpy_to_image(stream.images[1], 'mono8', int(stream.frame_ns[1])))  # duplicate stamp
+    sensors.image.publish(numpy_to_image(stream.images[1], 'mono8', int(stream.frame_ns[1]) - 50_000_000))
+    sensors.frame(stream, 2)
+    msgs = odom.wait_for(2)
+    status = diag.wait_until(lambda a: 'out-of-order' in _diag_values(a)['drops'], what='drop counts')
+    assert _diag_values(status)['drops'] == 'duplicate stamp: 1, out-of-order stamp: 1, unsupported image: 3'
+    time.sleep(0.3)
+    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[1:3].tolist() == \
+        [stamp_to_ns(m.header.stamp) for m in msgs]
+    refusals = [line for line in capfd.readouterr().err.splitlines() if "encoding '16UC1'" in line]
+    assert len(refusals) == 1 and '/camera/image_raw' in refusals[0] and 'mono8' in refusals[0]
+
+
+def test_queue_overflow_drops_oldest_frames_and_restarts_window(ros, visual_ckpt, stream) -> None:
+    node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_queue=2, diagnostics_period=0.2)
+    original = node.engine.push
+    busy = threading.Event()
+
+    def slow_first(*args, **kwargs):
+        if not busy.is_set():
+            busy.set()
+            time.sleep(1.0)  # the node falls behind while frames 1..5 arrive
+        return original(*args, **kwargs)
+
+    node.engine.push = slow_first
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    sensors.frame(stream, 0)
+    assert busy.wait(10)
+    for k in range(1, 6):  # queue: [1] [1 2] [3] [3 4] [5]: frames 1-4 dropped, 5 starts a new window
+        sensors.frame(stream, k)
+    status = diag.wait_until(lambda a: 'queue overflow' in _diag_values(a)['resets'], what='overflow reset')
+    assert _diag_values(status)['drops'] == 'queue overflow: 4'
+    for k in (6, 7):
+        sensors.frame(stream, k)
+        odom.wait_for(k - 5)
+    time.sleep(0.2)
+    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[6:8].tolist()
+
+
+def test_sim_time_stamps_diagnostics_with_clock(ros, inertial_ckpt) -> None:
+    ros.start_vift(model_path=inertial_ckpt, device='cpu', use_sim_time=True, diagnostics_period=0.2)
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    clock = ros.node.create_publisher(Clock, '/clock', 10)
+    wait_matched(clock)
+    sim_ns = T0_NS + 123_000_000
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        clock.publish(Clock(clock=ns_to_stamp(sim_ns)))
+        if any(stamp_to_ns(a.header.stamp) == sim_ns for a in diag.messages):
+            break
+        time.sleep(0.05)
+    assert any(stamp_to_ns(a.header.stamp) == sim_ns for a in diag.messages)
+
+
+# ------------------------------------------------------------------------------------------ the executable
+def test_params_file_is_loaded(ros_domain, repo_root, inertial_ckpt, tmp_path) -> None:
+    shipped = yaml.safe_load((repo_root / 'config' / 'vift.yaml').read_text())['vift_node']['ros__parameters']
+    declared = {name: default for name, default, _ in parameter_table()}
+    assert set(shipped) == set(declared)
+    for name, value in shipped.items():
+        assert type(value) is type(declared[name]), f'{name}: {value!r} in config/vift.yaml vs {declared[name]!r}'
+    custom = tmp_path / 'custom.yaml'
+    custom.write_text(yaml.safe_dump({'vift_node': {'ros__parameters': {
+        **shipped, 'odom_topic': '/vio/odom', 'max_queue': 3, 'imu_qos': 'sensor_data'}}}))
+    log = tmp_path / 'node.log'
+    proc = start_process('vift_node', '--ros-args', '--params-file', str(repo_root / 'config' / 'vift.yaml'),
+                         '--params-file', str(custom), '-p', f'model_path:={inertial_ckpt}', log=log)
+    try:
+        text = wait_for_log(log, 'modality=inertial', proc)
+    finally:
+        assert stop_process(proc) == 0
+    assert "odom_topic: '/vio/odom'" in text and 'max_queue: 3' in text and "imu_qos: 'sensor_data'" in text
+    assert f"model_path: '{inertial_ckpt}'" in text
+
+
+def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, tmp_path) -> None:
+    log = tmp_path / 'missing.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'model_path:=/nonexistent/vift.pt', log=log)
+    assert proc.wait(60) == 1
+    text = log.read_text()
+    assert "cannot load model_path='/nonexistent/vift.pt'" in text and 'model_path:=random' in text
+    log = tmp_path / 'device.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'device:=tpu', log=log)
+    assert proc.wait(60) == 1
+    assert "parameter device='tpu': expected auto | cpu | cuda" in log.read_text()
