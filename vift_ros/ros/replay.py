@@ -221,11 +221,9 @@ class BagReplayer:
                                            f'{", ".join(unmatched)}; playing anyway')
 
     def _selected(self) -> Iterator[BagMessage]:
-        start_ns = first_ns = None
+        bag_start = next(iter_messages(self.options.bag)).timestamp_ns  # of all topics, played or not
+        start_ns = bag_start + int(self.options.start * NS_PER_S)
         for msg in iter_messages(self.options.bag, list(self.publishers)):
-            if first_ns is None:
-                first_ns = msg.timestamp_ns
-                start_ns = first_ns + int(self.options.start * NS_PER_S)
             if msg.timestamp_ns < start_ns:
                 continue
             if self.options.duration is not None and msg.timestamp_ns > start_ns + self.options.duration * NS_PER_S:
@@ -352,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         executor.shutdown()
+        if spinner.is_alive():
+            spinner.join()
         node.destroy_node()
         rclpy.try_shutdown()
     print(summary.format())

@@ -1,0 +1,197 @@
+"""vift_replay and vift_record over real DDS, and the end-to-end run: KITTI 06 bag -> replay -> node -> record."""
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Imu
+
+from ros_harness import BIN, Harness, start_process, stop_process, wait_for_log
+from vift_ros.bag import ConversionOptions, convert_kitti, iter_messages, read_bag, topic_infos
+from vift_ros.eval.trajectory import read_trajectory
+from vift_ros.geometry import camera_to_base, chain_poses
+from vift_ros.inference import run_streaming
+from vift_ros.model import VIFT, VIFTConfig, load_model, save_checkpoint
+from vift_ros.ros.conversions import odometry_message, odometry_to_matrix, stamp_to_ns
+from vift_ros.ros.replay import header_stamp_ns, qos_from_bag
+
+E2E_FRAMES = 14  # 13 latents: the window of 11 fills, then slides twice
+
+
+@pytest.fixture(scope='module')
+def bag06(gray51_root, tmp_path_factory):
+    """The real first frames of KITTI 06 (grey image_0, .mat IMU, ground truth) as a sqlite3 bag."""
+    out = tmp_path_factory.mktemp('bags') / 'kitti_06'
+    convert_kitti(gray51_root, '06', out, ConversionOptions(camera='image_0', frames=(0, E2E_FRAMES)))
+    return out
+
+
+@pytest.fixture(scope='module')
+def bag06_short(gray51_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp('bags') / 'kitti_06_short'
+    convert_kitti(gray51_root, '06', out, ConversionOptions(camera='image_0', frames=(0, 6), storage='mcap'))
+    return out
+
+
+@pytest.fixture(scope='module')
+def inertial_ckpt(tmp_path_factory):
+    torch.manual_seed(3)
+    return str(save_checkpoint(tmp_path_factory.mktemp('models') / 'inertial.pt', VIFT(VIFTConfig.inertial())))
+
+
+@pytest.fixture
+def ros(ros_domain):
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+def _run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout)
+
+
+def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> None:
+    """Separate processes over DDS; the ROS layer adds no numeric change to StreamingVIO."""
+    odom = ros.subscribe(Odometry, '/odom')
+    node = start_process('vift_node', '--ros-args', '-p', 'model_path:=random', '-p', 'device:=cpu',
+                         '-p', 'num_threads:=1', log=tmp_path / 'node.log')
+    traj = tmp_path / 'traj.txt'
+    record = start_process('vift_record', '--topic', '/odom', '--out', str(traj), '--count', str(E2E_FRAMES - 1),
+                           '--idle-timeout', '120', log=tmp_path / 'record.log')
+    try:
+        wait_for_log(tmp_path / 'node.log', 'RANDOM WEIGHTS', node)
+        replay = _run('vift_replay', str(bag06), '--lockstep', '--quiet', '--summary-json', str(tmp_path / 's.json'),
+                      '--wait-for-subscribers', '60', timeout=300)
+        assert replay.returncode == 0, replay.stdout + replay.stderr
+        assert record.wait(60) == 0, (tmp_path / 'record.log').read_text()
+    finally:
+        stop_process(record)
+        assert stop_process(node) == 0, (tmp_path / 'node.log').read_text()
+    summary = json.loads((tmp_path / 's.json').read_text())
+    assert (summary['frames'], summary['frames_answered'], summary['lockstep_timeouts']) == (E2E_FRAMES, 13, 0)
+    assert summary['unmatched_topics'] == []
+
+    bag = read_bag(bag06)
+    msgs = odom.wait_for(E2E_FRAMES - 1)
+    assert [stamp_to_ns(m.header.stamp) for m in msgs] == bag.image_stamps[1:].tolist()
+    for m in msgs:
+        assert (m.header.frame_id, m.child_frame_id) == ('odom', 'base_link')
+        for cov in (np.asarray(m.pose.covariance), np.asarray(m.twist.covariance)):
+            assert np.all(np.isfinite(cov)) and np.all(np.diag(cov.reshape(6, 6)) > 0)
+
+    torch.set_num_threads(1)
+    expected = chain_poses(run_streaming(load_model('random'), bag.images, bag.imu, bag.image_stamps / 1e9))
+    recorded = read_trajectory(traj)
+    assert len(recorded) == E2E_FRAMES  # identity origin + one pose per odometry message
+    np.testing.assert_allclose(recorded.poses, expected, atol=1e-5)
+    # Odometry itself is the camera trajectory in REP-103 base axes (a pure rotation of the axes here).
+    published = np.stack([odometry_to_matrix(m)[1] for m in msgs])
+    np.testing.assert_allclose(published, camera_to_base(expected[1:]), atol=1e-5)
+
+
+def test_rate_replay_with_clock_drives_a_sim_time_inertial_node(ros, bag06_short, inertial_ckpt) -> None:
+    ros.start_vift(model_path=inertial_ckpt, device='cpu', use_sim_time=True, diagnostics_period=0.1)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    clock = ros.subscribe(Clock, '/clock')
+    bag = read_bag(bag06_short, load_images=False)
+    started = time.monotonic()
+    replay = _run('vift_replay', str(bag06_short), '--rate', '2', '--clock', '--quiet', '--wait-topics', '/imu/data')
+    wall = time.monotonic() - started
+    assert replay.returncode == 0, replay.stderr
+    assert wall >= (bag.imu_stamps[-1] - bag.imu_stamps[0]) / 1e9 / 2 * 0.9
+    msgs = odom.wait_for(len(bag.image_stamps) - 1)
+    assert [stamp_to_ns(m.header.stamp) for m in msgs] == bag.image_stamps[1:].tolist()  # IMU step = frame stamp
+    clock_ns = [stamp_to_ns(c.clock) for c in clock.messages]
+    assert clock_ns == sorted(clock_ns) and clock_ns[0] >= bag.imu_stamps[0] and clock_ns[-1] == bag.imu_stamps[-1]
+    stamped = [stamp_to_ns(a.header.stamp) for a in diag.messages]
+    assert any(bag.imu_stamps[0] <= s <= bag.imu_stamps[-1] for s in stamped)  # diagnostics on sim time
+
+
+def test_replay_topic_and_time_selection(ros, bag06_short) -> None:
+    imu = ros.subscribe(Imu, '/imu/data', 1000)
+    bag = read_bag(bag06_short, load_images=False)
+    start, duration = 0.2, 0.25
+    replay = _run('vift_replay', str(bag06_short), '--topics', '/imu/data', '--start', str(start), '--duration',
+                  str(duration), '--rate', '5', '--quiet', '--wait-topics', '/imu/data')
+    assert replay.returncode == 0, replay.stderr
+    first = min(m.timestamp_ns for m in iter_messages(bag06_short))
+    lo, hi = first + start * 1e9, first + (start + duration) * 1e9
+    expected = [s for s in bag.imu_stamps.tolist() if lo <= s <= hi]
+    time.sleep(0.3)
+    got = [stamp_to_ns(m.header.stamp) for m in imu.messages]
+    assert got == expected and len(got) == 24  # 100 Hz, both ends included
+    assert '/imu/data: 24' in replay.stdout
+
+
+def test_replay_qos_header_stamps_and_errors(bag06_short, tmp_path, ros_domain) -> None:
+    infos = topic_infos(bag06_short)
+    tf_qos = qos_from_bag(infos['/tf_static'].offered_qos, infos['/tf_static'].msgtype)
+    assert tf_qos.durability == DurabilityPolicy.TRANSIENT_LOCAL and tf_qos.reliability == ReliabilityPolicy.RELIABLE
+    for msg in iter_messages(bag06_short, ['/camera/image_raw', '/imu/data', '/ground_truth/odom']):
+        header = msg.decode().header
+        assert header_stamp_ns(msg.rawdata) == header.stamp.sec * 10**9 + header.stamp.nanosec
+    missing = _run('vift_replay', str(tmp_path / 'nope'))
+    assert missing.returncode == 2 and 'bag not found' in missing.stderr
+    unknown = _run('vift_replay', str(bag06_short), '--topics', '/nope')
+    assert unknown.returncode == 2 and 'no topic /nope' in unknown.stderr
+    # Lockstep with no node: every frame after the first times out, reported and exit code 1.
+    alone = _run('vift_replay', str(bag06_short), '--lockstep', '--lockstep-timeout', '0.2',
+                 '--wait-for-subscribers', '0.2', '--quiet', '--summary-json', str(tmp_path / 's.json'))
+    assert alone.returncode == 1
+    summary = json.loads((tmp_path / 's.json').read_text())
+    assert (summary['frames'], summary['lockstep_timeouts']) == (6, 5)
+    assert '/odom (no publisher)' in summary['unmatched_topics']
+
+
+def _odometry(stamp_ns: int, pose_camera: np.ndarray) -> Odometry:
+    return odometry_message(stamp_ns, 'odom', 'base_link', camera_to_base(pose_camera[None])[0], np.zeros(6),
+                            np.eye(6), np.eye(6))
+
+
+def test_record_kitti_camera_and_tum_base(ros, tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    camera_poses = chain_poses(rng.normal(scale=[0.02, 0.05, 0.02, 0.1, 0.05, 1.0], size=(4, 6)))[1:]
+    stamps = [1_317_384_000_104_498_900 + k * 103_000_000 for k in range(4)]
+    kitti, tum, partial = tmp_path / 'cam.txt', tmp_path / 'base.tum', tmp_path / 'partial.txt'
+    procs = [
+        start_process('vift_record', '--out', str(kitti), '--count', '4', log=tmp_path / 'r1.log'),
+        start_process('vift_record', '--out', str(tum), '--format', 'tum', '--frame', 'base', '--count', '4',
+                      log=tmp_path / 'r2.log'),
+        start_process('vift_record', '--out', str(partial), '--idle-timeout', '60', log=tmp_path / 'r3.log'),
+    ]
+    pub = ros.node.create_publisher(Odometry, '/odom', 10)
+    deadline = time.monotonic() + 30
+    while pub.get_subscription_count() < 3:
+        assert time.monotonic() < deadline, 'recorders did not subscribe'
+        time.sleep(0.05)
+    for stamp, pose in zip(stamps[:2], camera_poses[:2]):
+        pub.publish(_odometry(stamp, pose))
+    time.sleep(0.5)
+    assert stop_process(procs[2]) == 0  # Ctrl-C: what was received is written
+    for stamp, pose in zip(stamps[2:], camera_poses[2:]):
+        pub.publish(_odometry(stamp, pose))
+    assert procs[0].wait(30) == 0 and procs[1].wait(30) == 0
+    got = read_trajectory(kitti)
+    np.testing.assert_allclose(got.poses, np.concatenate([np.eye(4)[None], camera_poses]), atol=1e-8)
+    got = read_trajectory(tum)
+    np.testing.assert_allclose(got.stamps, np.array(stamps) / 1e9, atol=1e-6)
+    np.testing.assert_allclose(got.poses, camera_to_base(camera_poses), atol=1e-8)
+    assert len(read_trajectory(partial)) == 3
+    assert 'stopped: 4 messages' in (tmp_path / 'r1.log').read_text()
+
+
+def test_record_idle_timeout_without_messages_writes_nothing(ros_domain, tmp_path) -> None:
+    out = tmp_path / 'none.txt'
+    result = _run('vift_record', '--out', str(out), '--idle-timeout', '0.5', timeout=60)
+    assert result.returncode == 1 and 'nothing written' in result.stderr and not out.exists()
+    bad = _run('vift_record', '--out', str(out), '--extrinsic', '0', '0', '0', '0', '0', '0', '0', timeout=60)
+    assert bad.returncode == 2 and 'non-zero quaternion' in bad.stderr
