@@ -44,6 +44,7 @@ def test_gray51_sequences(gray51_root: Path, kitti_root: Path, sequence: str, si
     assert seq.num_frames == len(seq) == 51 and len(seq.image_paths) == 51
     assert [p.name for p in seq.image_paths] == [f'{i:06d}.png' for i in range(51)]
     assert seq.camera == 'image_0' and seq.encoding == 'mono8' and seq.image_size == size
+    assert repr(seq).endswith(f"'{sequence}': 51 frames, camera=image_0, poses, imu)")
     image = seq.load_image(50)
     assert image.dtype == np.uint8 and image.shape == (size[1], size[0])
     assert np.array_equal(image, cv2.imread(str(seq.image_paths[50]), cv2.IMREAD_GRAYSCALE))

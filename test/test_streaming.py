@@ -142,7 +142,7 @@ def test_streaming_steps_pose_chain_and_reset(imu_04: np.ndarray) -> None:
 
 
 def test_streaming_image_inputs(gray51_root: Path) -> None:
-    """Raw mono, raw 3-channel (as bgr8) and preprocessed tensors give the same poses (a few frames of the paper-size model)."""
+    """Raw mono, raw 3-channel (as bgr8) and preprocessed tensors give the same poses (paper-size model, 3 frames)."""
     seq = KittiSequence(gray51_root, '06', camera='image_0')
     model = load_model('random')
     frames = [seq.load_image(i) for i in range(3)]
@@ -162,6 +162,8 @@ def test_streaming_image_inputs(gray51_root: Path) -> None:
         runs.append(np.stack([s.rel_pose for s in steps[1:]]))
     for other in runs[1:]:
         np.testing.assert_allclose(other, runs[0], atol=1e-6, rtol=0)
+    tensors = [preprocess_image(grey, 'mono8') for grey in frames]  # a list of preprocessed frames, offline
+    np.testing.assert_allclose(run_vift_protocol(model, tensors, seq.imu[:21], window=2), runs[0], atol=1e-5, rtol=0)
 
 
 def test_inertial_model_ignores_images(imu_04: np.ndarray) -> None:
@@ -226,6 +228,10 @@ def test_protocol_rejects_bad_input(imu_04: np.ndarray) -> None:
         run_vift_protocol(visual, frames, imu_04[:31])
     with pytest.raises(ValueError, match=r'preprocessed images must be \(N, 3, 256, 512\)'):
         run_vift_protocol(visual, torch.zeros(3, 3, 8, 8), imu_04[:21])
+    with pytest.raises(ValueError, match=r'frame 1 must be a uint8 numpy array or a tensor, got str'):
+        run_vift_protocol(visual, [frames[0], 'frame.png', frames[0]], imu_04[:21])
+    with pytest.raises(ValueError, match=r'preprocessed frame 0 must be \(3, 256, 512\), got \(3, 8, 8\)'):
+        run_vift_protocol(visual, [torch.zeros(3, 8, 8)] * 3, imu_04[:21])
     with pytest.raises(ValueError, match=r'IMU must have 10\*\(N-1\)\+1 rows, got shape \(20, 6\)'):
         run_vift_protocol(inertial_model(3), None, imu_04[:20])
     with pytest.raises(ValueError, match='at least 2 frames'):

@@ -2,9 +2,9 @@
 
 Layout (``root`` is the folder that holds ``sequences/``)::
 
-    sequences/XX/{image_0,image_1,image_2,image_3}/NNNNNN.png   times.txt   calib.txt
-    poses/XX.txt                                                   12 floats per line, 3x4 row-major camera-0 pose
-    imus/XX.mat                                                    ``imu_data_interp`` (10*(N-1)+1, 6), row 10*i = frame i
+    sequences/XX/{image_0,image_1,image_2,image_3}/NNNNNN.png, times.txt, calib.txt
+    poses/XX.txt    12 floats per line, 3x4 row-major camera-0 pose
+    imus/XX.mat     ``imu_data_interp`` (10*(N-1)+1, 6), row 10*i = frame i
 
 Everything but the images is read when a :class:`KittiSequence` is opened (a few MB at most) and the counts are
 checked then; images are listed but decoded one at a time by :meth:`KittiSequence.load_image`.
@@ -144,7 +144,8 @@ def png_header(path: Path, check_crc: bool = False) -> tuple[int, int, int, int]
     Raises :class:`KittiDataError` for a missing, truncated or corrupt file.
     """
     try:
-        data = path.read_bytes() if check_crc else path.open('rb').read(33)
+        with path.open('rb') as file:
+            data = file.read() if check_crc else file.read(33)
     except OSError as err:
         raise KittiDataError(f'cannot read image {path}: {err}') from err
     if data[:8] != _PNG_SIGNATURE or data[12:16] != b'IHDR' or len(data) < 33:
@@ -225,6 +226,11 @@ class KittiSequence:
         self.imu = (imu[IMU_ROWS_PER_FRAME * selected.start:IMU_ROWS_PER_FRAME * (stop - 1) + 1]
                     if imu is not None else None)
         self._header = png_header(self.image_paths[0]) if self.image_paths else None
+
+    def __repr__(self) -> str:
+        parts = [f'{self.num_frames} frames', f'camera={self.camera}',
+                 'poses' if self.poses is not None else 'no poses', 'imu' if self.imu is not None else 'no imu']
+        return f'KittiSequence({str(self.root)!r}, {self.sequence!r}: {", ".join(parts)})'
 
     def _imu_file(self, imu_path: str | Path | None) -> Path | None:
         if imu_path is None:

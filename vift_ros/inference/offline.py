@@ -39,10 +39,21 @@ def vift_partitions(num_frames: int, window: int) -> list[tuple[int, int]]:
     return parts
 
 
+def _frame_tensor(frame: np.ndarray | torch.Tensor, size: tuple[int, int], index: int) -> torch.Tensor:
+    """One frame of a sequence: a raw uint8 array (encoding by shape) or a preprocessed (3, H, W) tensor."""
+    if isinstance(frame, torch.Tensor):
+        if tuple(frame.shape) != (3, *size):
+            raise ValueError(f'preprocessed frame {index} must be (3, {size[0]}, {size[1]}), got {tuple(frame.shape)}')
+        return frame.to(torch.float32)
+    if not isinstance(frame, np.ndarray):
+        raise ValueError(f'frame {index} must be a uint8 numpy array or a tensor, got {type(frame).__name__}')
+    return preprocess_image(frame, infer_encoding(frame), size)
+
+
 def _image_getter(images: Any, size: tuple[int, int]) -> tuple[int, ImageGetter]:
     """Frame count and a loader of preprocessed frames for a KittiSequence-like object (``load_image`` and
     ``num_frames``; its ``encoding`` is used when present), a (N, 3, H, W) tensor of preprocessed frames, or a
-    sequence of raw uint8 arrays (encoding by shape)."""
+    sequence of raw uint8 arrays (encoding by shape) or preprocessed (3, H, W) tensors."""
     if hasattr(images, 'load_image'):
         encoding = getattr(images, 'encoding', None)
 
@@ -55,13 +66,14 @@ def _image_getter(images: Any, size: tuple[int, int]) -> tuple[int, ImageGetter]
         if images.ndim != 4 or tuple(images.shape[1:]) != (3, *size):
             raise ValueError(f'preprocessed images must be (N, 3, {size[0]}, {size[1]}), got {tuple(images.shape)}')
         return len(images), lambda i: images[i].to(torch.float32)
-    if isinstance(images, Sequence) or isinstance(images, np.ndarray):
-        return len(images), lambda i: preprocess_image(images[i], infer_encoding(images[i]), size)
+    if isinstance(images, (Sequence, np.ndarray)):
+        return len(images), lambda i: _frame_tensor(images[i], size, i)
     raise ValueError(f'images must be a KittiSequence-like loader, a tensor or a sequence of arrays, got '
                      f'{type(images).__name__}')
 
 
-def _sequence_inputs(model: torch.nn.Module, images: Any, imu: np.ndarray) -> tuple[int, ImageGetter | None, torch.Tensor]:
+def _sequence_inputs(model: torch.nn.Module, images: Any,
+                     imu: np.ndarray) -> tuple[int, ImageGetter | None, torch.Tensor]:
     """Check images against the IMU rows: returns (N, image loader or None for inertial models, imu tensor)."""
     config = model.config
     per_interval = config.imu_len - 1
