@@ -1,0 +1,124 @@
+"""The `colcon build` / `ros2 run` layout, the console scripts, and the launch file."""
+from __future__ import annotations
+
+import ast
+import os
+import py_compile
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from ros_harness import BIN, stop_process, wait_for_log
+from vift_ros.model import VIFT, VIFTConfig, save_checkpoint
+from vift_ros.ros.node import parameter_table
+
+PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'vift_ros', 'launch', 'config')
+
+
+def _console_scripts(repo_root: Path) -> dict[str, str]:
+    """``name -> module:function`` of setup.py's console_scripts, read with ast (setup.py is not run)."""
+    tree = ast.parse((repo_root / 'setup.py').read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.keyword) and node.arg == 'entry_points':
+            scripts = ast.literal_eval(node.value)['console_scripts']
+            return dict(entry.replace(' ', '').split('=') for entry in scripts)
+    raise AssertionError('setup.py has no entry_points')
+
+
+@pytest.fixture(scope='module')
+def colcon_install(repo_root, tmp_path_factory) -> Path:
+    """`colcon build` of a copy of the package in a temporary workspace; returns the install base."""
+    ws = tmp_path_factory.mktemp('ws')
+    src = ws / 'src' / 'vift_ros'
+    src.mkdir(parents=True)
+    ignore = shutil.ignore_patterns('__pycache__', '*.pt')
+    for name in PACKAGE_FILES:
+        path = repo_root / name
+        (shutil.copytree(path, src / name, ignore=ignore) if path.is_dir() else shutil.copy2(path, src / name))
+    result = subprocess.run([str(BIN / 'colcon'), 'build', '--base-paths', 'src', '--build-base', 'build',
+                             '--install-base', 'install'], cwd=ws, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return ws / 'install'
+
+
+def _installed_env(install: Path) -> dict[str, str]:
+    """What `source install/setup.bash` sets for this package: the ament prefix and its site-packages."""
+    prefix = install / 'vift_ros'
+    site = prefix / 'lib' / f'python{sys.version_info.major}.{sys.version_info.minor}' / 'site-packages'
+    return {**os.environ, 'AMENT_PREFIX_PATH': str(prefix), 'PYTHONPATH': str(site), 'PYTHONUNBUFFERED': '1'}
+
+
+def test_colcon_install_tree_has_the_ament_layout(colcon_install) -> None:
+    prefix = colcon_install / 'vift_ros'
+    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'vift_ros').is_file()
+    for name in ('package.xml', 'launch/vift.launch.py', 'config/vift.yaml'):
+        assert (prefix / 'share' / 'vift_ros' / name).is_file(), name
+    for exe in ('vift_node', 'vift_replay', 'vift_record', 'vift_eval', 'vift_kitti_to_bag'):
+        path = prefix / 'lib' / 'vift_ros' / exe
+        assert path.is_file() and os.access(path, os.X_OK), path
+
+
+def test_ros2_run_finds_and_starts_the_node(colcon_install, ros_domain, tmp_path) -> None:
+    """What `ros2 run vift_ros vift_node` does: ament index prefix + lib/<package>/<executable>."""
+    env = _installed_env(colcon_install)
+    probe = subprocess.run(
+        [sys.executable, '-c', 'import os, vift_ros; from ament_index_python import get_package_prefix; '
+                               'print(get_package_prefix("vift_ros")); print(os.path.dirname(vift_ros.__file__))'],
+        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert probe.returncode == 0, probe.stderr
+    prefix, module_dir = probe.stdout.split()
+    assert Path(prefix) == colcon_install / 'vift_ros'
+    assert Path(module_dir).is_relative_to(colcon_install)  # the installed copy, not the source tree
+    exe = Path(prefix) / 'lib' / 'vift_ros' / 'vift_node'
+    shown = subprocess.run([str(exe), '--help'], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    for name, _, _ in parameter_table():
+        assert name in shown.stdout
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / 'inertial.pt', VIFT(VIFTConfig.inertial()))
+    log = tmp_path / 'node.log'
+    with open(log, 'wb') as handle:
+        proc = subprocess.Popen([str(exe), '--ros-args', '-p', f'model_path:={ckpt}', '-p', 'device:=cpu'],
+                                env=env, cwd=tmp_path, stdout=handle, stderr=subprocess.STDOUT)
+    try:
+        text = wait_for_log(log, 'modality=inertial', proc)
+    finally:
+        assert stop_process(proc) == 0
+    assert f"model_path: '{ckpt}'" in text
+    for name, _, _ in parameter_table():  # every parameter logged once at start-up
+        assert text.count(f'\n  {name}: ') == 1, name
+
+
+@pytest.mark.parametrize('script', ['vift_node', 'vift_replay', 'vift_record'])
+def test_console_script_help(script: str, repo_root) -> None:
+    assert script in _console_scripts(repo_root)
+    result = subprocess.run([str(BIN / script), '--help'], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and result.stdout.startswith(f'usage: {script}')
+    wrapper = subprocess.run([sys.executable, str(repo_root / 'tools' / f'{script}.py'), '--help'],
+                             capture_output=True, text=True, timeout=60)
+    assert wrapper.returncode == 0 and wrapper.stdout.split('\n', 1)[1] == result.stdout.split('\n', 1)[1]
+
+
+def test_launch_file_compiles_and_names_only_existing_things(repo_root) -> None:
+    launch = repo_root / 'launch' / 'vift.launch.py'
+    py_compile.compile(str(launch), doraise=True)
+    tree = ast.parse(launch.read_text())
+    nodes = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, 'id', None) == 'Node']
+    assert len(nodes) == 1
+    keywords = {k.arg: k.value for k in nodes[0].keywords}
+    assert ast.literal_eval(keywords['package']) == 'vift_ros'
+    assert ast.literal_eval(keywords['executable']) in _console_scripts(repo_root)
+    assert ast.literal_eval(keywords['name']) == 'vift_node'
+    arguments = next(ast.literal_eval(n.value) for n in ast.walk(tree)
+                     if isinstance(n, ast.Assign) and getattr(n.targets[0], 'id', None) == 'arguments')
+    declared = {name for name, _, _ in parameter_table()} | {'use_sim_time'}
+    assert set(arguments) <= declared, set(arguments) - declared
+    # The parameters file it loads is the one shipped and installed by setup.py.
+    assert any(isinstance(n, ast.Constant) and n.value == 'vift.yaml' for n in ast.walk(tree))
+    assert (repo_root / 'config' / 'vift.yaml').is_file()
+    assert "glob('config/*.yaml')" in (repo_root / 'setup.py').read_text()
+
