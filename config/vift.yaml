@@ -13,6 +13,8 @@ vift_node:
     base_frame: base_link
     # Camera optical frame in base_link [x, y, z, qx, qy, qz, qw]; default: KITTI camera looking forward.
     camera_extrinsic: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
+    # IMU frame in the body frame VIFT was trained in (x forward, y left, z up) [qx, qy, qz, qw].
+    imu_orientation: [0.0, 0.0, 0.0, 1.0]
     image_qos: sensor_data       # sensor_data (best effort: works with any publisher) | reliable
     image_queue_depth: 5
     imu_qos: reliable            # reliable | sensor_data (needed for best-effort IMU drivers)
@@ -23,6 +25,7 @@ vift_node:
     max_imu_gap: 0.05
     max_frame_gap: 0.5
     imu_samples_per_step: 10     # inertial-only checkpoints: IMU messages per step
+    min_frame_interval: 0.0      # skip images closer than this [s]; ~0.09 for cameras faster than 10 Hz
     max_queue: 5
     pose_covariance_diagonal: [0.001, 0.001, 0.001, 1.0e-05, 1.0e-05, 1.0e-05]
     twist_covariance_diagonal: [0.04, 0.04, 0.04, 0.001, 0.001, 0.001]

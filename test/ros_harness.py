@@ -101,11 +101,10 @@ class Harness:
         return future.result()
 
     def close(self) -> None:
-        for node in self._nodes:
-            self.executor.remove_node(node)
-            node.destroy_node()
         self.executor.shutdown()
-        self.node.destroy_node()
+        self._thread.join(timeout=10.0)
+        for node in [*self._nodes, self.node]:
+            node.destroy_node()
         rclpy.try_shutdown(context=self.context)
 
 

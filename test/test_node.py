@@ -117,7 +117,8 @@ def test_best_effort_images_give_one_odometry_per_frame(ros, visual_ckpt, stream
 
 
 def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) -> None:
-    node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1)
+    yaw90 = [0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]  # IMU mounted turned 90 deg left: x_imu = y_body
+    node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, imu_orientation=yaw90)
     pushed = []
     original = node.engine.push
 
@@ -145,8 +146,29 @@ def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) 
         t0, t1 = int(stream.frame_ns[k - 1]), int(stream.frame_ns[k])
         query = np.array([j * (t1 - t0) / 10 for j in range(11)])  # ns after t0 (absolute ns overflow float64)
         by_hand = np.stack([np.interp(query, (imu_ns - t0).astype(float), rows[:, c]) for c in range(6)], axis=1)
+        by_hand = by_hand[:, [1, 0, 2, 4, 3, 5]] * [-1, 1, 1, -1, 1, 1]  # rotated into the body frame
         assert pushed[k][0] == pytest.approx(t1 / 1e9, abs=1e-6)  # float64 ulp at 1.3e9 s is 2.4e-7
         np.testing.assert_allclose(pushed[k][1], by_hand, atol=1e-12)
+
+
+def test_min_frame_interval_feeds_10hz_from_a_faster_camera(ros, visual_ckpt, stream) -> None:
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, min_frame_interval=0.09,
+                   diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros)
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    for k in range(4):
+        sensors.frame(stream, k)
+        mid = int(stream.frame_ns[k]) + 50_000_000  # a 20 Hz camera: the frame in between is skipped
+        sensors.image.publish(numpy_to_image(stream.images[k], 'mono8', mid))
+        if k:
+            odom.wait_for(k)
+    time.sleep(0.3)
+    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[1:4].tolist()
+    status = diag.wait_until(lambda a: _diag_values(a)['skipped_frames'] == '4', what='4 skipped frames')
+    assert _diag_values(status)['dropped_frames'] == '0'
 
 
 def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_ckpt, stream) -> None:

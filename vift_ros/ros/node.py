@@ -43,7 +43,8 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Image, Imu
 from std_srvs.srv import Trigger
 
-from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_quaternion, pose6_to_matrix
+from vift_ros.geometry import (T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_quaternion, pose6_to_matrix,
+                               quaternion_to_matrix)
 from vift_ros.inference.imu import ImuBuffer, ImuBufferConfig, ImuCoverageError, ImuError, NS_PER_S
 from vift_ros.ros.conversions import (UnsupportedEncodingError, body_twist, extrinsic_to_matrix,
                                       image_to_numpy, imu_to_numpy, ns_to_stamp, odometry_message, pose_stamped,
@@ -79,6 +80,9 @@ class NodeConfig:
     camera_extrinsic: list = _param(_KITTI_CAMERA_EXTRINSIC,
                                     'pose of the camera optical frame in base_frame, [x, y, z, qx, qy, qz, qw]; '
                                     'default: camera at the base origin looking forward (KITTI)')
+    imu_orientation: list = _param([0.0, 0.0, 0.0, 1.0],
+                                   'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
+                                   'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
     image_qos: str = _param('sensor_data', "image subscription reliability: 'sensor_data' (best effort, receives "
                                            "from any publisher) or 'reliable'")
     image_queue_depth: int = _param(5, 'image subscription KEEP_LAST depth')
@@ -94,6 +98,8 @@ class NodeConfig:
                                        'above which the trajectory restarts [s]')
     imu_samples_per_step: int = _param(10, 'inertial-only models: one step per this many IMU messages (10 = 10 Hz '
                                            'frames from a 100 Hz IMU, as trained)')
+    min_frame_interval: float = _param(0.0, 'images closer than this to the last used one are skipped [s]; VIFT '
+                                            'was trained on 10 Hz frames, so use ~0.09 for faster cameras')
     max_queue: int = _param(5, 'frames waiting for inference; beyond it the oldest are dropped and the window restarts')
     pose_covariance_diagonal: list = _param([1e-3, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5],
                                             'pose variance added per frame [m^2 x3, rad^2 x3] (x y z roll pitch yaw)')
@@ -120,6 +126,11 @@ class NodeConfig:
             raise bad('num_threads', '0 (torch default) or a positive integer')
         if self.window_size < 0:
             raise bad('window_size', '0 (checkpoint value) or a positive integer')
+        if not (np.isfinite(self.min_frame_interval) and self.min_frame_interval >= 0):
+            raise bad('min_frame_interval', 'a number >= 0')
+        quat = np.asarray(self.imu_orientation, dtype=np.float64)
+        if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
+            raise bad('imu_orientation', '4 finite numbers [qx, qy, qz, qw], not all zero')
         for name in ('imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap', 'diagnostics_period',
                      'warmup_covariance_scale'):
             value = getattr(self, name)
@@ -176,6 +187,7 @@ class _Stats:
     images: int = 0
     imu: int = 0
     odom: int = 0
+    skipped: int = 0
     latency_s: list = field(default_factory=list)
     drops: dict = field(default_factory=dict)
     resets: dict = field(default_factory=dict)
@@ -198,6 +210,7 @@ class VIFTNode(Node):
         self.model, self.engine = self._load_engine(device)
         self.inertial = self.model.config.modality == 'inertial'
         self._t_base_camera = extrinsic_to_matrix(self.config.camera_extrinsic)
+        self._r_body_imu = quaternion_to_matrix(np.asarray(self.config.imu_orientation, dtype=np.float64))
         self._pose_cov_diag = np.asarray(self.config.pose_covariance_diagonal, dtype=np.float64)
         self._twist_cov_diag = np.asarray(self.config.twist_covariance_diagonal, dtype=np.float64)
 
@@ -242,8 +255,7 @@ class VIFTNode(Node):
         for name, default, description in parameter_table():
             self.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=True))
             values[name] = self.get_parameter(name).value
-        values['camera_extrinsic'] = list(values['camera_extrinsic'])
-        for name in ('pose_covariance_diagonal', 'twist_covariance_diagonal'):
+        for name in ('camera_extrinsic', 'imu_orientation', 'pose_covariance_diagonal', 'twist_covariance_diagonal'):
             values[name] = list(values[name])
         config = NodeConfig(**values)
         try:
@@ -314,6 +326,7 @@ class VIFTNode(Node):
     # ------------------------------------------------------------------------------------------- callbacks
     def _on_imu(self, msg: Imu) -> None:
         stamp, acc, gyro = imu_to_numpy(msg)
+        acc, gyro = self._r_body_imu @ acc, self._r_body_imu @ gyro
         with self._cond:
             last = self._imu.last_stamp
             if last is not None and last - stamp > self.config.max_frame_gap * NS_PER_S:
@@ -358,6 +371,9 @@ class VIFTNode(Node):
                 else:
                     self._count_drop('duplicate stamp' if stamp == last else 'out-of-order stamp')
                     return
+            elif last is not None and stamp - last < self.config.min_frame_interval * NS_PER_S:
+                self._stats.skipped += 1  # rate limiting by request, not a problem
+                return
             self._last_image_ns = stamp
             self._enqueue(_Frame(stamp, pixels, msg.encoding, received))
 
@@ -446,9 +462,10 @@ class VIFTNode(Node):
             if waited >= self.config.max_imu_wait:
                 self._pending.popleft()
                 self._count_drop('IMU timeout')
+                latest = f'latest IMU {last_imu} ns' if last_imu is not None else f'no IMU on {self.config.imu_topic}'
                 self.get_logger().warning(
                     f'frame {frame.stamp_ns} ns dropped: IMU did not cover it within max_imu_wait='
-                    f'{self.config.max_imu_wait} s (latest IMU {last_imu} ns)', throttle_duration_sec=5.0)
+                    f'{self.config.max_imu_wait} s ({latest})', throttle_duration_sec=5.0)
                 self._reset_window('IMU timeout')
                 continue
             self._cond.wait(self.config.max_imu_wait - waited)
@@ -529,6 +546,7 @@ class VIFTNode(Node):
                 'queued_frames': str(queued),
                 'frames_published': str(totals.odom),
                 'dropped_frames': str(sum(totals.drops.values())),
+                'skipped_frames': str(totals.skipped),
                 'drops': ', '.join(f'{k}: {v}' for k, v in sorted(totals.drops.items())) or 'none',
                 'resets': ', '.join(f'{k}: {v}' for k, v in sorted(totals.resets.items())) or 'none',
                 'imu_rejected_non_finite': str(self._imu.counters.rejected_non_finite),

@@ -70,19 +70,21 @@ class ReplayOptions:
 
 @dataclass
 class ReplaySummary:
-    """What was played; in lockstep also the node's per-frame latency (frame publish -> odometry receipt)."""
+    """What was played (``wall_s`` with the waits for subscribers, ``play_s`` from the first to the last message);
+    in lockstep also the node's per-frame latency (frame publish -> odometry receipt)."""
 
     published: dict[str, int] = field(default_factory=dict)
     skipped_topics: dict[str, str] = field(default_factory=dict)
     unmatched_topics: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    play_s: float = 0.0
     frames: int = 0
     frames_answered: int = 0
     lockstep_timeouts: int = 0
     latencies_s: list[float] = field(default_factory=list)
 
     def format(self) -> str:
-        lines = [f'published {sum(self.published.values())} messages in {self.wall_s:.2f} s']
+        lines = [f'published {sum(self.published.values())} messages in {self.play_s:.2f} s ({self.wall_s:.2f} s with waits)']
         lines += [f'  {topic}: {count}' for topic, count in self.published.items()]
         lines += [f'  skipped {topic}: {why}' for topic, why in self.skipped_topics.items()]
         if self.unmatched_topics:
@@ -93,7 +95,7 @@ class ReplaySummary:
         if self.latencies_s:
             lat = np.asarray(self.latencies_s) * 1e3
             lines.append(f'  frame -> odometry latency: mean {lat.mean():.1f} ms, p95 {np.percentile(lat, 95):.1f} ms; '
-                         f'{len(lat) / self.wall_s:.2f} frames/s end to end')
+                         f'{self.frames / self.play_s:.2f} frames/s end to end')
         return '\n'.join(lines)
 
 
@@ -245,10 +247,12 @@ class BagReplayer:
         whole_bag = self.options.start == 0 and self.options.duration is None
         total = sum(self._counts[t] for t in self.publishers) if whole_bag else None
         bar = tqdm(total=total, unit='msg', disable=not self.options.progress, desc='vift_replay')
+        playing = time.monotonic()
         if self.options.lockstep:
             self._run_lockstep(messages, bar)
         else:
             self._run_timed(messages, bar)
+        self.summary.play_s = time.monotonic() - playing
         bar.close()
         for pub in self.publishers.values():
             pub.wait_for_all_acked(Duration(seconds=2.0))
