@@ -122,3 +122,10 @@ def test_launch_file_compiles_and_names_only_existing_things(repo_root) -> None:
     assert (repo_root / 'config' / 'vift.yaml').is_file()
     assert "glob('config/*.yaml')" in (repo_root / 'setup.py').read_text()
 
+
+
+def test_readme_node_section_documents_every_parameter(repo_root) -> None:
+    text = (repo_root / 'README.md').read_text()
+    section = text[text.index('<!-- section:node -->'):text.index('<!-- /section:node -->')]
+    for name, _, _ in parameter_table():
+        assert f'| `{name}` |' in section, name
