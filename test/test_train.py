@@ -1,0 +1,125 @@
+"""vift_train on small real slices: it learns, resumes exactly, runs under DDP, and every mode runs."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vift_ros.data import KittiSequence
+from vift_ros.inference import run_streaming
+from vift_ros.model import load_checkpoint
+from vift_ros.train import TrainConfig, streaming_poses, train
+from vift_ros.train.cli import main as train_main
+
+TINY = dict(embed_dim=16, num_layers=1, nhead=2, dim_feedforward=32, inertial_dim=16)
+
+
+def inertial_config(tmp_path: Path, kitti_root: Path, name: str, **overrides) -> TrainConfig:
+    values = dict(mode='inertial', kitti_root=str(kitti_root), out=str(tmp_path / name), train_sequences=('04',),
+                  test_sequences=(), window=5, batch_size=32, epochs=3, lr=3e-3, scheduler='cosine',
+                  data_init=True, threads=1, **TINY)
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def test_training_lowers_the_loss_with_rpmg(tmp_path, kitti_root):
+    result = train(inertial_config(tmp_path, kitti_root, 'rpmg', loss='rpmg', epochs=4), progress=False)
+    losses = [row['train_loss'] for row in result.history]
+    assert losses[-1] < 0.7 * losses[0]
+    assert result.history[-1]['val_loss'] < result.history[0]['val_loss']
+    out = Path(result.out)
+    for name in ('best.pt', 'last.pt', 'state.pt', 'history.csv', 'history.json', 'curves.png', 'config.json'):
+        assert (out / name).is_file(), name
+    model = load_checkpoint(out / 'best.pt')
+    meta = model.metadata
+    assert model.config.modality == 'inertial' and model.config.window == 5
+    assert meta['best_epoch'] == result.best_epoch and meta['train_config']['loss'] == 'rpmg'
+    assert meta['data']['train'] == {'04': [0, 244]} and meta['data']['val'] == {'04': [244, 271]}
+    assert set(meta['val']) >= {'val_loss', 'val_t_rel', 'val_r_rel'}
+
+
+def test_data_balanced_rpmg_trains(tmp_path, kitti_root):
+    result = train(inertial_config(tmp_path, kitti_root, 'data', loss='data_rpmg', epochs=3), progress=False)
+    losses = [row['train_loss'] for row in result.history]
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+
+
+def test_resume_equals_uninterrupted_run(tmp_path, kitti_root):
+    full = train(inertial_config(tmp_path, kitti_root, 'full', chunk=4), progress=False)
+    cut = inertial_config(tmp_path, kitti_root, 'cut', chunk=4)
+    train(cut, progress=False, stop_after=1)  # as if interrupted after the first epoch
+    with pytest.raises(FileExistsError, match='--resume'):
+        train(cut, progress=False)
+    resumed = train(cut, resume=True, progress=False)
+    a = torch.load(Path(full.out) / 'state.pt', weights_only=False)
+    b = torch.load(Path(resumed.out) / 'state.pt', weights_only=False)
+    for key, value in a['model'].items():
+        torch.testing.assert_close(b['model'][key], value, atol=1e-6, rtol=0)
+    assert [r['train_loss'] for r in resumed.history] == pytest.approx([r['train_loss'] for r in full.history],
+                                                                      abs=1e-6)
+    changed = inertial_config(tmp_path, kitti_root, 'cut', chunk=4, epochs=3, lr=1e-2)
+    with pytest.raises(ValueError, match="differs from the saved run in \\['lr'\\]"):
+        train(changed, resume=True, progress=False)
+
+
+def test_ddp_two_processes_gloo(tmp_path, kitti_root):
+    out = tmp_path / 'ddp'
+    env = {**os.environ, 'OMP_NUM_THREADS': '1', 'MASTER_ADDR': '127.0.0.1'}
+    command = [sys.executable, '-m', 'torch.distributed.run', '--nproc_per_node', '2', '--master_port',
+               str(29500 + os.getpid() % 1000), '-m', 'vift_ros.train.cli', '--mode', 'inertial', '--kitti-root',
+               str(kitti_root), '--out', str(out), '--train-sequences', '04', '--test-sequences', '--window', '5',
+               '--epochs', '2', '--batch-size', '32', '--lr', '3e-3', '--no-progress', '--threads', '1',
+               '--embed-dim', '16', '--num-layers', '1', '--nhead', '2', '--dim-feedforward', '32',
+               '--inertial-dim', '16']
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    history = json.loads((out / 'history.json').read_text())
+    assert len(history) == 2 and history[-1]['train_loss'] < history[0]['train_loss']
+    assert history[0]['windows'] == (244 - 6) // 32 * 32  # both ranks' halves of every global batch
+    assert load_checkpoint(out / 'last.pt').config.window == 5
+
+
+def test_batched_streaming_equals_run_streaming(tmp_path, kitti_root):
+    result = train(inertial_config(tmp_path, kitti_root, 'stream', epochs=1), progress=False)
+    model = load_checkpoint(Path(result.out) / 'last.pt')
+    seq = KittiSequence(kitti_root, '04', camera=None)
+    np.testing.assert_allclose(streaming_poses(model, seq.imu, chunk=50), run_streaming(model, None, seq.imu),
+                               atol=1e-5)
+
+
+def test_latent_mode_with_random_encoder_on_real_frames(tmp_path, gray51_root, capsys):
+    out = tmp_path / 'latent'
+    code = train_main(['--mode', 'latent', '--encoder', 'random', '--kitti-root', str(gray51_root), '--camera',
+                       'image_0', '--train-sequences', '06', '01', '--test-sequences', '--out', str(out),
+                       '--window', '5', '--epochs', '2', '--batch-size', '16', '--img-h', '64', '--img-w', '128',
+                       '--no-progress', '--threads', '2'])
+    assert code == 0
+    assert 'best epoch' in capsys.readouterr().out
+    model = load_checkpoint(out / 'best.pt')
+    assert model.config.modality == 'visual_inertial' and model.metadata['train_config']['loss'] == 'rpmg'
+    history = json.loads((out / 'history.json').read_text())
+    assert history[-1]['train_loss'] < history[0]['train_loss']
+
+
+def test_end2end_smoke_on_real_frames(tmp_path, gray51_root):
+    config = TrainConfig(mode='end2end', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                         train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'e2e'), window=2,
+                         batch_size=4, epochs=1, epoch_fraction=0.2, img_h=64, img_w=128, loss='l1', threads=2,
+                         **TINY)
+    result = train(config, progress=False)
+    assert np.isfinite(result.history[0]['train_loss']) and result.history[0]['windows'] == 8
+
+
+def test_cli_rejects_bad_options(capsys):
+    with pytest.raises(SystemExit):
+        train_main(['--mode', 'latent'])
+    assert 'needs an encoder' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_main(['--mode', 'inertial', '--train-sequences', '05', '--test-sequences', '05'])
+    assert "both training and test" in capsys.readouterr().err

@@ -1,0 +1,127 @@
+"""``vift_train``: train VIFT (paper latent recipe, inertial branch end to end, or all encoders end to end)."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from vift_ros.model.losses import LOSSES
+from vift_ros.train.config import MODES, POSE_NETS, SCHEDULERS, SELECT, TEST_SEQUENCES, TRAIN_SEQUENCES, TrainConfig
+
+PROG = 'vift_train'
+# Defaults that differ from the paper's latent recipe when --mode inertial is chosen (see README "training").
+INERTIAL_DEFAULTS = {'data_init': True}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = argparse.Namespace(**{f.name: f.default for f in dataclasses.fields(TrainConfig)
+                              if f.default is not dataclasses.MISSING})
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description='Train VIFT on KITTI. latent: the paper (frozen Visual-Selective-VIO encoders, latents cached '
+                    'once, pose transformer trained on them); inertial: the inertial encoder + causal transformer '
+                    'trained end to end on IMU windows (no images needed); end2end: all encoders trainable (images '
+                    'needed). Validation is the last --val-fraction of every training sequence; the test sequences '
+                    'are evaluated once, after training, with the best validation checkpoint.',
+        epilog='Examples:\n'
+               '  vift_train --mode latent --encoder vf_512_if_256_3e-05.model --kitti-root data/kitti_full\n'
+               '  vift_train --mode inertial --kitti-root data/kitti --out runs/inertial --window 32 --epochs 30\n'
+               '  torchrun --nproc_per_node 2 -m vift_ros.train.cli --mode inertial ... (DDP; gloo on CPU)\n'
+               'Resume an interrupted run with the same arguments plus --resume.',
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--mode', choices=MODES, default=d.mode, help='what to train (default: %(default)s)')
+    p.add_argument('--kitti-root', default=d.kitti_root, help='KITTI layout: poses/, imus/, sequences/XX/times.txt '
+                   '(+ images for latent/end2end) (default: %(default)s)')
+    p.add_argument('--out', default=d.out, help='run directory (default: %(default)s)')
+    p.add_argument('--resume', action='store_true', help='continue the run in --out from its last epoch')
+    p.add_argument('--train-sequences', nargs='+', default=list(TRAIN_SEQUENCES), metavar='XX')
+    p.add_argument('--test-sequences', nargs='*', default=list(TEST_SEQUENCES), metavar='XX',
+                   help='evaluated once after training (none: skip)')
+    p.add_argument('--val-fraction', type=float, default=d.val_fraction,
+                   help='tail of every training sequence held out for validation (default: %(default)s)')
+    p.add_argument('--camera', default=d.camera, help='image folder for latent/end2end (default: %(default)s)')
+    p.add_argument('--encoder', help="latent/end2end: Visual-Selective-VIO encoder file, or 'random'")
+    p.add_argument('--window', type=int, default=d.window, help='latents per window (default: %(default)s = 11 '
+                   'images; the paper ablation uses 64)')
+    p.add_argument('--epoch-fraction', type=float, default=d.epoch_fraction,
+                   help='share of the training windows drawn each epoch (default: %(default)s)')
+    p.add_argument('--chunk', type=int, default=d.chunk,
+                   help='inertial: draw runs of this many consecutive windows and encode each latent once per run '
+                        '(same windows, fewer encoder passes; default: %(default)s)')
+    p.add_argument('--epochs', type=int, default=d.epochs)
+    p.add_argument('--batch-size', type=int, default=d.batch_size)
+    p.add_argument('--lr', type=float, default=d.lr)
+    p.add_argument('--weight-decay', type=float, default=d.weight_decay)
+    p.add_argument('--scheduler', choices=SCHEDULERS, default=d.scheduler,
+                   help='restarts: CosineAnnealingWarmRestarts (the paper); cosine: one cosine over all epochs')
+    p.add_argument('--restart-epochs', type=int, default=d.restart_epochs)
+    p.add_argument('--warmup-epochs', type=int, default=d.warmup_epochs)
+    p.add_argument('--loss', choices=sorted(LOSSES), default=d.loss,
+                   help='rpmg: L1 + RPMG (paper); data_rpmg: with data balancing; l1 (Euler L1, weight 10); '
+                        'l2 (weight 100); data_l1 (default: %(default)s)')
+    p.add_argument('--angle-weight', type=float, help="rotation weight (default: the loss's paper weight)")
+    p.add_argument('--pose-net', choices=POSE_NETS, default=d.pose_net, help='mlp: the paper\'s MLP baseline')
+    for name in ('embed_dim', 'num_layers', 'nhead', 'dim_feedforward', 'inertial_dim', 'img_h', 'img_w'):
+        p.add_argument('--' + name.replace('_', '-'), type=int, default=getattr(d, name))
+    p.add_argument('--dropout', type=float, default=d.dropout)
+    p.add_argument('--data-init', action=argparse.BooleanOptionalAction, default=None,
+                   help='standardise the IMU in the first conv\'s initial weights and start the output at the mean '
+                        'pose (default: on for inertial, off otherwise)')
+    p.add_argument('--select', choices=SELECT, default=d.select, help='model selection on the validation split')
+    p.add_argument('--seed', type=int, default=d.seed)
+    p.add_argument('--device', default=d.device, help='cpu or cuda (default: %(default)s)')
+    p.add_argument('--threads', type=int, default=d.threads, help='torch CPU threads (0: torch default)')
+    p.add_argument('--no-progress', action='store_true', help='no progress bars')
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    data_init = args.data_init if args.data_init is not None else (args.mode == 'inertial')
+    return TrainConfig(
+        mode=args.mode, kitti_root=args.kitti_root, out=args.out, train_sequences=tuple(args.train_sequences),
+        val_fraction=args.val_fraction, test_sequences=tuple(args.test_sequences), camera=args.camera,
+        window=args.window, epoch_fraction=args.epoch_fraction, chunk=args.chunk, epochs=args.epochs, batch_size=args.batch_size,
+        lr=args.lr, weight_decay=args.weight_decay, scheduler=args.scheduler, restart_epochs=args.restart_epochs,
+        warmup_epochs=args.warmup_epochs, loss=args.loss, angle_weight=args.angle_weight, pose_net=args.pose_net,
+        embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
+        dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
+        dropout=args.dropout, data_init=data_init, encoder=args.encoder, select=args.select, seed=args.seed,
+        device=args.device, threads=args.threads)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    from vift_ros.train.loop import _distributed, train  # torch import after argument errors
+    tic = time.time()
+    try:
+        result = train(config, resume=args.resume, progress=not args.no_progress)
+    except (FileExistsError, FileNotFoundError, ValueError, KeyError) as exc:
+        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        return 1
+    if _distributed()[0] != 0:
+        return 0
+    minutes = (time.time() - tic) / 60
+    print(f'{PROG}: {len(result.history)} epochs in {result.out} ({minutes:.1f} min this call); best epoch '
+          f'{result.best_epoch + 1} by {config.select}: {json.dumps(result.best)}')
+    if config.test_sequences and result.model is not None and config.mode == 'inertial':
+        from vift_ros.eval.run import evaluate_checkpoint
+        report = evaluate_checkpoint(result.out / 'best.pt', config.kitti_root, config.test_sequences,
+                                     result.out / 'test', baselines=True, update_checkpoint=True)
+        print(report.table)
+    elif config.test_sequences and config.mode != 'inertial':
+        print(f'{PROG}: test: run vift_eval --checkpoint {result.out / "best.pt"} --kitti-root ROOT --sequences '
+              f'{" ".join(config.test_sequences)} on a root with the test images')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""The training configuration of ``vift_train``: one dataclass, the paper's recipe as defaults."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+MODES = ('latent', 'inertial', 'end2end')
+SCHEDULERS = ('restarts', 'cosine', 'constant')
+POSE_NETS = ('transformer', 'mlp')
+SELECT = ('val_loss', 'val_t_rel')
+TRAIN_SEQUENCES = ('00', '01', '02', '04', '06', '08', '09')
+TEST_SEQUENCES = ('05', '07', '10')
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (saved in every checkpoint and in ``config.json``).
+
+    Defaults are the paper's recipe (VIFT_FACTS §6, §7, §11): AdamW lr 1e-4, betas (0.9, 0.999), weight decay 0.01,
+    cosine annealing with warm restarts every 25 epochs (stepped per epoch), batch 128, 200 epochs, L1 + RPMG with
+    rotation weight 40 (tau 1/4, lambda 0.01), windows of 10 latents (11 images), seed 42.
+    """
+
+    mode: str = 'latent'
+    kitti_root: str = 'data/kitti'
+    out: str = 'runs/vift'
+    train_sequences: tuple[str, ...] = TRAIN_SEQUENCES
+    val_fraction: float = 0.1          # the last fraction of every training sequence is held out for validation
+    test_sequences: tuple[str, ...] = TEST_SEQUENCES
+    camera: str = 'image_2'
+    window: int = 10                    # latents per training window (11 images)
+    epoch_fraction: float = 1.0         # share of the training windows drawn (without replacement) each epoch
+    chunk: int = 1                      # inertial: runs of this many consecutive windows share their encoder pass
+    epochs: int = 200
+    batch_size: int = 128
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 0.01
+    scheduler: str = 'restarts'
+    restart_epochs: int = 25
+    warmup_epochs: int = 0
+    loss: str = 'rpmg'                  # vift_ros.model.losses.LOSSES: l1, l2, data_l1, rpmg, data_rpmg
+    angle_weight: float | None = None   # None: the paper's weight of that loss (10, 100, 10, 40, 40)
+    pose_net: str = 'transformer'
+    embed_dim: int = 768
+    num_layers: int = 4
+    nhead: int = 6
+    dim_feedforward: int = 128
+    inertial_dim: int = 256
+    img_h: int = 256
+    img_w: int = 512
+    dropout: float = 0.0
+    data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
+    encoder: str | None = None          # latent / end2end: Visual-Selective-VIO encoder file, or 'random'
+    select: str = 'val_loss'
+    seed: int = 42
+    device: str = 'cpu'
+    threads: int = 0                    # torch intra-op threads (0: leave torch's default)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.train_sequences = tuple(str(s) for s in self.train_sequences)
+        self.test_sequences = tuple(str(s) for s in self.test_sequences)
+        self.betas = tuple(float(b) for b in self.betas)
+        for name, allowed in (('mode', MODES), ('scheduler', SCHEDULERS), ('pose_net', POSE_NETS),
+                              ('select', SELECT)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f'TrainConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}')
+        for name in ('window', 'epochs', 'batch_size', 'restart_epochs', 'chunk'):
+            if getattr(self, name) < 1:
+                raise ValueError(f'TrainConfig.{name} must be >= 1, got {getattr(self, name)}')
+        if not 0.0 < self.epoch_fraction <= 1.0:
+            raise ValueError(f'TrainConfig.epoch_fraction must be in (0, 1], got {self.epoch_fraction}')
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f'TrainConfig.val_fraction must be in (0, 1), got {self.val_fraction}')
+        if self.chunk > 1 and (self.mode != 'inertial' or self.batch_size % self.chunk):
+            raise ValueError(f'chunk {self.chunk} needs mode inertial and a batch size divisible by it '
+                             f'(got mode {self.mode!r}, batch {self.batch_size})')
+        if not self.train_sequences:
+            raise ValueError('TrainConfig.train_sequences is empty')
+        overlap = sorted(set(self.train_sequences) & set(self.test_sequences))
+        if overlap:
+            raise ValueError(f'sequences {overlap} are both training and test sequences')
+        if self.mode in ('latent', 'end2end') and self.encoder is None:
+            raise ValueError(f"mode {self.mode!r} needs an encoder: a Visual-Selective-VIO file or 'random'")
+        if self.pose_net == 'mlp' and self.mode != 'latent':
+            raise ValueError("the MLP baseline (pose_net='mlp') is a latent-mode ablation")
+
+    @property
+    def modality(self) -> str:
+        return 'inertial' if self.mode == 'inertial' else 'visual_inertial'
+
+    def to_dict(self) -> dict[str, Any]:
+        values = dataclasses.asdict(self)
+        values['train_sequences'] = list(self.train_sequences)
+        values['test_sequences'] = list(self.test_sequences)
+        values['betas'] = list(self.betas)
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> 'TrainConfig':
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f'unknown TrainConfig fields: {unknown}')
+        return cls(**values)

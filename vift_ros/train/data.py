@@ -1,0 +1,120 @@
+"""Training data of ``vift_train``: sequences, the validation split, latent caching and image loading."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from vift_ros.data import KittiSequence
+from vift_ros.data.windows import SequenceArrays, WindowDataset, split_tail
+from vift_ros.inference import preprocess_image
+from vift_ros.model import VIFT
+from vift_ros.model.losses import balancing_weights
+from vift_ros.train.config import TrainConfig
+
+
+@dataclass
+class TrainData:
+    """Training and validation windows, and the validation sequences (tails) for trajectory metrics."""
+
+    train: WindowDataset
+    val: WindowDataset
+    val_sequences: list[SequenceArrays]
+    described: dict
+
+
+def open_sequences(config: TrainConfig) -> tuple[list[SequenceArrays], dict[str, KittiSequence]]:
+    """The training sequences as arrays, plus their readers (for images)."""
+    camera = None if config.mode == 'inertial' else config.camera
+    readers = {name: KittiSequence(config.kitti_root, name, camera=camera) for name in config.train_sequences}
+    for name, reader in readers.items():
+        if camera is not None and not reader.image_paths:
+            raise ValueError(f'mode {config.mode!r} needs images, but sequence {name} in {config.kitti_root} has no '
+                             f'{camera} folder')
+    return [SequenceArrays.from_kitti(r) for r in readers.values()], readers
+
+
+def image_loader(readers: dict[str, KittiSequence], size: tuple[int, int]) -> Callable[[str, int], torch.Tensor]:
+    """``(sequence, frame) -> (3, H, W)`` float tensor preprocessed as upstream at test time."""
+    def load(name: str, frame: int) -> torch.Tensor:
+        image = readers[name].load_image(frame - readers[name].first_frame)
+        return preprocess_image(image, 'mono8' if image.ndim == 2 else 'rgb8', size=size)
+    return load
+
+
+@torch.inference_mode()
+def cache_latents(model: VIFT, sequences: list[SequenceArrays], load: Callable[[str, int], torch.Tensor],
+                  device: torch.device, batch: int = 16) -> dict[str, torch.Tensor]:
+    """One latent per frame pair of every sequence with the frozen encoders: ``{name: (N-1, latent_dim)}``.
+
+    Upstream caches a (10, 768) file per window; the encoder is frozen and in eval mode, so a latent depends only on
+    its frame pair and IMU slice, and caching each pair once gives the same windows.
+    """
+    model.eval()
+    cache = {}
+    for seq in sequences:
+        imu = torch.from_numpy(seq.imu.astype(np.float32))
+        imu_windows = imu.unfold(0, 11, 10).transpose(1, 2)
+        out, previous = [], None
+        for start in tqdm(range(0, seq.num_frames - 1, batch), desc=f'latents {seq.name}', unit='batch',
+                          leave=False):
+            stop = min(start + batch, seq.num_frames - 1)
+            frames = [previous] if previous is not None else [load(seq.name, seq.first_frame + start)]
+            frames += [load(seq.name, seq.first_frame + f) for f in range(start + 1, stop + 1)]
+            previous = frames[-1]
+            stacked = torch.stack(frames).to(device)
+            pairs = torch.cat([stacked[:-1], stacked[1:]], dim=1)
+            out.append(model.encode(pairs, imu_windows[start:stop].to(device)).float().cpu())
+        cache[seq.name] = torch.cat(out)
+    return cache
+
+
+def build_data(config: TrainConfig, latent_model: VIFT | None = None,
+               device: torch.device = torch.device('cpu')) -> TrainData:
+    """Windows of the training sequences, each split into a head (train) and its last ``val_fraction`` (val).
+
+    Data-balancing weights are computed over the training windows as upstream (one set per dataset); validation
+    windows carry weights too but the validation loss never uses them.
+    """
+    sequences, readers = open_sequences(config)
+    heads, tails = zip(*(split_tail(seq, config.val_fraction, config.window) for seq in sequences))
+    latent_cache = loader = None
+    if config.mode == 'latent':
+        load = image_loader(readers, (config.img_h, config.img_w))
+        latent_cache = _cache_by_part(latent_model, heads, tails, load, device)
+    elif config.mode == 'end2end':
+        loader = image_loader(readers, (config.img_h, config.img_w))
+    train = WindowDataset(_keyed(heads), config.window, balance_weights=balancing_weights,
+                          image_loader=_by_key(loader), latent_cache=latent_cache)
+    val = WindowDataset(_keyed(tails), config.window, balance_weights=balancing_weights,
+                        image_loader=_by_key(loader), latent_cache=latent_cache)
+    described = {
+        'kitti_root': str(config.kitti_root),
+        'train': {s.name: [s.first_frame, s.first_frame + s.num_frames] for s in heads},
+        'val': {s.name: [s.first_frame, s.first_frame + s.num_frames] for s in tails},
+        'train_windows': len(train), 'val_windows': len(val),
+    }
+    return TrainData(train, val, list(tails), described)
+
+
+def part_key(seq: SequenceArrays) -> str:
+    """Name of a split part: ``'00@0'`` for the head of 00, ``'00@4087'`` for its tail."""
+    return f'{seq.name}@{seq.first_frame}'
+
+
+def _keyed(parts) -> list[SequenceArrays]:
+    return [SequenceArrays(part_key(p), p.imu, p.poses, p.times, p.first_frame) for p in parts]
+
+
+def _by_key(loader: Callable[[str, int], torch.Tensor] | None) -> Callable[[str, int], torch.Tensor] | None:
+    if loader is None:
+        return None
+    return lambda key, frame: loader(key.split('@')[0], frame)
+
+
+def _cache_by_part(model: VIFT, heads, tails, load, device) -> dict[str, torch.Tensor]:
+    parts = _keyed(list(heads) + list(tails))
+    return cache_latents(model, parts, lambda key, frame: load(key.split('@')[0], frame), device)
