@@ -137,6 +137,16 @@ def build_parser() -> argparse.ArgumentParser:
                                                        'r_rmse, ate, rpe_t, rpe_r)')
     parser.add_argument('--plot', metavar='PNG', help='write the top view and height plot')
     parser.add_argument('--title', help='plot title (default: the file names)')
+    model = parser.add_argument_group('checkpoint mode (instead of --gt/--est): run a model over whole sequences')
+    model.add_argument('--checkpoint', metavar='C', help="a vift_ros checkpoint, or 'default' (the packaged model)")
+    model.add_argument('--kitti-root', metavar='R', help='KITTI root: poses/, imus/, sequences/XX/times.txt '
+                                                         '(+ image_2/ for a visual-inertial checkpoint)')
+    model.add_argument('--sequences', nargs='+', default=['05', '07', '10'], metavar='XX',
+                       help='sequences to evaluate (default: 05 07 10)')
+    model.add_argument('--out', metavar='DIR', default='out/eval',
+                       help='trajectories, metrics.json, table.md and plots (default: out/eval)')
+    model.add_argument('--no-baselines', action='store_true', help='skip the strapdown / gyro baselines')
+    model.add_argument('--device', default='cpu', help='cpu or cuda (default: cpu)')
     return parser
 
 
@@ -144,8 +154,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``vift_eval``; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.checkpoint:
+        return _checkpoint_main(parser, args)
     if not args.gt or not args.est:
-        parser.error('--gt and --est are required')
+        parser.error('--gt and --est are required (or --checkpoint with --kitti-root)')
     if args.max_dt <= 0:
         parser.error(f'--max-dt must be positive, got {args.max_dt}')
     try:
@@ -163,6 +175,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_table({Path(result.est_path).name: ev.metrics()}))
     for label, path in (('json', args.json), ('plot', args.plot)):
         if path:
+            print(f'{label}: {path}')
+    return 0
+
+
+def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``--checkpoint C --kitti-root R --sequences ... --out DIR``: both protocols, baselines, table, plots."""
+    if not args.kitti_root:
+        parser.error('--checkpoint needs --kitti-root')
+    from vift_ros.eval.run import evaluate_checkpoint
+    from vift_ros.model import CheckpointError
+    try:
+        report = evaluate_checkpoint(args.checkpoint, args.kitti_root, args.sequences, args.out,
+                                     baselines=not args.no_baselines, device=args.device)
+    except (CheckpointError, TrajectoryError, ValueError, OSError) as exc:
+        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        return 1
+    print(report.table, end='')
+    for label, path in report.files.items():
+        if label.startswith('plot/') or label in ('json', 'table'):
             print(f'{label}: {path}')
     return 0
 
