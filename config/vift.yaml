@@ -1,6 +1,6 @@
 # vift_node parameters: ros2 run vift_ros vift_node --ros-args --params-file config/vift.yaml
 # Every key is a declared parameter (see README, section "node"); values shown are the defaults.
-# Floats must be written with a decimal point (0.0, not 0): ROS parameters are typed.
+# Integers are accepted for float parameters, but a list must not mix integers and floats (rcl refuses it).
 vift_node:
   ros__parameters:
     model_path: default          # packaged model; a checkpoint path; or 'random' (tests/benchmarks only)

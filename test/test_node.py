@@ -5,6 +5,7 @@ real VIFT networks saved to checkpoints: the inertial-only variant, and the visu
 """
 from __future__ import annotations
 
+import subprocess
 import threading
 import time
 
@@ -20,7 +21,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, Imu
 from std_srvs.srv import Trigger
 
-from ros_harness import Harness, T0_NS, kitti_stream, start_process, stop_process, wait_for_log, wait_matched
+from ros_harness import BIN, Harness, T0_NS, kitti_stream, start_process, stop_process, wait_for_log, wait_matched
 from vift_ros.geometry import base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
@@ -333,7 +334,8 @@ def test_params_file_is_loaded(ros_domain, repo_root, inertial_ckpt, tmp_path) -
         assert type(value) is type(declared[name]), f'{name}: {value!r} in config/vift.yaml vs {declared[name]!r}'
     custom = tmp_path / 'custom.yaml'
     custom.write_text(yaml.safe_dump({'vift_node': {'ros__parameters': {
-        **shipped, 'odom_topic': '/vio/odom', 'max_queue': 3, 'imu_qos': 'sensor_data'}}}))
+        **shipped, 'odom_topic': '/vio/odom', 'max_queue': 3, 'imu_qos': 'sensor_data', 'max_imu_wait': 1,
+        'pose_covariance_diagonal': [1, 1, 1, 2, 2, 2]}}}))
     log = tmp_path / 'node.log'
     proc = start_process('vift_node', '--ros-args', '--params-file', str(repo_root / 'config' / 'vift.yaml'),
                          '--params-file', str(custom), '-p', f'model_path:={inertial_ckpt}', log=log)
@@ -342,6 +344,7 @@ def test_params_file_is_loaded(ros_domain, repo_root, inertial_ckpt, tmp_path) -
     finally:
         assert stop_process(proc) == 0
     assert "odom_topic: '/vio/odom'" in text and 'max_queue: 3' in text and "imu_qos: 'sensor_data'" in text
+    assert 'max_imu_wait: 1.0' in text and 'pose_covariance_diagonal: [1.0, 1.0, 1.0, 2.0, 2.0, 2.0]' in text
     assert f"model_path: '{inertial_ckpt}'" in text
 
 
@@ -355,3 +358,12 @@ def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, 
     proc = start_process('vift_node', '--ros-args', '-p', 'device:=tpu', log=log)
     assert proc.wait(60) == 1
     assert "parameter device='tpu': expected auto | cpu | cuda" in log.read_text()
+    mixed = tmp_path / 'mixed.yaml'  # rcl itself refuses lists mixing integers and floats
+    mixed.write_text('vift_node:\n  ros__parameters:\n    pose_covariance_diagonal: [1, 1, 1, 0.5, 0.5, 0.5]\n')
+    result = subprocess.run([str(BIN / 'vift_node'), '--ros-args', '--params-file', str(mixed)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and 'invalid --ros-args' in result.stderr and 'Traceback' not in result.stderr
+    log = tmp_path / 'type.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'max_queue:=2.5', log=log)
+    assert proc.wait(60) == 1
+    assert 'parameter max_queue=2.5: expected an integer' in log.read_text()

@@ -155,6 +155,29 @@ def parameter_table() -> list[tuple[str, Any, str]]:
     return [(f.name, getattr(defaults, f.name), f.metadata['description']) for f in dataclasses.fields(NodeConfig)]
 
 
+def _type_name(default: Any) -> str:
+    if isinstance(default, list):
+        return f'a list of {len(default)} numbers'
+    return {bool: 'true or false', int: 'an integer', float: 'a number', str: 'a string'}[type(default)]
+
+
+def _coerce(value: Any, default: Any) -> Any:
+    """``value`` as the type of ``default`` (ints are accepted for floats); TypeError when it does not fit."""
+    def number(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(v)
+        return float(v)
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple)) or len(value) != len(default):
+            raise TypeError(value)
+        return [number(v) for v in value]
+    if isinstance(default, float):
+        return number(value)
+    if type(value) is not type(default):
+        raise TypeError(value)
+    return value
+
+
 class NodeSetupError(RuntimeError):
     """The node cannot start: bad parameter, unloadable model, unavailable device."""
 
@@ -253,10 +276,14 @@ class VIFTNode(Node):
     def _declare_parameters(self) -> NodeConfig:
         values = {}
         for name, default, description in parameter_table():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=True))
-            values[name] = self.get_parameter(name).value
-        for name in ('camera_extrinsic', 'imu_orientation', 'pose_covariance_diagonal', 'twist_covariance_diagonal'):
-            values[name] = list(values[name])
+            # Dynamic typing so that `max_imu_wait: 1` or `-p max_imu_wait:=1` (integers) work for float parameters;
+            # values are checked and converted against the default's type here instead.
+            descriptor = ParameterDescriptor(description=description, read_only=True, dynamic_typing=True)
+            value = self.declare_parameter(name, default, descriptor).value
+            try:
+                values[name] = _coerce(value, default)
+            except TypeError:
+                raise NodeSetupError(f'parameter {name}={value!r}: expected {_type_name(default)}') from None
         config = NodeConfig(**values)
         try:
             config.validate()
@@ -605,7 +632,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog=NODE_NAME, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=_help_epilog(),
         description='VIFT visual-inertial odometry node: sensor_msgs/Image + sensor_msgs/Imu -> nav_msgs/Odometry.')
-    parser.parse_args(remove_ros_args([NODE_NAME, *argv])[1:])
+    try:  # rcl parses --ros-args here, params files included
+        own_args = remove_ros_args([NODE_NAME, *argv])[1:]
+    except RuntimeError as err:  # RCLInvalidROSArgsError, e.g. a params file rcl cannot read
+        parser.error(f'invalid --ros-args: {err}')
+    parser.parse_args(own_args)
     rclpy.init(args=[NODE_NAME, *argv])
     node = None
     try:

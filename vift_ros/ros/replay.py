@@ -12,7 +12,7 @@ offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
 
 Before the first message it waits (bounded by ``--wait-for-subscribers``) until the topics in ``--wait-topics``
 (default: the Image and Imu topics played) have matched subscribers, and in lockstep for a publisher on the odometry
-topic, so nothing is lost to discovery.
+topic, then lets discovery settle for a second, so nothing is lost to it.
 """
 from __future__ import annotations
 
@@ -35,11 +35,15 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
+from rosgraph_msgs.msg import Clock
 from tqdm import tqdm
 
 from vift_ros.bag.reader import BagMessage, BagReadError, iter_messages, topic_infos
 from vift_ros.ros.conversions import NS_PER_S, ns_to_stamp, stamp_to_ns
 
+# After a publisher sees its subscriber, the subscriber may not have matched the publisher yet; a best-effort
+# subscriber drops what it receives before that. One second of settling covers it on a loaded machine.
+DISCOVERY_SETTLE_S = 1.0
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
@@ -189,7 +193,6 @@ class BagReplayer:
         self.frame_topic = self._frame_topic() if options.lockstep else None
         self.clock_pub = None
         if options.clock:
-            from rosgraph_msgs.msg import Clock
             self.clock_pub = node.create_publisher(Clock, '/clock', 10)
         self.odom = _OdomWaiter(node, options.odom_topic) if options.lockstep else None
 
@@ -218,6 +221,8 @@ class BagReplayer:
                 break
             time.sleep(0.05)
         self.summary.unmatched_topics = unmatched
+        if self.options.wait_for_subscribers > 0:
+            time.sleep(DISCOVERY_SETTLE_S)
         if unmatched:
             self.node.get_logger().warning(f'no subscriber matched within {self.options.wait_for_subscribers} s on: '
                                            f'{", ".join(unmatched)}; playing anyway')
@@ -234,7 +239,6 @@ class BagReplayer:
 
     def _publish(self, msg: BagMessage) -> None:
         if self.clock_pub is not None:
-            from rosgraph_msgs.msg import Clock
             self.clock_pub.publish(Clock(clock=ns_to_stamp(msg.timestamp_ns)))
         self.publishers[msg.topic].publish(msg.rawdata)
         self.summary.published[msg.topic] = self.summary.published.get(msg.topic, 0) + 1
