@@ -14,6 +14,7 @@ import pytest
 import rclpy.qos
 import torch
 import yaml
+from PIL import Image as PILImage
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry, Path
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -152,7 +153,7 @@ def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) 
         np.testing.assert_allclose(pushed[k][1], by_hand, atol=1e-12)
 
 
-def test_min_frame_interval_feeds_10hz_from_a_faster_camera(ros, visual_ckpt, stream) -> None:
+def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_ckpt, stream) -> None:
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, min_frame_interval=0.09,
                    diagnostics_period=0.2)
     odom = ros.subscribe(Odometry, '/odom')
@@ -160,16 +161,25 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_camera(ros, visual_ckpt, st
     sensors = Sensors(ros)
     wait_matched(sensors.image)
     wait_matched(sensors.imu)
+    # A 640x480 colour camera at 20 Hz (real KITTI content, tinted): every other frame is skipped.
+    colour = [np.array(PILImage.fromarray(g).resize((640, 480))) for g in stream.images[:4]]
+    colour = [np.stack([c, c // 2, 255 - c], axis=2) for c in colour]
     for k in range(4):
-        sensors.frame(stream, k)
-        mid = int(stream.frame_ns[k]) + 50_000_000  # a 20 Hz camera: the frame in between is skipped
-        sensors.image.publish(numpy_to_image(stream.images[k], 'mono8', mid))
+        idx = stream.imu_between(stream.frame_ns[k - 1] if k else None, stream.frame_ns[k])
+        sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])
+        sensors.image.publish(numpy_to_image(colour[k], 'rgb8', int(stream.frame_ns[k])))
+        mid = int(stream.frame_ns[k]) + 50_000_000
+        sensors.image.publish(numpy_to_image(colour[k][:, :, ::-1], 'bgr8', mid))
         if k:
             odom.wait_for(k)
     time.sleep(0.3)
     assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[1:4].tolist()
     status = diag.wait_until(lambda a: _diag_values(a)['skipped_frames'] == '4', what='4 skipped frames')
     assert _diag_values(status)['dropped_frames'] == '0'
+    torch.set_num_threads(1)
+    expected = chain_poses(run_streaming(load_checkpoint(visual_ckpt), colour, stream.imu[:31]))[1:]
+    got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in odom.messages]))
+    np.testing.assert_allclose(got, expected, atol=1e-6)
 
 
 def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_ckpt, stream) -> None:
