@@ -45,7 +45,8 @@ def main() -> int:
                                                                                   frames=(0, args.frames)))
         log = open(Path(tmp) / 'node.log', 'wb')
         node = subprocess.Popen([str(BIN / 'vift_node'), '--ros-args', '-p', f'model_path:={args.model}',
-                                 '-p', f'device:={args.device}', '-p', f'num_threads:={args.threads}'],
+                                 '-p', f'device:={args.device}', '-p', f'num_threads:={args.threads}',
+                                 '-p', 'image_qos:=reliable'],  # lockstep must not lose a frame at start-up
                                 env=env, stdout=log, stderr=subprocess.STDOUT)
         summary_path = Path(tmp) / 'summary.json'
         started = time.monotonic()

@@ -11,7 +11,6 @@ import time
 
 import numpy as np
 import pytest
-import rclpy.qos
 import torch
 import yaml
 from PIL import Image as PILImage
@@ -221,7 +220,32 @@ def test_backwards_time_jump_restarts_the_trajectory(ros, visual_ckpt, stream) -
         np.testing.assert_allclose(odometry_to_matrix(b)[1], odometry_to_matrix(a)[1], atol=1e-9)
     status = diag.wait_until(lambda a: 'jumped back' in a.status[0].message, what='time-jump reset status')
     assert status.status[0].message.startswith('degraded') and status.status[0].level == DiagnosticStatus.WARN
-    assert 'image time jumped back 0.4' in _diag_values(status)['resets']
+    assert 'image time jumped back: ' in _diag_values(status)['resets']
+
+
+def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> None:
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros)
+    wait_matched(sensors.image)
+    wait_matched(sensors.imu)
+    for k in range(8):
+        if k == 5:  # lost: 0.2 s between frames 4 and 6 is well below max_frame_gap, but twice the usual interval
+            idx = stream.imu_between(stream.frame_ns[4], stream.frame_ns[5])
+            sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])
+            continue
+        sensors.frame(stream, k)
+        if k in (1, 2, 3, 4, 7):
+            odom.wait_for(min(k, 5))
+    status = diag.wait_until(lambda a: 'frame skipped: 1' in _diag_values(a)['resets'], what='frame skipped reset')
+    assert _diag_values(status)['dropped_frames'] == '0'
+    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[[1, 2, 3, 4, 7]].tolist()
+    # The pose carries on across the restart (odom stays continuous): frame 7 starts from frame 6 = frame 4's pose.
+    poses = [odometry_to_matrix(m)[1] for m in odom.messages]
+    model_step = chain_poses(run_streaming(load_checkpoint(visual_ckpt), stream.images[6:8], stream.imu[60:71]))[1]
+    np.testing.assert_allclose(base_to_camera(poses[4][None])[0], base_to_camera(poses[3][None])[0] @ model_step,
+                               atol=1e-6)
 
 
 def test_reset_service_restarts_window_and_trajectory(ros, inertial_ckpt, stream) -> None:

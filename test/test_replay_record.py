@@ -61,13 +61,18 @@ def _run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> None:
     """Separate processes over DDS; the ROS layer adds no numeric change to StreamingVIO."""
     odom = ros.subscribe(Odometry, '/odom')
+    # Reliable images: lockstep must not lose a frame to a best-effort subscription still settling at start-up.
     node = start_process('vift_node', '--ros-args', '-p', 'model_path:=random', '-p', 'device:=cpu',
-                         '-p', 'num_threads:=1', log=tmp_path / 'node.log')
+                         '-p', 'num_threads:=1', '-p', 'image_qos:=reliable', log=tmp_path / 'node.log')
     traj = tmp_path / 'traj.txt'
     record = start_process('vift_record', '--topic', '/odom', '--out', str(traj), '--count', str(E2E_FRAMES - 1),
                            '--idle-timeout', '120', log=tmp_path / 'record.log')
     try:
         wait_for_log(tmp_path / 'node.log', 'RANDOM WEIGHTS', node)
+        deadline = time.monotonic() + 60
+        while ros.node.count_subscribers('/odom') < 2:  # the harness and vift_record
+            assert time.monotonic() < deadline and record.poll() is None, 'vift_record did not subscribe'
+            time.sleep(0.05)
         replay = _run('vift_replay', str(bag06), '--lockstep', '--quiet', '--summary-json', str(tmp_path / 's.json'),
                       '--wait-for-subscribers', '60', timeout=300)
         assert replay.returncode == 0, replay.stdout + replay.stderr

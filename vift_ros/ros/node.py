@@ -6,9 +6,9 @@ takes frames in order, waits (bounded) until the IMU covers each frame interval,
 
 Window and trajectory rules:
 
-- The model needs consecutive frames. A dropped frame (queue overflow, IMU timeout), an IMU gap, or a frame gap larger
-  than ``max_frame_gap`` starts a new window; the published pose carries on from the last one (``odom`` stays
-  continuous, REP-105), only the window restarts.
+- The model needs consecutive frames. A dropped frame (queue overflow, IMU timeout), an IMU gap, or a frame gap
+  larger than ``max_frame_gap`` or than 1.6 times the usual interval (a frame lost upstream) starts a new window;
+  the published pose carries on from the last one (``odom`` stays continuous, REP-105), only the window restarts.
 - ``~/reset`` and a backwards jump of the input time (a looping bag) also restart the trajectory at identity.
 - Duplicate and slightly out-of-order stamps are dropped and counted.
 
@@ -54,6 +54,7 @@ NODE_NAME = 'vift_node'
 QOS_CHOICES = ('sensor_data', 'reliable')
 DEVICES = ('auto', 'cpu', 'cuda')
 STALE_INPUT_S = 5.0
+SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a frame was lost upstream
 
 _KITTI_CAMERA_EXTRINSIC = [0.0, 0.0, 0.0, *matrix_to_quaternion(T_BASE_CAMERA_KITTI[:3, :3]).tolist()]
 
@@ -255,6 +256,7 @@ class VIFTNode(Node):
 
         # Worker-only state.
         self._prev_ns: int | None = None
+        self._intervals: deque[int] = deque(maxlen=20)  # recent consecutive frame intervals [ns]
         self._origin = np.eye(4)  # camera-frame pose at which the current window started
         self._last_camera_pose = np.eye(4)
         self._frames_in_trajectory = 0
@@ -358,11 +360,11 @@ class VIFTNode(Node):
             last = self._imu.last_stamp
             if last is not None and last - stamp > self.config.max_frame_gap * NS_PER_S:
                 self._imu.clear()
-                reason = f'IMU time jumped back {(last - stamp) / 1e9:.3f} s'
+                detail = f'IMU time jumped back {(last - stamp) / 1e9:.3f} s'
                 if self.inertial:  # the IMU is the frame clock
-                    self._restart_inputs(reason)
+                    self._restart_inputs('IMU time jumped back', detail)
                 else:
-                    self.get_logger().warning(f'{reason}: IMU buffer cleared')
+                    self.get_logger().warning(f'{detail}: IMU buffer cleared')
             self._last_input['imu'] = time.monotonic()
             self._stats.imu += 1
             self._period.imu += 1
@@ -393,7 +395,8 @@ class VIFTNode(Node):
             last = self._last_image_ns
             if last is not None and stamp <= last:
                 if last - stamp > self.config.max_frame_gap * NS_PER_S:
-                    self._restart_inputs(f'image time jumped back {(last - stamp) / 1e9:.3f} s')
+                    self._restart_inputs('image time jumped back',
+                                         f'image time jumped back {(last - stamp) / 1e9:.3f} s')
                     self._imu.discard_after(stamp)  # IMU of the old timeline; the new one may be in already
                 else:
                     self._count_drop('duplicate stamp' if stamp == last else 'out-of-order stamp')
@@ -429,13 +432,13 @@ class VIFTNode(Node):
                                       throttle_duration_sec=5.0)
         self._cond.notify_all()
 
-    def _restart_inputs(self, reason: str) -> None:
+    def _restart_inputs(self, reason: str, detail: str) -> None:
         """A backwards time jump: forget queued frames and restart the trajectory (``_cond`` held)."""
         self._pending.clear()
         self._last_image_ns = None
         self._imu_since_step = 0
         self._trajectory_reset = reason
-        self.get_logger().warning(f'{reason}: trajectory restarts')
+        self.get_logger().warning(f'{detail}: trajectory restarts')
 
     def _count_drop(self, reason: str) -> None:
         self._stats.count('drops', reason)
@@ -468,9 +471,15 @@ class VIFTNode(Node):
                 self._pending.popleft()
                 return frame, None
             gap = frame.stamp_ns - self._prev_ns
-            if gap > self.config.max_frame_gap * NS_PER_S:
+            nominal = float(np.median(self._intervals)) if len(self._intervals) >= 3 else None
+            if gap > self.config.max_frame_gap * NS_PER_S or (nominal and gap > SKIPPED_FRAME_RATIO * nominal):
                 self._pending.popleft()
-                self._reset_window(f'frame gap {gap / 1e9:.3f} s')
+                kind = 'frame gap' if gap > self.config.max_frame_gap * NS_PER_S else 'frame skipped'
+                self.get_logger().warning(
+                    f'frame {frame.stamp_ns} ns: {gap / 1e9:.3f} s after the previous one '
+                    f'({kind}; usual interval {(nominal or 0) / 1e9:.3f} s); the window restarts',
+                    throttle_duration_sec=5.0)
+                self._reset_window(kind)
                 return frame, None
             last_imu = self._imu.last_stamp
             if last_imu is not None and last_imu >= frame.stamp_ns:
@@ -484,6 +493,7 @@ class VIFTNode(Node):
                     self._reset_window(kind)
                     return frame, None
                 self._imu.prune(frame.stamp_ns)
+                self._intervals.append(gap)
                 return frame, rows
             waited = time.monotonic() - frame.received
             if waited >= self.config.max_imu_wait:
@@ -505,6 +515,7 @@ class VIFTNode(Node):
             self._origin = np.eye(4)
             self._last_camera_pose = np.eye(4)
             self._frames_in_trajectory = 0
+            self._intervals.clear()
             self._path.clear()
         elif self._window_reset is not None:
             reason, self._window_reset = self._window_reset, None
