@@ -117,7 +117,7 @@ def wait_matched(publisher, timeout: float = 10.0) -> None:
 
 @dataclass
 class KittiStream:
-    """The first frames of a real KITTI sequence: frame stamps, grey images, IMU stamps and rows (row 10 i at frame i)."""
+    """First frames of a real KITTI sequence: frame stamps, grey images, IMU stamps and rows (row 10 i at frame i)."""
 
     frame_ns: np.ndarray
     images: list[np.ndarray]

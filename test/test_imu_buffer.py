@@ -119,7 +119,8 @@ def test_rejects_nan_and_non_increasing_stamps_with_counters() -> None:
     assert not buffer.add(T0, [0, 0, 9.81], [0, 0, 0])
     assert not buffer.add(T0 - 5, [0, 0, 9.81], [0, 0, 0])
     assert buffer.add(T0 + 10, [0, 0, 9.81], [0, 0, 0])
-    assert (buffer.counters.accepted, buffer.counters.rejected_non_finite, buffer.counters.rejected_out_of_order) == (2, 2, 2)
+    counters = buffer.counters
+    assert (counters.accepted, counters.rejected_non_finite, counters.rejected_out_of_order) == (2, 2, 2)
     assert len(buffer) == 2
 
 

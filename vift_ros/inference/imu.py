@@ -78,7 +78,8 @@ class ImuBuffer:
 
     def add(self, stamp_ns: int, acc, gyro) -> bool:
         """Append one sample; returns False (and counts it) for a non-finite value or a non-increasing stamp."""
-        row = np.concatenate([np.asarray(acc, dtype=np.float64).reshape(3), np.asarray(gyro, dtype=np.float64).reshape(3)])
+        row = np.concatenate([np.asarray(acc, dtype=np.float64).reshape(3),
+                              np.asarray(gyro, dtype=np.float64).reshape(3)])
         if not np.all(np.isfinite(row)):
             self.counters.rejected_non_finite += 1
             return False

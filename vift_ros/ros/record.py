@@ -62,8 +62,9 @@ def write_recording(recording: Recording, out: Path, fmt: str, frame: str, t_bas
 
 
 def build_parser() -> argparse.ArgumentParser:
+    intro, *details = __doc__.split('\n\n')
     parser = argparse.ArgumentParser(prog='vift_record', formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     description=__doc__.split('\n\n')[0], epilog='\n\n'.join(__doc__.split('\n\n')[1:]))
+                                     description=intro, epilog='\n\n'.join(details))
     parser.add_argument('--topic', default='/odom', help='nav_msgs/Odometry topic (default /odom)')
     parser.add_argument('--out', type=Path, required=True, help='trajectory file to write')
     parser.add_argument('--format', choices=('kitti', 'tum'), default='kitti', help='file format (default kitti)')

@@ -88,7 +88,8 @@ class ReplaySummary:
     latencies_s: list[float] = field(default_factory=list)
 
     def format(self) -> str:
-        lines = [f'published {sum(self.published.values())} messages in {self.play_s:.2f} s ({self.wall_s:.2f} s with waits)']
+        lines = [f'published {sum(self.published.values())} messages in {self.play_s:.2f} s '
+                 f'({self.wall_s:.2f} s with waits)']
         lines += [f'  {topic}: {count}' for topic, count in self.published.items()]
         lines += [f'  skipped {topic}: {why}' for topic, why in self.skipped_topics.items()]
         if self.unmatched_topics:
