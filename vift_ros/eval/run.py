@@ -28,7 +28,7 @@ from vift_ros.eval.plot import plot_trajectories
 from vift_ros.eval.trajectory import write_kitti
 from vift_ros.geometry import chain_poses
 from vift_ros.inference import run_streaming, run_vift_protocol
-from vift_ros.model import VIFT, load_model, save_checkpoint
+from vift_ros.model import VIFT, default_model_path, load_model, save_checkpoint
 
 TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate')
 HEADERS = {'t_rel': 't_rel (%)', 'r_rel': 'r_rel (°/100 m)', 't_rmse': 't_rmse (m)', 'r_rmse': 'r_rmse (°)',
@@ -135,7 +135,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
     if update_checkpoint:
         model.metadata['test'] = {k: metrics[k] for k in ('sequences', 'offline_sequences', 'baselines')}
         model.metadata.pop('checkpoint', None)
-        save_checkpoint(checkpoint, model.cpu())
+        save_checkpoint(default_model_path() if str(checkpoint) == 'default' else checkpoint, model.cpu())
     return EvalReport(metrics, table, out, files)
 
 
