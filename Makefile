@@ -21,5 +21,10 @@ test: setup
 demo: setup
 	$(PY) -m vift_ros.demo
 
+bench: setup
+	$(PY) bench/bench_kitti_to_bag.py
+	$(PY) bench/bench_inference.py
+	$(PY) bench/bench_node.py
+
 clean:
 	rm -rf $(VENV) build install log *.egg-info
