@@ -123,3 +123,13 @@ def test_cli_rejects_bad_options(capsys):
     with pytest.raises(SystemExit):
         train_main(['--mode', 'inertial', '--train-sequences', '05', '--test-sequences', '05'])
     assert "both training and test" in capsys.readouterr().err
+
+
+def test_mlp_baseline_ablation_in_latent_mode(tmp_path, gray51_root):
+    config = TrainConfig(mode='latent', encoder='random', pose_net='mlp', kitti_root=str(gray51_root),
+                         camera='image_0', train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'mlp'),
+                         window=1, batch_size=8, epochs=3, lr=1e-3, loss='l1', img_h=64, img_w=128, threads=2)
+    result = train(config, progress=False)
+    assert result.history[-1]['train_loss'] < result.history[0]['train_loss']
+    saved = torch.load(Path(result.out) / 'best.pt', weights_only=True)
+    assert saved['pose_net'] == 'mlp' and 'pose_net.model.0.weight' in saved['state_dict']
