@@ -96,10 +96,8 @@ def test_input_errors_exit_1_and_write_nothing(tmp_path, sequence, capsys):
     assert '--gt and --est are required' in capsys.readouterr().err
 
 
-def test_parser_and_table_are_reusable():
-    parser = build_parser()
-    parser.add_argument('--checkpoint')  # the training pipeline adds its own options
-    args = parser.parse_args(['--checkpoint', 'c.pt', '--align', '7dof'])
+def test_parser_serves_file_and_checkpoint_modes():
+    args = build_parser().parse_args(['--checkpoint', 'c.pt', '--align', '7dof'])
     assert args.checkpoint == 'c.pt' and args.gt is None and args.align == '7dof'
     table = format_table({'05': dict.fromkeys(METRIC_KEYS, 1.5), '10': {'t_rel': float('nan')}})
     lines = table.splitlines()
