@@ -4,10 +4,7 @@ Use only inside tests that take the ``ros_domain`` fixture (own ROS_DOMAIN_ID, l
 """
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -21,8 +18,12 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from scipy.io import loadmat
 
+from vift_ros.processes import BIN, console_script, start_logged, wait_for_log
+from vift_ros.processes import stop as stop_process
+
+__all__ = ['BIN', 'start_process', 'stop_process', 'wait_for_log']  # re-exported for the test modules
+
 REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 T0_NS = 1_317_384_000 * 1_000_000_000  # a 2011 epoch stamp, as in real KITTI drives
 
 
@@ -145,30 +146,6 @@ def kitti_stream(gray51_root: Path, frames: int, sequence: str = '06') -> KittiS
 
 def start_process(*args: str, log: Path) -> subprocess.Popen:
     """A console script of the venv (``vift_node``, ...) with the test's ROS environment, output to ``log``."""
-    handle = open(log, 'wb')
-    return subprocess.Popen([str(BIN / args[0]), *args[1:]], stdout=handle, stderr=subprocess.STDOUT,
-                            env={**os.environ, 'PYTHONUNBUFFERED': '1', 'RCUTILS_LOGGING_BUFFERED_STREAM': '0'})
+    return start_logged([console_script(args[0]), *args[1:]], log)
 
 
-def wait_for_log(log: Path, text: str, proc: subprocess.Popen, timeout: float = 60.0) -> str:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        content = log.read_text(errors='replace') if log.exists() else ''
-        if text in content:
-            return content
-        if proc.poll() is not None:
-            raise AssertionError(f'{proc.args[0]} exited with {proc.returncode} before logging {text!r}:\n{content}')
-        time.sleep(0.1)
-    raise AssertionError(f'{text!r} not logged within {timeout} s:\n{log.read_text(errors="replace")}')
-
-
-def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> int:
-    """SIGINT, then SIGKILL after ``timeout``; returns the exit code."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode

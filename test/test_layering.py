@@ -5,7 +5,7 @@ import sys
 CORE = ['vift_ros.geometry', 'vift_ros.model', 'vift_ros.model.rpmg', 'vift_ros.model.losses', 'vift_ros.inference',
         'vift_ros.inference.imu', 'vift_ros.data', 'vift_ros.data.windows', 'vift_ros.eval', 'vift_ros.eval.cli',
         'vift_ros.eval.run', 'vift_ros.eval.baselines', 'vift_ros.bag', 'vift_ros.bag.cli', 'vift_ros.train',
-        'vift_ros.train.cli']
+        'vift_ros.train.cli', 'vift_ros.processes', 'vift_ros.demo']
 
 
 def test_core_modules_do_not_import_rclpy():
