@@ -6,7 +6,8 @@
   <description>
     VIFT (Causal Transformer for Fusion and Pose Estimation in Deep Visual Inertial Odometry) as a ROS 2 odometry node,
     with KITTI to rosbag2 conversion, replay, record, training and evaluation tools.
-    PyTorch (torch==2.13.0) is required at run time; it has no rosdep key and is installed with pip (see README).
+    PyTorch (torch==2.13.0), rosbags and evo are required at run time; they have no rosdep keys and are installed
+    with pip from requirements.txt (see README).
   </description>
   <maintainer email="vift_ros@example.com">vift_ros maintainers</maintainer>
   <license>MIT</license>
