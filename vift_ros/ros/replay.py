@@ -41,9 +41,10 @@ from tqdm import tqdm
 from vift_ros.bag.reader import BagMessage, BagReadError, iter_messages, topic_infos
 from vift_ros.ros.conversions import NS_PER_S, ns_to_stamp, stamp_to_ns
 
-# After a publisher sees its subscriber, the subscriber may not have matched the publisher yet; a best-effort
-# subscriber drops what it receives before that. One second of settling covers it on a loaded machine.
-DISCOVERY_SETTLE_S = 1.0
+# After a publisher sees its subscriber, the subscriber may not have matched the publisher yet: it drops what it
+# receives before that, and a reliable writer resends only on its next heartbeat (Fast DDS: every 3 s), by which time
+# the node may have given up on the frame's IMU (max_imu_wait). Settling longer than one heartbeat period covers it.
+DISCOVERY_SETTLE_S = 3.5
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
