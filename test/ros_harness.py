@@ -25,6 +25,7 @@ __all__ = ['BIN', 'start_process', 'stop_process', 'wait_for_log']  # re-exporte
 
 REPO = Path(__file__).resolve().parents[1]
 T0_NS = 1_317_384_000 * 1_000_000_000  # a 2011 epoch stamp, as in real KITTI drives
+SLOW_MACHINE_IMU_WAIT = 10.0  # [s] see Harness.start_vift
 
 
 class Collector:
@@ -73,8 +74,14 @@ class Harness:
         self.node = Node('harness', context=self.context)
         self.executor.add_node(self.node)
         self._nodes: list[Node] = []
-        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
+
+    def _spin(self) -> None:
+        # Not executor.spin(): executor.shutdown() from another thread races with its wait set (rclpy raises in it).
+        while not self._stop.is_set():
+            self.executor.spin_once(timeout_sec=0.05)
 
     def subscribe(self, msg_type, topic: str, qos=100) -> Collector:
         collector = Collector()
@@ -87,10 +94,26 @@ class Harness:
         return node
 
     def start_vift(self, **params):
-        """An in-process VIFTNode with the given parameter overrides."""
+        """An in-process VIFTNode with the given parameter overrides.
+
+        ``max_imu_wait`` (a wall-clock deadline) defaults to ``SLOW_MACHINE_IMU_WAIT`` here, unless the test sets it:
+        a loaded CI machine can stall the process for longer than the node's 0.5 s between taking an image and the
+        IMU messages published before it, and the tests check what the node computes, not how fast the machine is.
+        """
         from vift_ros.ros.node import VIFTNode
+        params.setdefault('max_imu_wait', SLOW_MACHINE_IMU_WAIT)
         overrides = [Parameter(name, value=value) for name, value in params.items()]
         return self.add(VIFTNode(context=self.context, parameter_overrides=overrides))
+
+    def wait_matched(self, publisher, timeout: float = 10.0) -> None:
+        """Both ends matched: ``publisher`` sees a subscriber, and every added node's subscriptions to its topic see
+        a publisher (a best-effort sample sent before the reader has matched the writer is lost)."""
+        wait_matched(publisher, timeout)
+        readers = [sub for node in self._nodes for sub in node.subscriptions if sub.topic_name == publisher.topic_name]
+        deadline = time.monotonic() + timeout
+        while any(sub.get_publisher_count() == 0 for sub in readers):
+            assert time.monotonic() < deadline, f'{publisher.topic_name}: a subscription saw no publisher in {timeout} s'
+            time.sleep(0.02)
 
     def call(self, client, request, timeout: float = 10.0):
         assert client.wait_for_service(timeout_sec=timeout), f'service {client.srv_name} not available'
@@ -102,8 +125,9 @@ class Harness:
         return future.result()
 
     def close(self) -> None:
-        self.executor.shutdown()
+        self._stop.set()
         self._thread.join(timeout=10.0)
+        self.executor.shutdown()
         for node in [*self._nodes, self.node]:
             node.destroy_node()
         rclpy.try_shutdown(context=self.context)

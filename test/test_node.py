@@ -21,7 +21,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, Imu
 from std_srvs.srv import Trigger
 
-from ros_harness import BIN, Harness, T0_NS, kitti_stream, start_process, stop_process, wait_for_log, wait_matched
+from ros_harness import BIN, Harness, T0_NS, kitti_stream, start_process, stop_process, wait_for_log
 from vift_ros.geometry import base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
@@ -86,8 +86,8 @@ def test_best_effort_images_give_one_odometry_per_frame(ros, visual_ckpt, stream
     odom = ros.subscribe(Odometry, '/odom')
     path = ros.subscribe(Path, '/vift_node/path')
     sensors = Sensors(ros, image_qos=BEST_EFFORT)
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     for k in range(5):
         sensors.frame(stream, k)
         if k:
@@ -130,8 +130,8 @@ def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) 
     node.engine.push = spy
     odom = ros.subscribe(Odometry, '/odom')
     sensors = Sensors(ros)
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     # 200 Hz IMU, offset 2.5 ms from the frame stamps, with a smooth signal per channel.
     imu_ns = np.arange(stream.frame_ns[0] - 20_000_000, stream.frame_ns[3] + 20_000_000, 5_000_000) + 2_500_000
     t = (imu_ns - imu_ns[0]) / 1e9
@@ -158,8 +158,8 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_c
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros)
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     # A 640x480 colour camera at 20 Hz (real KITTI content, tinted): every other frame is skipped.
     colour = [np.array(PILImage.fromarray(g).resize((640, 480))) for g in stream.images[:4]]
     colour = [np.stack([c, c // 2, 255 - c], axis=2) for c in colour]
@@ -182,12 +182,12 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_c
 
 
 def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_ckpt, stream) -> None:
-    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_imu_wait=0.4, diagnostics_period=0.2)
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_imu_wait=2.0, diagnostics_period=0.2)
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros)
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     sensors.frame(stream, 0)
     sensors.frame(stream, 1, imu=False)  # image first
     time.sleep(0.25)
@@ -207,8 +207,8 @@ def test_backwards_time_jump_restarts_the_trajectory(ros, visual_ckpt, stream) -
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros)
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     for loop in range(2):  # a looping bag: the same 5 frames twice
         for k in range(5):
             sensors.frame(stream, k)
@@ -228,8 +228,8 @@ def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> No
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros)
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     for k in range(8):
         if k == 5:  # lost: 0.2 s between frames 4 and 6 is well below max_frame_gap, but twice the usual interval
             idx = stream.imu_between(stream.frame_ns[4], stream.frame_ns[5])
@@ -252,7 +252,7 @@ def test_reset_service_restarts_window_and_trajectory(ros, inertial_ckpt, stream
     ros.start_vift(model_path=inertial_ckpt, device='cpu', num_threads=1)
     odom = ros.subscribe(Odometry, '/odom')
     sensors = Sensors(ros)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.imu)
     sensors.imu_samples(stream.imu_ns[:31], stream.imu[:31])  # steps at samples 0, 10, 20, 30
     odom.wait_for(3)
     response = ros.call(ros.node.create_client(Trigger, '/vift_node/reset'), Trigger.Request())
@@ -273,7 +273,7 @@ def test_inertial_model_steps_on_the_imu_and_reports_diagnostics(ros, inertial_c
     assert waiting.status[0].message.startswith('waiting for data')
     assert ros.node.count_subscribers('/camera/image_raw') == 0  # images are not used
     sensors = Sensors(ros)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.imu)
     sensors.imu_samples(stream.imu_ns[:61], stream.imu[:61])
     msgs = odom.wait_for(6)
     assert [stamp_to_ns(m.header.stamp) for m in msgs] == stream.imu_ns[10:61:10].tolist()
@@ -293,8 +293,8 @@ def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> 
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     for k in range(3):
         bad = numpy_to_image(stream.images[k], 'mono8', int(stream.frame_ns[k]))
         bad.encoding = '16UC1'
@@ -317,24 +317,26 @@ def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> 
 def test_queue_overflow_drops_oldest_frames_and_restarts_window(ros, visual_ckpt, stream) -> None:
     node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_queue=2, diagnostics_period=0.2)
     original = node.engine.push
-    busy = threading.Event()
+    busy, release = threading.Event(), threading.Event()
 
     def slow_first(*args, **kwargs):
         if not busy.is_set():
             busy.set()
-            time.sleep(1.0)  # the node falls behind while frames 1..5 arrive
+            assert release.wait(30)  # the node falls behind while frames 1..5 arrive
         return original(*args, **kwargs)
 
     node.engine.push = slow_first
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
-    wait_matched(sensors.image)
-    wait_matched(sensors.imu)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
     sensors.frame(stream, 0)
     assert busy.wait(10)
     for k in range(1, 6):  # queue: [1] [1 2] [3] [3 4] [5]: frames 1-4 dropped, 5 starts a new window
         sensors.frame(stream, k)
+    diag.wait_until(lambda a: _diag_values(a)['drops'] == 'queue overflow: 4', what='4 overflow drops')
+    release.set()
     status = diag.wait_until(lambda a: 'queue overflow' in _diag_values(a)['resets'], what='overflow reset')
     assert _diag_values(status)['drops'] == 'queue overflow: 4'
     for k in (6, 7):
@@ -348,7 +350,7 @@ def test_sim_time_stamps_diagnostics_with_clock(ros, inertial_ckpt) -> None:
     ros.start_vift(model_path=inertial_ckpt, device='cpu', use_sim_time=True, diagnostics_period=0.2)
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     clock = ros.node.create_publisher(Clock, '/clock', 10)
-    wait_matched(clock)
+    ros.wait_matched(clock)
     sim_ns = T0_NS + 123_000_000
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:

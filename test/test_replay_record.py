@@ -14,7 +14,7 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
 
-from ros_harness import BIN, Harness, start_process, stop_process, wait_for_log
+from ros_harness import BIN, SLOW_MACHINE_IMU_WAIT, Harness, start_process, stop_process, wait_for_log
 from vift_ros.bag import ConversionOptions, convert_kitti, iter_messages, read_bag, topic_infos
 from vift_ros.eval.trajectory import read_trajectory
 from vift_ros.geometry import camera_to_base, chain_poses
@@ -61,9 +61,11 @@ def _run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> None:
     """Separate processes over DDS; the ROS layer adds no numeric change to StreamingVIO."""
     odom = ros.subscribe(Odometry, '/odom')
-    # Reliable images: lockstep must not lose a frame to a best-effort subscription still settling at start-up.
+    # Reliable images: lockstep must not lose a frame to a best-effort subscription still settling at start-up;
+    # a long max_imu_wait: nor to a loaded machine stalling the node between an image and its IMU (ros_harness).
     node = start_process('vift_node', '--ros-args', '-p', 'model_path:=random', '-p', 'device:=cpu',
-                         '-p', 'num_threads:=1', '-p', 'image_qos:=reliable', log=tmp_path / 'node.log')
+                         '-p', 'num_threads:=1', '-p', 'image_qos:=reliable',
+                         '-p', f'max_imu_wait:={SLOW_MACHINE_IMU_WAIT}', log=tmp_path / 'node.log')
     traj = tmp_path / 'traj.txt'
     record = start_process('vift_record', '--topic', '/odom', '--out', str(traj), '--count', str(E2E_FRAMES - 1),
                            '--idle-timeout', '120', log=tmp_path / 'record.log')
@@ -131,9 +133,10 @@ def test_replay_topic_and_time_selection(ros, bag06_short) -> None:
     first = min(m.timestamp_ns for m in iter_messages(bag06_short))
     lo, hi = first + start * 1e9, first + (start + duration) * 1e9
     expected = [s for s in bag.imu_stamps.tolist() if lo <= s <= hi]
-    time.sleep(0.3)
-    got = [stamp_to_ns(m.header.stamp) for m in imu.messages]
-    assert got == expected and len(got) == 24  # 100 Hz, both ends included
+    assert len(expected) == 24  # 100 Hz, both ends included
+    imu.wait_for(len(expected), what='IMU messages')
+    time.sleep(0.3)  # and no more
+    assert [stamp_to_ns(m.header.stamp) for m in imu.messages] == expected
     assert '/imu/data: 24' in replay.stdout
 
 
@@ -180,7 +183,7 @@ def test_record_kitti_camera_and_tum_base(ros, tmp_path) -> None:
         time.sleep(0.05)
     for stamp, pose in zip(stamps[:2], camera_poses[:2]):
         pub.publish(_odometry(stamp, pose))
-    time.sleep(0.5)
+    time.sleep(2.0)  # for the recorders to take both (generous: the machine may be loaded)
     assert stop_process(procs[2]) == 0  # Ctrl-C: what was received is written
     for stamp, pose in zip(stamps[2:], camera_poses[2:]):
         pub.publish(_odometry(stamp, pose))
