@@ -68,7 +68,7 @@ def test_vift_eval_checkpoint_mode(checkpoint, inertial_root, tmp_path, capsys):
                       '--out', str(tmp_path / 'cli'), '--no-baselines'])
     assert code == 0
     printed = capsys.readouterr().out
-    assert '| model, streaming (node) |' in printed and 'plot/07:' in printed
+    assert '| model, streaming (StreamingVIO = node) |' in printed and 'plot/07:' in printed
     metrics = json.loads((tmp_path / 'cli' / 'metrics.json').read_text())
     assert list(metrics['sequences']) == ['04', '07'] and metrics['baselines'] == {}
 

@@ -33,7 +33,10 @@ from vift_ros.model import VIFT, default_model_path, load_model, save_checkpoint
 TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate')
 HEADERS = {'t_rel': 't_rel (%)', 'r_rel': 'r_rel (°/100 m)', 't_rmse': 't_rmse (m)', 'r_rmse': 'r_rmse (°)',
            'ate': 'ATE (m)'}
-METHOD_NAMES = {'sequences': 'model, streaming (node)', 'offline_sequences': 'model, VIFT offline protocol',
+# 'sequences' is computed by StreamingVIO (run_streaming), the node's engine; test_demo and test_node check that
+# the node over ROS publishes the same poses, hence the label.
+METHOD_NAMES = {'sequences': 'model, streaming (StreamingVIO = node)',
+                'offline_sequences': 'model, VIFT offline protocol',
                 'strapdown': 'baseline: strapdown (GT init, gravity known)',
                 'gyro_oracle_speed': 'baseline: gyro rotation + GT speed (oracle)'}
 
