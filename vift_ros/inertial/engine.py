@@ -1,0 +1,235 @@
+"""InertialOdometry: the streaming inertial engine, one frame interval at a time (beside StreamingVIO).
+
+``push(stamp, imu)`` takes the frame stamp and the IMU rows of the interval since the previous frame (11 rows
+``[ax, ay, az, wx, wy, wz]``, both ends included, vehicle axes) and returns an :class:`InertialStepResult`: the
+relative pose ``[rx, ry, rz, tx, ty, tz]`` of the new camera frame in the previous one (KITTI camera axes, as
+StreamingVIO), the absolute camera pose in the first frame's camera axes, and covariances.
+
+No ground truth: the first interval levels the attitude from the mean specific force (gravity), yaw and position
+start at zero; the initial speed comes from the learned cues when given (else 0 with a large uncertainty). The
+time offset ``config.imu_time_offset`` is applied explicitly: poses are reported at the frame stamps on the motion's
+timeline, i.e. at IMU time ``stamp - offset`` (extrapolated from the newest state with its rates when that lies in
+the future, interpolated in the sample history when in the past).
+
+Optional ``cues``: an object with ``predict(rows (M, 6), dt) -> Cues`` that sees the causal IMU history (oldest
+first, newest interval last) and returns learned constraint noise, a forward speed with its uncertainty and / or a
+stop probability (:class:`Cues`); anything it leaves ``None`` falls back to the fixed configuration.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from vift_ros.eval.baselines import R_CAM_IMU
+from vift_ros.geometry import matrix_to_pose6
+from vift_ros.inertial.ekf import EKFConfig, InertialEKF, so3_exp, so3_log
+
+ROWS_PER_INTERVAL = 11
+_CAM6 = np.zeros((6, 6))
+_CAM6[:3, :3] = R_CAM_IMU
+_CAM6[3:, 3:] = R_CAM_IMU
+
+
+@dataclass
+class Cues:
+    """What a learned model tells the filter for the newest interval (``None``: use the fixed configuration)."""
+
+    sigma_lat: float | None = None
+    sigma_up: float | None = None
+    speed: float | None = None
+    speed_sigma: float | None = None
+    p_stop: float | None = None
+
+
+@dataclass(frozen=True)
+class InertialStepResult:
+    """One :meth:`InertialOdometry.push` after the first frame.
+
+    ``rel_pose`` (6,) maps the new camera frame into the previous one; ``pose`` (4, 4) is the camera pose in the first
+    frame's camera axes; ``rel_cov`` (6, 6) the covariance of the relative pose error ``[rotation vector (new camera
+    frame, right perturbation), translation (previous camera frame)]``; ``position_cov`` (3, 3) of the absolute
+    position in the first camera frame's axes; ``speed`` (m/s) the filter's forward speed; ``stopped`` whether a
+    zero-velocity update ran in this interval.
+    """
+
+    stamp: float
+    rel_pose: np.ndarray
+    pose: np.ndarray
+    rel_cov: np.ndarray
+    position_cov: np.ndarray
+    speed: float
+    stopped: bool
+    latency_s: float
+    warming_up: bool = False
+
+
+class InertialOdometry:
+    """Streaming error-state EKF odometry from the IMU alone. ``history`` intervals of rows are kept for ``cues``."""
+
+    def __init__(self, config: EKFConfig | None = None, cues=None, history: int = 10) -> None:
+        self.config = config or EKFConfig()
+        self.cues = cues
+        self.history = int(history)
+        self.imu_len = ROWS_PER_INTERVAL
+        self.reset()
+
+    def reset(self) -> None:
+        self.ekf = InertialEKF(self.config)
+        self._rows: deque[np.ndarray] = deque(maxlen=self.history)
+        self._last_stamp: float | None = None
+        self._initialised = False
+        self._samples: deque[tuple] = deque(maxlen=2 * ROWS_PER_INTERVAL + 2)  # (tau, R, p, v, w, a)
+        self._pending_stamps: list[float] = []  # frame stamps whose pose is not out yet (positive offsets)
+        self._prev_T: np.ndarray | None = None
+        self._ref_inv: np.ndarray | None = None
+        self._ref_rot_cam: np.ndarray | None = None
+        self.frames = 0
+        self.last_cues: Cues | None = None
+
+    @property
+    def last_stamp(self) -> float | None:
+        return self._last_stamp
+
+    # ------------------------------------------------------------------------------------------------ helpers
+    def _record(self, tau: float, w: np.ndarray, f: np.ndarray) -> None:
+        e = self.ekf
+        a = e.R @ (f - e.ba) + e.g
+        self._samples.append((tau, e.R.copy(), e.p.copy(), e.v.copy(), w - e.bg, a))
+
+    def _state_at(self, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(R_w_imu, p)`` at IMU time ``tau``: interpolated in the history or extrapolated past its ends."""
+        samples = self._samples
+        last = samples[-1]
+        if tau >= last[0]:
+            h = tau - last[0]
+            return last[1] @ so3_exp(last[4] * h), last[2] + last[3] * h + 0.5 * last[5] * h * h
+        if tau <= samples[0][0]:
+            first = samples[0]
+            h = tau - first[0]
+            return first[1] @ so3_exp(first[4] * h), first[2] + first[3] * h
+        for j in range(len(samples) - 1, 0, -1):
+            a, b = samples[j - 1], samples[j]
+            if a[0] <= tau <= b[0]:
+                alpha = (tau - a[0]) / (b[0] - a[0])
+                rot = a[1] @ so3_exp(alpha * so3_log(a[1].T @ b[1]))
+                return rot, (1 - alpha) * a[2] + alpha * b[2]
+        raise AssertionError('unreachable')
+
+    def _camera_pose(self, tau: float) -> np.ndarray:
+        rot, pos = self._state_at(tau)
+        T = np.eye(4)
+        T[:3, :3] = rot @ R_CAM_IMU.T
+        T[:3, 3] = pos
+        return T
+
+    def _check_rows(self, imu) -> np.ndarray:
+        rows = np.asarray(imu, dtype=np.float64)
+        if rows.shape != (ROWS_PER_INTERVAL, 6):
+            raise ValueError(f'imu must have shape ({ROWS_PER_INTERVAL}, 6) [ax, ay, az, wx, wy, wz], got {rows.shape}')
+        if not np.all(np.isfinite(rows)):
+            raise ValueError('imu has a non-finite value')
+        return rows
+
+    def _fixed_stop(self, rows: np.ndarray) -> bool:
+        c = self.config
+        if c.stop_gyro <= 0 or c.stop_accel_std <= 0:
+            return False
+        return bool(np.max(np.linalg.norm(rows[:, 3:], axis=1)) < c.stop_gyro
+                    and np.std(np.linalg.norm(rows[:, :3], axis=1)) < c.stop_accel_std)
+
+    # ------------------------------------------------------------------------------------------------ push
+    def push(self, stamp: float, imu=None) -> InertialStepResult | None:
+        """Add one frame; ``None`` for the first frame after construction/reset (its ``imu`` is ignored)."""
+        started = time.perf_counter()
+        stamp = float(stamp)
+        if not math.isfinite(stamp):
+            raise ValueError(f'stamp must be finite, got {stamp}')
+        if self._last_stamp is not None and stamp <= self._last_stamp:
+            raise ValueError(f'stamps must increase: got {stamp} after {self._last_stamp}')
+        if self._last_stamp is None:
+            self._last_stamp = stamp
+            self.frames = 1
+            return None
+        if imu is None:
+            raise ValueError('imu (11, 6) of the interval since the previous frame is required')
+        rows = self._check_rows(imu)
+        c, e = self.config, self.ekf
+        t0 = self._last_stamp
+        self._rows.append(rows[:-1] if len(self._rows) else rows[:-1])
+        dt = (stamp - t0) / (ROWS_PER_INTERVAL - 1)
+
+        cues = Cues()
+        if self.cues is not None:
+            cues = self.cues.predict(np.concatenate([*self._rows, rows[-1:]]), dt)
+        self.last_cues = cues
+
+        if not self._initialised:
+            speed = cues.speed if cues.speed is not None else 0.0
+            e.initialise(InertialEKF.level(rows[:, :3]), speed=speed, speed_sigma=cues.speed_sigma)
+            self._record(t0, rows[0, 3:], rows[0, :3])
+            self._initialised = True
+
+        stopped = (cues.p_stop > 0.5) if cues.p_stop is not None else self._fixed_stop(rows)
+        sig_lat = c.nhc_lat if cues.sigma_lat is None else cues.sigma_lat
+        sig_up = c.nhc_up if cues.sigma_up is None else cues.sigma_up
+        for j in range(ROWS_PER_INTERVAL - 1):
+            e.propagate(rows[j, 3:], rows[j + 1, 3:], rows[j, :3], rows[j + 1, :3], dt)
+            if stopped:
+                e.update_zero_velocity(rows[j + 1, 3:])
+            elif (j + 1) % c.nhc_every == 0:
+                e.update_nhc(sig_lat, sig_up)
+            self._record(t0 + (j + 1) * dt, rows[j + 1, 3:], rows[j + 1, :3])
+        if cues.speed is not None and cues.speed_sigma is not None and not stopped:
+            e.update_speed(cues.speed, cues.speed_sigma)
+            self._record(stamp, rows[-1, 3:], rows[-1, :3])
+
+        if self._prev_T is None:  # the first frame's pose, now that its IMU time is covered
+            first = self._camera_pose(t0 - c.imu_time_offset)
+            self._ref_inv = np.linalg.inv(first)
+            self._ref_rot_cam = first[:3, :3]
+            self._prev_T = first
+        T = self._camera_pose(stamp - c.imu_time_offset)
+        rel = np.linalg.inv(self._prev_T) @ T
+        rel_cov = _CAM6 @ e.relative_covariance() @ _CAM6.T
+        rel_cov[:3, :3] *= c.cov_scale_rot
+        rel_cov[3:, 3:] *= c.cov_scale_trans
+        off = math.sqrt(c.cov_scale_rot * c.cov_scale_trans)
+        rel_cov[:3, 3:] *= off
+        rel_cov[3:, :3] *= off
+        A = self._ref_rot_cam.T
+        pos_cov = c.cov_scale_pos * (A @ e.position_covariance @ A.T)
+        e.clone()
+        self._prev_T = T
+        self._last_stamp = stamp
+        self.frames += 1
+        speed = float((e.C @ e.R.T @ e.v)[0])
+        return InertialStepResult(stamp=stamp, rel_pose=matrix_to_pose6(rel), pose=self._ref_inv @ T,
+                                  rel_cov=rel_cov, position_cov=pos_cov, speed=speed, stopped=bool(stopped),
+                                  latency_s=time.perf_counter() - started)
+
+
+def run_inertial(imu: np.ndarray, stamps: np.ndarray, config: EKFConfig | None = None, cues=None,
+                 progress: bool = False) -> dict[str, np.ndarray]:
+    """Run the engine over a whole sequence (``imu`` (10(N-1)+1, 6), ``stamps`` (N,)), one push per frame.
+
+    Returns ``rel`` (N-1, 6), ``poses`` (N, 4, 4) (first = identity), ``rel_cov`` (N-1, 6, 6), ``pos_cov``
+    (N-1, 3, 3), ``speed`` (N-1,), ``stopped`` (N-1,) bool.
+    """
+    engine = InertialOdometry(config, cues)
+    n = len(stamps)
+    rel, poses = np.zeros((n - 1, 6)), np.tile(np.eye(4), (n, 1, 1))
+    rel_cov, pos_cov = np.zeros((n - 1, 6, 6)), np.zeros((n - 1, 3, 3))
+    speed, stopped = np.zeros(n - 1), np.zeros(n - 1, dtype=bool)
+    engine.push(stamps[0])
+    for k in range(1, n):
+        out = engine.push(stamps[k], imu[10 * (k - 1):10 * k + 1])
+        rel[k - 1], poses[k], rel_cov[k - 1], pos_cov[k - 1] = out.rel_pose, out.pose, out.rel_cov, out.position_cov
+        speed[k - 1], stopped[k - 1] = out.speed, out.stopped
+    return {'rel': rel, 'poses': poses, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'stopped': stopped}
+
+
+__all__ = ['Cues', 'InertialOdometry', 'InertialStepResult', 'run_inertial']
