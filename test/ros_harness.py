@@ -157,15 +157,13 @@ class KittiStream:
 
 
 def kitti_stream(gray51_root: Path, frames: int, sequence: str = '06') -> KittiStream:
+    from vift_ros.data.kitti import imu_row_times
     seq = gray51_root / 'sequences' / sequence
     times = np.loadtxt(seq / 'times.txt')[:frames]
     frame_ns = T0_NS + np.round(times * 1e9).astype(np.int64)
     images = [np.array(PILImage.open(seq / 'image_0' / f'{i:06d}.png').convert('L')) for i in range(frames)]
     imu = loadmat(gray51_root / 'imus' / f'{sequence}.mat')['imu_data_interp'][:10 * (frames - 1) + 1]
-    steps = np.arange(10, dtype=np.int64)
-    inner = frame_ns[:-1, None] + (np.diff(frame_ns)[:, None] * steps) // 10
-    imu_ns = np.concatenate([inner.ravel(), frame_ns[-1:]])
-    return KittiStream(frame_ns, images, imu_ns, imu)
+    return KittiStream(frame_ns, images, imu_row_times(frame_ns), imu)
 
 
 def start_process(*args: str, log: Path) -> subprocess.Popen:

@@ -12,8 +12,8 @@ from pathlib import Path
 
 
 from vift_ros.eval.metrics import ALIGN_MODES, METRIC_KEYS, METRIC_UNITS, Evaluation, evaluate_detailed
-from vift_ros.eval.trajectory import FORMATS, TrajectoryError, atomic_write_bytes, match_frames, read_times, \
-    read_trajectory
+from vift_ros.eval.trajectory import FORMATS, TrajectoryError, match_frames, read_times, read_trajectory
+from vift_ros.io import atomic_write_bytes
 
 PROG = 'vift_eval'
 COLUMN_TITLES = {'t_rel': 't_rel', 'r_rel': 'r_rel', 't_rmse': 't_rmse', 'r_rmse': 'r_rmse', 'ate': 'ATE',

@@ -9,7 +9,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from vift_ros.eval.metrics import trajectory_distances
-from vift_ros.eval.trajectory import atomic_write_bytes
+from vift_ros.io import atomic_write_bytes
 
 GT_STYLE = dict(color='black', linewidth=1.6, linestyle='--')
 COLORS = ('tab:red', 'tab:blue', 'tab:green', 'tab:orange', 'tab:purple', 'tab:brown', 'tab:pink', 'tab:olive')

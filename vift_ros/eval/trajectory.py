@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from vift_ros.geometry import matrix_to_quaternion, quaternion_to_matrix
+from vift_ros.io import atomic_write_bytes
 
 FORMATS = ('auto', 'kitti', 'tum')
 _COLUMNS = {12: 'kitti', 13: 'kitti', 8: 'tum'}
@@ -230,23 +230,6 @@ def _match_stamps(reference: np.ndarray, stamps: np.ndarray, max_dt: float, gt_s
     first[1:] = nearest[order][1:] != nearest[order][:-1]
     est_index = np.sort(order[first])
     return est_index, nearest[est_index]
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'wb') as handle:
-            handle.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _as_poses(poses: np.ndarray) -> np.ndarray:

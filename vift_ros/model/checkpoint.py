@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import pickle
 import re
-import tempfile
 import types
 import warnings
 from collections.abc import Mapping
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vift_ros.io import atomic_write
 from vift_ros.model.vift import VIFT, VIFTConfig, build_pose_net
 
 FORMAT = 'vift_ros.checkpoint'
@@ -220,17 +220,8 @@ def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str,
         'state_dict': {key: value.detach().cpu() for key, value in model.state_dict().items()},
         'metadata': _plain({**model.metadata, **(metadata or {})}, 'metadata'),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(handle, 'wb') as stream:
-            torch.save(payload, stream)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as stream:
+        torch.save(payload, stream)
     return path
 
 
