@@ -7,8 +7,7 @@ import torch
 from scipy.ndimage import gaussian_filter1d
 
 from vift_ros.data import KittiSequence
-from vift_ros.data.windows import (SequenceArrays, WindowDataset, imu_per_latent, split_tail, unfold_windows,
-                                   window_starts)
+from vift_ros.data.windows import SequenceArrays, WindowDataset, split_tail, unfold_windows, window_starts
 from vift_ros.geometry import matrix_to_euler
 from vift_ros.model.losses import balancing_weights
 
@@ -16,6 +15,11 @@ from vift_ros.model.losses import balancing_weights
 @pytest.fixture(scope='module')
 def seq07(kitti_root) -> SequenceArrays:
     return SequenceArrays.from_kitti(KittiSequence(kitti_root, '07', camera=None))
+
+
+def imu_per_latent(imu: torch.Tensor) -> torch.Tensor:
+    """Window IMU (B, 10S+1, 6) -> the 11-sample slice of every frame pair (B, S, 11, 6), endpoints shared."""
+    return imu.unfold(1, 11, 10).transpose(-1, -2)
 
 
 def _hand_rel6(poses: np.ndarray, k: int) -> np.ndarray:

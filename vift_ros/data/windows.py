@@ -206,8 +206,3 @@ def unfold_windows(values: torch.Tensor, latents: int) -> torch.Tensor:
     windows = values.unfold(1, latents, 1)                    # (C, chunk, ..., S)
     windows = windows.movedim(-1, 2)                          # (C, chunk, S, ...)
     return windows.flatten(0, 1)
-
-
-def imu_per_latent(imu: torch.Tensor) -> torch.Tensor:
-    """Window IMU (B, 10S+1, 6) -> the 11-sample slice of every frame pair (B, S, 11, 6), endpoints shared."""
-    return imu.unfold(1, SAMPLES_PER_FRAME + 1, SAMPLES_PER_FRAME).transpose(-1, -2)

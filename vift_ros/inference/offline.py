@@ -9,6 +9,8 @@ setting) over ``data_partition``'s windows (VIFT_FACTS §4 "Inference"):
 - for every latent of a later window the history is rolled left by one, the latent written at its end, the
   transformer run on the full history, and only its last output kept.
 
+Those are the windows of the streaming protocol (:func:`vift_ros.inference.streaming.rolling_poses`), which computes
+them here, many at a time, once every window's pairs are encoded (``VIFT.encode_sequence``, one batch per window).
 Each frame pair is encoded exactly once. N images give N-1 relative poses.
 """
 from __future__ import annotations
@@ -21,7 +23,7 @@ import torch
 from tqdm import tqdm
 
 from vift_ros.inference.preprocess import infer_encoding, preprocess_image
-from vift_ros.inference.streaming import StreamingVIO, imu_tensor, resolve_device
+from vift_ros.inference.streaming import StreamingVIO, imu_tensor, resolve_device, rolling_poses
 
 ImageGetter = Callable[[int], torch.Tensor]
 
@@ -107,32 +109,23 @@ def run_vift_protocol(model: torch.nn.Module, images: Any, imu: np.ndarray, wind
     dev = resolve_device(device)
     model = model.to(dev).eval()
     num_frames, load, imu_rows = _sequence_inputs(model, images, imu)
+    imu_rows = imu_rows.to(dev)
     per_interval = model.config.imu_len - 1
-    imu_windows = imu_rows.unfold(0, model.config.imu_len, per_interval).transpose(1, 2).to(dev)  # (N-1, 11, 6)
 
-    outputs: list[torch.Tensor] = []
-    history: torch.Tensor | None = None
+    latents: list[torch.Tensor] = []
     cached: tuple[int, torch.Tensor] | None = None  # the window boundary image, shared by consecutive windows
     bar = tqdm(total=num_frames - 1, unit='pair', disable=not progress, desc='VIFT protocol')
     for start, stop in vift_partitions(num_frames, window):
-        pairs = None
+        clip = None
         if load is not None:
             frames = [cached[1] if cached and cached[0] == i else load(i).to(dev) for i in range(start, stop)]
             cached = (stop - 1, frames[-1])
-            stacked = torch.stack(frames)
-            pairs = torch.cat((stacked[:-1], stacked[1:]), dim=1)
-        latents = model.encode(pairs, imu_windows[start:stop - 1]).unsqueeze(0)  # (1, P, D)
-        if history is None:
-            history = latents
-            outputs.append(model.poses(history)[0])
-        else:
-            for j in range(latents.shape[1]):
-                history = torch.roll(history, -1, dims=1)
-                history[:, -1] = latents[:, j]
-                outputs.append(model.poses(history)[0, -1:])
+            clip = torch.stack(frames)[None]
+        rows = imu_rows[None, per_interval * start:per_interval * (stop - 1) + 1]
+        latents.append(model.encode_sequence(clip, rows)[0])
         bar.update(stop - 1 - start)
     bar.close()
-    return torch.cat(outputs).double().cpu().numpy()
+    return rolling_poses(model, torch.cat(latents), window).double().cpu().numpy()
 
 
 def run_streaming(model: torch.nn.Module, images: Any, imu: np.ndarray, stamps: np.ndarray | None = None,

@@ -1,9 +1,10 @@
-"""StreamingVIO: VIFT one frame at a time, the engine behind ``vift_node``.
+"""StreamingVIO: VIFT one frame at a time, the engine behind ``vift_node``, and the streaming protocol it follows.
 
-Each new frame is paired with the previous one and encoded once; its latent joins a rolling window of ``window``
-latents; the pose transformer runs on the window and the output at the newest position is the relative pose of the
-new interval. The model is causal, so while the window fills this equals VIFT's first-window outputs, and once it is
-full it is VIFT's stride-1 history protocol (VIFT_FACTS §4 "Inference").
+Each new frame is paired with the previous one and encoded once (``VIFT.encode_sequence``); its latent joins a
+rolling window of ``window`` latents; the pose transformer runs on the window and the output at the newest position
+is the relative pose of the new interval (:func:`rolling_poses`). The model is causal, so while the window fills
+this equals VIFT's first-window outputs, and once it is full it is VIFT's stride-1 history protocol (VIFT_FACTS §4
+"Inference").
 """
 from __future__ import annotations
 
@@ -56,6 +57,23 @@ def imu_tensor(imu: np.ndarray | torch.Tensor, rows: int, what: str = 'imu') -> 
     if bad.size:
         raise ValueError(f'{what} has a non-finite value in row {bad[0]}: {array[bad[0]].tolist()}')
     return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+
+
+def rolling_poses(model: torch.nn.Module, latents: torch.Tensor, window: int, start: int = 0,
+                  chunk: int = 512) -> torch.Tensor:
+    """Relative poses (L - start, 6) of latents (L, D) from output ``start`` on, by the streaming protocol.
+
+    Output k is the newest pose of the window of latents ``max(0, k-window+1) .. k``. The outputs of the first window
+    (k < window) come from one pass over latents ``0 .. min(window, L) - 1`` (the causal mask makes them equal), as in
+    VIFT's test protocol; every later output from a pass over its own window, ``chunk`` windows at a time.
+    """
+    count, first = len(latents), min(window, len(latents))
+    out = [model.poses(latents[None, :first])[0, start:]] if start < first else []
+    offsets = torch.arange(1 - window, 1, device=latents.device)
+    for begin in range(max(first, start), count, chunk):
+        ends = torch.arange(begin, min(begin + chunk, count), device=latents.device)
+        out.append(model.poses(latents[ends[:, None] + offsets])[:, -1])
+    return torch.cat(out)
 
 
 class StreamingVIO:
@@ -147,10 +165,10 @@ class StreamingVIO:
             self.frames = 1
             return None
 
-        pair = torch.cat((self._previous_image, current), dim=0).unsqueeze(0) if self.visual else None
-        latent = self.model.encode(pair, imu_rows.unsqueeze(0))[0]
+        frames = torch.stack((self._previous_image, current))[None] if self.visual else None
+        latent = self.model.encode_sequence(frames, imu_rows[None])[0, 0]
         window = torch.stack([*self._latents, latent][-self.window:])
-        rel_pose = self.model.poses(window.unsqueeze(0))[0, -1].double().cpu().numpy()
+        rel_pose = rolling_poses(self.model, window, self.window, start=len(window) - 1)[0].double().cpu().numpy()
         pose = self._pose @ pose6_to_matrix(rel_pose)
 
         self._latents.append(latent)

@@ -51,13 +51,14 @@ def cache_latents(model: VIFT, sequences: list[SequenceArrays], load: Callable[[
     """One latent per frame pair of every sequence with the frozen encoders: ``{name: (N-1, latent_dim)}``.
 
     Upstream caches a (10, 768) file per window; the encoder is frozen and in eval mode, so a latent depends only on
-    its frame pair and IMU slice, and caching each pair once gives the same windows.
+    its frame pair and IMU slice, and caching each pair once gives the same windows. ``seq.imu`` has
+    ``model.config.imu_len - 1`` rows per frame interval.
     """
     model.eval()
+    per_interval = model.config.imu_len - 1
     cache = {}
     for seq in sequences:
         imu = torch.from_numpy(seq.imu.astype(np.float32))
-        imu_windows = imu.unfold(0, 11, 10).transpose(1, 2)
         out, previous = [], None
         for start in tqdm(range(0, seq.num_frames - 1, batch), desc=f'latents {seq.name}', unit='batch',
                           leave=False):
@@ -65,9 +66,9 @@ def cache_latents(model: VIFT, sequences: list[SequenceArrays], load: Callable[[
             frames = [previous] if previous is not None else [load(seq.name, seq.first_frame + start)]
             frames += [load(seq.name, seq.first_frame + f) for f in range(start + 1, stop + 1)]
             previous = frames[-1]
-            stacked = torch.stack(frames).to(device)
-            pairs = torch.cat([stacked[:-1], stacked[1:]], dim=1)
-            out.append(model.encode(pairs, imu_windows[start:stop].to(device)).float().cpu())
+            clip = torch.stack(frames).to(device)[None]
+            rows = imu[None, per_interval * start:per_interval * stop + 1].to(device)
+            out.append(model.encode_sequence(clip, rows)[0].float().cpu())
         cache[seq.name] = torch.cat(out)
     return cache
 
