@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from vift_ros.data.kitti import read_imu_mat, read_times
+from vift_ros.data.kitti import imu_row_times, read_imu_mat, read_times
 
 RAW_FRAME0 = '2011-09-30 12:40:00.000000000'  # raw clock (read as UTC) of sequence frame 0 in the fixture
 
@@ -56,8 +56,7 @@ def write_raw_drive(raw_root: Path, gray51_root: Path, sequence: str = '06', dat
     imu = read_imu_mat(gray51_root / 'imus' / f'{sequence}.mat')
     frame0 = int(np.datetime64(RAW_FRAME0.replace(' ', 'T'), 'ns').astype(np.int64))
     frame_ns = frame0 + np.rint(times * 1e9).astype(np.int64)
-    steps = np.arange(10, dtype=np.int64)
-    mat_ns = np.concatenate([(frame_ns[:-1, None] + (np.diff(frame_ns)[:, None] * steps) // 10).ravel(), frame_ns[-1:]])
+    mat_ns = imu_row_times(frame_ns)
     shift = 3_000_000
     before = mat_ns[0] + shift - 10_000_000 * np.arange(5, 0, -1)
     after = mat_ns[-1] + shift + 10_000_000 * np.arange(1, 6)

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from vift_ros.bag import raw_oxts, topics
 from vift_ros.bag.topics import FrameNames, TopicNames
-from vift_ros.data.kitti import CAMERAS, IMU_ROWS_PER_FRAME, KittiDataError, KittiSequence, read_times
+from vift_ros.data.kitti import CAMERAS, KittiDataError, KittiSequence, imu_row_times, read_times
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_quaternion
 
 DEFAULT_START_TIME_NS = 1_317_380_000 * 10**9
@@ -236,7 +236,7 @@ def _prepare(root: Path, sequence: str, options: ConversionOptions) -> _Plan:
     start_ns = DEFAULT_START_TIME_NS if start_ns is None else start_ns
     frame_ns = start_ns + rel_ns
     if options.imu == 'mat':
-        imu_ns = _mat_imu_stamps(frame_ns)
+        imu_ns = imu_row_times(frame_ns)
 
     gt_base = gt_twist = None
     if options.ground_truth:
@@ -245,13 +245,6 @@ def _prepare(root: Path, sequence: str, options: ConversionOptions) -> _Plan:
         gt_twist = _body_twists(gt_base, frame_ns * 1e-9)
     return _Plan(sequence=seq, frame_ns=frame_ns, imu_ns=imu_ns, imu=imu, gt_base=gt_base, gt_twist=gt_twist,
                  projection=seq.projection if seq.camera is not None else None, imu_source=imu_source, notes=notes)
-
-
-def _mat_imu_stamps(frame_ns: np.ndarray) -> np.ndarray:
-    """Row 10 i at frame i, the 9 rows between spread evenly over the interval (integer ns)."""
-    steps = np.arange(IMU_ROWS_PER_FRAME, dtype=np.int64)
-    inner = frame_ns[:-1, None] + (np.diff(frame_ns)[:, None] * steps) // IMU_ROWS_PER_FRAME
-    return np.concatenate([inner.ravel(), frame_ns[-1:]])
 
 
 def _body_twists(poses: np.ndarray, t: np.ndarray) -> np.ndarray:

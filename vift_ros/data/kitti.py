@@ -138,6 +138,22 @@ def imu_rows_for(num_frames: int) -> int:
     return IMU_ROWS_PER_FRAME * (num_frames - 1) + 1
 
 
+def imu_row_times(frame_times: np.ndarray) -> np.ndarray:
+    """Stamps (10(N-1)+1,) of the ``.mat`` IMU rows: row ``10 i`` at frame ``i``, the 9 rows between spread evenly
+    over the interval. Integer stamps (ns) stay integers, ``t_i + (t_{i+1} - t_i) j // 10``; floats (s) are
+    ``t_i + (t_{i+1} - t_i) (j / 10)``."""
+    times = np.asarray(frame_times)
+    if times.ndim != 1 or len(times) < 1:
+        raise ValueError(f'frame times must be a non-empty 1-d array, got shape {times.shape}')
+    steps = np.arange(IMU_ROWS_PER_FRAME)
+    span = np.diff(times)[:, None]
+    if np.issubdtype(times.dtype, np.integer):
+        inner = times[:-1, None] + span * steps // IMU_ROWS_PER_FRAME
+    else:
+        inner = times[:-1, None] + span * (steps / IMU_ROWS_PER_FRAME)
+    return np.concatenate([inner.ravel(), times[-1:]])
+
+
 def png_header(path: Path, check_crc: bool = False) -> tuple[int, int, int, int]:
     """``(width, height, bit_depth, colour_type)`` of a PNG; with ``check_crc`` every chunk's CRC and IEND are checked.
 

@@ -14,12 +14,12 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vift_ros.geometry import invert_se3, matrix_to_pose6, relative_poses
+from vift_ros.data.kitti import IMU_ROWS_PER_FRAME, imu_row_times
+from vift_ros.geometry import R_BASE_CAMERA_KITTI, invert_se3, matrix_to_pose6, relative_poses
 
-SAMPLES_PER_FRAME = 10
-# IMU/vehicle axes (x forward, y left, z up) into KITTI camera axes (x right, y down, z forward):
-# cam x = -imu y, cam y = -imu z, cam z = imu x.
-R_CAM_IMU = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+# IMU/vehicle axes (x forward, y left, z up, the REP-103 base axes) into KITTI camera axes (x right, y down,
+# z forward): cam x = -imu y, cam y = -imu z, cam z = imu x.
+R_CAM_IMU = R_BASE_CAMERA_KITTI.T
 
 
 def _check(imu: np.ndarray, times: np.ndarray, poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -28,8 +28,8 @@ def _check(imu: np.ndarray, times: np.ndarray, poses: np.ndarray | None = None) 
     n = len(times)
     if n < 2:
         raise ValueError(f'need at least 2 frames, got {n}')
-    if imu.shape != (SAMPLES_PER_FRAME * (n - 1) + 1, 6):
-        raise ValueError(f'imu must have shape ({SAMPLES_PER_FRAME * (n - 1) + 1}, 6) for {n} frames, got {imu.shape}')
+    if imu.shape != (IMU_ROWS_PER_FRAME * (n - 1) + 1, 6):
+        raise ValueError(f'imu must have shape ({IMU_ROWS_PER_FRAME * (n - 1) + 1}, 6) for {n} frames, got {imu.shape}')
     if poses is not None and np.shape(poses) != (n, 4, 4):
         raise ValueError(f'poses must have shape ({n}, 4, 4) for {n} frames, got {np.shape(poses)}')
     if np.any(np.diff(times) <= 0):
@@ -37,18 +37,10 @@ def _check(imu: np.ndarray, times: np.ndarray, poses: np.ndarray | None = None) 
     return imu, times
 
 
-def sample_times(times: np.ndarray) -> np.ndarray:
-    """Times (10(N-1)+1,) of the IMU rows: 10 evenly spaced samples per frame interval, row 10 i at frame i."""
-    times = np.asarray(times, dtype=np.float64)
-    frac = np.arange(SAMPLES_PER_FRAME) / SAMPLES_PER_FRAME
-    inner = times[:-1, None] + np.diff(times)[:, None] * frac[None, :]
-    return np.concatenate([inner.ravel(), times[-1:]])
-
-
 def gyro_increments(imu: np.ndarray, times: np.ndarray) -> np.ndarray:
     """Per-sample IMU-frame rotation increments (10(N-1), 3, 3) by the trapezoidal (midpoint-rate) rule."""
     imu, times = _check(imu, times)
-    dt = np.diff(sample_times(times))
+    dt = np.diff(imu_row_times(times))
     rates = 0.5 * (imu[:-1, 3:] + imu[1:, 3:])
     return Rotation.from_rotvec(rates * dt[:, None]).as_matrix()
 
@@ -60,7 +52,7 @@ def gyro_frame_rotations(imu: np.ndarray, times: np.ndarray) -> np.ndarray:
     out = np.empty((n_int, 3, 3))
     for k in range(n_int):
         rot = np.eye(3)
-        for step in inc[SAMPLES_PER_FRAME * k:SAMPLES_PER_FRAME * (k + 1)]:
+        for step in inc[IMU_ROWS_PER_FRAME * k:IMU_ROWS_PER_FRAME * (k + 1)]:
             rot = rot @ step
         out[k] = R_CAM_IMU @ rot @ R_CAM_IMU.T
     return out
@@ -87,7 +79,7 @@ def known_gravity(imu: np.ndarray, times: np.ndarray, poses: np.ndarray) -> np.n
     dt_prev, dt_next = times[1:-1] - times[:-2], times[2:] - times[1:-1]
     accel = 2.0 * ((pos[2:] - pos[1:-1]) / dt_next[:, None] - (pos[1:-1] - pos[:-2]) / dt_prev[:, None])
     accel /= (dt_prev + dt_next)[:, None]
-    force = np.einsum('nij,nj->ni', rot[1:-1], imu[SAMPLES_PER_FRAME:-SAMPLES_PER_FRAME:SAMPLES_PER_FRAME, :3])
+    force = np.einsum('nij,nj->ni', rot[1:-1], imu[IMU_ROWS_PER_FRAME:-IMU_ROWS_PER_FRAME:IMU_ROWS_PER_FRAME, :3])
     return (accel - force).mean(axis=0)
 
 
@@ -102,7 +94,7 @@ def strapdown(imu: np.ndarray, times: np.ndarray, poses: np.ndarray, gravity: np
     poses = np.asarray(poses, dtype=np.float64)
     g = known_gravity(imu, times, poses) if gravity is None else np.asarray(gravity, dtype=np.float64)
     inc = gyro_increments(imu, times)
-    dt = np.diff(sample_times(times))
+    dt = np.diff(imu_row_times(times))
     rot = poses[0, :3, :3] @ R_CAM_IMU
     pos = poses[0, :3, 3].copy()
     vel = (poses[1, :3, 3] - poses[0, :3, 3]) / (times[1] - times[0])
@@ -116,8 +108,8 @@ def strapdown(imu: np.ndarray, times: np.ndarray, poses: np.ndarray, gravity: np
         acc = 0.5 * (acc_start + acc_end)
         pos = pos + vel * h + 0.5 * acc * h * h
         vel = vel + acc * h
-        if (j + 1) % SAMPLES_PER_FRAME == 0:
-            k = (j + 1) // SAMPLES_PER_FRAME
+        if (j + 1) % IMU_ROWS_PER_FRAME == 0:
+            k = (j + 1) // IMU_ROWS_PER_FRAME
             out[k, :3, :3], out[k, :3, 3] = rot @ R_CAM_IMU.T, pos
     return matrix_to_pose6(invert_se3(out[:-1]) @ out[1:])
 

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vift_ros.eval.baselines import R_CAM_IMU, sample_times
+from vift_ros.data.kitti import imu_row_times
+from vift_ros.eval.baselines import R_CAM_IMU
 from vift_ros.geometry import relative_poses
 
 SAMPLES_PER_FRAME = 10
@@ -58,7 +59,7 @@ def _refine(shifts: np.ndarray, errors: np.ndarray) -> ShiftProfile:
 
 def _cumulative_rotvec(imu: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sample times and the trapezoidal running integral of the angular rate (small-angle, IMU axes)."""
-    stamps = sample_times(times)
+    stamps = imu_row_times(times)
     rates = imu[:, 3:]
     steps = 0.5 * (rates[1:] + rates[:-1]) * np.diff(stamps)[:, None]
     return stamps, np.concatenate([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
