@@ -43,6 +43,7 @@ class Cues:
     speed: float | None = None
     speed_sigma: float | None = None
     p_stop: float | None = None
+    speed_update: bool = True  # False: the speed only initialises the filter
 
 
 @dataclass(frozen=True)
@@ -183,7 +184,7 @@ class InertialOdometry:
             elif (j + 1) % c.nhc_every == 0:
                 e.update_nhc(sig_lat, sig_up)
             self._record(t0 + (j + 1) * dt, rows[j + 1, 3:], rows[j + 1, :3])
-        if cues.speed is not None and cues.speed_sigma is not None and not stopped:
+        if cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped:
             e.update_speed(cues.speed, cues.speed_sigma)
             self._record(stamp, rows[-1, 3:], rows[-1, :3])
 

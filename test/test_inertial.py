@@ -1,0 +1,146 @@
+"""Fast tests of the inertial EKF engine (vift_ros.inertial): synthetic drives with known motion, levelling,
+zero-velocity updates, covariance sanity, and a short real KITTI stretch without ground truth."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vift_ros.eval.baselines import R_CAM_IMU
+from vift_ros.geometry import chain_poses
+from vift_ros.inertial.alignment import gyro_gt_shift_profile
+from vift_ros.inertial.engine import Cues, InertialOdometry, run_inertial
+from vift_ros.inertial.ekf import EKFConfig, InertialEKF
+
+G = 9.81
+KITTI = Path(__file__).resolve().parents[1] / 'data' / 'kitti'
+
+
+def synthetic_drive(seconds=30.0, frame_dt=0.1, still=1.0, accel=1.0, accel_s=8.0, turn_start=14.0,
+                    yaw_rate=0.15, turn_s=8.0):
+    """Flat drive: still, accelerate along x, cruise, turn at constant rate, cruise. Returns imu rows
+    (10(N-1)+1, 6), frame times (N,), true positions (N, 3) and headings (N,) (world z up, start at origin)."""
+    n = int(round(seconds / frame_dt)) + 1
+    times = np.arange(n) * frame_dt
+    fine = np.arange(10 * (n - 1) + 1) * frame_dt / 10
+
+    def speed_rate(t):
+        moving = (t > still) & (t < still + accel_s)
+        v = np.clip(t - still, 0, accel_s) * accel
+        return v, np.where(moving, accel, 0.0)
+
+    def yaw_rate_at(t):
+        return np.where((t >= turn_start) & (t < turn_start + turn_s), yaw_rate, 0.0)
+
+    v, dv = speed_rate(fine)
+    w = yaw_rate_at(fine)
+    imu = np.zeros((len(fine), 6))
+    imu[:, 0] = dv
+    imu[:, 1] = v * w  # centripetal
+    imu[:, 2] = G
+    imu[:, 5] = w
+    # ground truth by fine integration (exact for piecewise-constant inputs at this resolution)
+    sub = 200
+    tt = np.linspace(0, fine[-1], (len(fine) - 1) * sub + 1)
+    vv, _ = speed_rate(tt)
+    psi = np.concatenate([[0.0], np.cumsum(0.5 * (yaw_rate_at(tt[1:]) + yaw_rate_at(tt[:-1])) * np.diff(tt))])
+    vel = np.stack([vv * np.cos(psi), vv * np.sin(psi)], 1)
+    pos = np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * np.diff(tt)[:, None], axis=0)])
+    pick = np.arange(0, len(tt), 10 * sub)
+    return imu, times, np.column_stack([pos[pick], np.zeros(len(pick))]), psi[pick]
+
+
+def test_levelling_from_gravity():
+    roll, pitch = np.radians(3.0), np.radians(-2.0)
+    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    rot = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    f = rot.T @ np.array([0.0, 0.0, G])
+    level = InertialEKF.level(np.tile(f, (11, 1)))
+    np.testing.assert_allclose(level @ f, [0, 0, G], atol=1e-9)
+    np.testing.assert_allclose(level, rot, atol=1e-9)
+
+
+@pytest.mark.parametrize('offset', [0.0])
+def test_synthetic_drive_trajectory(offset):
+    imu, times, pos, psi = synthetic_drive()
+    out = run_inertial(imu, times, EKFConfig(imu_time_offset=offset))
+    est = out['poses']
+    # camera axes of the first frame: cam = R_CAM_IMU @ imu, the first IMU frame is the world frame (level, yaw 0)
+    true_cam = pos @ R_CAM_IMU.T
+    distance = np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1))
+    err = np.linalg.norm(est[:, :3, 3] - true_cam, axis=1)
+    assert distance > 150
+    assert err[-1] < 0.005 * distance, (err[-1], distance)
+    # heading: camera yaw is a rotation about -cam y
+    yaw_est = np.arctan2(est[-1, 0, 2], est[-1, 2, 2])  # cam z axis in cam0 x/z
+    assert abs(-yaw_est - psi[-1]) < np.radians(0.2)
+    # chaining the relative poses gives the same absolute poses
+    np.testing.assert_allclose(chain_poses(out['rel'])[:, :3, 3], est[:, :3, 3], atol=1e-6)
+    assert np.all(np.abs(out['speed'][-20:] - 8.0) < 0.05)
+
+
+class _AlwaysStopped:
+    def predict(self, rows, dt):
+        return Cues(p_stop=1.0)
+
+
+def test_zero_velocity_update_stops_drift():
+    rng = np.random.default_rng(0)
+    n = 301
+    imu = np.zeros((10 * (n - 1) + 1, 6))
+    imu[:, 2] = G
+    imu[:, :3] += rng.normal(0, 0.05, (len(imu), 3)) + [0.03, -0.02, 0.0]  # noise + accelerometer bias
+    imu[:, 3:] += rng.normal(0, 1e-3, (len(imu), 3)) + [0, 0, 2e-3]  # gyro noise + bias
+    times = np.arange(n) * 0.1
+    free = run_inertial(imu, times, EKFConfig())
+    stopped = run_inertial(imu, times, EKFConfig(), cues=_AlwaysStopped())
+    drift_free = np.linalg.norm(free['poses'][-1, :3, 3])
+    drift_zupt = np.linalg.norm(stopped['poses'][-1, :3, 3])
+    assert stopped['stopped'].all()
+    assert drift_zupt < 0.02
+    assert drift_free > 10 * drift_zupt
+    # the gyro bias is learnt while standing: the heading stays put
+    yaw = np.degrees(np.arctan2(stopped['poses'][-1, 0, 2], stopped['poses'][-1, 2, 2]))
+    assert abs(yaw) < 0.1
+
+
+def test_covariances_symmetric_positive_definite():
+    imu, times, _, _ = synthetic_drive(seconds=20.0)
+    out = run_inertial(imu, times, EKFConfig())
+    for cov in (out['rel_cov'], out['pos_cov']):
+        np.testing.assert_allclose(cov, np.swapaxes(cov, 1, 2), atol=1e-12)
+        assert np.all(np.linalg.eigvalsh(cov) > 0)
+    # position uncertainty grows while driving
+    assert np.trace(out['pos_cov'][-1]) > np.trace(out['pos_cov'][10])
+
+
+def test_push_api_and_errors():
+    engine = InertialOdometry()
+    assert engine.push(0.0) is None
+    rows = np.zeros((11, 6))
+    rows[:, 2] = G
+    step = engine.push(0.1, rows)
+    assert step.rel_pose.shape == (6,) and step.pose.shape == (4, 4)
+    assert step.rel_cov.shape == (6, 6) and step.position_cov.shape == (3, 3)
+    with pytest.raises(ValueError):
+        engine.push(0.1, rows)  # stamp not increasing
+    with pytest.raises(ValueError):
+        engine.push(0.2, rows[:10])
+    with pytest.raises(ValueError):
+        engine.push(0.2)
+
+
+@pytest.mark.skipif(not (KITTI / 'imus' / '07.mat').is_file(), reason='KITTI data not present')
+def test_real_kitti_stretch_without_ground_truth():
+    from vift_ros.data import KittiSequence
+
+    seq = KittiSequence(KITTI, '07', camera=None, frames=(0, 60))
+    out = run_inertial(seq.imu.copy(), seq.times.copy(), EKFConfig())  # the engine gets IMU and stamps only
+    assert np.all(np.isfinite(out['rel'])) and np.all(np.isfinite(out['rel_cov']))
+    travelled = np.sum(np.linalg.norm(out['rel'][:, 3:], axis=1))
+    gt_travelled = np.sum(np.linalg.norm(np.diff(seq.poses[:, :3, 3], axis=0), axis=1))
+    assert abs(travelled - gt_travelled) < 0.5 * gt_travelled + 2.0
+    # the .mat gyro is late against the ground truth by about half a frame (see vift_ros.inertial.alignment)
+    profile = gyro_gt_shift_profile(seq.imu, seq.times, seq.poses, np.arange(-1.5, 0.51, 0.05))
+    assert -1.0 < profile.best < -0.2
