@@ -12,9 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import random
-import signal
 import subprocess
 import sys
 import tempfile
@@ -24,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from vift_ros.bag import ConversionOptions, convert_kitti
+from vift_ros.processes import claim_domain, console_script, isolated_ros_env, start_logged, stop
 
 REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 
 
 def main() -> int:
@@ -36,26 +33,26 @@ def main() -> int:
     parser.add_argument('--threads', type=int, default=0, help='node num_threads (0 = torch default)')
     parser.add_argument('--model', default='random', help='node model_path (default random)')
     args = parser.parse_args()
-    env = {**os.environ, 'ROS_DOMAIN_ID': str(random.randint(100, 230)), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-           'RMW_IMPLEMENTATION': 'rmw_fastrtps_cpp', 'PYTHONUNBUFFERED': '1'}
-    env.pop('ROS_LOCALHOST_ONLY', None)
-    with tempfile.TemporaryDirectory() as tmp:
+    with claim_domain() as claim, tempfile.TemporaryDirectory() as tmp:
+        env = isolated_ros_env(claim.domain)
         bag = Path(tmp) / 'kitti_06'
         convert_kitti(REPO / 'data' / 'kitti_gray51', '06', bag, ConversionOptions(camera='image_0',
                                                                                   frames=(0, args.frames)))
-        log = open(Path(tmp) / 'node.log', 'wb')
-        node = subprocess.Popen([str(BIN / 'vift_node'), '--ros-args', '-p', f'model_path:={args.model}',
-                                 '-p', f'device:={args.device}', '-p', f'num_threads:={args.threads}',
-                                 '-p', 'image_qos:=reliable'],  # lockstep must not lose a frame at start-up
-                                env=env, stdout=log, stderr=subprocess.STDOUT)
+        log = Path(tmp) / 'node.log'
+        node = start_logged([console_script('vift_node'), '--ros-args', '-p', f'model_path:={args.model}',
+                             '-p', f'device:={args.device}', '-p', f'num_threads:={args.threads}',
+                             '-p', 'image_qos:=reliable'],  # lockstep must not lose a frame at start-up
+                            log, env)
         summary_path = Path(tmp) / 'summary.json'
         started = time.monotonic()
-        replay = subprocess.run([str(BIN / 'vift_replay'), str(bag), '--lockstep', '--quiet', '--wait-for-subscribers',
-                                 '120', '--summary-json', str(summary_path)], env=env, capture_output=True, text=True)
-        node.send_signal(signal.SIGINT)
-        node.wait(30)
+        try:
+            replay = subprocess.run([console_script('vift_replay'), str(bag), '--lockstep', '--quiet',
+                                     '--wait-for-subscribers', '120', '--summary-json', str(summary_path)],
+                                    env=env, capture_output=True, text=True)
+        finally:
+            stop(node, 30)
         if replay.returncode != 0 or not summary_path.exists():
-            print(replay.stdout, replay.stderr, (Path(tmp) / 'node.log').read_text(), sep='\n')
+            print(replay.stdout, replay.stderr, log.read_text(errors='replace'), sep='\n')
             return 1
         summary = json.loads(summary_path.read_text())
     lat = np.asarray(summary['latencies_s']) * 1e3

@@ -1,11 +1,12 @@
 """Shared fixtures: paths to the real KITTI data shipped in data/, and DDS isolation for ROS tests."""
 from __future__ import annotations
 
-import os
-import random
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from vift_ros.processes import claim_domain, isolated_ros_env
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / 'data'
@@ -30,11 +31,11 @@ def gray51_root() -> Path:
 
 
 @pytest.fixture
-def ros_domain(monkeypatch: pytest.MonkeyPatch) -> int:
-    """Give the test its own DDS domain with localhost-only discovery; child processes inherit it."""
-    domain = random.Random(os.getpid() ^ id(monkeypatch)).randint(100, 230)
-    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
-    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    monkeypatch.delenv('ROS_LOCALHOST_ONLY', raising=False)
-    monkeypatch.setenv('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    return domain
+def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
+    """Give the test a DDS domain no other run on the machine uses (held for the test), with localhost-only
+    discovery; child processes inherit it."""
+    with claim_domain() as claim:
+        for name, value in isolated_ros_env(claim.domain, {}).items():
+            monkeypatch.setenv(name, value)
+        monkeypatch.delenv('ROS_LOCALHOST_ONLY', raising=False)
+        yield claim.domain

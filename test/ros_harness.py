@@ -18,14 +18,15 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from scipy.io import loadmat
 
-from vift_ros.processes import BIN, console_script, start_logged, wait_for_log
+from vift_ros.processes import console_script, start_logged, wait_for_log
 from vift_ros.processes import stop as stop_process
 
-__all__ = ['BIN', 'start_process', 'stop_process', 'wait_for_log']  # re-exported for the test modules
+__all__ = ['console_script', 'start_process', 'stop_process', 'wait_for_log']  # re-exported for the test modules
 
 REPO = Path(__file__).resolve().parents[1]
 T0_NS = 1_317_384_000 * 1_000_000_000  # a 2011 epoch stamp, as in real KITTI drives
 SLOW_MACHINE_IMU_WAIT = 10.0  # [s] see Harness.start_vift
+DEADLINE_S = 60.0  # default bound of every wait for a condition: only reached when the condition never comes
 
 
 class Collector:
@@ -40,7 +41,8 @@ class Collector:
             self.messages.append(msg)
             self._cond.notify_all()
 
-    def wait_for(self, count: int, timeout: float = 30.0, what: str = 'messages') -> list:
+    def wait_for(self, count: int, timeout: float = DEADLINE_S, what: str = 'messages') -> list:
+        """All messages so far, once there are at least ``count``."""
         deadline = time.monotonic() + timeout
         with self._cond:
             while len(self.messages) < count:
@@ -50,7 +52,7 @@ class Collector:
                 self._cond.wait(left)
             return list(self.messages)
 
-    def wait_until(self, predicate, timeout: float = 30.0, what: str = 'a matching message'):
+    def wait_until(self, predicate, timeout: float = DEADLINE_S, what: str = 'a matching message'):
         """First message (newest first) satisfying ``predicate``."""
         deadline = time.monotonic() + timeout
         with self._cond:
@@ -61,7 +63,7 @@ class Collector:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise AssertionError(f'no {what} within {timeout} s ({len(self.messages)} received)')
-                self._cond.wait(min(left, 0.2))
+                self._cond.wait(left)
 
 
 class Harness:
@@ -105,7 +107,7 @@ class Harness:
         overrides = [Parameter(name, value=value) for name, value in params.items()]
         return self.add(VIFTNode(context=self.context, parameter_overrides=overrides))
 
-    def wait_matched(self, publisher, timeout: float = 10.0) -> None:
+    def wait_matched(self, publisher, timeout: float = DEADLINE_S) -> None:
         """Both ends matched: ``publisher`` sees a subscriber, and every added node's subscriptions to its topic see
         a publisher (a best-effort sample sent before the reader has matched the writer is lost)."""
         wait_matched(publisher, timeout)
@@ -115,7 +117,7 @@ class Harness:
             assert time.monotonic() < deadline, f'{publisher.topic_name}: a subscription saw no publisher in {timeout} s'
             time.sleep(0.02)
 
-    def call(self, client, request, timeout: float = 10.0):
+    def call(self, client, request, timeout: float = DEADLINE_S):
         assert client.wait_for_service(timeout_sec=timeout), f'service {client.srv_name} not available'
         future = client.call_async(request)
         deadline = time.monotonic() + timeout
@@ -133,7 +135,7 @@ class Harness:
         rclpy.try_shutdown(context=self.context)
 
 
-def wait_matched(publisher, timeout: float = 10.0) -> None:
+def wait_matched(publisher, timeout: float = DEADLINE_S) -> None:
     deadline = time.monotonic() + timeout
     while publisher.get_subscription_count() == 0:
         assert time.monotonic() < deadline, f'no subscriber matched {publisher.topic_name} within {timeout} s'

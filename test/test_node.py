@@ -21,7 +21,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, Imu
 from std_srvs.srv import Trigger
 
-from ros_harness import BIN, Harness, T0_NS, kitti_stream, start_process, stop_process, wait_for_log
+from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, Harness, T0_NS, console_script, kitti_stream,
+                         start_process, stop_process, wait_for_log)
 from vift_ros.geometry import base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
@@ -171,10 +172,11 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_c
         sensors.image.publish(numpy_to_image(colour[k][:, :, ::-1], 'bgr8', mid))
         if k:
             odom.wait_for(k)
-    time.sleep(0.3)
-    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[1:4].tolist()
-    status = diag.wait_until(lambda a: _diag_values(a)['skipped_frames'] == '4', what='4 skipped frames')
+    # Every image is handled once 4 are skipped; the node counts 3 published: no other odometry can come.
+    status = diag.wait_until(lambda a: _diag_values(a)['skipped_frames'] == '4'
+                             and _diag_values(a)['frames_published'] == '3', what='4 skipped and 3 published frames')
     assert _diag_values(status)['dropped_frames'] == '0'
+    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[1:4].tolist()
     torch.set_num_threads(1)
     expected = chain_poses(run_streaming(load_checkpoint(visual_ckpt), colour, stream.imu[:31]))[1:]
     got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in odom.messages]))
@@ -182,23 +184,29 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_c
 
 
 def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_ckpt, stream) -> None:
-    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_imu_wait=2.0, diagnostics_period=0.2)
+    # max_imu_wait: the harness's long default, so that frame 1 waits for its IMU however slow the machine is.
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2, image_qos='reliable',
+                   min_frame_interval=0.05)
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros)
+    sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
     ros.wait_matched(sensors.image)
     ros.wait_matched(sensors.imu)
     sensors.frame(stream, 0)
     sensors.frame(stream, 1, imu=False)  # image first
-    time.sleep(0.25)
-    assert odom.messages == []
+    # A marker 10 ms after frame 1, skipped by min_frame_interval: once it is counted, frame 1 has been received
+    # (images are handled in order), before its IMU is even sent.
+    sensors.image.publish(numpy_to_image(stream.images[1], 'mono8', int(stream.frame_ns[1]) + 10_000_000))
+    waiting = diag.wait_until(lambda a: _diag_values(a)['skipped_frames'] == '1', what='frame 1 received')
+    assert _diag_values(waiting)['frames_published'] == '0' and odom.messages == []
     idx = stream.imu_between(stream.frame_ns[0], stream.frame_ns[1])
     sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])  # IMU arrives within max_imu_wait
     assert stamp_to_ns(odom.wait_for(1)[0].header.stamp) == stream.frame_ns[1]
     sensors.frame(stream, 2, imu=False)  # its IMU never comes: dropped after max_imu_wait, window restarts
-    status = diag.wait_until(lambda a: 'IMU timeout: 1' in _diag_values(a)['drops'], what='IMU timeout drop')
-    assert _diag_values(status)['resets'] == 'IMU timeout: 1'
-    time.sleep(0.3)
+    status = diag.wait_until(lambda a: 'IMU timeout: 1' in _diag_values(a)['drops'],
+                             timeout=DEADLINE_S + SLOW_MACHINE_IMU_WAIT, what='IMU timeout drop')
+    # Frame 2 was the last input and it is dropped: the node's count of published odometry is final.
+    assert _diag_values(status)['resets'] == 'IMU timeout: 1' and _diag_values(status)['frames_published'] == '1'
     assert len(odom.messages) == 1
 
 
@@ -305,9 +313,10 @@ def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> 
     sensors.image.publish(numpy_to_image(stream.images[1], 'mono8', int(stream.frame_ns[1]) - 50_000_000))
     sensors.frame(stream, 2)
     msgs = odom.wait_for(2)
-    status = diag.wait_until(lambda a: 'out-of-order' in _diag_values(a)['drops'], what='drop counts')
+    # All images handled (the out-of-order one is the last but one, frame 2 the last): the count of 2 is final.
+    status = diag.wait_until(lambda a: 'out-of-order' in _diag_values(a)['drops']
+                             and _diag_values(a)['frames_published'] == '2', what='drop counts')
     assert _diag_values(status)['drops'] == 'duplicate stamp: 1, out-of-order stamp: 1, unsupported image: 3'
-    time.sleep(0.3)
     assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[1:3].tolist() == \
         [stamp_to_ns(m.header.stamp) for m in msgs]
     refusals = [line for line in capfd.readouterr().err.splitlines() if "encoding '16UC1'" in line]
@@ -342,7 +351,8 @@ def test_queue_overflow_drops_oldest_frames_and_restarts_window(ros, visual_ckpt
     for k in (6, 7):
         sensors.frame(stream, k)
         odom.wait_for(k - 5)
-    time.sleep(0.2)
+    # Frame 7 is the last input and its odometry is in; the node counts 2 published (5 restarted the window).
+    diag.wait_until(lambda a: _diag_values(a)['frames_published'] == '2', what='2 published frames')
     assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == stream.frame_ns[6:8].tolist()
 
 
@@ -352,7 +362,7 @@ def test_sim_time_stamps_diagnostics_with_clock(ros, inertial_ckpt) -> None:
     clock = ros.node.create_publisher(Clock, '/clock', 10)
     ros.wait_matched(clock)
     sim_ns = T0_NS + 123_000_000
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + DEADLINE_S
     while time.monotonic() < deadline:
         clock.publish(Clock(clock=ns_to_stamp(sim_ns)))
         if any(stamp_to_ns(a.header.stamp) == sim_ns for a in diag.messages):
@@ -396,7 +406,7 @@ def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, 
     assert "parameter device='tpu': expected auto | cpu | cuda" in log.read_text()
     mixed = tmp_path / 'mixed.yaml'  # rcl itself refuses lists mixing integers and floats
     mixed.write_text('vift_node:\n  ros__parameters:\n    pose_covariance_diagonal: [1, 1, 1, 0.5, 0.5, 0.5]\n')
-    result = subprocess.run([str(BIN / 'vift_node'), '--ros-args', '--params-file', str(mixed)],
+    result = subprocess.run([console_script('vift_node'), '--ros-args', '--params-file', str(mixed)],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and 'invalid --ros-args' in result.stderr and 'Traceback' not in result.stderr
     log = tmp_path / 'type.log'

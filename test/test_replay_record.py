@@ -14,7 +14,8 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
 
-from ros_harness import BIN, SLOW_MACHINE_IMU_WAIT, Harness, start_process, stop_process, wait_for_log
+from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, Harness, console_script, start_process, stop_process,
+                         wait_for_log)
 from vift_ros.bag import ConversionOptions, convert_kitti, iter_messages, read_bag, topic_infos
 from vift_ros.eval.trajectory import read_trajectory
 from vift_ros.geometry import camera_to_base, chain_poses
@@ -55,7 +56,7 @@ def ros(ros_domain):
 
 
 def _run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout)
+    return subprocess.run([console_script(args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout)
 
 
 def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> None:
@@ -68,17 +69,17 @@ def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> 
                          '-p', f'max_imu_wait:={SLOW_MACHINE_IMU_WAIT}', log=tmp_path / 'node.log')
     traj = tmp_path / 'traj.txt'
     record = start_process('vift_record', '--topic', '/odom', '--out', str(traj), '--count', str(E2E_FRAMES - 1),
-                           '--idle-timeout', '120', log=tmp_path / 'record.log')
+                           '--idle-timeout', '600', log=tmp_path / 'record.log')  # stopped by --count
     try:
         wait_for_log(tmp_path / 'node.log', 'RANDOM WEIGHTS', node)
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + DEADLINE_S
         while ros.node.count_subscribers('/odom') < 2:  # the harness and vift_record
             assert time.monotonic() < deadline and record.poll() is None, 'vift_record did not subscribe'
             time.sleep(0.05)
         replay = _run('vift_replay', str(bag06), '--lockstep', '--quiet', '--summary-json', str(tmp_path / 's.json'),
                       '--wait-for-subscribers', '60', timeout=300)
         assert replay.returncode == 0, replay.stdout + replay.stderr
-        assert record.wait(60) == 0, (tmp_path / 'record.log').read_text()
+        assert record.wait(DEADLINE_S) == 0, (tmp_path / 'record.log').read_text()
     finally:
         stop_process(record)
         assert stop_process(node) == 0, (tmp_path / 'node.log').read_text()
@@ -111,16 +112,19 @@ def test_rate_replay_with_clock_drives_a_sim_time_inertial_node(ros, bag06_short
     clock = ros.subscribe(Clock, '/clock')
     bag = read_bag(bag06_short, load_images=False)
     started = time.monotonic()
-    replay = _run('vift_replay', str(bag06_short), '--rate', '2', '--clock', '--quiet', '--wait-topics', '/imu/data')
+    replay = _run('vift_replay', str(bag06_short), '--rate', '2', '--clock', '--quiet', '--wait-topics', '/imu/data',
+                  '--wait-for-subscribers', str(DEADLINE_S))
     wall = time.monotonic() - started
     assert replay.returncode == 0, replay.stderr
     assert wall >= (bag.imu_stamps[-1] - bag.imu_stamps[0]) / 1e9 / 2 * 0.9
     msgs = odom.wait_for(len(bag.image_stamps) - 1)
     assert [stamp_to_ns(m.header.stamp) for m in msgs] == bag.image_stamps[1:].tolist()  # IMU step = frame stamp
+    # The replay has exited, but its last messages may still be on their way to the harness: wait for them.
+    clock.wait_until(lambda c: stamp_to_ns(c.clock) == bag.imu_stamps[-1], what='the last /clock of the bag')
     clock_ns = [stamp_to_ns(c.clock) for c in clock.messages]
     assert clock_ns == sorted(clock_ns) and clock_ns[0] >= bag.imu_stamps[0] and clock_ns[-1] == bag.imu_stamps[-1]
-    stamped = [stamp_to_ns(a.header.stamp) for a in diag.messages]
-    assert any(bag.imu_stamps[0] <= s <= bag.imu_stamps[-1] for s in stamped)  # diagnostics on sim time
+    diag.wait_until(lambda a: bag.imu_stamps[0] <= stamp_to_ns(a.header.stamp) <= bag.imu_stamps[-1],
+                    what='diagnostics on sim time')
 
 
 def test_replay_topic_and_time_selection(ros, bag06_short) -> None:
@@ -128,16 +132,16 @@ def test_replay_topic_and_time_selection(ros, bag06_short) -> None:
     bag = read_bag(bag06_short, load_images=False)
     start, duration = 0.2, 0.25
     replay = _run('vift_replay', str(bag06_short), '--topics', '/imu/data', '--start', str(start), '--duration',
-                  str(duration), '--rate', '5', '--quiet', '--wait-topics', '/imu/data')
+                  str(duration), '--rate', '5', '--quiet', '--wait-topics', '/imu/data',
+                  '--wait-for-subscribers', str(DEADLINE_S))
     assert replay.returncode == 0, replay.stderr
     first = min(m.timestamp_ns for m in iter_messages(bag06_short))
     lo, hi = first + start * 1e9, first + (start + duration) * 1e9
     expected = [s for s in bag.imu_stamps.tolist() if lo <= s <= hi]
     assert len(expected) == 24  # 100 Hz, both ends included
+    assert '/imu/data: 24' in replay.stdout  # the only publisher, now exited, sent 24: no more can come
     imu.wait_for(len(expected), what='IMU messages')
-    time.sleep(0.3)  # and no more
     assert [stamp_to_ns(m.header.stamp) for m in imu.messages] == expected
-    assert '/imu/data: 24' in replay.stdout
 
 
 def test_replay_qos_header_stamps_and_errors(bag06_short, tmp_path, ros_domain) -> None:
@@ -170,24 +174,29 @@ def test_record_kitti_camera_and_tum_base(ros, tmp_path) -> None:
     camera_poses = chain_poses(rng.normal(scale=[0.02, 0.05, 0.02, 0.1, 0.05, 1.0], size=(4, 6)))[1:]
     stamps = [1_317_384_000_104_498_900 + k * 103_000_000 for k in range(4)]
     kitti, tum, partial = tmp_path / 'cam.txt', tmp_path / 'base.tum', tmp_path / 'partial.txt'
+    idle = ('--idle-timeout', '600')  # a bound for a failed test only: each recorder is stopped by count or Ctrl-C
     procs = [
-        start_process('vift_record', '--out', str(kitti), '--count', '4', log=tmp_path / 'r1.log'),
-        start_process('vift_record', '--out', str(tum), '--format', 'tum', '--frame', 'base', '--count', '4',
+        start_process('vift_record', '--out', str(kitti), '--count', '4', *idle, log=tmp_path / 'r1.log'),
+        start_process('vift_record', '--out', str(tum), '--format', 'tum', '--frame', 'base', '--count', '4', *idle,
                       log=tmp_path / 'r2.log'),
-        start_process('vift_record', '--out', str(partial), '--idle-timeout', '60', log=tmp_path / 'r3.log'),
+        start_process('vift_record', '--out', str(partial), *idle, log=tmp_path / 'r3.log'),
     ]
-    pub = ros.node.create_publisher(Odometry, '/odom', 10)
-    deadline = time.monotonic() + 30
-    while pub.get_subscription_count() < 3:
-        assert time.monotonic() < deadline, 'recorders did not subscribe'
-        time.sleep(0.05)
-    for stamp, pose in zip(stamps[:2], camera_poses[:2]):
-        pub.publish(_odometry(stamp, pose))
-    time.sleep(2.0)  # for the recorders to take both (generous: the machine may be loaded)
-    assert stop_process(procs[2]) == 0  # Ctrl-C: what was received is written
-    for stamp, pose in zip(stamps[2:], camera_poses[2:]):
-        pub.publish(_odometry(stamp, pose))
-    assert procs[0].wait(30) == 0 and procs[1].wait(30) == 0
+    try:
+        pub = ros.node.create_publisher(Odometry, '/odom', 10)
+        deadline = time.monotonic() + DEADLINE_S
+        while pub.get_subscription_count() < 3:
+            assert time.monotonic() < deadline, 'recorders did not subscribe'
+            time.sleep(0.05)
+        for stamp, pose in zip(stamps[:2], camera_poses[:2]):
+            pub.publish(_odometry(stamp, pose))
+        wait_for_log(tmp_path / 'r3.log', 'message 2 on /odom', procs[2])
+        assert stop_process(procs[2]) == 0  # Ctrl-C: what was received is written
+        for stamp, pose in zip(stamps[2:], camera_poses[2:]):
+            pub.publish(_odometry(stamp, pose))
+        assert procs[0].wait(DEADLINE_S) == 0 and procs[1].wait(DEADLINE_S) == 0
+    finally:
+        for proc in procs:
+            stop_process(proc)
     got = read_trajectory(kitti)
     np.testing.assert_allclose(got.poses, np.concatenate([np.eye(4)[None], camera_poses]), atol=1e-8)
     got = read_trajectory(tum)

@@ -7,15 +7,13 @@ run in their own DDS domain with localhost-only discovery, so they never meet ot
 from __future__ import annotations
 
 import argparse
-import os
-import random
 import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from vift_ros.processes import console_script, isolated_ros_env, start_logged, stop, wait_for_log
+from vift_ros.processes import claim_domain, console_script, isolated_ros_env, start_logged, stop, wait_for_log
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,9 +28,12 @@ def _run(args: list[str], env: dict[str, str], log: Path, timeout: float) -> Non
 
 def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', out: Path = REPO / 'out' / 'demo',
              model: str = 'default', domain: int | None = None) -> Path:
-    """Run the pipeline on ``sequence``; returns the plot path. Logs and files go to ``out``."""
+    """Run the pipeline on ``sequence`` in ROS domain ``domain`` (default: one claimed for the run); returns the plot
+    path. Logs and files go to ``out``."""
+    if domain is None:
+        with claim_domain() as claim:
+            return run_demo(sequence, kitti_root, out, model, claim.domain)
     out.mkdir(parents=True, exist_ok=True)
-    domain = domain if domain is not None else random.Random(os.getpid() ^ int(time.time())).randint(100, 230)
     env = isolated_ros_env(domain)
     frames = sum(1 for line in (kitti_root / 'sequences' / sequence / 'times.txt').read_text().splitlines()
                  if line.strip())

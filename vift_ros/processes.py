@@ -1,15 +1,81 @@
-"""Child processes for the demo and the tests: console scripts of this environment in an isolated DDS domain."""
+"""Child processes for the demo, the bench and the tests: console scripts of this environment, each run in a DDS
+domain of its own.
+
+``claim_domain`` hands out ROS_DOMAIN_IDs machine-wide: an exclusive ``flock`` on one lock file per domain in a
+shared folder, held while the claim lives, so concurrent runs (tests, demo, bench, two pytest sessions, other users)
+never share a domain. Fast DDS listens on 7400 + 250 * domain (+ small offsets): domains above 101 fall in the Linux
+ephemeral port range, where any outgoing connection can take the port first; domain 0 is the ROS default that other
+ROS software on the machine uses. So domains 1-101 only.
+"""
 from __future__ import annotations
 
+import fcntl
 import os
+import random
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Mapping
 from pathlib import Path
+from types import TracebackType
 
-BIN = Path(sys.executable).parent
+DOMAINS = range(1, 102)
+DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vift_ros-domain-locks'
+PACKAGE = 'vift_ros'
+
+
+class DomainClaim:
+    """An exclusive claim on ``domain``; released by :meth:`release`, at the end of a ``with`` block, or at exit."""
+
+    def __init__(self, domain: int, fd: int) -> None:
+        self.domain = domain
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        """Give the domain back (closing the lock file drops the lock); idempotent."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> DomainClaim:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 traceback: TracebackType | None) -> None:
+        self.release()
+
+    def __repr__(self) -> str:
+        return f'DomainClaim(domain={self.domain}, held={self._fd is not None})'
+
+
+def claim_domain(lock_dir: Path = DOMAIN_LOCK_DIR) -> DomainClaim:
+    """Claim a ROS domain in ``DOMAINS`` that no other live claim (any process, any user) holds, trying them in a
+    random order. RuntimeError when every one is held."""
+    try:
+        lock_dir.mkdir(parents=True)
+        os.chmod(lock_dir, 0o1777)  # shared by every user's runs, sticky like /tmp
+    except FileExistsError:
+        pass
+    held, unopened = 0, None
+    for domain in random.Random().sample(DOMAINS, len(DOMAINS)):
+        try:  # read-only is enough for flock, and works on a lock file another user created
+            fd = os.open(lock_dir / f'{domain}.lock', os.O_RDONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
+        except OSError as err:  # e.g. a folder we may not write to, or a symlink planted there: not claimable
+            unopened = err
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            held += 1
+            continue
+        return DomainClaim(domain, fd)
+    detail = f', {len(DOMAINS) - held} cannot be opened ({unopened})' if unopened else ''
+    raise RuntimeError(f'no free ROS domain in {DOMAINS[0]}-{DOMAINS[-1]}: {held} claimed by other runs on this '
+                       f'machine{detail} (lock files in {lock_dir})')
 
 
 def isolated_ros_env(domain: int, base: Mapping[str, str] | None = None) -> dict[str, str]:
@@ -21,11 +87,31 @@ def isolated_ros_env(domain: int, base: Mapping[str, str] | None = None) -> dict
 
 
 def console_script(name: str) -> str:
-    """Path of one of the package's console scripts next to this interpreter."""
-    path = BIN / name
-    if not path.exists():
-        raise FileNotFoundError(f'{path} not found: run `make setup` (the package installs its console scripts)')
-    return str(path)
+    """Path of the executable ``name``: next to this interpreter (a venv), else on PATH, else in the package's ament
+    prefix, ``lib/vift_ros`` (where ``colcon build`` installs the console scripts). FileNotFoundError naming where it
+    looked."""
+    beside = Path(sys.executable).parent / name
+    if beside.is_file() and os.access(beside, os.X_OK):
+        return str(beside)
+    on_path = shutil.which(name)
+    if on_path is not None:
+        return on_path
+    looked = [str(beside.parent), 'PATH']
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    except ImportError:
+        looked.append('the ament index (ament_index_python is not installed)')
+    else:
+        try:
+            installed = Path(get_package_prefix(PACKAGE)) / 'lib' / PACKAGE / name
+        except PackageNotFoundError:
+            looked.append(f'the ament index (no {PACKAGE} on AMENT_PREFIX_PATH)')
+        else:
+            if installed.is_file() and os.access(installed, os.X_OK):
+                return str(installed)
+            looked.append(str(installed.parent))
+    raise FileNotFoundError(f'{name} not found in {", ".join(looked)}: run `make setup`, or `colcon build` and source '
+                            f'install/setup.bash')
 
 
 def start_logged(args: list[str], log: Path, env: Mapping[str, str] | None = None) -> subprocess.Popen:
