@@ -1,0 +1,305 @@
+"""Frame scheduling for the odometry node, without ROS: which frames the model sees, with which IMU rows.
+
+Stamps are int nanoseconds. Images (or, for inertial-only models, steps on the IMU's own clock) become frames in a
+bounded queue; :meth:`FrameScheduler.next` hands them out in order, each with the IMU rows of the interval since the
+previous frame, resampled by an :class:`ImuBuffer`. The rules:
+
+- Duplicate and out-of-order image stamps are dropped; images closer than ``min_frame_interval_ns`` to the last queued
+  one are skipped. A backwards jump larger than ``max_frame_gap_ns`` (a looping bag) restarts the trajectory.
+- A queue longer than ``max_queue`` drops its oldest frames and restarts the window.
+- An image interval above ``max_frame_gap_ns`` or 1.6 times the usual one (a frame lost upstream), an IMU gap above
+  ``imu.max_gap_ns`` or missing IMU inside an interval, and a frame whose IMU does not arrive within
+  ``max_imu_wait_s`` (on the injected clock; the frame is dropped) restart the window.
+- Inertial-only models step every ``inertial_step_samples`` IMU sample periods, counted on the IMU stamps: a lost
+  sample still counts, so it shifts no later step. After an IMU gap the count starts again at the next sample.
+- A window restart continues the pose from the last one (``odom`` stays continuous); a trajectory restart
+  (:meth:`FrameScheduler.reset` or a backwards time jump) starts again at identity.
+
+Drops and restarts are counted in :attr:`FrameScheduler.counts` under stable reason keys and returned as
+:class:`Event` for the log. Not thread-safe: the caller serialises all calls.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vift_ros.inference.imu import (NS_PER_S, SAMPLES_PER_INTERVAL, ImuBuffer, ImuBufferConfig, ImuCoverageError,
+                                    ImuError)
+
+SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a frame was lost upstream
+HISTORY = 20  # recent intervals kept to estimate the usual frame interval and IMU sample period
+MIN_HISTORY = 3  # intervals needed before the estimate is used
+
+
+@dataclass(frozen=True)
+class SchedulerConfig:
+    """Limits of a :class:`FrameScheduler`; ``inertial_step_samples`` None: frames are images."""
+
+    max_queue: int = 5
+    max_frame_gap_ns: int = NS_PER_S // 2
+    min_frame_interval_ns: int = 0
+    max_imu_wait_s: float = 0.5
+    imu: ImuBufferConfig = field(default_factory=ImuBufferConfig)
+    imu_len: int = SAMPLES_PER_INTERVAL
+    inertial_step_samples: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_queue < 1:
+            raise ValueError(f'SchedulerConfig.max_queue must be >= 1, got {self.max_queue}')
+        if self.inertial_step_samples is not None and self.inertial_step_samples < 1:
+            raise ValueError(f'SchedulerConfig.inertial_step_samples must be >= 1 or None, '
+                             f'got {self.inertial_step_samples}')
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """An image (``pixels`` None for an inertial-only step) and the scheduler-clock time it was queued."""
+
+    stamp_ns: int
+    pixels: np.ndarray | None
+    encoding: str
+    received: float
+
+
+@dataclass(frozen=True)
+class Event:
+    """A drop or restart for the log; ``reason`` is the key it is counted under."""
+
+    reason: str
+    message: str
+
+
+@dataclass(frozen=True, eq=False)
+class Step:
+    """Process ``frame``: ``imu`` (imu_len, 6) covers the ``interval_ns`` since the previous frame; ``imu`` None: the
+    frame starts a new window (reset the model first). ``new_trajectory``: the first frame since a trajectory
+    (re)start; ``restart``: why the window restarts at this frame, when that is not an earlier reset."""
+
+    frame: Frame
+    imu: np.ndarray | None
+    interval_ns: int | None
+    new_trajectory: bool
+    restart: Event | None = None
+
+
+@dataclass(frozen=True)
+class Wait:
+    """Nothing to process: ask again after new input, or after ``timeout_s`` (None: only after new input)."""
+
+    timeout_s: float | None
+
+
+@dataclass
+class Counts:
+    """Totals since construction: images skipped on request, frames dropped and restarts, by reason."""
+
+    skipped: int = 0
+    drops: dict[str, int] = field(default_factory=dict)
+    resets: dict[str, int] = field(default_factory=dict)
+
+    def drop(self, reason: str, frames: int = 1) -> None:
+        self.drops[reason] = self.drops.get(reason, 0) + frames
+
+    def restart(self, reason: str) -> None:
+        self.resets[reason] = self.resets.get(reason, 0) + 1
+
+    def copy(self) -> Counts:
+        return Counts(self.skipped, dict(self.drops), dict(self.resets))
+
+
+class FrameScheduler:
+    """Frame queue, IMU buffer, and the window and trajectory rules of the module docstring.
+
+    ``clock`` (seconds, monotonic) stamps queued frames and measures ``max_imu_wait_s``.
+    """
+
+    def __init__(self, config: SchedulerConfig, clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config
+        self.imu = ImuBuffer(config.imu)
+        self.counts = Counts()
+        self._clock = clock
+        self._pending: deque[Frame] = deque()
+        self._last_image_ns: int | None = None
+        self._window_reset: str | None = None  # reason, applied before the next frame
+        self._trajectory_reset: str | None = None
+        self._sample_index = 0  # IMU sample periods counted since the step count started (inertial only)
+        self._sample_periods: deque[float] = deque(maxlen=HISTORY)
+        self._prev_ns: int | None = None  # last frame handed out in the current window
+        self._intervals: deque[int] = deque(maxlen=HISTORY)
+        self._new_trajectory = True
+        self._origin = np.eye(4)  # camera pose at which the current window started
+        self._last_pose = np.eye(4)
+        self.frames_in_trajectory = 0
+        self.warming_up = True
+
+    @property
+    def inertial(self) -> bool:
+        return self.config.inertial_step_samples is not None
+
+    @property
+    def pending(self) -> int:
+        """Frames queued."""
+        return len(self._pending)
+
+    # ------------------------------------------------------------------------------------------------ inputs
+    def add_imu(self, stamp_ns: int, acc: np.ndarray, gyro: np.ndarray) -> list[Event]:
+        """Buffer one IMU sample (vehicle frame); for inertial-only models queue the steps it completes."""
+        events = []
+        last = self.imu.last_stamp
+        if last is not None and last - stamp_ns > self.config.max_frame_gap_ns:
+            self.imu.clear()
+            detail = f'IMU time jumped back {(last - stamp_ns) / NS_PER_S:.3f} s'
+            if self.inertial:  # the IMU is the frame clock
+                events.append(self._restart_inputs('IMU time jumped back', detail))
+            else:
+                events.append(Event('IMU time jumped back', f'{detail}: IMU buffer cleared'))
+            last = None
+        if not self.imu.add(stamp_ns, acc, gyro):
+            return events
+        if self.inertial:
+            for step_ns in self._inertial_steps(stamp_ns, last):
+                events += self._enqueue(Frame(step_ns, None, '', self._clock()))
+        return events
+
+    def add_image(self, stamp_ns: int, pixels: np.ndarray, encoding: str) -> list[Event]:
+        """Queue an image, or drop (duplicate, out-of-order) or skip it (``min_frame_interval_ns``)."""
+        if self.inertial:
+            raise ValueError('an inertial-only scheduler steps on the IMU and takes no images')
+        events = []
+        last = self._last_image_ns
+        if last is not None and stamp_ns <= last:
+            if last - stamp_ns <= self.config.max_frame_gap_ns:
+                reason = 'duplicate stamp' if stamp_ns == last else 'out-of-order stamp'
+                self.counts.drop(reason)
+                return [Event(reason, f'image {stamp_ns} ns dropped: {reason} (last image {last} ns)')]
+            events.append(self._restart_inputs('image time jumped back',
+                                               f'image time jumped back {(last - stamp_ns) / NS_PER_S:.3f} s'))
+            self.imu.discard_after(stamp_ns)  # IMU of the old timeline; the new one may be in already
+        elif last is not None and stamp_ns - last < self.config.min_frame_interval_ns:
+            self.counts.skipped += 1  # rate limiting by request, not a problem
+            return []
+        self._last_image_ns = stamp_ns
+        return events + self._enqueue(Frame(stamp_ns, pixels, encoding, self._clock()))
+
+    def reset(self, reason: str = 'reset service') -> None:
+        """Restart the trajectory at identity before the next frame; queued frames are kept."""
+        self._trajectory_reset = reason
+
+    def restart_window(self, reason: str) -> None:
+        """Restart the window now (e.g. the model failed on the last frame); the pose carries on."""
+        self._restart_window(reason)
+
+    # ------------------------------------------------------------------------------------------------ output
+    def next(self) -> Step | Wait | Event:
+        """The next decision: a frame to process, a wait, or a dropped frame (IMU timeout; ask again at once)."""
+        self._apply_resets()
+        if not self._pending:
+            return Wait(None)
+        frame = self._pending[0]
+        if self._prev_ns is None:
+            return self._hand_out(None)
+        interval = frame.stamp_ns - self._prev_ns
+        if not self.inertial:  # inertial steps are regular by construction; an IMU gap is reported below
+            gap = self._frame_gap(frame.stamp_ns, interval)
+            if gap is not None:
+                self._restart_window(gap.reason)
+                return self._hand_out(None, restart=gap)
+        last_imu = self.imu.last_stamp
+        if last_imu is not None and last_imu >= frame.stamp_ns:
+            try:
+                rows = self.imu.interval_samples(self._prev_ns, frame.stamp_ns, self.config.imu_len)
+            except ImuError as err:
+                reason = 'IMU missing' if isinstance(err, ImuCoverageError) else 'IMU gap'
+                self._restart_window(reason)
+                return self._hand_out(None, restart=Event(reason, f'frame {frame.stamp_ns} ns: {err}; '
+                                                                  'the window restarts'))
+            self.imu.prune(frame.stamp_ns)
+            self._intervals.append(interval)
+            return self._hand_out(rows, interval)
+        waited = self._clock() - frame.received
+        if waited < self.config.max_imu_wait_s:
+            return Wait(self.config.max_imu_wait_s - waited)
+        self._pending.popleft()
+        self.counts.drop('IMU timeout')
+        self._restart_window('IMU timeout')
+        latest = f'latest IMU {last_imu} ns' if last_imu is not None else 'no IMU received'
+        return Event('IMU timeout', f'frame {frame.stamp_ns} ns dropped: IMU did not cover it within max_imu_wait='
+                                    f'{self.config.max_imu_wait_s} s ({latest}); the window restarts')
+
+    def chain(self, window_pose: np.ndarray, warming_up: bool) -> np.ndarray:
+        """Camera pose of a processed frame from its pose in the current window (which starts at identity)."""
+        self._last_pose = self._origin @ np.asarray(window_pose, dtype=np.float64)
+        self.frames_in_trajectory += 1
+        self.warming_up = bool(warming_up)
+        return self._last_pose
+
+    # ------------------------------------------------------------------------------------------------ rules
+    def _inertial_steps(self, stamp_ns: int, previous_ns: int | None) -> list[int]:
+        """Stamps of the steps up to the new sample: every ``inertial_step_samples``-th IMU sample period."""
+        every = self.config.inertial_step_samples
+        dt = None if previous_ns is None else stamp_ns - previous_ns
+        if dt is None or dt > self.config.imu.max_gap_ns:  # first sample, or after a gap: count from here
+            self._sample_index = 0
+            return [stamp_ns]
+        period = float(np.median(self._sample_periods)) if len(self._sample_periods) >= MIN_HISTORY else dt
+        periods = max(1, round(dt / period))  # > 1: samples were lost, they still count
+        self._sample_periods.append(dt / periods)
+        start, self._sample_index = self._sample_index, self._sample_index + periods
+        return [previous_ns + (i - start) * dt // periods for i in range(start + 1, self._sample_index + 1)
+                if i % every == 0]
+
+    def _frame_gap(self, stamp_ns: int, interval: int) -> Event | None:
+        nominal = float(np.median(self._intervals)) if len(self._intervals) >= MIN_HISTORY else None
+        too_long = interval > self.config.max_frame_gap_ns
+        if not too_long and (nominal is None or interval <= SKIPPED_FRAME_RATIO * nominal):
+            return None
+        reason = 'frame gap' if too_long else 'frame skipped'
+        return Event(reason, f'frame {stamp_ns} ns: {interval / NS_PER_S:.3f} s after the previous one ({reason}; '
+                             f'usual interval {(nominal or 0) / NS_PER_S:.3f} s); the window restarts')
+
+    def _enqueue(self, frame: Frame) -> list[Event]:
+        self._pending.append(frame)
+        if len(self._pending) <= self.config.max_queue:
+            return []
+        dropped = len(self._pending) - 1
+        self._pending = deque([frame])
+        self.counts.drop('queue overflow', dropped)
+        self._window_reset = 'queue overflow'
+        return [Event('queue overflow', f'inference is behind: dropped the {dropped} oldest queued frames '
+                                        f'(max_queue={self.config.max_queue}); the window restarts')]
+
+    def _restart_inputs(self, reason: str, detail: str) -> Event:
+        """A backwards time jump: forget queued frames and restart the trajectory."""
+        self._pending.clear()
+        self._last_image_ns = None
+        self._trajectory_reset = reason
+        return Event(reason, f'{detail}: trajectory restarts')
+
+    def _apply_resets(self) -> None:
+        if self._trajectory_reset is not None:
+            reason, self._trajectory_reset, self._window_reset = self._trajectory_reset, None, None
+            self._restart_window(reason)
+            self._origin = self._last_pose = np.eye(4)
+            self.frames_in_trajectory = 0
+            self._intervals.clear()
+            self._new_trajectory = True
+        elif self._window_reset is not None:
+            reason, self._window_reset = self._window_reset, None
+            self._restart_window(reason)
+
+    def _restart_window(self, reason: str) -> None:
+        self._prev_ns = None
+        self._origin = self._last_pose
+        self.warming_up = True
+        self.counts.restart(reason)
+
+    def _hand_out(self, imu: np.ndarray | None, interval_ns: int | None = None, restart: Event | None = None) -> Step:
+        frame = self._pending.popleft()
+        self._prev_ns = frame.stamp_ns
+        step = Step(frame, imu, interval_ns, self._new_trajectory, restart)
+        self._new_trajectory = False
+        return step
