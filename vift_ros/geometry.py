@@ -105,6 +105,10 @@ def matrix_to_quaternion(rot: np.ndarray) -> np.ndarray:
     return quat.reshape(r.shape[:-2] + (4,))
 
 
+# T_BASE_CAMERA_KITTI as [x, y, z, qx, qy, qz, qw]: the node's default camera_extrinsic, vift_record's --extrinsic.
+EXTRINSIC_BASE_CAMERA_KITTI = (0.0, 0.0, 0.0, *matrix_to_quaternion(R_BASE_CAMERA_KITTI).tolist())
+
+
 def quaternion_to_matrix(quat: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4) ``(x, y, z, w)`` (normalised here) to rotation matrices (..., 3, 3)."""
     q = np.asarray(quat, dtype=np.float64)

@@ -26,10 +26,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from vift_ros.eval.trajectory import write_kitti, write_tum
-from vift_ros.geometry import T_BASE_CAMERA_KITTI, base_to_camera, matrix_to_quaternion
+from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, base_to_camera
 from vift_ros.ros.conversions import NS_PER_S, extrinsic_to_matrix, odometry_to_matrix
-
-DEFAULT_EXTRINSIC = [0.0, 0.0, 0.0, *matrix_to_quaternion(T_BASE_CAMERA_KITTI[:3, :3]).tolist()]
 
 
 @dataclass
@@ -71,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--format', choices=('kitti', 'tum'), default='kitti', help='file format (default kitti)')
     parser.add_argument('--frame', choices=('camera', 'base'), default='camera',
                         help='camera: KITTI camera convention, as poses/XX.txt (default); base: odom -> base_link')
-    parser.add_argument('--extrinsic', type=float, nargs=7, default=DEFAULT_EXTRINSIC,
+    parser.add_argument('--extrinsic', type=float, nargs=7, default=list(EXTRINSIC_BASE_CAMERA_KITTI),
                         metavar=('X', 'Y', 'Z', 'QX', 'QY', 'QZ', 'QW'),
                         help="camera optical frame in base_link, as the node's camera_extrinsic (default KITTI)")
     parser.add_argument('--count', type=int, metavar='N', help='stop after N messages')
