@@ -38,10 +38,16 @@ class StepResult:
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
-    """``'auto'`` -> CUDA when available, else CPU; anything else as ``torch.device``."""
+    """``'auto'`` -> CUDA when available, else CPU; anything else as ``torch.device``.
+
+    Raises ValueError for a CUDA device when torch sees none.
+    """
     if device == 'auto':
         return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
-    return torch.device(device)
+    resolved = torch.device(device)
+    if resolved.type == 'cuda' and not torch.cuda.is_available():
+        raise ValueError(f"device={str(device)!r} but torch sees no CUDA device; use device 'cpu' or 'auto'")
+    return resolved
 
 
 def imu_tensor(imu: np.ndarray | torch.Tensor, rows: int, what: str = 'imu') -> torch.Tensor:
