@@ -14,7 +14,7 @@ from vift_ros.model import (VIFT, CheckpointError, VIFTConfig, load_checkpoint, 
                             save_checkpoint)
 from vift_ros.model import checkpoint as checkpoint_module
 
-POSE_NET = {  # VSVIO's LSTM pose head and policy net: present in the file, not used by VIFT (VIFT_FACTS section 3)
+POSE_NET = {  # VSVIO's LSTM pose head and policy net: present in the file, not used by VIFT (docs/conventions.md §3)
     'Pose_net.rnn.weight_ih_l0': (4096, 768), 'Pose_net.rnn.weight_hh_l0': (4096, 1024),
     'Pose_net.rnn.bias_ih_l0': (4096,), 'Pose_net.rnn.bias_hh_l0': (4096,),
     'Pose_net.rnn.weight_ih_l1': (4096, 1024), 'Pose_net.rnn.weight_hh_l1': (4096, 1024),

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.model.vift import conv_output_size, positional_encoding
 
-CONVS = {  # VIFT_FACTS section 3: conv weight shapes of the image encoder
+CONVS = {  # docs/conventions.md §3: conv weight shapes of the image encoder
     'conv1': (64, 6, 7, 7), 'conv2': (128, 64, 5, 5), 'conv3': (256, 128, 5, 5), 'conv3_1': (256, 256, 3, 3),
     'conv4': (512, 256, 3, 3), 'conv4_1': (512, 512, 3, 3), 'conv5': (512, 512, 3, 3), 'conv5_1': (512, 512, 3, 3),
     'conv6': (1024, 512, 3, 3),

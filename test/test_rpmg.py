@@ -1,4 +1,4 @@
-"""RPMG: forward = SVD projection, backward = the formulas of VIFT_FACTS section 5 written out in numpy."""
+"""RPMG: forward = SVD projection, backward = the formulas of docs/conventions.md §5 written out in numpy."""
 from __future__ import annotations
 
 import numpy as np

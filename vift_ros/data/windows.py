@@ -1,4 +1,4 @@
-"""Training windows over KITTI sequences, exactly as upstream slices them (VIFT_FACTS §7, §8).
+"""Training windows over KITTI sequences, exactly as upstream slices them (docs/conventions.md §7, §8).
 
 A window of ``S`` latents starts at frame ``i`` for ``i in range(N_frames - (S + 1))`` (upstream skips the last
 possible start) and holds images ``i .. i+S``, IMU rows ``10 i .. 10 (i+S)`` (``10 S + 1`` rows) and the ground-truth

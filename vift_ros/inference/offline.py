@@ -1,7 +1,7 @@
 """VIFT's offline test protocol on a whole sequence, and the same sequence fed through :class:`StreamingVIO`.
 
 ``run_vift_protocol`` follows VIFT's ``KITTI_tester_latent.test_one_path`` with ``use_history_in_eval`` (the paper
-setting) over ``data_partition``'s windows (VIFT_FACTS §4 "Inference"):
+setting) over ``data_partition``'s windows (docs/conventions.md §4, "Inference"):
 
 - the sequence is cut into windows of ``window + 1`` images with stride ``window`` (consecutive windows share one
   image); the last window holds whatever is left (2 to ``window + 1`` images), as ``data_partition`` does;

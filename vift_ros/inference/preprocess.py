@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-IMAGE_SIZE = (256, 512)  # (height, width), VIFT_FACTS §1
+IMAGE_SIZE = (256, 512)  # (height, width), docs/conventions.md §1
 ENCODINGS = {'rgb8': 3, 'bgr8': 3, 'mono8': 1, 'rgba8': 4, 'bgra8': 4}
 
 

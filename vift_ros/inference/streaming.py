@@ -3,8 +3,8 @@
 Each new frame is paired with the previous one and encoded once (``VIFT.encode_sequence``); its latent joins a
 rolling window of ``window`` latents; the pose transformer runs on the window and the output at the newest position
 is the relative pose of the new interval (:func:`rolling_poses`). The model is causal, so while the window fills
-this equals VIFT's first-window outputs, and once it is full it is VIFT's stride-1 history protocol (VIFT_FACTS §4
-"Inference").
+this equals VIFT's first-window outputs, and once it is full it is VIFT's stride-1 history protocol (docs/conventions.md
+§4, "Inference").
 """
 from __future__ import annotations
 

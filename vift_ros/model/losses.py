@@ -1,4 +1,4 @@
-"""VIFT's pose losses (VIFT_FACTS.md section 6) and the data-balancing weights of the KITTI dataset (section 7).
+"""VIFT's pose losses (docs/conventions.md §6) and the data-balancing weights of the KITTI dataset (§7).
 
 Every loss takes ``poses, gts`` (B, S, 6) [rx, ry, rz, tx, ty, tz] and optional per-sample ``weights`` (B,) or (B, 1);
 ``weights=None`` is the unweighted reduction VIFT uses for validation.

@@ -1,6 +1,6 @@
 """Regularized Projective Manifold Gradient (RPMG, Chen et al. CVPR 2022) for the 9-D rotation representation.
 
-Forward: symmetric orthogonalisation (SVD projection onto SO(3)). Backward (VIFT_FACTS.md section 5): one Riemannian
+Forward: symmetric orthogonalisation (SVD projection onto SO(3)). Backward (docs/conventions.md §5): one Riemannian
 gradient step of size ``tau`` gives a goal rotation, the raw 9-D output is pulled towards its closest pre-image of the
 goal, regularised by ``lam``. Runs on the input's device (CPU or CUDA) and dtype; upstream is CUDA-only.
 """

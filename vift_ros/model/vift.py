@@ -1,6 +1,6 @@
 """The VIFT networks: Visual-Selective-VIO's image and inertial encoders and VIFT's causal pose transformer.
 
-Layer for layer as the public code (VIFT_FACTS.md sections 1-4), with submodule names chosen so that
+Layer for layer as the public code (docs/conventions.md §1-§4), with submodule names chosen so that
 ``model.feature_net.state_dict()`` has exactly the Visual-Selective-VIO ``Feature_net.*`` keys without the prefix and
 ``model.pose_net.state_dict()`` exactly the VIFT Lightning ``net.*`` keys without the prefix.
 """

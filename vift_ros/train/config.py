@@ -17,9 +17,9 @@ TEST_SEQUENCES = ('05', '07', '10')
 class TrainConfig:
     """Everything a training run depends on (saved in every checkpoint and in ``config.json``).
 
-    Defaults are the paper's recipe (VIFT_FACTS §6, §7, §11): AdamW lr 1e-4, betas (0.9, 0.999), weight decay 0.01,
-    cosine annealing with warm restarts every 25 epochs (stepped per epoch), batch 128, 200 epochs, L1 + RPMG with
-    rotation weight 40 (tau 1/4, lambda 0.01), windows of 10 latents (11 images), seed 42.
+    Defaults are the paper's recipe (docs/conventions.md §6, §7, §11): AdamW lr 1e-4, betas (0.9, 0.999), weight
+    decay 0.01, cosine annealing with warm restarts every 25 epochs (stepped per epoch), batch 128, 200 epochs,
+    L1 + RPMG with rotation weight 40 (tau 1/4, lambda 0.01), windows of 10 latents (11 images), seed 42.
     """
 
     mode: str = 'latent'
