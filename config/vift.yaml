@@ -24,7 +24,7 @@ vift_node:
     max_imu_wait: 0.5
     max_imu_gap: 0.05
     max_frame_gap: 0.5
-    imu_samples_per_step: 10     # inertial-only checkpoints: IMU messages per step
+    inertial_step_samples: 10    # inertial-only checkpoints: IMU sample periods per step (on the IMU stamps)
     min_frame_interval: 0.0      # skip images closer than this [s]; ~0.09 for cameras faster than 10 Hz
     max_queue: 5
     pose_covariance_diagonal: [0.001, 0.001, 0.001, 1.0e-05, 1.0e-05, 1.0e-05]

@@ -1,0 +1,102 @@
+"""vift_node's ``/diagnostics`` status: input and output rates, drops and restarts by reason, latency, level, message.
+
+Level and message: WARN ``waiting for data: nothing on TOPIC`` while a needed input has been silent for
+``STALE_INPUT_S``; WARN ``degraded: REASON xN, ...`` when frames were dropped or the window restarted since the last
+message; else OK ``warming up`` (window filling) or ``tracking``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+from vift_ros.inference.scheduler import Counts, FrameScheduler
+
+STALE_INPUT_S = 5.0
+
+
+@dataclass
+class Period:
+    """What the node received and published since the last diagnostics message."""
+
+    inputs: dict[str, int] = field(default_factory=dict)  # 'image' / 'imu' -> messages
+    odom: int = 0
+    latency_s: list[tuple[float, float]] = field(default_factory=list)  # (inference, receipt to publish)
+
+
+def _since(now: dict[str, int], before: dict[str, int]) -> dict[str, int]:
+    return {k: v - before.get(k, 0) for k, v in now.items() if v > before.get(k, 0)}
+
+
+class NodeDiagnostics:
+    """Counters of the node, turned into one ``DiagnosticArray`` per period with the scheduler's counts.
+
+    ``topics`` maps the inputs the node needs (``'image'``, ``'imu'``) to their topic names; times are seconds of one
+    monotonic clock. Not thread-safe: the node calls it under its lock.
+    """
+
+    def __init__(self, name: str, topics: dict[str, str], model: str, modality: str, now: float) -> None:
+        self._name = name
+        self._topics = topics
+        self._fixed = {'model': model, 'modality': modality}
+        self._last_input: dict[str, float] = {}
+        self._period = Period()
+        self._period_start = now
+        self._reported = Counts()  # scheduler totals at the last message
+        self.frames_published = 0
+
+    def received(self, kind: str, now: float) -> None:
+        """One message on input ``kind`` ('image' or 'imu')."""
+        self._last_input[kind] = now
+        self._period.inputs[kind] = self._period.inputs.get(kind, 0) + 1
+
+    def published(self, inference_s: float, receipt_to_publish_s: float) -> None:
+        self.frames_published += 1
+        self._period.odom += 1
+        self._period.latency_s.append((inference_s, receipt_to_publish_s))
+
+    def report(self, now: float, scheduler: FrameScheduler) -> DiagnosticArray:
+        """The status of the period that ends now (the header stamp is left to the caller)."""
+        period, self._period = self._period, Period()
+        elapsed = max(now - self._period_start, 1e-9)
+        self._period_start = now
+        totals = scheduler.counts
+        drops, resets = _since(totals.drops, self._reported.drops), _since(totals.resets, self._reported.resets)
+        self._reported = totals.copy()
+        level, message = self._classify(now, drops, resets, scheduler.warming_up)
+        values = {
+            'image_rate_hz': f'{period.inputs.get("image", 0) / elapsed:.2f}',
+            'imu_rate_hz': f'{period.inputs.get("imu", 0) / elapsed:.2f}',
+            'odom_rate_hz': f'{period.odom / elapsed:.2f}',
+            'queued_frames': str(scheduler.pending),
+            'frames_published': str(self.frames_published),
+            'dropped_frames': str(sum(totals.drops.values())),
+            'skipped_frames': str(totals.skipped),
+            'drops': ', '.join(f'{k}: {v}' for k, v in sorted(totals.drops.items())) or 'none',
+            'resets': ', '.join(f'{k}: {v}' for k, v in sorted(totals.resets.items())) or 'none',
+            'imu_rejected_non_finite': str(scheduler.imu.counters.rejected_non_finite),
+            'imu_rejected_out_of_order': str(scheduler.imu.counters.rejected_out_of_order),
+        }
+        if period.latency_s:
+            lat = np.asarray(period.latency_s)
+            values.update({'inference_latency_ms_mean': f'{1e3 * lat[:, 0].mean():.1f}',
+                           'inference_latency_ms_max': f'{1e3 * lat[:, 0].max():.1f}',
+                           'receipt_to_publish_ms_mean': f'{1e3 * lat[:, 1].mean():.1f}'})
+        values.update(self._fixed)
+        status = DiagnosticStatus(level=level, name=f'{self._name}: odometry', message=message, hardware_id='vift',
+                                  values=[KeyValue(key=k, value=v) for k, v in values.items()])
+        return DiagnosticArray(status=[status])
+
+    def _classify(self, now: float, drops: dict[str, int], resets: dict[str, int],
+                  warming_up: bool) -> tuple[bytes, str]:
+        silent = [topic for kind, topic in self._topics.items()
+                  if kind not in self._last_input or now - self._last_input[kind] > STALE_INPUT_S]
+        if silent:
+            return DiagnosticStatus.WARN, 'waiting for data: nothing on ' + ', '.join(silent)
+        problems = {**drops, **{f'reset ({k})': v for k, v in resets.items()}}
+        if problems:
+            return DiagnosticStatus.WARN, 'degraded: ' + ', '.join(f'{k} x{v}' for k, v in sorted(problems.items()))
+        if warming_up:
+            return DiagnosticStatus.OK, 'warming up'
+        return DiagnosticStatus.OK, 'tracking'

@@ -1,0 +1,189 @@
+"""vift_node's ROS parameters: the schema (name, default, description), validation, declaration, ``--help`` text."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI
+from vift_ros.inference.imu import NS_PER_S, ImuBufferConfig
+from vift_ros.inference.scheduler import SchedulerConfig
+from vift_ros.ros.conversions import extrinsic_to_matrix
+
+QOS_CHOICES = ('sensor_data', 'reliable')
+DEVICES = ('auto', 'cpu', 'cuda')
+
+
+class NodeSetupError(RuntimeError):
+    """The node cannot start: bad parameter, unloadable model, unavailable device."""
+
+
+def _param(default: Any, description: str) -> Any:
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata={'description': description})
+    return field(default=default, metadata={'description': description})
+
+
+@dataclass
+class NodeConfig:
+    """Every ROS parameter of vift_node (name, default, description); declared and logged at start-up."""
+
+    model_path: str = _param('default', "checkpoint: 'default' (the packaged model), a file path, or 'random' "
+                                        "(seeded random paper-size weights: tests and benchmarks only)")
+    device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
+    num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores)')
+    image_topic: str = _param('/camera/image_raw', 'sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)')
+    imu_topic: str = _param('/imu/data', 'sensor_msgs/Imu input (linear_acceleration with gravity, angular_velocity)')
+    odom_topic: str = _param('/odom', 'nav_msgs/Odometry output, one per processed frame after the first')
+    odom_frame: str = _param('odom', 'header.frame_id of the odometry (the base frame at the first frame)')
+    base_frame: str = _param('base_link', 'child_frame_id of the odometry (REP-103: x forward, y left, z up)')
+    camera_extrinsic: list = _param(list(EXTRINSIC_BASE_CAMERA_KITTI),
+                                    'pose of the camera optical frame in base_frame, [x, y, z, qx, qy, qz, qw]; '
+                                    'default: camera at the base origin looking forward (KITTI)')
+    imu_orientation: list = _param([0.0, 0.0, 0.0, 1.0],
+                                   'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
+                                   'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
+    image_qos: str = _param('sensor_data', "image subscription reliability: 'sensor_data' (best effort, receives "
+                                           "from any publisher) or 'reliable'")
+    image_queue_depth: int = _param(5, 'image subscription KEEP_LAST depth')
+    imu_qos: str = _param('reliable', "IMU subscription reliability: 'reliable' or 'sensor_data' (needed for "
+                                      "best-effort IMU publishers)")
+    imu_queue_depth: int = _param(1000, 'IMU subscription KEEP_LAST depth (covers seconds of IMU)')
+    window_size: int = _param(0, 'latents in the rolling window; 0 = the checkpoint value (32 packaged, 10 VIFT)')
+    imu_buffer_sec: float = _param(10.0, 'IMU history kept [s]')
+    max_imu_wait: float = _param(0.5, 'longest wait for the IMU to cover an image [s, wall time]; then it is dropped')
+    max_imu_gap: float = _param(0.05, 'largest IMU gap interpolated across inside a frame interval [s]; larger gaps '
+                                      'restart the window')
+    max_frame_gap: float = _param(0.5, 'frame interval above which the window restarts, and backwards time jump '
+                                       'above which the trajectory restarts [s]')
+    inertial_step_samples: int = _param(10, 'inertial-only models: one step per this many IMU sample periods, '
+                                            'counted on the IMU stamps so that a lost message shifts no later step '
+                                            '(10 = 10 Hz frames from a 100 Hz IMU, as trained)')
+    min_frame_interval: float = _param(0.0, 'images closer than this to the last used one are skipped [s]; VIFT '
+                                            'was trained on 10 Hz frames, so use ~0.09 for faster cameras')
+    max_queue: int = _param(5, 'frames waiting for inference; beyond it the oldest are dropped and the window restarts')
+    pose_covariance_diagonal: list = _param([1e-3, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5],
+                                            'pose variance added per frame [m^2 x3, rad^2 x3] (x y z roll pitch yaw)')
+    twist_covariance_diagonal: list = _param([0.04, 0.04, 0.04, 1e-3, 1e-3, 1e-3],
+                                             'twist variance [(m/s)^2 x3, (rad/s)^2 x3]')
+    warmup_covariance_scale: float = _param(100.0, 'covariance multiplier while the window is filling')
+    publish_tf: bool = _param(True, 'broadcast odom_frame -> base_frame on /tf (needs tf2_ros)')
+    path_max_size: int = _param(1024, 'poses kept in ~/path')
+    diagnostics_period: float = _param(1.0, '/diagnostics publishing period [s, wall time]')
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first parameter with a bad value."""
+        def bad(name: str, expected: str) -> ValueError:
+            return ValueError(f'parameter {name}={getattr(self, name)!r}: expected {expected}')
+        if self.device not in DEVICES:
+            raise bad('device', ' | '.join(DEVICES))
+        for name in ('image_qos', 'imu_qos'):
+            if getattr(self, name) not in QOS_CHOICES:
+                raise bad(name, ' | '.join(QOS_CHOICES))
+        for name in ('image_queue_depth', 'imu_queue_depth', 'max_queue', 'path_max_size', 'inertial_step_samples'):
+            if getattr(self, name) < 1:
+                raise bad(name, 'an integer >= 1')
+        if self.num_threads < 0:
+            raise bad('num_threads', '0 (torch default) or a positive integer')
+        if self.window_size < 0:
+            raise bad('window_size', '0 (checkpoint value) or a positive integer')
+        if not (np.isfinite(self.min_frame_interval) and self.min_frame_interval >= 0):
+            raise bad('min_frame_interval', 'a number >= 0')
+        quat = np.asarray(self.imu_orientation, dtype=np.float64)
+        if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
+            raise bad('imu_orientation', '4 finite numbers [qx, qy, qz, qw], not all zero')
+        for name in ('imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap', 'diagnostics_period',
+                     'warmup_covariance_scale'):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise bad(name, 'a positive number')
+        for name in ('pose_covariance_diagonal', 'twist_covariance_diagonal'):
+            value = np.asarray(getattr(self, name), dtype=np.float64)
+            if value.shape != (6,) or not np.all(np.isfinite(value)) or np.any(value <= 0):
+                raise bad(name, '6 positive finite numbers')
+        for name in ('image_topic', 'imu_topic', 'odom_topic', 'odom_frame', 'base_frame'):
+            if not getattr(self, name):
+                raise bad(name, 'a non-empty name')
+        try:
+            extrinsic_to_matrix(self.camera_extrinsic)
+        except ValueError as err:
+            raise ValueError(f'parameter camera_extrinsic: {err}') from None
+
+    def scheduler(self, imu_len: int, inertial: bool) -> SchedulerConfig:
+        """The frame scheduler's limits from these parameters (stamps in int ns)."""
+        def ns(seconds: float) -> int:
+            return round(seconds * NS_PER_S)
+        return SchedulerConfig(
+            max_queue=self.max_queue, max_frame_gap_ns=ns(self.max_frame_gap),
+            min_frame_interval_ns=ns(self.min_frame_interval), max_imu_wait_s=self.max_imu_wait,
+            imu=ImuBufferConfig(horizon_ns=ns(self.imu_buffer_sec), max_gap_ns=ns(self.max_imu_gap)),
+            imu_len=imu_len, inertial_step_samples=self.inertial_step_samples if inertial else None)
+
+
+def parameter_table() -> list[tuple[str, Any, str]]:
+    """``(name, default, description)`` of every parameter, in declaration order."""
+    defaults = NodeConfig()
+    return [(f.name, getattr(defaults, f.name), f.metadata['description']) for f in dataclasses.fields(NodeConfig)]
+
+
+def _type_name(default: Any) -> str:
+    if isinstance(default, list):
+        return f'a list of {len(default)} numbers'
+    return {bool: 'true or false', int: 'an integer', float: 'a number', str: 'a string'}[type(default)]
+
+
+def _coerce(value: Any, default: Any) -> Any:
+    """``value`` as the type of ``default`` (ints are accepted for floats); TypeError when it does not fit."""
+    def number(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(v)
+        return float(v)
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple)) or len(value) != len(default):
+            raise TypeError(value)
+        return [number(v) for v in value]
+    if isinstance(default, float):
+        return number(value)
+    if type(value) is not type(default):
+        raise TypeError(value)
+    return value
+
+
+def qos_profile(kind: str, depth: int) -> QoSProfile:
+    """The subscription QoS of an ``image_qos`` / ``imu_qos`` value (one of ``QOS_CHOICES``)."""
+    reliability = ReliabilityPolicy.BEST_EFFORT if kind == 'sensor_data' else ReliabilityPolicy.RELIABLE
+    return QoSProfile(depth=depth, reliability=reliability)
+
+
+def declare_parameters(node: Node) -> NodeConfig:
+    """Declare every parameter on ``node`` (read-only, with its description) and return the checked values."""
+    values = {}
+    for name, default, description in parameter_table():
+        # Dynamic typing so that `max_imu_wait: 1` or `-p max_imu_wait:=1` (integers) work for float parameters;
+        # values are checked and converted against the default's type here instead.
+        descriptor = ParameterDescriptor(description=description, read_only=True, dynamic_typing=True)
+        value = node.declare_parameter(name, default, descriptor).value
+        try:
+            values[name] = _coerce(value, default)
+        except TypeError:
+            raise NodeSetupError(f'parameter {name}={value!r}: expected {_type_name(default)}') from None
+    config = NodeConfig(**values)
+    try:
+        config.validate()
+    except ValueError as err:
+        raise NodeSetupError(str(err)) from None
+    return config
+
+
+def help_epilog() -> str:
+    """The parameter list, topics and service, for ``vift_node --help``."""
+    rows = [f'  {name} (default {default!r})\n      {description}' for name, default, description in parameter_table()]
+    return ('ROS parameters (set with --ros-args -p name:=value or --params-file config/vift.yaml):\n'
+            + '\n'.join(rows)
+            + '\n\nTopics: subscribes image_topic, imu_topic; publishes odom_topic (nav_msgs/Odometry), ~/path, '
+              '/diagnostics, /tf (publish_tf). Service: ~/reset (std_srvs/Trigger).')
