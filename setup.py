@@ -22,7 +22,6 @@ setup(
     maintainer_email='vift_ros@example.com',
     description='VIFT deep visual-inertial odometry as a ROS 2 node, with KITTI tools.',
     license='MIT',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'vift_node = vift_ros.ros.node:main',

@@ -1,9 +1,11 @@
-"""The `colcon build` / `ros2 run` layout, the console scripts, and the launch file."""
+"""The `colcon build` / `ros2 run` layout (with the packaged model), the console scripts, the launch file, and the
+figures that the model card and the README quote from the packaged checkpoint."""
 from __future__ import annotations
 
 import ast
 import os
 import py_compile
+import re
 import shutil
 import subprocess
 import sys
@@ -12,8 +14,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from ros_harness import BIN, stop_process, wait_for_log
-from vift_ros.model import VIFT, VIFTConfig, save_checkpoint
+from vift_ros.eval.run import format_tables
+from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model, save_checkpoint
+from vift_ros.processes import console_script, isolated_ros_env, start_logged, stop, wait_for_log
 from vift_ros.ros.node import parameter_table
 
 PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'vift_ros', 'launch', 'config')
@@ -31,25 +34,37 @@ def _console_scripts(repo_root: Path) -> dict[str, str]:
 
 @pytest.fixture(scope='module')
 def colcon_install(repo_root, tmp_path_factory) -> Path:
-    """`colcon build` of a copy of the package in a temporary workspace; returns the install base."""
+    """`colcon build` of a copy of the package (packaged model included) in a temporary workspace; returns the
+    install base. colcon runs on this interpreter (`python -m colcon`, as the README's full install does), so the
+    installed console scripts start with it."""
     ws = tmp_path_factory.mktemp('ws')
     src = ws / 'src' / 'vift_ros'
     src.mkdir(parents=True)
-    ignore = shutil.ignore_patterns('__pycache__', '*.pt')
+    ignore = shutil.ignore_patterns('__pycache__')
     for name in PACKAGE_FILES:
         path = repo_root / name
         (shutil.copytree(path, src / name, ignore=ignore) if path.is_dir() else shutil.copy2(path, src / name))
-    result = subprocess.run([str(BIN / 'colcon'), 'build', '--base-paths', 'src', '--build-base', 'build',
+    result = subprocess.run([sys.executable, '-m', 'colcon', 'build', '--base-paths', 'src', '--build-base', 'build',
                              '--install-base', 'install'], cwd=ws, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
     return ws / 'install'
 
 
 def _installed_env(install: Path) -> dict[str, str]:
-    """What `source install/setup.bash` sets for this package: the ament prefix and its site-packages."""
+    """What `source install/setup.bash` adds for this package: its ament prefix and site-packages, in front of the
+    underlay's (an apt ROS's /opt/ros/jazzy, where there is one)."""
     prefix = install / 'vift_ros'
     site = prefix / 'lib' / f'python{sys.version_info.major}.{sys.version_info.minor}' / 'site-packages'
-    return {**os.environ, 'AMENT_PREFIX_PATH': str(prefix), 'PYTHONPATH': str(site), 'PYTHONUNBUFFERED': '1'}
+
+    def prepend(name: str, value: Path) -> str:
+        return os.pathsep.join([str(value)] + [p for p in os.environ.get(name, '').split(os.pathsep) if p])
+
+    return {**os.environ, 'AMENT_PREFIX_PATH': prepend('AMENT_PREFIX_PATH', prefix),
+            'PYTHONPATH': prepend('PYTHONPATH', site), 'PYTHONUNBUFFERED': '1'}
+
+
+def _installed_site(install: Path) -> Path:
+    return install / 'vift_ros' / 'lib' / f'python{sys.version_info.major}.{sys.version_info.minor}' / 'site-packages'
 
 
 def test_colcon_install_tree_has_the_ament_layout(colcon_install) -> None:
@@ -60,6 +75,9 @@ def test_colcon_install_tree_has_the_ament_layout(colcon_install) -> None:
     for exe in ('vift_node', 'vift_replay', 'vift_record', 'vift_eval', 'vift_kitti_to_bag'):
         path = prefix / 'lib' / 'vift_ros' / exe
         assert path.is_file() and os.access(path, os.X_OK), path
+    installed = _installed_site(colcon_install) / 'vift_ros' / 'models'
+    assert (installed / 'default.pt').read_bytes() == default_model_path().read_bytes()
+    assert (installed / 'README.md').is_file()
 
 
 def test_ros2_run_finds_and_starts_the_node(colcon_install, ros_domain, tmp_path) -> None:
@@ -81,22 +99,42 @@ def test_ros2_run_finds_and_starts_the_node(colcon_install, ros_domain, tmp_path
     torch.manual_seed(0)
     ckpt = save_checkpoint(tmp_path / 'inertial.pt', VIFT(VIFTConfig.inertial()))
     log = tmp_path / 'node.log'
-    with open(log, 'wb') as handle:
-        proc = subprocess.Popen([str(exe), '--ros-args', '-p', f'model_path:={ckpt}', '-p', 'device:=cpu'],
-                                env=env, cwd=tmp_path, stdout=handle, stderr=subprocess.STDOUT)
+    proc = start_logged([str(exe), '--ros-args', '-p', f'model_path:={ckpt}', '-p', 'device:=cpu'], log,
+                        isolated_ros_env(ros_domain, env))
     try:
         text = wait_for_log(log, 'modality=inertial', proc)
     finally:
-        assert stop_process(proc) == 0
+        assert stop(proc) == 0
     assert f"model_path: '{ckpt}'" in text
     for name, _, _ in parameter_table():  # every parameter logged once at start-up
         assert text.count(f'\n  {name}: ') == 1, name
 
 
+def test_installed_node_starts_on_the_packaged_default_model_and_stops_on_sigint(colcon_install, ros_domain,
+                                                                                   tmp_path) -> None:
+    """`ros2 run vift_ros vift_node` with model_path:=default: the install tree's own copy of default.pt."""
+    env = isolated_ros_env(ros_domain, _installed_env(colcon_install))
+    probe = subprocess.run([sys.executable, '-c', 'from vift_ros.model import default_model_path as p; print(p())'],
+                           env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert probe.returncode == 0, probe.stderr
+    assert Path(probe.stdout.strip()) == _installed_site(colcon_install) / 'vift_ros' / 'models' / 'default.pt'
+    exe = colcon_install / 'vift_ros' / 'lib' / 'vift_ros' / 'vift_node'
+    log = tmp_path / 'node.log'
+    proc = start_logged([str(exe), '--ros-args', '-p', 'model_path:=default', '-p', 'device:=cpu'], log, env)
+    try:
+        wait_for_log(log, "model 'default': modality=inertial, window=32 latents, device=cpu", proc, timeout=120)
+        wait_for_log(log, 'inertial-only model: images are not used', proc, timeout=60)  # subscribed: spinning
+    finally:
+        code = stop(proc)
+    text = log.read_text(errors='replace')
+    assert code == 0, text
+    assert "model_path: 'default'" in text and 'Traceback' not in text, text
+
+
 @pytest.mark.parametrize('script', ['vift_node', 'vift_replay', 'vift_record'])
 def test_console_script_help(script: str, repo_root) -> None:
     assert script in _console_scripts(repo_root)
-    result = subprocess.run([str(BIN / script), '--help'], capture_output=True, text=True, timeout=60)
+    result = subprocess.run([console_script(script), '--help'], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and result.stdout.startswith(f'usage: {script}')
     wrapper = subprocess.run([sys.executable, str(repo_root / 'tools' / f'{script}.py'), '--help'],
                              capture_output=True, text=True, timeout=60)
@@ -129,3 +167,35 @@ def test_readme_node_section_documents_every_parameter(repo_root) -> None:
     section = text[text.index('<!-- section:node -->'):text.index('<!-- /section:node -->')]
     for name, _, _ in parameter_table():
         assert f'| `{name}` |' in section, name
+
+
+def _section(text: str, name: str) -> str:
+    return text[text.index(f'<!-- section:{name} -->'):text.index(f'<!-- /section:{name} -->')]
+
+
+def test_model_card_and_readme_figures_come_from_the_packaged_checkpoint(repo_root) -> None:
+    """Every figure the card and the README quote about default.pt is what its metadata (or the model) says."""
+    meta = torch.load(default_model_path(), weights_only=True)['metadata']
+    card = ' '.join((repo_root / 'vift_ros' / 'models' / 'README.md').read_text().split())
+    readme = (repo_root / 'README.md').read_text()
+    params = sum(p.numel() for p in load_model('default').parameters())
+    epochs, ran, best = meta['train_config']['epochs'], meta['epochs_trained'], meta['best_epoch'] + 1
+    for figure in (f'{params:,} parameters', f'{meta["data"]["train_windows"]:,} training windows',
+                   f'{meta["data"]["val_windows"]:,} validation windows', f'{ran} of the {epochs} scheduled epochs',
+                   f'epoch {best} (validation t_rel {meta["val"]["val_t_rel"]:.2f} %, r_rel '
+                   f'{meta["val"]["val_r_rel"]:.2f} °/100 m)', f'{meta["training_wall_minutes"]:.1f} min wall'):
+        assert figure in card, figure
+    streamed = meta['test']['sequences']
+    quoted = re.findall(r'(\d\d) (?:t_rel )?(\d+\.\d\d) %, (?:r_rel )?(\d+\.\d\d)', card)
+    assert {s: (f'{v["t_rel"]:.2f}', f'{v["r_rel"]:.2f}') for s, v in streamed.items()} == \
+        {s: (t, r) for s, t, r in quoted}
+    # README: the results tables are exactly what vift_eval prints for the stored test metrics (docs/results too),
+    # and the validation and training-time figures are the metadata's.
+    table = format_tables(meta['test'])
+    assert table in _section(readme, 'results')
+    assert table == (repo_root / 'docs' / 'results' / 'table.md').read_text()
+    assert (f'selected epoch {best}: t_rel {meta["val"]["val_t_rel"]:.1f} %, r_rel {meta["val"]["val_r_rel"]:.2f}'
+            in ' '.join(_section(readme, 'results').split()))
+    assert (f'{meta["training_wall_minutes"]:.1f} min wall, {meta["training_epoch_seconds"] / 60:.1f} min of epoch '
+            f'time' in _section(readme, 'training'))
+    assert meta['training_command'] in ' '.join(_section(readme, 'training').replace('\\\n', ' ').split())
