@@ -1,4 +1,5 @@
-"""vift_train on small real slices: it learns, resumes exactly, runs under DDP, and every mode runs."""
+"""vift_train on small real slices: it learns, resumes exactly, runs under DDP, and every mode gives a checkpoint
+that vift_eval scores."""
 from __future__ import annotations
 
 import json
@@ -6,18 +7,51 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import scipy.io
 import torch
 
-from vift_ros.data import KittiSequence
-from vift_ros.inference import run_streaming
-from vift_ros.model import load_checkpoint
+from vift_ros.data import KittiSequence, read_imu_mat
+from vift_ros.eval.cli import main as eval_main
+from vift_ros.inference import preprocess_image, run_streaming
+from vift_ros.model import VIFT, VIFTConfig, load_checkpoint
 from vift_ros.train import TrainConfig, streaming_poses, train
 from vift_ros.train.cli import main as train_main
+from vift_ros.train.data import cache_latents
 
 TINY = dict(embed_dim=16, num_layers=1, nhead=2, dim_feedforward=32, inertial_dim=16)
+
+
+@pytest.fixture(scope='module')
+def short_root(tmp_path_factory, gray51_root) -> Path:
+    """Frames 0-11 of 06 of ``gray51_root`` as a KITTI root: evaluation in a second, not several."""
+    root = tmp_path_factory.mktemp('short')
+    seq, frames = root / 'sequences' / '06', 12
+    (seq / 'image_0').mkdir(parents=True)
+    source = gray51_root / 'sequences' / '06'
+    for i in range(frames):
+        (seq / 'image_0' / f'{i:06d}.png').symlink_to(source / 'image_0' / f'{i:06d}.png')
+    (seq / 'times.txt').write_text(''.join((source / 'times.txt').read_text().splitlines(True)[:frames]))
+    (root / 'poses').mkdir()
+    (root / 'poses' / '06.txt').write_text(
+        ''.join((gray51_root / 'poses' / '06.txt').read_text().splitlines(True)[:frames]))
+    (root / 'imus').mkdir()
+    scipy.io.savemat(root / 'imus' / '06.mat', {'imu_data_interp': read_imu_mat(gray51_root / 'imus' / '06.mat')
+                                                [:10 * (frames - 1) + 1]})
+    return root
+
+
+def assert_vift_eval_scores(checkpoint: Path, root: Path, sequence: str, out: Path) -> None:
+    """The checkpoint loads and ``vift_eval --checkpoint`` scores it in both protocols."""
+    assert eval_main(['--checkpoint', str(checkpoint), '--kitti-root', str(root), '--sequences', sequence,
+                      '--out', str(out), '--no-baselines']) == 0
+    metrics = json.loads((out / 'metrics.json').read_text())
+    for protocol in ('sequences', 'offline_sequences'):
+        assert metrics[protocol][sequence]['ate'] is not None
+    assert (out / f'{sequence}.txt').is_file() and (out / f'{sequence}_offline.txt').is_file()
 
 
 def inertial_config(tmp_path: Path, kitti_root: Path, name: str, **overrides) -> TrainConfig:
@@ -91,9 +125,10 @@ def test_batched_streaming_equals_run_streaming(tmp_path, kitti_root):
     seq = KittiSequence(kitti_root, '04', camera=None)
     np.testing.assert_allclose(streaming_poses(model, seq.imu, chunk=50), run_streaming(model, None, seq.imu),
                                atol=1e-5)
+    assert_vift_eval_scores(Path(result.out) / 'last.pt', kitti_root, '04', tmp_path / 'eval')
 
 
-def test_latent_mode_with_random_encoder_on_real_frames(tmp_path, gray51_root, capsys):
+def test_latent_mode_with_random_encoder_on_real_frames(tmp_path, gray51_root, short_root, capsys):
     out = tmp_path / 'latent'
     code = train_main(['--mode', 'latent', '--encoder', 'random', '--kitti-root', str(gray51_root), '--camera',
                        'image_0', '--train-sequences', '06', '01', '--test-sequences', '--out', str(out),
@@ -105,15 +140,17 @@ def test_latent_mode_with_random_encoder_on_real_frames(tmp_path, gray51_root, c
     assert model.config.modality == 'visual_inertial' and model.metadata['train_config']['loss'] == 'rpmg'
     history = json.loads((out / 'history.json').read_text())
     assert history[-1]['train_loss'] < history[0]['train_loss']
+    assert_vift_eval_scores(out / 'best.pt', short_root, '06', tmp_path / 'eval')
 
 
-def test_end2end_smoke_on_real_frames(tmp_path, gray51_root):
+def test_end2end_smoke_on_real_frames(tmp_path, gray51_root, short_root):
     config = TrainConfig(mode='end2end', encoder='random', kitti_root=str(gray51_root), camera='image_0',
                          train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'e2e'), window=2,
                          batch_size=4, epochs=1, epoch_fraction=0.2, img_h=64, img_w=128, loss='l1', threads=2,
                          **TINY)
     result = train(config, progress=False)
     assert np.isfinite(result.history[0]['train_loss']) and result.history[0]['windows'] == 8
+    assert_vift_eval_scores(Path(result.out) / 'best.pt', short_root, '06', tmp_path / 'eval')
 
 
 def test_cli_rejects_bad_options(capsys):
@@ -125,11 +162,43 @@ def test_cli_rejects_bad_options(capsys):
     assert "both training and test" in capsys.readouterr().err
 
 
-def test_mlp_baseline_ablation_in_latent_mode(tmp_path, gray51_root):
+def test_mlp_baseline_ablation_in_latent_mode(tmp_path, gray51_root, short_root):
     config = TrainConfig(mode='latent', encoder='random', pose_net='mlp', kitti_root=str(gray51_root),
                          camera='image_0', train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'mlp'),
                          window=1, batch_size=8, epochs=3, lr=1e-3, loss='l1', img_h=64, img_w=128, threads=2)
     result = train(config, progress=False)
     assert result.history[-1]['train_loss'] < result.history[0]['train_loss']
     saved = torch.load(Path(result.out) / 'best.pt', weights_only=True)
-    assert saved['pose_net'] == 'mlp' and 'pose_net.model.0.weight' in saved['state_dict']
+    assert saved['config']['pose_net'] == 'mlp' and 'pose_net.model.0.weight' in saved['state_dict']
+    assert load_checkpoint(Path(result.out) / 'best.pt').config.pose_net == 'mlp'
+    assert_vift_eval_scores(Path(result.out) / 'best.pt', short_root, '06', tmp_path / 'eval')
+
+
+def every_other_row(imu: np.ndarray) -> np.ndarray:
+    """Real IMU at 5 rows per frame interval (row 5 i at frame i): the input of a model with imu_len 6."""
+    return imu[::2]
+
+
+def test_streaming_poses_follow_the_model_imu_len(kitti_root):
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.inertial(imu_len=6, window=4, embed_dim=16, num_layers=1, nhead=2,
+                                     dim_feedforward=32, inertial_dim=16)).eval()
+    imu = every_other_row(KittiSequence(kitti_root, '04', camera=None).imu[:10 * 30 + 1])
+    poses = streaming_poses(model, imu, chunk=7)
+    assert poses.shape == (30, 6)
+    np.testing.assert_allclose(poses, run_streaming(model, None, imu), atol=1e-5)
+
+
+def test_cached_latents_follow_the_model_imu_len(gray51_root):
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.paper(imu_len=6, img_h=64, img_w=128, **TINY)).eval()
+    seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 12))
+    imu = every_other_row(seq.imu)
+    frames = [preprocess_image(seq.load_image(i), 'mono8', size=(64, 128)) for i in range(seq.num_frames)]
+    parts = [SimpleNamespace(name='06', imu=imu, num_frames=seq.num_frames, first_frame=0)]
+    cache = cache_latents(model, parts, lambda name, frame: frames[frame], torch.device('cpu'), batch=4)
+    with torch.inference_mode():
+        expected = torch.cat([model.encode(torch.cat(frames[i:i + 2])[None], torch.from_numpy(
+            imu[5 * i:5 * i + 6]).float()[None]) for i in range(seq.num_frames - 1)])
+    assert cache['06'].shape == (11, model.latent_dim)
+    torch.testing.assert_close(cache['06'], expected, atol=1e-5, rtol=0)

@@ -79,7 +79,8 @@ def format_tables(metrics: dict[str, Any]) -> str:
 
 
 def _open(root: str | os.PathLike, name: str, model: VIFT) -> KittiSequence:
-    camera = None if model.config.modality == 'inertial' else 'image_2'
+    camera = None if model.config.modality == 'inertial' else \
+        model.metadata.get('train_config', {}).get('camera', 'image_2')  # the images it was trained on
     seq = KittiSequence(root, name, camera=camera)
     if seq.poses is None or seq.imu is None:
         raise ValueError(f'sequence {name} in {root} needs poses/{name}.txt and imus/{name}.mat for evaluation')

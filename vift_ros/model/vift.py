@@ -15,11 +15,13 @@ import torch
 from torch import nn
 
 MODALITIES = ('visual_inertial', 'inertial')
+POSE_NETS = ('transformer', 'mlp')
 
 
 @dataclass
 class VIFTConfig:
-    """Dimensions of a VIFT model. ``window`` is the number of latents (frame pairs) the pose transformer sees."""
+    """Dimensions of a VIFT model. ``window`` is the number of latents (frame pairs) the pose transformer sees;
+    ``pose_net`` ``'mlp'`` is the paper's MLP ablation in place of the pose transformer."""
 
     modality: str = 'visual_inertial'
     window: int = 11
@@ -34,10 +36,13 @@ class VIFTConfig:
     img_w: int = 512
     imu_len: int = 11
     imu_dropout: float = 0.0
+    pose_net: str = 'transformer'
 
     def __post_init__(self) -> None:
         if self.modality not in MODALITIES:
             raise ValueError(f'VIFTConfig.modality must be one of {MODALITIES}, got {self.modality!r}')
+        if self.pose_net not in POSE_NETS:
+            raise ValueError(f'VIFTConfig.pose_net must be one of {POSE_NETS}, got {self.pose_net!r}')
         for name in ('window', 'visual_dim', 'inertial_dim', 'embed_dim', 'num_layers', 'nhead', 'dim_feedforward',
                      'img_h', 'img_w', 'imu_len'):
             value = getattr(self, name)
@@ -206,8 +211,22 @@ class PoseTransformer(nn.Module):
         return self.fc2(self.transformer_encoder(tokens, mask=mask, is_causal=True))
 
 
-def build_pose_net(config: VIFTConfig) -> PoseTransformer:
-    """The pose transformer of ``config`` (input: one latent of ``config.latent_dim``)."""
+class MLPPoseNet(nn.Module):
+    """The paper's MLP baseline (VIFT ``latent_simple_dense_net``): latent_dim-64-128-64-6 with ReLU, per latent."""
+
+    def __init__(self, latent_dim: int) -> None:
+        super().__init__()
+        self.model = nn.Sequential(nn.Linear(latent_dim, 64), nn.ReLU(), nn.Linear(64, 128), nn.ReLU(),
+                                   nn.Linear(128, 64), nn.ReLU(), nn.Linear(64, 6))
+
+    def forward(self, latents: torch.Tensor) -> torch.Tensor:
+        return self.model(latents)
+
+
+def build_pose_net(config: VIFTConfig) -> PoseTransformer | MLPPoseNet:
+    """The pose network of ``config`` (input: one latent of ``config.latent_dim``)."""
+    if config.pose_net == 'mlp':
+        return MLPPoseNet(config.latent_dim)
     return PoseTransformer(config.latent_dim, config.embed_dim, config.num_layers, config.nhead,
                            config.dim_feedforward, config.dropout)
 

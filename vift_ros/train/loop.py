@@ -15,7 +15,6 @@ import json
 import math
 import os
 import random
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,27 +26,17 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from vift_ros.data.windows import SequenceArrays, WindowDataset, imu_per_latent, unfold_windows
+from vift_ros.data.windows import SequenceArrays, WindowDataset, unfold_windows
 from vift_ros.eval.metrics import evaluate
 from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
+from vift_ros.inference.streaming import rolling_poses
+from vift_ros.io import atomic_write
 from vift_ros.model import VIFT, VIFTConfig, load_model, load_official, save_checkpoint
 from vift_ros.model.losses import build_loss
 from vift_ros.train.config import TrainConfig
 from vift_ros.train.data import TrainData, build_data
 
 STATE_FILE = 'state.pt'
-
-
-class MLPPoseNet(nn.Module):
-    """The paper's MLP baseline (VIFT ``latent_simple_dense_net``): latent_dim-64-128-64-6 with ReLU, per latent."""
-
-    def __init__(self, latent_dim: int) -> None:
-        super().__init__()
-        self.model = nn.Sequential(nn.Linear(latent_dim, 64), nn.ReLU(), nn.Linear(64, 128), nn.ReLU(),
-                                   nn.Linear(128, 64), nn.ReLU(), nn.Linear(64, 6))
-
-    def forward(self, latents: torch.Tensor) -> torch.Tensor:
-        return self.model(latents)
 
 
 class WindowModel(nn.Module):
@@ -59,18 +48,11 @@ class WindowModel(nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         if self.mode == 'latent':
-            return self.model.poses(batch['latents'])
-        if 'chunk' in batch:  # runs of consecutive windows: encode each latent once, then cut the windows
-            runs = imu_per_latent(batch['imu'])
-            latents = self.model.encode(None, runs.flatten(0, 1)).reshape(runs.shape[0], runs.shape[1], -1)
-            return self.model.poses(unfold_windows(latents, self.model.config.window))
-        imu = imu_per_latent(batch['imu'])                       # (B, S, 11, 6)
-        size, steps = imu.shape[:2]
-        pairs = None
-        if self.mode == 'end2end':
-            images = batch['images']                              # (B, S+1, 3, H, W)
-            pairs = torch.cat([images[:, :-1], images[:, 1:]], dim=2).flatten(0, 1)
-        latents = self.model.encode(pairs, imu.flatten(0, 1)).reshape(size, steps, -1)
+            latents = batch['latents']
+        else:  # images (B, S+1, 3, H, W) in end2end mode, IMU (B, 10S+1, 6)
+            latents = self.model.encode_sequence(batch.get('images'), batch['imu'])
+        if 'chunk' in batch:  # runs of consecutive windows: each latent was encoded once, now cut the windows
+            latents = unfold_windows(latents, self.model.config.window)
         return self.model.poses(latents)
 
 
@@ -88,7 +70,8 @@ class RunResult:
 def build_model(config: TrainConfig) -> VIFT:
     """The model to train: VIFT with the configured dimensions (encoders from ``config.encoder`` where needed)."""
     kwargs = dict(window=config.window, embed_dim=config.embed_dim, num_layers=config.num_layers, nhead=config.nhead,
-                  dim_feedforward=config.dim_feedforward, inertial_dim=config.inertial_dim, dropout=config.dropout)
+                  dim_feedforward=config.dim_feedforward, inertial_dim=config.inertial_dim, dropout=config.dropout,
+                  pose_net=config.pose_net)
     if config.mode == 'inertial':
         return VIFT(VIFTConfig.inertial(**kwargs))
     vconf = VIFTConfig.paper(img_h=config.img_h, img_w=config.img_w, **kwargs)
@@ -97,8 +80,6 @@ def build_model(config: TrainConfig) -> VIFT:
         model.metadata = {'source': 'random_encoder', 'random': True}
     else:
         model = load_official(config.encoder, None, config=vconf)
-    if config.pose_net == 'mlp':
-        model.pose_net = MLPPoseNet(model.latent_dim)
     return model
 
 
@@ -117,7 +98,8 @@ def data_init(model: VIFT, sequences: list[SequenceArrays]) -> dict[str, list[fl
     with torch.no_grad():
         conv.weight /= torch.as_tensor(std, dtype=conv.weight.dtype)[None, :, None]
         conv.bias -= (conv.weight * torch.as_tensor(mean, dtype=conv.weight.dtype)[None, :, None]).sum(dim=(1, 2))
-        model.pose_net.fc2[-1].bias.copy_(torch.as_tensor(gt_mean, dtype=torch.float32))
+        last = [m for m in model.pose_net.modules() if isinstance(m, nn.Linear)][-1]
+        last.bias.copy_(torch.as_tensor(gt_mean, dtype=torch.float32))
     return {'imu_mean': mean.tolist(), 'imu_std': std.tolist(), 'pose_mean': gt_mean.tolist()}
 
 
@@ -181,25 +163,18 @@ def dataset_batch(dataset: WindowDataset, indices: np.ndarray, mode: str, chunk:
 def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chunk: int = 512) -> np.ndarray:
     """Relative poses (N-1, 6) of an inertial model over a whole sequence in the node's streaming protocol, batched.
 
-    Output k is the newest pose of the window of latents ``max(0, k-W+1) .. k`` (while the window fills, the
-    first window's output k, which the causal mask makes equal). Same numbers as
-    :func:`vift_ros.inference.run_streaming` (a test checks it), many windows at a time.
+    ``imu`` has ``imu_len - 1`` rows per frame interval. All latents are encoded in one pass, then
+    :func:`vift_ros.inference.streaming.rolling_poses` runs ``chunk`` windows at a time: the numbers of
+    :func:`vift_ros.inference.run_streaming` (a test checks it), on the model's device, leaving its train/eval mode.
     """
-    window = int(window or model.config.window)
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
     rows = torch.as_tensor(np.asarray(imu, dtype=np.float32), device=device)
-    latents = model.encode(None, rows.unfold(0, 11, 10).transpose(1, 2))
-    count = len(latents)
-    out = [model.poses(latents[None, :min(window, count)])[0]]
-    if count > window:
-        ends = torch.arange(window, count, device=device)
-        for part in ends.split(chunk):
-            index = part[:, None] - window + 1 + torch.arange(window, device=device)[None, :]
-            out.append(model.poses(latents[index])[:, -1])
+    latents = model.encode_sequence(None, rows[None])[0]
+    poses = rolling_poses(model, latents, int(window or model.config.window), chunk=chunk)
     model.train(was_training)
-    return torch.cat(out).double().cpu().numpy()
+    return poses.double().cpu().numpy()
 
 
 def validate(model: VIFT, wrapped: WindowModel, data: TrainData, loss_fn: nn.Module, config: TrainConfig,
@@ -236,17 +211,6 @@ def validate(model: VIFT, wrapped: WindowModel, data: TrainData, loss_fn: nn.Mod
 def _distributed() -> tuple[int, int]:
     world = int(os.environ.get('WORLD_SIZE', '1'))
     return (int(os.environ.get('RANK', '0')), world) if world > 1 else (0, 1)
-
-
-def _atomic_save(obj: Any, path: Path) -> None:
-    handle, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
-    try:
-        with os.fdopen(handle, 'wb') as stream:
-            torch.save(obj, stream)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _rng_state() -> dict[str, Any]:
@@ -382,32 +346,30 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
                 best = {'epoch': epoch, 'score': score, **{k: v for k, v in row.items() if k.startswith('val_')}}
             meta = _metadata(config, data, history, best, init_stats)
             if best['epoch'] == epoch:
-                _save_model(model, out / 'best.pt', meta, config)
-            _save_model(model, out / 'last.pt', meta, config)
-            _atomic_save({'config': config.to_dict(), 'epoch': epoch, 'model': model.state_dict(),
-                          'optimizer': optimizer.state_dict(), 'scheduler': scheduler.state_dict(),
-                          'history': history, 'best': best, 'init': init_stats, 'rng': _rng_state()}, state_path)
+                save_checkpoint(out / 'best.pt', model, meta)
+            save_checkpoint(out / 'last.pt', model, meta)
+            with atomic_write(state_path) as stream:
+                torch.save({'config': config.to_dict(), 'epoch': epoch, 'model': model.state_dict(),
+                            'optimizer': optimizer.state_dict(), 'scheduler': scheduler.state_dict(),
+                            'history': history, 'best': best, 'init': init_stats, 'rng': _rng_state()}, stream)
             write_history(out, history)
             shown = ' '.join(f'{k} {v:.4g}' for k, v in row.items() if k != 'epoch')
             tqdm.write(f'epoch {epoch + 1}/{config.epochs} {shown}')
         if world > 1:
             dist.barrier()
     result = RunResult(out, best['epoch'], best, history)
-    if rank == 0 and config.pose_net == 'transformer' and (out / 'best.pt').is_file():
+    if rank == 0 and (out / 'best.pt').is_file():
         result.model = load_model(str(out / 'best.pt'))
     return result
 
 
 def _metadata(config: TrainConfig, data: TrainData, history: list[dict[str, float]], best: dict[str, float],
               init_stats: dict) -> dict[str, Any]:
+    """Checkpoint metadata; ``random``/``random_pose_net`` False: the trained weights are not the seeded start
+    (a frozen ``--encoder random`` stays visible in ``train_config``)."""
     return {'source': 'vift_train', 'mode': config.mode, 'train_config': config.to_dict(), 'data': data.described,
+            'random': False, 'random_pose_net': False,
             'epochs_trained': len(history), 'best_epoch': best['epoch'], 'selected_by': config.select,
             'val': {k: v for k, v in best.items() if k.startswith('val_')},
             'last_val': {k: v for k, v in history[-1].items() if k.startswith('val_')}, 'data_init': init_stats}
 
-
-def _save_model(model: VIFT, path: Path, metadata: dict[str, Any], config: TrainConfig) -> None:
-    if config.pose_net == 'mlp':  # not a VIFT state dict: keep the weights and metadata in a plain torch file
-        _atomic_save({'pose_net': 'mlp', 'state_dict': model.state_dict(), 'metadata': metadata}, path)
-    else:
-        save_checkpoint(path, model, metadata)
