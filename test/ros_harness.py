@@ -128,7 +128,7 @@ class Harness:
 
     def close(self) -> None:
         self._stop.set()
-        self._thread.join(timeout=10.0)
+        self._thread.join(timeout=DEADLINE_S)
         self.executor.shutdown()
         for node in [*self._nodes, self.node]:
             node.destroy_node()

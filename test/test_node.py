@@ -331,7 +331,7 @@ def test_queue_overflow_drops_oldest_frames_and_restarts_window(ros, visual_ckpt
     def slow_first(*args, **kwargs):
         if not busy.is_set():
             busy.set()
-            assert release.wait(30)  # the node falls behind while frames 1..5 arrive
+            assert release.wait(3 * DEADLINE_S)  # the node falls behind while frames 1..5 arrive
         return original(*args, **kwargs)
 
     node.engine.push = slow_first
@@ -341,7 +341,7 @@ def test_queue_overflow_drops_oldest_frames_and_restarts_window(ros, visual_ckpt
     ros.wait_matched(sensors.image)
     ros.wait_matched(sensors.imu)
     sensors.frame(stream, 0)
-    assert busy.wait(10)
+    assert busy.wait(DEADLINE_S)
     for k in range(1, 6):  # queue: [1] [1 2] [3] [3 4] [5]: frames 1-4 dropped, 5 starts a new window
         sensors.frame(stream, k)
     diag.wait_until(lambda a: _diag_values(a)['drops'] == 'queue overflow: 4', what='4 overflow drops')

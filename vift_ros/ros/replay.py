@@ -260,7 +260,7 @@ class BagReplayer:
             self._run_timed(messages, bar)
         self.summary.play_s = time.monotonic() - playing
         bar.close()
-        for pub in self.publishers.values():
+        for pub in [*self.publishers.values(), *([self.clock_pub] if self.clock_pub is not None else [])]:
             pub.wait_for_all_acked(Duration(seconds=2.0))
         self.summary.wall_s = time.monotonic() - started
         return self.summary
