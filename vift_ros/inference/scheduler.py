@@ -77,7 +77,7 @@ class Event:
 class Step:
     """Process ``frame``: ``imu`` (imu_len, 6) covers the ``interval_ns`` since the previous frame; ``imu`` None: the
     frame starts a new window (reset the model first). ``new_trajectory``: the first frame since a trajectory
-    (re)start; ``restart``: why the window restarts at this frame, when that is not an earlier reset."""
+    (re)start; ``restart``: the rule (frame gap, IMU gap or missing) that restarts the window at this frame, if any."""
 
     frame: Frame
     imu: np.ndarray | None
