@@ -6,9 +6,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from vift_ros.data import KittiSequence
+from vift_ros.data.kitti import imu_row_times
 from vift_ros.eval.baselines import R_CAM_IMU, gyro_frame_rotations, gyro_oracle_speed, known_gravity, strapdown
 from vift_ros.eval.metrics import evaluate
-from vift_ros.geometry import chain_poses
+from vift_ros.geometry import T_BASE_CAMERA_KITTI, chain_poses
 
 
 def test_camera_axes_mapping():
@@ -16,6 +17,16 @@ def test_camera_axes_mapping():
     np.testing.assert_array_equal(R_CAM_IMU @ [0, 1, 0], [-1, 0, 0])
     np.testing.assert_array_equal(R_CAM_IMU @ [0, 0, 1], [0, -1, 0])
     np.testing.assert_array_equal(R_CAM_IMU @ [1, 0, 0], [0, 0, 1])
+    np.testing.assert_array_equal(R_CAM_IMU, T_BASE_CAMERA_KITTI[:3, :3].T)  # the IMU axes are the base axes
+
+
+def test_imu_row_times_spread_the_rows_over_each_interval():
+    np.testing.assert_allclose(imu_row_times(np.array([0.0, 0.1, 0.3])),
+                               np.concatenate([np.arange(10) * 0.01, 0.1 + np.arange(10) * 0.02, [0.3]]), atol=1e-15)
+    stamps = imu_row_times(np.array([10**18, 10**18 + 103_000_007], dtype=np.int64))  # ns: exact integers
+    assert stamps.dtype == np.int64 and stamps[3] == 10**18 + 103_000_007 * 3 // 10
+    assert stamps[-1] == 10**18 + 103_000_007
+    assert np.all(np.diff(stamps) > 0)
 
 
 def test_constant_yaw_rate_gives_exact_camera_rotation():

@@ -11,6 +11,7 @@ import torch
 from vift_ros.data import KittiSequence
 from vift_ros.geometry import chain_poses
 from vift_ros.inference import StreamingVIO, preprocess_image, run_streaming, run_vift_protocol, vift_partitions
+from vift_ros.inference.streaming import rolling_poses
 from vift_ros.model import VIFT, VIFTConfig, load_model
 
 
@@ -99,6 +100,27 @@ def test_protocol_windows_and_lengths(imu_04: np.ndarray, window: int, frames: i
     offline = run_vift_protocol(model, None, imu)
     assert offline.shape == (frames - 1, 6) and sum(counter.batches) == frames - 1
     np.testing.assert_allclose(offline, reference_protocol(model, imu, window), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(run_streaming(model, None, imu), offline, atol=1e-5, rtol=0)
+
+
+def test_rolling_poses_from_any_start_and_in_any_chunks(imu_04: np.ndarray) -> None:
+    model = inertial_model(5)
+    imu = imu_04[:10 * 23 + 1]
+    with torch.inference_mode():
+        latents = model.encode_sequence(None, torch.from_numpy(imu).float()[None])[0]
+        whole = rolling_poses(model, latents, 5).double().numpy()
+        np.testing.assert_allclose(whole, reference_protocol(model, imu, 5), atol=1e-6, rtol=0)
+        for start, chunk in ((0, 1), (3, 4), (5, 512), (22, 2)):
+            np.testing.assert_allclose(rolling_poses(model, latents, 5, start=start, chunk=chunk).double().numpy(),
+                                       whole[start:], atol=1e-6, rtol=0)
+
+
+def test_protocols_follow_the_model_imu_len(imu_04: np.ndarray) -> None:
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.inertial(window=4, imu_len=6)).eval()
+    imu = imu_04[:10 * 15 + 1:2]  # 5 rows per frame interval, row 5 i at frame i
+    offline = run_vift_protocol(model, None, imu)
+    assert offline.shape == (15, 6)
     np.testing.assert_allclose(run_streaming(model, None, imu), offline, atol=1e-5, rtol=0)
 
 

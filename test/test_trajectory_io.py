@@ -1,12 +1,16 @@
 """KITTI / TUM trajectory files: reading real files, round trips, precise errors, atomic writes, association."""
 from __future__ import annotations
 
+import os
+import stat
+
 import numpy as np
 import pytest
 
 from vift_ros.eval.trajectory import (Trajectory, TrajectoryError, match_frames, read_times, read_trajectory,
                                       write_kitti, write_tum)
 from vift_ros.geometry import chain_poses
+from vift_ros.io import atomic_write, atomic_write_bytes
 
 
 @pytest.fixture(scope='module')
@@ -109,6 +113,19 @@ def test_writes_are_atomic_and_validated(tmp_path):
         write_tum(path, np.zeros(3), some_poses())
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ['out.txt']  # no temporary file left behind
+
+
+def test_atomic_write_keeps_the_old_file_on_error_and_sets_new_file_permissions(tmp_path):
+    path = tmp_path / 'sub' / 'file.bin'
+    atomic_write_bytes(path, b'old')
+    with pytest.raises(RuntimeError, match='interrupted'):
+        with atomic_write(path) as stream:
+            stream.write(b'new, partial')
+            raise RuntimeError('interrupted')
+    assert path.read_bytes() == b'old' and [p.name for p in path.parent.iterdir()] == ['file.bin']
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask  # not mkstemp's 0o600
 
 
 def test_match_by_frame_index_and_by_count(gt07):
