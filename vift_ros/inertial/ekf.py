@@ -5,7 +5,8 @@ axes are the vehicle's (x forward, y left, z up, as the KITTI ``.mat`` rows); th
 IMU by a small unknown rotation ``C = R_car_imu`` (the IMU-car misalignment, estimated).
 
 Nominal state: attitude ``R = R_w_imu``, velocity ``v`` (world), position ``p`` (world), gyro bias ``bg``,
-accelerometer bias ``ba``, misalignment ``C``. Error state (18): ``[dtheta, dv, dp, dbg, dba, dphi]`` with
+accelerometer bias ``ba``, misalignment ``C``, lever arm ``l`` (IMU axes: from the IMU to the point of the car whose
+velocity obeys the constraints, the rear axle). Error state (21): ``[dtheta, dv, dp, dbg, dba, dphi, dl]`` with
 ``R_true = Exp(dtheta) R`` (world-side attitude error), ``C_true = Exp(dphi) C``, the rest additive. Six more
 error components clone ``[dtheta, dp]`` at the last frame (stochastic cloning) so the covariance of the relative
 pose between two frames comes out exactly (:meth:`InertialEKF.relative_covariance`).
@@ -14,7 +15,7 @@ Propagation per IMU sample (trapezoidal rule on the rate and specific force betw
 ``R <- R Exp((w - bg) dt)``, ``a = R (f - ba) + g``, ``p <- p + v dt + a dt^2 / 2``, ``v <- v + a dt``.
 
 Measurements:
-- non-holonomic constraint (NHC): the car-frame velocity ``C R^T v`` has zero lateral (y) and vertical (z)
+- non-holonomic constraint (NHC): the car-frame velocity ``C (R^T v + w x l)`` has zero lateral (y) and vertical (z)
   components, with standard deviations ``nhc_lat`` / ``nhc_up`` (fixed, or per frame from a learned model);
 - zero-velocity update (ZUPT) while stopped: ``v = 0`` and ``w - bg = 0`` (the gyro then measures its bias);
 - forward speed (optional, learned): ``(C R^T v)_x = s`` with standard deviation ``sigma_s``.
@@ -25,11 +26,11 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-N_STATE = 18
+N_STATE = 21
 N_CLONE = 6
 N_AUG = N_STATE + N_CLONE
-TH, VE, PO, BG, BA, MI, CT, CP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15),
-                                  slice(15, 18), slice(18, 21), slice(21, 24))
+TH, VE, PO, BG, BA, MI, LA, CT, CP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15),
+                                      slice(15, 18), slice(18, 21), slice(21, 24), slice(24, 27))
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -86,6 +87,7 @@ class EKFConfig:
     init_gyro_bias: float = np.radians(0.02)
     init_accel_bias: float = 0.05
     init_misalignment: float = np.radians(1.0)
+    init_lever_arm: float = 1.0
     nhc_lat: float = 0.3
     nhc_up: float = 0.3
     nhc_every: int = 2
@@ -122,6 +124,8 @@ class InertialEKF:
         self.bg = np.zeros(3)
         self.ba = np.zeros(3)
         self.C = np.eye(3)
+        self.lever = np.zeros(3)
+        self.omega = np.zeros(3)  # latest bias-corrected angular rate (for the lever arm)
         self.P = np.zeros((N_AUG, N_AUG))
         self.g = np.array([0.0, 0.0, -self.config.gravity])
         self._clone_R = np.eye(3)
@@ -139,18 +143,20 @@ class InertialEKF:
         rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
         return ry @ rx
 
-    def initialise(self, rot: np.ndarray, speed: float = 0.0, speed_sigma: float | None = None) -> None:
+    def initialise(self, rot: np.ndarray, speed: float = 0.0, speed_sigma: float | None = None,
+                   roll_pitch_sigma: float | None = None) -> None:
         """Start at the origin with attitude ``rot``, velocity ``speed`` along the IMU x axis."""
         c = self.config
         self.R = np.array(rot, dtype=np.float64)
         self.v = self.R @ np.array([speed, 0.0, 0.0])
         self.p = np.zeros(3)
-        self.bg, self.ba, self.C = np.zeros(3), np.zeros(3), np.eye(3)
+        self.bg, self.ba, self.C, self.lever = np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3)
         sig = np.zeros(N_STATE)
-        sig[0:2] = c.init_roll_pitch  # yaw: the world frame is defined by the start, no uncertainty
+        sig[0:2] = c.init_roll_pitch if roll_pitch_sigma is None else roll_pitch_sigma  # yaw: the world frame is defined by the start, no uncertainty
         fwd = c.init_speed if speed_sigma is None else speed_sigma
         vel_cov = self.R @ np.diag([fwd ** 2, c.init_vel_other ** 2, c.init_vel_other ** 2]) @ self.R.T
         sig[BG], sig[BA], sig[MI] = c.init_gyro_bias, c.init_accel_bias, c.init_misalignment
+        sig[LA] = c.init_lever_arm
         self.P = np.zeros((N_AUG, N_AUG))
         self.P[:N_STATE, :N_STATE] = np.diag(sig ** 2)
         self.P[VE, VE] = vel_cov
@@ -161,6 +167,7 @@ class InertialEKF:
         """One step between two IMU rows (rates ``w0, w1``, specific forces ``f0, f1``) of length ``dt``."""
         c = self.config
         w = 0.5 * (w0 + w1) - self.bg
+        self.omega = w1 - self.bg
         R0 = self.R
         R1 = R0 @ so3_exp(w * dt)
         a0 = R0 @ (f0 - self.ba)
@@ -211,18 +218,20 @@ class InertialEKF:
         self.bg = self.bg + dx[BG]
         self.ba = self.ba + dx[BA]
         self.C = orthonormalise(so3_exp(dx[MI]) @ self.C)
+        self.lever = self.lever + dx[LA]
         self._clone_R = orthonormalise(so3_exp(dx[CT]) @ self._clone_R)
         self._clone_p = self._clone_p + dx[CP]
 
     def car_velocity_jacobian(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(C R^T v, d(C R^T v)/d(error))`` (3,), (3, N_AUG)."""
-        u = self.R.T @ self.v
+        """``(C (R^T v + w x l), its Jacobian)`` (3,), (3, N_AUG) (the gyro-bias path through ``w`` is ignored)."""
+        u = self.R.T @ self.v + np.cross(self.omega, self.lever)
         vc = self.C @ u
         CRt = self.C @ self.R.T
         H = np.zeros((3, N_AUG))
         H[:, TH] = CRt @ skew(self.v)
         H[:, VE] = CRt
         H[:, MI] = -skew(vc)
+        H[:, LA] = self.C @ skew(self.omega)
         return vc, H
 
     def update_nhc(self, sigma_lat: float, sigma_up: float) -> float:
@@ -252,9 +261,9 @@ class InertialEKF:
         self._clone_R, self._clone_p = self.R.copy(), self.p.copy()
         keep = np.r_[0:3, 6:9]
         P = self.P
-        P[18:24, :] = P[keep, :]
-        P[:, 18:24] = P[:, keep]
-        P[18:24, 18:24] = P[np.ix_(keep, keep)]
+        P[N_STATE:, :] = P[keep, :]
+        P[:, N_STATE:] = P[:, keep]
+        P[N_STATE:, N_STATE:] = P[np.ix_(keep, keep)]
 
     def relative_covariance(self) -> np.ndarray:
         """Covariance (6, 6) of the relative pose clone -> now in IMU axes: ``[rotation (end frame), translation
@@ -280,7 +289,7 @@ class InertialEKF:
 
     def state_dict(self) -> dict:
         return {'R': self.R.copy(), 'v': self.v.copy(), 'p': self.p.copy(), 'bg': self.bg.copy(),
-                'ba': self.ba.copy(), 'C': self.C.copy(), 'P': self.P.copy()}
+                'ba': self.ba.copy(), 'C': self.C.copy(), 'lever': self.lever.copy(), 'P': self.P.copy()}
 
 
 __all__ = ['EKFConfig', 'InertialEKF', 'N_AUG', 'N_STATE', 'orthonormalise', 'skew', 'so3_exp', 'so3_log']

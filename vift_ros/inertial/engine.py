@@ -142,6 +142,20 @@ class InertialOdometry:
         return bool(np.max(np.linalg.norm(rows[:, 3:], axis=1)) < c.stop_gyro
                     and np.std(np.linalg.norm(rows[:, :3], axis=1)) < c.stop_accel_std)
 
+    def _initialise(self, rows: np.ndarray, cues: Cues) -> None:
+        """Level from gravity: the mean specific force of the first interval minus the centripetal part
+        ``w x (speed x)`` of the (learned or zero) initial speed; the roll / pitch uncertainty grows with what the
+        levelling cannot know (the turn rate times the speed uncertainty, the deviation of |f| from g)."""
+        c, e = self.config, self.ekf
+        speed = cues.speed if cues.speed is not None else 0.0
+        speed_sigma = c.init_speed if cues.speed_sigma is None else cues.speed_sigma
+        w = rows[:, 3:].mean(axis=0)
+        f = rows[:, :3].mean(axis=0) - np.cross(w, [speed, 0.0, 0.0])
+        tilt = math.hypot(float(np.linalg.norm(w[:2]) + abs(w[2])) * speed_sigma / c.gravity,
+                          abs(float(np.linalg.norm(f)) - c.gravity) / c.gravity)
+        e.initialise(InertialEKF.level(f), speed=speed, speed_sigma=speed_sigma,
+                     roll_pitch_sigma=math.hypot(c.init_roll_pitch, min(tilt, 0.5)))
+
     # ------------------------------------------------------------------------------------------------ push
     def push(self, stamp: float, imu=None) -> InertialStepResult | None:
         """Add one frame; ``None`` for the first frame after construction/reset (its ``imu`` is ignored)."""
@@ -169,8 +183,7 @@ class InertialOdometry:
         self.last_cues = cues
 
         if not self._initialised:
-            speed = cues.speed if cues.speed is not None else 0.0
-            e.initialise(InertialEKF.level(rows[:, :3]), speed=speed, speed_sigma=cues.speed_sigma)
+            self._initialise(rows, cues)
             self._record(t0, rows[0, 3:], rows[0, :3])
             self._initialised = True
 

@@ -105,3 +105,33 @@ def format_table(rows: list[tuple[str, str, dict[str, float]]]) -> str:
 
 __all__ = ['COLUMNS', 'SequenceData', 'TEST_SEQUENCES', 'TRAIN_SEQUENCES', 'VALIDATION_SEQUENCES', 'format_table',
            'gyro_r_rel', 'load', 'nees_terms', 'run_and_score', 'score']
+
+
+# --------------------------------------------------------------------------------------------------- variants
+VARIANTS = {
+    'fixed_v0': (),  # fixed constraint noise, starts at speed 0 (no learning at all)
+    'fixed': ('speed_init',),  # fixed noise, initial speed from the learned cue
+    'noise': ('speed_init', 'noise'),  # learned constraint noise
+    'noise_stop': ('speed_init', 'noise', 'stop'),  # + learned stop detector (ZUPT)
+    'fixed_stop': ('speed_init', 'stop'),  # fixed noise + learned stop detector
+    'speed': ('speed', 'noise', 'stop'),  # + the learned speed as a measurement every frame
+}
+
+
+def make_cues(variant: str, params: dict | None, feats: np.ndarray | None, scales: dict | None = None):
+    """The cue provider of a variant (``None`` for ``fixed_v0``); ``feats`` precomputed -> batch inference."""
+    from vift_ros.inertial.learn import LearnedCues, PrecomputedCues
+
+    use = VARIANTS[variant]
+    if not use:
+        return None
+    if params is None:
+        raise ValueError(f'variant {variant} needs learned cue parameters')
+    learned = LearnedCues(params, use=use, scales=scales)
+    return PrecomputedCues(learned, feats) if feats is not None else learned
+
+
+def calibrate_scales(results: list[dict[str, float]]) -> dict[str, float]:
+    """Covariance scale factors that make the mean NEES 1 on the given (validation) runs."""
+    return {'cov_scale_rel': float(np.mean([r['nees'] for r in results])),
+            'cov_scale_pos': float(np.mean([r['nees_pose'] for r in results]))}
