@@ -33,3 +33,4 @@ vift_node:
     publish_tf: true
     path_max_size: 1024
     diagnostics_period: 1.0
+    stale_input_timeout: 5.0

@@ -26,6 +26,7 @@ __all__ = ['console_script', 'start_process', 'stop_process', 'wait_for_log']  #
 REPO = Path(__file__).resolve().parents[1]
 T0_NS = 1_317_384_000 * 1_000_000_000  # a 2011 epoch stamp, as in real KITTI drives
 SLOW_MACHINE_IMU_WAIT = 10.0  # [s] see Harness.start_vift
+SLOW_MACHINE_STALE_S = 600.0  # [s] see Harness.start_vift
 DEADLINE_S = 60.0  # default bound of every wait for a condition: only reached when the condition never comes
 
 
@@ -101,9 +102,12 @@ class Harness:
         ``max_imu_wait`` (a wall-clock deadline) defaults to ``SLOW_MACHINE_IMU_WAIT`` here, unless the test sets it:
         a loaded CI machine can stall the process for longer than the node's 0.5 s between taking an image and the
         IMU messages published before it, and the tests check what the node computes, not how fast the machine is.
+        ``stale_input_timeout`` likewise defaults to ``SLOW_MACHINE_STALE_S``, so that a stall after the last input
+        does not turn 'tracking' or 'degraded' into 'waiting for data' (an input never received still does).
         """
         from vift_ros.ros.node import VIFTNode
         params.setdefault('max_imu_wait', SLOW_MACHINE_IMU_WAIT)
+        params.setdefault('stale_input_timeout', SLOW_MACHINE_STALE_S)
         overrides = [Parameter(name, value=value) for name, value in params.items()]
         return self.add(VIFTNode(context=self.context, parameter_overrides=overrides))
 

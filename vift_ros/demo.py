@@ -47,9 +47,10 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
     node = start_logged([console_script('vift_node'), '--ros-args', '-p', f'model_path:={model}',
                          '-p', 'device:=cpu'], out / 'node.log', env)
     record = start_logged([console_script('vift_record'), '--topic', '/odom', '--out', str(traj),
-                           '--count', str(frames - 1), '--idle-timeout', '120'], out / 'record.log', env)
+                           '--count', str(frames - 1), '--idle-timeout', '1800'], out / 'record.log', env)
     try:
         wait_for_log(out / 'node.log', 'inertial-only model', node, 120)
+        wait_for_log(out / 'record.log', 'matched a publisher on /odom', record, 120)  # nothing of /odom is lost
         print(f'[3/4] vift_replay --lockstep {bag.name}', flush=True)
         _run([console_script('vift_replay'), str(bag), '--lockstep', '--quiet', '--wait-for-subscribers', '60',
               '--summary-json', str(out / 'replay.json')], env, out / 'replay.log', 1800)

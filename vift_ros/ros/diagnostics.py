@@ -1,7 +1,7 @@
 """vift_node's ``/diagnostics`` status: input and output rates, drops and restarts by reason, latency, level, message.
 
-Level and message: WARN ``waiting for data: nothing on TOPIC`` while a needed input has been silent for
-``STALE_INPUT_S``; WARN ``degraded: REASON xN, ...`` when frames were dropped or the window restarted since the last
+Level and message: WARN ``waiting for data: nothing on TOPIC`` while a needed input has been silent for the
+node's ``stale_input_timeout``; WARN ``degraded: REASON xN, ...`` when frames were dropped or the window restarted since the last
 message; else OK ``warming up`` (window filling) or ``tracking``.
 """
 from __future__ import annotations
@@ -12,8 +12,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from vift_ros.inference.scheduler import Counts, FrameScheduler
-
-STALE_INPUT_S = 5.0
 
 
 @dataclass
@@ -36,8 +34,10 @@ class NodeDiagnostics:
     monotonic clock. Not thread-safe: the node calls it under its lock.
     """
 
-    def __init__(self, name: str, topics: dict[str, str], model: str, modality: str, now: float) -> None:
+    def __init__(self, name: str, topics: dict[str, str], model: str, modality: str, now: float,
+                 stale_after: float) -> None:
         self._name = name
+        self._stale_after = stale_after
         self._topics = topics
         self._fixed = {'model': model, 'modality': modality}
         self._last_input: dict[str, float] = {}
@@ -91,7 +91,7 @@ class NodeDiagnostics:
     def _classify(self, now: float, drops: dict[str, int], resets: dict[str, int],
                   warming_up: bool) -> tuple[bytes, str]:
         silent = [topic for kind, topic in self._topics.items()
-                  if kind not in self._last_input or now - self._last_input[kind] > STALE_INPUT_S]
+                  if kind not in self._last_input or now - self._last_input[kind] > self._stale_after]
         if silent:
             return DiagnosticStatus.WARN, 'waiting for data: nothing on ' + ', '.join(silent)
         problems = {**drops, **{f'reset ({k})': v for k, v in resets.items()}}

@@ -74,7 +74,7 @@ class VIFTNode(Node):
         self._scheduler = FrameScheduler(cfg.scheduler(self.model.config.imu_len, self.inertial), time.monotonic)
         topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_topic, 'imu': cfg.imu_topic}
         self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.model.config.modality,
-                                            time.monotonic())
+                                            time.monotonic(), cfg.stale_input_timeout)
         self._stop = False
         self._logged: dict[str, float] = {}  # scheduler event reason -> last logged
         self._refused_topics: set[str] = set()

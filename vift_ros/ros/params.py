@@ -75,6 +75,8 @@ class NodeConfig:
     publish_tf: bool = _param(True, 'broadcast odom_frame -> base_frame on /tf (needs tf2_ros)')
     path_max_size: int = _param(1024, 'poses kept in ~/path')
     diagnostics_period: float = _param(1.0, '/diagnostics publishing period [s, wall time]')
+    stale_input_timeout: float = _param(5.0, "an input silent this long makes /diagnostics say 'waiting for data' "
+                                             "[s, wall time]")
 
     def validate(self) -> None:
         """Raise ValueError naming the first parameter with a bad value."""
@@ -98,7 +100,7 @@ class NodeConfig:
         if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
             raise bad('imu_orientation', '4 finite numbers [qx, qy, qz, qw], not all zero')
         for name in ('imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap', 'diagnostics_period',
-                     'warmup_covariance_scale'):
+                     'stale_input_timeout', 'warmup_covariance_scale'):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise bad(name, 'a positive number')

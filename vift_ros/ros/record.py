@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from nav_msgs.msg import Odometry
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -104,7 +105,12 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
 
     reliability = ReliabilityPolicy.BEST_EFFORT if args.qos == 'sensor_data' else ReliabilityPolicy.RELIABLE
-    node.create_subscription(Odometry, args.topic, on_odom, QoSProfile(depth=1000, reliability=reliability))
+    def on_matched(info) -> None:
+        if info.current_count_change > 0:
+            print(f'vift_record: matched a publisher on {args.topic} ({info.current_count} in all)', flush=True)
+
+    node.create_subscription(Odometry, args.topic, on_odom, QoSProfile(depth=1000, reliability=reliability),
+                             event_callbacks=SubscriptionEventCallbacks(matched=on_matched))
     reason = 'interrupted'
     try:
         while rclpy.ok():

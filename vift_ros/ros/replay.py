@@ -261,7 +261,7 @@ class BagReplayer:
         self.summary.play_s = time.monotonic() - playing
         bar.close()
         for pub in [*self.publishers.values(), *([self.clock_pub] if self.clock_pub is not None else [])]:
-            pub.wait_for_all_acked(Duration(seconds=2.0))
+            pub.wait_for_all_acked(Duration(seconds=10.0))  # bounded: a reader may have gone
         self.summary.wall_s = time.monotonic() - started
         return self.summary
 
