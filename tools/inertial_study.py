@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vift_ros.inertial import study  # noqa: E402
 from vift_ros.inertial.ekf import EKFConfig  # noqa: E402
-from vift_ros.inertial.learn import sequence_features, sequence_labels, train  # noqa: E402
+from vift_ros.inertial.learn import sequence_features, sequence_labels, train, train_stop  # noqa: E402
 
 MODELS = Path(__file__).resolve().parents[1] / 'vift_ros' / 'models'
 
@@ -35,7 +35,9 @@ def cmd_train(args) -> None:
             out.append((sequence_features(seq.imu), sequence_labels(seq.poses, seq.times)))
         return out
 
-    params = train(data(args.train), data(args.val), args.work, epochs=args.epochs)
+    train_data = data(args.train)
+    params = train(train_data, data(args.val), args.work, epochs=args.epochs)
+    params['stop_lr'] = train_stop(train_data)
     params['train_sequences'], params['val_sequences'] = list(args.train), list(args.val)
     Path(args.out).write_text(json.dumps(params))
     print(f'wrote {args.out} (best validation loss {params["best_val_loss"]:.4f})')
@@ -64,6 +66,27 @@ def cmd_run(args) -> None:
         Path(args.json).write_text(json.dumps(results, indent=1))
 
 
+def cmd_calibrate(args) -> None:
+    """Scale the output covariances so that the mean NEES is 1 on the validation sequences; rewrite --config."""
+    config_values = json.loads(Path(args.config).read_text())
+    scales = config_values.pop('cue_scales', {})
+    config = EKFConfig.from_dict(config_values)
+    params = json.loads(Path(args.cues).read_text()) if args.cues else None
+    parts = []
+    for name in args.sequences:
+        seq = study.load(args.kitti_root, name)
+        cues = study.make_cues(args.variant, params, sequence_features(seq.imu) if params else None, scales)
+        _, out = study.run_and_score(seq, config, cues)
+        parts.append(study.nees_parts(seq, out))
+        print(name, parts[-1])
+    new = study.calibrate_scales(parts, config.to_dict())
+    config_values.update(new)
+    config_values['cue_scales'] = scales
+    config_values.setdefault('extras', {})['calibrated_on'] = list(args.sequences)
+    Path(args.config).write_text(json.dumps(config_values, indent=1) + '\n')
+    print('wrote', args.config, new)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--kitti-root', default='data/kitti')
@@ -82,6 +105,12 @@ def main(argv=None) -> None:
     p.add_argument('--cues', default=str(MODELS / 'inertial_cues.json'))
     p.add_argument('--json', default=None)
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser('calibrate', help='covariance scales from the validation NEES (rewrites --config)')
+    p.add_argument('--sequences', nargs='+', default=list(study.VALIDATION_SEQUENCES))
+    p.add_argument('--variant', default='noise_stop', choices=list(study.VARIANTS))
+    p.add_argument('--config', default=str(MODELS / 'inertial_ekf.json'))
+    p.add_argument('--cues', default=str(MODELS / 'inertial_cues.json'))
+    p.set_defaults(func=cmd_calibrate)
     args = parser.parse_args(argv)
     args.func(args)
 

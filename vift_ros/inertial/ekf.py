@@ -93,6 +93,7 @@ class EKFConfig:
     nhc_every: int = 2
     zupt_vel: float = 0.02
     zupt_gyro: float = 1e-3
+    zupt_max_speed: float = 1.0  # a detected stop is applied only while the filter's speed is below (m/s)
     stop_gyro: float = 0.0  # fixed stop detector: |w| below this (rad/s)... (0 disables; see engine)
     stop_accel_std: float = 0.0  # ... and per-interval specific-force std below this (m/s^2)
     imu_time_offset: float = -0.058

@@ -188,6 +188,7 @@ class InertialOdometry:
             self._initialised = True
 
         stopped = (cues.p_stop > 0.5) if cues.p_stop is not None else self._fixed_stop(rows)
+        stopped = stopped and float(np.linalg.norm(e.v)) < c.zupt_max_speed
         sig_lat = c.nhc_lat if cues.sigma_lat is None else cues.sigma_lat
         sig_up = c.nhc_up if cues.sigma_up is None else cues.sigma_up
         for j in range(ROWS_PER_INTERVAL - 1):

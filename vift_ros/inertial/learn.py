@@ -160,6 +160,36 @@ def train(train_data: list[tuple[np.ndarray, dict]], val_data: list[tuple[np.nda
             'best_val_loss': best, 'epochs': epochs}
 
 
+def train_stop(train_data: list[tuple[np.ndarray, dict]], l2: float = 1e-2) -> dict:
+    """Class-balanced logistic regression of the stop flag on the standardised features (L-BFGS).
+
+    Stops are rare (45 frames in 00 and 08, none in the other training sequences), so a linear model with a
+    class weight; the engine only applies its zero-velocity update while the filter's own speed is low too."""
+    import torch
+
+    torch.set_num_threads(1)
+    x = np.concatenate([d[0] for d in train_data])
+    y = np.concatenate([d[1]['stop'] for d in train_data])
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    X = torch.tensor((x - mean) / std, dtype=torch.float64)
+    Y = torch.tensor(y, dtype=torch.float64)
+    w = torch.zeros(X.shape[1], dtype=torch.float64, requires_grad=True)
+    b = torch.zeros(1, dtype=torch.float64, requires_grad=True)
+    pos_weight = (len(Y) - Y.sum()) / Y.sum().clamp(min=1)
+    opt = torch.optim.LBFGS([w, b], max_iter=300)
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(X @ w + b, Y, pos_weight=pos_weight)
+        loss = loss + l2 * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return {'mean': mean.tolist(), 'std': std.tolist(), 'w': w.detach().numpy().tolist(),
+            'b': float(b.detach()[0]), 'l2': l2, 'positives': int(y.sum())}
+
+
 class LearnedCues:
     """Numpy inference of a trained :class:`CueNet`; ``scales`` multiply the predicted sigmas (tuned on the
     training sequences) and ``use`` picks which cues reach the filter (``'noise'``, ``'speed'``, ``'stop'``)."""
@@ -175,6 +205,9 @@ class LearnedCues:
         self.use = tuple(use)
         self.scales = {'lat': 1.0, 'up': 1.0, 'speed': 1.0, **(scales or {})}
         self.stop_threshold = stop_threshold
+        lr = params.get('stop_lr')
+        self.stop_lr = None if lr is None else (np.asarray(lr['mean']), np.asarray(lr['std']), np.asarray(lr['w']),
+                                                float(lr['b']))
         self.speed_updates = speed_updates
 
     @classmethod
@@ -182,11 +215,16 @@ class LearnedCues:
         return cls(json.loads(Path(path).read_text()), **kwargs)
 
     def forward(self, feats: np.ndarray) -> np.ndarray:
-        h = (np.atleast_2d(feats) - self.mean) / self.std
+        """Raw outputs (M, 5); the stop logit comes from the logistic regression when the parameters have one."""
+        feats = np.atleast_2d(feats)
+        h = (feats - self.mean) / self.std
         for i, (W, b) in enumerate(self.layers):
             h = h @ W.T + b
             if i < 2:
                 h = np.tanh(h)
+        if self.stop_lr is not None:
+            mean, std, w, b = self.stop_lr
+            h[:, 4] = ((feats - mean) / std) @ w + b
         return h
 
     def cues_from_output(self, o: np.ndarray) -> Cues:
@@ -221,4 +259,5 @@ class PrecomputedCues:
         return cues
 
 
-__all__ = ['LearnedCues', 'PrecomputedCues', 'features', 'sequence_features', 'sequence_labels', 'train']
+__all__ = ['LearnedCues', 'PrecomputedCues', 'features', 'sequence_features', 'sequence_labels', 'train',
+           'train_stop']

@@ -131,7 +131,22 @@ def make_cues(variant: str, params: dict | None, feats: np.ndarray | None, scale
     return PrecomputedCues(learned, feats) if feats is not None else learned
 
 
-def calibrate_scales(results: list[dict[str, float]]) -> dict[str, float]:
-    """Covariance scale factors that make the mean NEES 1 on the given (validation) runs."""
-    return {'cov_scale_rel': float(np.mean([r['nees'] for r in results])),
-            'cov_scale_pos': float(np.mean([r['nees_pose'] for r in results]))}
+def nees_parts(data: SequenceData, out: dict[str, np.ndarray]) -> dict[str, float]:
+    """Mean NEES per dof of the rotation block, the translation block (of ``rel_cov``) and the position."""
+    gt = data.poses
+    rel_gt = relative_poses(gt)
+    rel_est = pose6_to_matrix(out['rel'])
+    e_rot = Rotation.from_matrix(np.swapaxes(rel_est[:, :3, :3], 1, 2) @ rel_gt[:, :3, :3]).as_rotvec()
+    e_t = rel_gt[:, :3, 3] - rel_est[:, :3, 3]
+    rot = np.einsum('ni,ni->n', e_rot, np.linalg.solve(out['rel_cov'][:, :3, :3], e_rot[..., None])[..., 0])
+    tra = np.einsum('ni,ni->n', e_t, np.linalg.solve(out['rel_cov'][:, 3:, 3:], e_t[..., None])[..., 0])
+    _, pos = nees_terms(gt, out['rel'], out['rel_cov'], chain_poses(out['rel'], start=gt[0]), out['pos_cov'])
+    return {'rot': float(rot.mean() / 3), 'trans': float(tra.mean() / 3), 'pos': float(pos.mean() / 3)}
+
+
+def calibrate_scales(parts: list[dict[str, float]], current: dict[str, float]) -> dict[str, float]:
+    """New ``cov_scale_*`` that bring the mean per-dof NEES of the given (validation) runs to 1: each block's
+    covariance scale times its NEES (frames of all runs weighted equally per run)."""
+    return {'cov_scale_rot': current['cov_scale_rot'] * float(np.mean([p['rot'] for p in parts])),
+            'cov_scale_trans': current['cov_scale_trans'] * float(np.mean([p['trans'] for p in parts])),
+            'cov_scale_pos': current['cov_scale_pos'] * float(np.mean([p['pos'] for p in parts]))}
