@@ -18,7 +18,7 @@ from vift_ros.data import KittiSequence, read_imu_mat
 from vift_ros.eval.cli import main as eval_main
 from vift_ros.inference import preprocess_image, run_streaming
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint
-from vift_ros.train import TrainConfig, streaming_poses, train
+from vift_ros.train import TrainConfig, build_model, streaming_poses, train
 from vift_ros.train.cli import main as train_main
 from vift_ros.train.data import cache_latents
 
@@ -202,3 +202,19 @@ def test_cached_latents_follow_the_model_imu_len(gray51_root):
             imu[5 * i:5 * i + 6]).float()[None]) for i in range(seq.num_frames - 1)])
     assert cache['06'].shape == (11, model.latent_dim)
     torch.testing.assert_close(cache['06'], expected, atol=1e-5, rtol=0)
+
+
+def test_latent_data_init_keeps_the_encoder_whose_latents_were_cached(tmp_path, gray51_root):
+    out = tmp_path / 'latent'
+    assert train_main(['--mode', 'latent', '--encoder', 'random', '--kitti-root', str(gray51_root), '--camera',
+                       'image_0', '--train-sequences', '06', '--test-sequences', '--out', str(out), '--window', '3',
+                       '--epochs', '1', '--batch-size', '16', '--img-h', '64', '--img-w', '128', '--data-init',
+                       '--no-progress', '--threads', '1', *sum(([f'--{k.replace("_", "-")}', str(v)]
+                                                                for k, v in TINY.items()), [])]) == 0
+    config = TrainConfig.from_dict(json.loads((out / 'config.json').read_text()))
+    torch.manual_seed(config.seed)
+    cached_with = build_model(config).feature_net.state_dict()
+    saved = load_checkpoint(out / 'best.pt')
+    assert saved.metadata['train_config']['data_init']
+    for key, value in saved.feature_net.state_dict().items():
+        torch.testing.assert_close(value, cached_with[key], msg=key)
