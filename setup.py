@@ -30,6 +30,7 @@ setup(
             'vift_eval = vift_ros.eval.cli:main',
             'vift_kitti_to_bag = vift_ros.bag.cli:main',
             'vift_train = vift_ros.train.cli:main',
+            'vift_import_official = vift_ros.model.cli:main',
         ],
     },
 )

@@ -1,0 +1,191 @@
+"""vift_import_official: files in the published formats -> one weights-only vift_ros checkpoint, equal to
+load_official of the same files, refused when they need unpickling (the payload never runs), run by vift_node."""
+from __future__ import annotations
+
+import functools
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from nav_msgs.msg import Odometry
+
+from ros_harness import Harness, kitti_stream
+from test_checkpoint import lightning_checkpoint, vsvio_file
+from test_model import randomise_batch_norms
+from test_node import Sensors
+from vift_ros.geometry import base_to_camera, chain_poses
+from vift_ros.inference import run_streaming
+from vift_ros.model import VIFT, VIFTConfig, load_model, load_official
+from vift_ros.model.cli import main
+from vift_ros.ros.conversions import odometry_to_matrix, stamp_to_ns
+
+NODE_FRAMES = 11  # 10 latents: the window of an official checkpoint, full at the last frame
+
+
+def _touch(path: str) -> None:
+    Path(path).write_text('unpickled')
+
+
+class Payload:
+    """Unpickling this object writes a marker file: proof that a refused file's pickle never ran."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return _touch, (self.marker,)
+
+
+class WeightedLoss(torch.nn.Module):
+    """Stands in for VIFT's loss object that Hydra pickles into hyper_parameters."""
+
+    def __init__(self, angle_weight: float) -> None:
+        super().__init__()
+        self.angle_weight = angle_weight
+
+
+@pytest.fixture(scope='module')
+def source_model() -> VIFT:
+    torch.manual_seed(11)
+    model = VIFT(VIFTConfig.paper(window=10))
+    randomise_batch_norms(model, seed=12)
+    return model.eval()
+
+
+@pytest.fixture(scope='module')
+def official(source_model, tmp_path_factory) -> tuple[Path, Path]:
+    """The encoder file and a plain (weights_only-loadable) VIFT checkpoint."""
+    folder = tmp_path_factory.mktemp('official')
+    encoder, pose = folder / 'vf_512_if_256_3e-05.model', folder / 'epoch_199.ckpt'
+    torch.save(vsvio_file(source_model.feature_net.state_dict()), encoder)
+    torch.save(lightning_checkpoint(source_model.pose_net.state_dict()), pose)
+    return encoder, pose
+
+
+@pytest.fixture(scope='module')
+def converted(official, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp('converted') / 'vift_paper.pt'
+    assert main(['--encoder', str(official[0]), '--pose', str(official[1]), '--out', str(out)]) == 0
+    return out
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _assert_same_model(got: VIFT, want: VIFT) -> None:
+    assert got.config == want.config
+    got_state, want_state = got.state_dict(), want.state_dict()
+    assert got_state.keys() == want_state.keys()
+    assert all(torch.equal(got_state[k], want_state[k]) for k in want_state)
+    generator = torch.Generator().manual_seed(5)
+    latents = torch.randn(2, 10, 768, generator=generator)
+    pair = torch.rand(1, 6, 256, 512, generator=generator) - 0.5
+    imu = torch.randn(1, 11, 6, generator=generator)
+    with torch.no_grad():
+        torch.testing.assert_close(got.poses(latents), want.poses(latents), atol=0, rtol=0)
+        torch.testing.assert_close(got.encode(pair, imu), want.encode(pair, imu), atol=0, rtol=0)
+
+
+def test_converted_checkpoint_equals_load_official(official, converted, capsys) -> None:
+    torch.set_num_threads(1)
+    encoder, pose = official
+    model = load_model(str(converted))
+    _assert_same_model(model, load_official(encoder, pose))
+    assert model.config.window == 10 and not model.training
+    imported = model.metadata['imported']
+    for role, path in (('encoder', encoder), ('pose', pose)):
+        assert imported[role] == {'path': str(path.resolve()), 'bytes': path.stat().st_size, 'sha256': _sha256(path)}
+    assert imported['allow_pickle'] is False and model.metadata['epoch'] == 199
+    assert model.metadata['random'] is False and model.metadata['random_pose_net'] is False
+    raw = torch.load(converted, weights_only=True)  # nothing in it needs unpickling
+    assert raw['format'] == 'vift_ros.checkpoint'
+
+
+def test_pickling_checkpoint_is_refused_and_its_payload_never_runs(official, source_model, tmp_path,
+                                                                   capsys) -> None:
+    encoder = official[0]
+    marker = tmp_path / 'payload_ran'
+    hydra = tmp_path / 'hydra.ckpt'
+    torch.save(lightning_checkpoint(source_model.pose_net.state_dict(),
+                                    optimizer=functools.partial(torch.optim.AdamW, lr=1e-4),
+                                    criterion=WeightedLoss(40.0), tester=Payload(marker)), hydra)
+    out = tmp_path / 'out.pt'
+    args = ['--encoder', str(encoder), '--pose', str(hydra), '--out', str(out)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert err.startswith('vift_import_official: error: ') and 'needs arbitrary unpickling' in err
+    for name in ('functools.partial', 'test_import_official.WeightedLoss', 'test_import_official._touch'):
+        assert name in err, name
+    assert 'run again with --allow-pickle' in err
+    assert not marker.exists() and not out.exists()
+
+    assert main([*args, '--allow-pickle']) == 0
+    assert marker.exists()  # what the refusal protected from: with --allow-pickle the file's code ran
+    model = load_model(str(out))
+    _assert_same_model(model, load_official(encoder, hydra, allow_pickle=True))
+    assert model.metadata['imported']['allow_pickle'] is True
+    assert model.metadata['imported']['pose']['sha256'] == _sha256(hydra)
+
+
+def test_errors_write_nothing_and_window_is_passed_on(official, tmp_path, capsys) -> None:
+    encoder, pose = official
+    out = tmp_path / 'out.pt'
+    assert main(['--encoder', str(tmp_path / 'missing.model'), '--pose', str(pose), '--out', str(out)]) == 1
+    assert 'Visual-Selective-VIO encoder file not found' in capsys.readouterr().err
+    assert main(['--encoder', str(pose), '--pose', str(pose), '--out', str(out)]) == 1
+    assert 'has no Feature_net.* keys' in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(SystemExit) as exit_info:
+        main(['--encoder', str(encoder), '--pose', str(pose), '--out', str(out), '--window', '0'])
+    assert exit_info.value.code == 2 and '--window: must be >= 1, got 0' in capsys.readouterr().err
+
+    assert main(['--encoder', str(encoder), '--pose', str(pose), '--out', str(out), '--window', '12']) == 0
+    assert f'wrote {out}: VIFT visual_inertial, window 12' in capsys.readouterr().out
+    before = out.read_bytes()
+    assert main(['--encoder', str(encoder), '--pose', str(pose), '--out', str(out)]) == 1
+    assert 'exists already; pass force=True (--force)' in capsys.readouterr().err
+    assert out.read_bytes() == before
+    assert main(['--encoder', str(encoder), '--pose', str(pose), '--out', str(out), '--force']) == 0
+    assert load_model(str(out)).config.window == 10
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['out.pt']
+
+
+def test_tools_wrapper(repo_root) -> None:
+    result = subprocess.run([sys.executable, str(repo_root / 'tools' / 'import_official.py'), '--help'],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.startswith('usage: vift_import_official')
+    for option in ('--encoder', '--pose', '--out', '--allow-pickle', '--window', '--force'):
+        assert option in result.stdout
+
+
+@pytest.fixture
+def ros(ros_domain):
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+def test_node_runs_the_converted_checkpoint_like_load_official(ros, official, converted, gray51_root) -> None:
+    stream = kitti_stream(gray51_root, NODE_FRAMES)
+    ros.start_vift(model_path=str(converted), device='cpu', num_threads=1)
+    odom = ros.subscribe(Odometry, '/odom')
+    sensors = Sensors(ros)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
+    for k in range(NODE_FRAMES):
+        sensors.frame(stream, k)
+        if k:
+            odom.wait_for(k, timeout=120, what='odometry')
+    msgs = odom.wait_for(NODE_FRAMES - 1)
+    assert [stamp_to_ns(m.header.stamp) for m in msgs] == stream.frame_ns[1:].tolist()
+    torch.set_num_threads(1)
+    model = load_official(*official)
+    expected = chain_poses(run_streaming(model, stream.images, stream.imu, stream.frame_ns / 1e9))[1:]
+    got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in msgs]))
+    np.testing.assert_allclose(got[:, :3, 3], expected[:, :3, 3], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(got[:, :3, :3], expected[:, :3, :3], atol=1e-5, rtol=0)
