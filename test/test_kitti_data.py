@@ -14,6 +14,22 @@ from vift_ros.geometry import invert_se3, matrix_to_pose6
 
 FULL_FRAMES = {'00': 4541, '01': 1101, '02': 4661, '04': 271, '05': 2761, '06': 1101, '07': 1101, '08': 4071,
                '09': 1591, '10': 1201}
+COLOUR4 = Path(__file__).resolve().parents[1] / 'data' / 'kitti_colour4'  # frames 0-3 of 00, the full times.txt
+
+
+def partial_colour_root(kitti_root: Path, dest: Path, images: range = range(4)) -> Path:
+    """A partial download of 00: the real colour frames ``images`` (of 0-3), calib and the full times.txt of
+    data/kitti_colour4, beside the full ground truth and IMU of data/kitti (all linked, nothing copied)."""
+    src, seq = COLOUR4 / 'sequences' / '00', dest / 'sequences' / '00'
+    (seq / 'image_2').mkdir(parents=True)
+    for index in images:
+        (seq / 'image_2' / f'{index:06d}.png').symlink_to(src / 'image_2' / f'{index:06d}.png')
+    for name in ('calib.txt', 'times.txt'):
+        (seq / name).symlink_to(src / name)
+    for folder, name in (('poses', '00.txt'), ('imus', '00.mat')):
+        (dest / folder).mkdir()
+        (dest / folder / name).symlink_to(kitti_root / folder / name)
+    return dest
 
 
 def make_copy(gray51_root: Path, dest: Path, frames: int = 6, camera: str = 'image_0') -> Path:
@@ -101,6 +117,59 @@ def test_frames_slicing_and_imu_intervals(gray51_root: Path) -> None:
         KittiSequence(gray51_root, '06', camera='image_0', frames=(60, 70))
     with pytest.raises(KittiDataError, match='contiguous'):
         KittiSequence(gray51_root, '06', camera='image_0', frames=slice(0, 10, 2))
+
+
+def test_partial_download_opens_the_frames_it_has(kitti_root: Path, tmp_path: Path) -> None:
+    root = partial_colour_root(kitti_root, tmp_path / 'kitti')
+    full = KittiSequence(kitti_root, '00')
+    part = KittiSequence(root, '00', camera='image_2', frames=(1, 4))
+    part.validate(require=('images', 'poses', 'imu', 'calib'), decode_images=True)
+    assert part.num_frames == 3 and part.first_frame == 1 and part.encoding == 'rgb8'
+    assert [p.name for p in part.image_paths] == ['000001.png', '000002.png', '000003.png']
+    assert part.image_size == (1241, 376) and part.projection is part.calib['P2']
+    assert np.array_equal(part.times, full.times[1:4]) and np.array_equal(part.poses, full.poses[1:4])
+    assert np.array_equal(part.imu, full.imu[10:31])
+    bgr = cv2.imread(str(COLOUR4 / 'sequences' / '00' / 'image_2' / '000003.png'), cv2.IMREAD_COLOR)
+    assert np.array_equal(part.load_image(2), bgr[:, :, ::-1])
+    with pytest.raises(KittiDataError, match=r'4 images in .*image_2 but 4541 times in .*times\.txt; for part of a '
+                                             r'sequence .*frames=\(start, stop\), vift_kitti_to_bag --frames'):
+        KittiSequence(root, '00', camera='image_2')
+    with pytest.raises(KittiDataError, match=r'frames 2:6 need 4 images, 2 missing from .*image_2 '
+                                             r'\(first 000004\.png; 4 PNGs there\)'):
+        KittiSequence(root, '00', camera='image_2', frames=(2, 6))
+    with pytest.raises(KittiDataError, match='frames 4541:4545 select no frame of the 4541'):
+        KittiSequence(root, '00', camera='image_2', frames=(4541, 4545))
+    # images before the selection may be missing too
+    start_missing = partial_colour_root(kitti_root, tmp_path / 'later', images=range(2, 4))
+    assert KittiSequence(start_missing, '00', camera='image_2', frames=(2, 4)).num_frames == 2
+    with pytest.raises(KittiDataError, match=r'frames 1:3 need 2 images, 1 missing .*first 000001\.png'):
+        KittiSequence(start_missing, '00', camera='image_2', frames=(1, 3))
+
+
+def test_partial_poses_and_imu_must_cover_the_selection(kitti_root: Path, tmp_path: Path) -> None:
+    root = partial_colour_root(kitti_root, tmp_path / 'kitti')
+    poses = (kitti_root / 'poses' / '00.txt').read_text().splitlines(True)
+    (root / 'poses' / '00.txt').unlink()
+    (root / 'poses' / '00.txt').write_text(''.join(poses[:3]))
+    assert KittiSequence(root, '00', camera='image_2', frames=(0, 3)).poses.shape == (3, 4, 4)
+    with pytest.raises(KittiDataError, match=r'3 poses in .*00\.txt but frames 1:4 need the first 4'):
+        KittiSequence(root, '00', camera='image_2', frames=(1, 4))
+    (root / 'poses' / '00.txt').write_text(''.join(poses + poses[:1]))
+    with pytest.raises(KittiDataError, match=r'4542 poses in .*00\.txt but 4541 times'):
+        KittiSequence(root, '00', camera='image_2', frames=(1, 4))
+    (root / 'poses' / '00.txt').write_text(''.join(poses))
+
+    imu = read_imu_mat(kitti_root / 'imus' / '00.mat')
+    (root / 'imus' / '00.mat').unlink()
+    scipy.io.savemat(root / 'imus' / '00.mat', {'imu_data_interp': imu[:21]})
+    assert KittiSequence(root, '00', camera='image_2', frames=(0, 3)).imu.shape == (21, 6)
+    with pytest.raises(KittiDataError, match=r'21 IMU rows in .*00\.mat but frames 1:4 need the first '
+                                             r'10\*\(4-1\)\+1 = 31'):
+        KittiSequence(root, '00', camera='image_2', frames=(1, 4))
+    scipy.io.savemat(root / 'imus' / '00.mat', {'imu_data_interp': np.concatenate([imu, imu[:1]])})
+    with pytest.raises(KittiDataError, match=r'45402 IMU rows in .*00\.mat but the 4541 frames of .*times\.txt '
+                                             r'have 10\*\(4541-1\)\+1 = 45401'):
+        KittiSequence(root, '00', camera='image_2', frames=(1, 4))
 
 
 def test_colour_images_come_back_rgb(gray51_root: Path, tmp_path: Path) -> None:

@@ -13,6 +13,7 @@ import pytest
 import scipy.io
 from bag_fixtures import kitti_copy, write_raw_drive
 from ruamel.yaml import YAML
+from test_kitti_data import COLOUR4, partial_colour_root
 
 from vift_ros.bag import cli, convert
 from vift_ros.bag.convert import DEFAULT_START_TIME_NS, ConversionError, ConversionOptions, convert_kitti
@@ -183,6 +184,30 @@ def test_colour_sequence_of_another_size(tmp_path, gray51_root) -> None:
     np.testing.assert_array_equal(data.P, p2)
     np.testing.assert_array_equal(data.K, p2[:, :3])
     assert data.image_size == (320, 96) and len(data.imu) == 51
+
+
+def test_partial_download_converts_the_frames_it_has(tmp_path, kitti_root, capsys) -> None:
+    """Real colour frames 0-3 of 00 with the full times.txt, poses and IMU: --frames needs only its own frames."""
+    root = partial_colour_root(kitti_root, tmp_path / 'kitti')
+    out = tmp_path / 'bags' / 'kitti_00'
+    args = ['--kitti-root', str(root), '--sequence', '00', '--out', str(out), '--quiet']
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert re.search(r'4 images in .*image_2 but 4541 times in .*times\.txt; .*--frames START:STOP', err), err
+    assert cli.main([*args, '--frames', '2:6']) == 2
+    assert 'frames 2:6 need 4 images, 2 missing' in capsys.readouterr().err
+    assert not (tmp_path / 'bags').exists()
+    assert cli.main([*args, '--frames', '1:4']) == 0
+    data = read_bag(out)
+    times, poses, imu, calib = _sequence_files(root, '00')
+    np.testing.assert_array_equal(data.image_stamps, DEFAULT_START_TIME_NS + np.rint(times[1:4] * 1e9).astype(np.int64))
+    assert data.image_encodings == ['rgb8'] * 3 and data.image_size == (1241, 376)
+    for k, image in enumerate(data.images, start=1):
+        bgr = cv2.imread(str(COLOUR4 / 'sequences' / '00' / 'image_2' / f'{k:06d}.png'), cv2.IMREAD_COLOR)
+        np.testing.assert_array_equal(image, bgr[:, :, ::-1])
+    np.testing.assert_array_equal(data.imu, imu[10:31])
+    np.testing.assert_array_equal(data.P, calib['P2'])
+    np.testing.assert_allclose(data.gt_poses_camera(), invert_se3(poses[1]) @ poses[1:4], atol=1e-5)
 
 
 def test_sequence_without_images(tmp_path, kitti_root) -> None:

@@ -65,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help='mat: a .mat file or a folder of XX.mat (default <kitti-root>/imus/XX.mat); raw: the '
                              'raw drive folder (with oxts/) or the raw root (DATE/DATE_drive_NNNN_extract)')
     parser.add_argument('--frames', type=_frames, metavar='START:STOP',
-                        help='convert only these frames (Python slice); stamps still come from times.txt')
+                        help='convert only these frames (Python slice); stamps still come from times.txt. Only '
+                             'their images, poses and IMU rows need to be there (a partial download)')
     parser.add_argument('--start-time', type=_start_time_ns, metavar='SECONDS', dest='start_time_ns',
                         help=f'bag time of frame 0 (times.txt = 0); default: the raw drive\'s stamp of frame 0 with '
                              f'--imu raw, else {DEFAULT_START_TIME_NS / 1e9:.0f} (2011-09-30 10:53:20 UTC)')

@@ -7,7 +7,9 @@ Layout (``root`` is the folder that holds ``sequences/``)::
     imus/XX.mat     ``imu_data_interp`` (10*(N-1)+1, 6), row 10*i = frame i
 
 Everything but the images is read when a :class:`KittiSequence` is opened (a few MB at most) and the counts are
-checked then; images are listed but decoded one at a time by :meth:`KittiSequence.load_image`.
+checked then; images are listed but decoded one at a time by :meth:`KittiSequence.load_image`. A selection of frames
+(``frames=``) needs only its own images, poses and IMU rows, so a partial download (some images, the full
+``times.txt``) opens too.
 """
 from __future__ import annotations
 
@@ -28,6 +30,8 @@ IMU_ROWS_PER_FRAME = 10
 CAMERAS = ('image_0', 'image_1', 'image_2', 'image_3')
 _PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 _IMAGE_NAME = re.compile(r'^\d+\.png$')
+_PARTIAL_HINT = ('; for part of a sequence (a partial download), select its frames: frames=(start, stop), '
+                 'vift_kitti_to_bag --frames START:STOP')
 
 
 class KittiDataError(ValueError):
@@ -205,7 +209,9 @@ class KittiSequence:
     ``camera`` picks the image folder (``image_0``/``image_1`` grey, ``image_2``/``image_3`` colour); ``None`` or a
     sequence without any image folder gives an image-less (inertial-only) sequence. ``imu_path`` is a ``.mat`` file
     or a folder holding ``XX.mat`` (default ``root/imus/XX.mat``; absent -> ``imu is None``). ``frames`` selects a
-    contiguous range of frames (``slice`` or ``(start, stop)``) after all counts are checked on the whole sequence.
+    contiguous range of frames (``slice`` or ``(start, stop)``) of ``times.txt``. Without it the images, poses and
+    IMU rows must cover the whole sequence, exactly; with it they must cover the selected frames (images outside
+    the selection may be missing, poses and IMU rows may end after the selection, never beyond ``times.txt``).
     """
 
     def __init__(self, root: str | Path, sequence: str | int, camera: str | None = 'image_2',
@@ -227,17 +233,21 @@ class KittiSequence:
 
         times = read_times(self.times_path)
         count = len(times)
+        selected = _parse_frames(frames, count)
+        part = selected if frames is not None else None
         self.calib: dict[str, np.ndarray] = read_calib(self.calib_path) if self.calib_path.is_file() else {}
-        self.camera, image_paths = self._list_images(camera)
+        self.camera, image_paths = self._list_images(camera, part)
         poses = read_poses(self.poses_path) if self.poses_path.is_file() else None
         imu = read_imu_mat(self.imu_path) if self.imu_path is not None else None
-        self._check_counts(count, image_paths, poses, imu)
+        if part is None:
+            self._check_counts(count, image_paths, poses, imu)
+        else:
+            self._check_cover(count, part, poses, imu)
 
-        selected = _parse_frames(frames, count)
         self.first_frame = selected.start
         stop = selected.stop
         self.times = times[selected.start:stop]
-        self.image_paths = image_paths[selected.start:stop] if image_paths else []
+        self.image_paths = image_paths if part is not None else image_paths[selected.start:stop]
         self.poses = poses[selected.start:stop] if poses is not None else None
         self.imu = (imu[IMU_ROWS_PER_FRAME * selected.start:IMU_ROWS_PER_FRAME * (stop - 1) + 1]
                     if imu is not None else None)
@@ -259,7 +269,8 @@ class KittiSequence:
             raise KittiDataError(f'IMU file not found: {path}')
         return path
 
-    def _list_images(self, camera: str | None) -> tuple[str | None, list[Path]]:
+    def _list_images(self, camera: str | None, part: range | None) -> tuple[str | None, list[Path]]:
+        """The camera and its image paths: every frame's (numbered 0..N-1), or those of the frames in ``part``."""
         if camera is None:
             return None, []
         folder = self.sequence_dir / camera
@@ -268,6 +279,14 @@ class KittiSequence:
             if not available:
                 return None, []
             raise KittiDataError(f'image folder not found: {folder} (cameras there: {", ".join(available)})')
+        if part is not None:
+            paths = [folder / f'{index:06d}.png' for index in part]
+            missing = [path.name for path in paths if not path.is_file()]
+            if missing:
+                present = sum(1 for p in folder.iterdir() if p.suffix == '.png')
+                raise KittiDataError(f'frames {part.start}:{part.stop} need {len(paths)} images, {len(missing)} '
+                                     f'missing from {folder} (first {missing[0]}; {present} PNGs there)')
+            return camera, paths
         paths = sorted(p for p in folder.iterdir() if p.suffix == '.png')
         if not paths:
             raise KittiDataError(f'no PNG images in {folder}')
@@ -281,12 +300,28 @@ class KittiSequence:
                       imu: np.ndarray | None) -> None:
         if image_paths and len(image_paths) != count:
             raise KittiDataError(f'{len(image_paths)} images in {image_paths[0].parent} but {count} times in '
-                                 f'{self.times_path}')
+                                 f'{self.times_path}{_PARTIAL_HINT}')
         if poses is not None and len(poses) != count:
-            raise KittiDataError(f'{len(poses)} poses in {self.poses_path} but {count} times in {self.times_path}')
+            raise KittiDataError(f'{len(poses)} poses in {self.poses_path} but {count} times in {self.times_path}'
+                                 + (_PARTIAL_HINT if len(poses) < count else ''))
         if imu is not None and len(imu) != imu_rows_for(count):
             raise KittiDataError(f'{len(imu)} IMU rows in {self.imu_path} but {count} frames need '
-                                 f'10*({count}-1)+1 = {imu_rows_for(count)}')
+                                 f'10*({count}-1)+1 = {imu_rows_for(count)}'
+                                 + (_PARTIAL_HINT if len(imu) < imu_rows_for(count) else ''))
+
+    def _check_cover(self, count: int, part: range, poses: np.ndarray | None, imu: np.ndarray | None) -> None:
+        """Poses and IMU rows reach the end of ``part`` and do not run past ``times.txt``."""
+        span = f'frames {part.start}:{part.stop}'
+        if poses is not None and len(poses) > count:
+            raise KittiDataError(f'{len(poses)} poses in {self.poses_path} but {count} times in {self.times_path}')
+        if poses is not None and len(poses) < part.stop:
+            raise KittiDataError(f'{len(poses)} poses in {self.poses_path} but {span} need the first {part.stop}')
+        if imu is not None and len(imu) > imu_rows_for(count):
+            raise KittiDataError(f'{len(imu)} IMU rows in {self.imu_path} but the {count} frames of '
+                                 f'{self.times_path} have 10*({count}-1)+1 = {imu_rows_for(count)}')
+        if imu is not None and len(imu) < imu_rows_for(part.stop):
+            raise KittiDataError(f'{len(imu)} IMU rows in {self.imu_path} but {span} need the first '
+                                 f'10*({part.stop}-1)+1 = {imu_rows_for(part.stop)}')
 
     @property
     def num_frames(self) -> int:
