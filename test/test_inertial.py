@@ -144,3 +144,33 @@ def test_real_kitti_stretch_without_ground_truth():
     # the .mat gyro is late against the ground truth by about half a frame (see vift_ros.inertial.alignment)
     profile = gyro_gt_shift_profile(seq.imu, seq.times, seq.poses, np.arange(-1.5, 0.51, 0.05))
     assert -1.0 < profile.best < -0.2
+
+
+@pytest.mark.parametrize('offset', [-0.058, 0.03])
+def test_time_offset_reports_poses_on_the_motion_timeline(offset):
+    """With ``imu_time_offset = s`` the pose of frame k is the motion at IMU time ``t_k - s``: on a straight
+    constant-speed finish the last position is the true one shifted by ``-s * speed``."""
+    imu, times, pos, _ = synthetic_drive()
+    out = run_inertial(imu, times, EKFConfig(imu_time_offset=offset))
+    vel = (pos[-1] - pos[-2]) / (times[-1] - times[-2])
+    expected = (pos[-1] - offset * vel) @ R_CAM_IMU.T  # the start is still, so the reference pose is the origin
+    distance = np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1))
+    assert np.linalg.norm(out['poses'][-1, :3, 3] - expected) < 0.005 * distance
+    assert abs(np.linalg.norm(out['poses'][-1, :3, 3] - out['poses'][-2, :3, 3]) - 0.8) < 0.01
+
+
+def test_shipped_learned_cues_load_and_predict():
+    from vift_ros.inertial.learn import LearnedCues
+
+    path = Path(__file__).resolve().parents[1] / 'vift_ros' / 'models' / 'inertial_cues.json'
+    cues = LearnedCues.load(path)
+    rows = np.zeros((11, 6))
+    rows[:, 2] = G
+    out = cues.predict(rows, 0.1)
+    assert out.sigma_lat > 0 and out.sigma_up > 0 and out.speed >= 0 and out.speed_sigma > 0
+    assert out.p_stop in (0.0, 1.0)
+    engine = InertialOdometry(EKFConfig(), cues)
+    engine.push(0.0)
+    for k in range(1, 15):
+        step = engine.push(0.1 * k, rows)
+    assert np.all(np.isfinite(step.pose))

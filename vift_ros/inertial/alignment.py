@@ -11,6 +11,29 @@ A negative value = the IMU is *late* (the motion it describes happened earlier t
   ``i`` (the packet nearest each image), as a function of the row shift ``r``.
 - :func:`gt_oxts_shift_profile`: the ground-truth yaw rate (central difference) against the sync packets' ``wz``.
 - :func:`oxts_frame_times`: real OXTS sync stamps vs ``times.txt`` (jitter, dropped packets).
+
+Measured on the repository's data (best shift by a parabola through the grid minimum; frame = 0.1036-0.1042 s):
+
+| seq | gyro vs GT (frames) | RMS deg/interval at best / at 0 | .mat rows vs sync packets | GT vs sync (frames) |
+|---|---|---|---|---|
+| 00 | -0.581 | 0.114 / 0.185 | +0.68 | -0.612 |
+| 01 | -0.546 | 0.033 / 0.074 | +0.69 | -0.611 |
+| 02 | -0.566 | 0.062 / 0.134 | +0.68 | -0.606 |
+| 04 | -0.531 | 0.031 / 0.072 | +0.67 | -0.622 |
+| 05 | -0.564 | 0.050 / 0.113 | +0.68 | -0.605 |
+| 06 | -0.559 | 0.032 / 0.082 | +0.69 | -0.604 |
+| 07 | -0.588 | 0.039 / 0.115 | +0.67 | -0.595 |
+| 08 | -0.571 | 0.046 / 0.123 | +0.69 | -0.599 |
+| 09 | -0.554 | 0.043 / 0.101 | +0.67 | -0.610 |
+| 10 | -0.561 | 0.054 / 0.143 | +0.68 | -0.605 |
+
+So the ``.mat`` IMU is late against the ground truth by 0.56 frame (mean of the training sequences 00 01 02 04 06
+08 09: -0.558 frame = -0.058 s; the spread over all sequences is 0.53-0.59): ``imu_time_offset = -0.058``. Against
+the raw sync packets the ``.mat`` rows are late by only ~0.7 row (7 ms), and the ground truth's rates match the
+packets' at -0.6 frame: the half-frame lies between the OXTS rate stream and the ground-truth poses, not in the
+resampling. Real stamps: the sync stamps step 0.10 / 0.11 s (OXTS quantised to 10 ms) and follow ``times.txt``
+within 6-33 ms on 01 02 04 05 07 08 09 10; on 00 and 06 they drift to -79 ms / -144 ms (mean -59 / -118 ms), i.e.
+``times.txt`` is not the OXTS clock there; a live node should take stamps from the driver and keep the offset.
 """
 from __future__ import annotations
 

@@ -77,8 +77,8 @@ class EKFConfig:
     """
 
     gravity: float = 9.81
-    gyro_noise: float = 1.5e-3
-    accel_noise: float = 0.05
+    gyro_noise: float = 5e-3  # values tuned on 00 01 02 08 09 (tools/inertial_study.py)
+    accel_noise: float = 0.15
     gyro_bias_walk: float = 1e-5
     accel_bias_walk: float = 1e-3
     init_roll_pitch: float = np.radians(1.0)
@@ -88,8 +88,8 @@ class EKFConfig:
     init_accel_bias: float = 0.05
     init_misalignment: float = np.radians(1.0)
     init_lever_arm: float = 1.0
-    nhc_lat: float = 0.3
-    nhc_up: float = 0.3
+    nhc_lat: float = 0.6
+    nhc_up: float = 2.0
     nhc_every: int = 2
     zupt_vel: float = 0.02
     zupt_gyro: float = 1e-3

@@ -229,9 +229,12 @@ class LearnedCues:
 
     def cues_from_output(self, o: np.ndarray) -> Cues:
         cues = Cues()
-        if 'noise' in self.use:
-            cues.sigma_lat = float(np.exp(np.clip(o[2], -7, 2)) * self.scales['lat'])
-            cues.sigma_up = float(np.exp(np.clip(o[3], -7, 2)) * self.scales['up'])
+        if 'noise' in self.use:  # sigma = scale * predicted^gamma; a scale <= 0 leaves that axis to the config
+            gamma = self.scales.get('gamma', 1.0)
+            if self.scales['lat'] > 0:
+                cues.sigma_lat = float(np.exp(gamma * np.clip(o[2], -7, 2)) * self.scales['lat'])
+            if self.scales['up'] > 0:
+                cues.sigma_up = float(np.exp(gamma * np.clip(o[3], -7, 2)) * self.scales['up'])
         if 'speed' in self.use or 'speed_init' in self.use:
             cues.speed = float(np.logaddexp(0.0, o[0]))
             cues.speed_sigma = float(np.exp(np.clip(o[1], -5, 3)) * self.scales['speed'])
