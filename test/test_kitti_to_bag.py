@@ -18,6 +18,7 @@ from test_kitti_data import COLOUR4, partial_colour_root
 from vift_ros.bag import cli, convert
 from vift_ros.bag.convert import DEFAULT_START_TIME_NS, ConversionError, ConversionOptions, convert_kitti
 from vift_ros.bag.reader import iter_messages, read_bag, topic_infos
+from vift_ros.bag.topics import TopicNames
 from vift_ros.data.kitti import read_calib, read_imu_mat, read_poses, read_times
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3
 
@@ -331,3 +332,26 @@ def test_option_errors(tmp_path, gray51_root) -> None:
     with pytest.raises(ConversionError, match='select no frame'):
         convert_kitti(gray51_root, '06', tmp_path / 'b', ConversionOptions(frames=(60, 70)))
     assert not (tmp_path / 'b').exists()
+
+
+def test_options_that_would_be_ignored_are_refused(tmp_path, gray51_root, capsys) -> None:
+    base = ['--kitti-root', str(gray51_root), '--sequence', '06', '--out', str(tmp_path / 'bag'), '--quiet']
+    for extra, message in (
+            (['--compress-mode', 'file'], 'compression mode file without compression: pass --compress zstd'),
+            (['--imu', 'none', '--imu-path', str(gray51_root / 'imus')], r'an IMU path \(.*imus\) is given but the '
+                                                                        'IMU source is none')):
+        assert cli.main([*base, *extra]) == 2
+        assert re.search(message, capsys.readouterr().err)
+    for extra, flags in ((['--imu', 'none', '--accel-std', '0.1', '--imu-topic', '/imu'], '--accel-std, --imu-topic'),
+                         (['--camera', 'none', '--camera-info-topic', '/info'], '--camera-info-topic'),
+                         (['--no-ground-truth', '--odom-frame', 'world'], '--odom-frame')):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main([*base, *extra])
+        assert exit_info.value.code == 2
+        assert f'{flags} would be ignored: the bag has no topic it applies to' in capsys.readouterr().err
+    assert not (tmp_path / 'bag').exists()
+    # the same options where they apply, and defaults given explicitly, are accepted
+    assert cli.main([*base, '--frames', '0:2', '--compress', 'zstd', '--compress-mode', 'file', '--imu', 'none',
+                     '--gyro-std', '0.005', '--image-topic', '/cam/image', '--odom-frame', 'world']) == 0
+    data = read_bag(tmp_path / 'bag', TopicNames(image='/cam/image'))
+    assert len(data.images) == 2 and data.imu.shape == (0, 6) and data.gt_frames[0] == 'world'

@@ -8,7 +8,9 @@ from pathlib import Path
 
 from vift_ros.bag.convert import (
     COMPRESSION_MODES,
+    DEFAULT_JPEG_QUALITY,
     DEFAULT_START_TIME_NS,
+    IMAGE_FORMATS,
     IMU_SOURCES,
     STORAGES,
     ConversionError,
@@ -70,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--start-time', type=_start_time_ns, metavar='SECONDS', dest='start_time_ns',
                         help=f'bag time of frame 0 (times.txt = 0); default: the raw drive\'s stamp of frame 0 with '
                              f'--imu raw, else {DEFAULT_START_TIME_NS / 1e9:.0f} (2011-09-30 10:53:20 UTC)')
+    parser.add_argument('--image-format', choices=IMAGE_FORMATS, default='raw',
+                        help='raw: sensor_msgs/Image on the image topic; jpeg / png: sensor_msgs/CompressedImage '
+                             'on <image topic>/compressed, as image_transport\'s compressed plugin publishes it '
+                             '(default: %(default)s)')
+    parser.add_argument('--jpeg-quality', type=int, metavar='Q',
+                        help=f'JPEG quality 0..100 with --image-format jpeg (default: {DEFAULT_JPEG_QUALITY})')
     parser.add_argument('--compress', choices=['zstd'], help='compress the bag with zstd')
     parser.add_argument('--compress-mode', choices=sorted(COMPRESSION_MODES),
                         help='default: message for sqlite3 (per-message), storage for mcap (zstd MCAP chunks)')
@@ -92,13 +100,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _unused_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
+    """Options given (away from their defaults) that apply only to something this bag will not have."""
+    no_images, no_imu, no_gt = args.camera == 'none', args.imu == 'none', not args.ground_truth
+    checks = (('accel_std', '--accel-std', no_imu), ('gyro_std', '--gyro-std', no_imu),
+              ('topic_imu', '--imu-topic', no_imu), ('topic_image', '--image-topic', no_images),
+              ('topic_camera_info', '--camera-info-topic', no_images),
+              ('topic_ground_truth', '--ground-truth-topic', no_gt), ('frame_odom', '--odom-frame', no_gt))
+    return [flag for dest, flag, unused in checks if unused and getattr(args, dest) != parser.get_default(dest)]
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    unused = _unused_options(parser, args)
+    if unused:
+        parser.error(f'{", ".join(unused)} would be ignored: the bag has no topic it applies to (--camera '
+                     f'{args.camera}, --imu {args.imu}{", --no-ground-truth" if not args.ground_truth else ""})')
     options = ConversionOptions(
         storage=args.storage, camera=None if args.camera == 'none' else args.camera, imu=args.imu,
         imu_path=args.imu_path, frames=args.frames, start_time_ns=args.start_time_ns, compress=args.compress,
         compress_mode=args.compress_mode, ground_truth=args.ground_truth, force=args.force,
-        accel_std=args.accel_std, gyro_std=args.gyro_std,
+        accel_std=args.accel_std, gyro_std=args.gyro_std, image_format=args.image_format,
+        jpeg_quality=args.jpeg_quality,
         topics=TopicNames(**{f: getattr(args, f'topic_{f}') for f in vars(TopicNames())}),
         frame_ids=FrameNames(**{f: getattr(args, f'frame_{f}') for f in vars(FrameNames())}))
     out = args.out or Path('bags') / f'kitti_{args.sequence}'

@@ -8,6 +8,9 @@ Stamps (integer nanoseconds): frame k is at `start + times[k]` (`times.txt`), fo
 alike. `start` is `--start-time`, else the raw drive's stamp of frame 0 with `--imu raw`, else
 `DEFAULT_START_TIME_NS` (1317380000 s = 2011-09-30 10:53:20 UTC, in the KITTI recording period). With the `.mat` IMU,
 row `10 i + j` is at `t_i + (t_{i+1} - t_i) j / 10` (integer division), so 10 (N-1) + 1 strictly increasing stamps.
+
+Images are `sensor_msgs/Image` on the image topic, or with `image_format` jpeg / png `sensor_msgs/CompressedImage` on
+`<image topic>/compressed` as image_transport's compressed plugin publishes them (`vift_ros.bag.compressed`).
 """
 from __future__ import annotations
 
@@ -25,6 +28,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from vift_ros.bag import raw_oxts, topics
+from vift_ros.bag.compressed import CompressedImageError, encode_image
 from vift_ros.bag.topics import FrameNames, TopicNames
 from vift_ros.data.kitti import CAMERAS, KittiDataError, KittiSequence, imu_row_times, read_times
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_quaternion
@@ -35,6 +39,8 @@ COMPRESSION_MODES = {'message': CompressionMode.MESSAGE, 'file': CompressionMode
                      'storage': CompressionMode.STORAGE}
 DEFAULT_COMPRESSION_MODE = {'sqlite3': 'message', 'mcap': 'storage'}
 IMU_SOURCES = ('mat', 'raw', 'none')
+IMAGE_FORMATS = ('raw', 'jpeg', 'png')
+DEFAULT_JPEG_QUALITY = 95
 AUTO_CAMERAS = ('image_2', 'image_0')  # VIFT's colour camera first, then the grey one
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -59,6 +65,8 @@ class ConversionOptions:
     force: bool = False                     # replace an existing bag
     accel_std: float = 0.05                 # m/s^2, nominal 1-sigma -> linear_acceleration_covariance diagonal
     gyro_std: float = 0.005                 # rad/s, nominal 1-sigma -> angular_velocity_covariance diagonal
+    image_format: str = 'raw'               # 'raw' (Image), 'jpeg' / 'png' (CompressedImage on <image>/compressed)
+    jpeg_quality: int | None = None         # 0..100, image_format 'jpeg' only; None = DEFAULT_JPEG_QUALITY
     topics: TopicNames = field(default_factory=TopicNames)
     frame_ids: FrameNames = field(default_factory=FrameNames)
 
@@ -73,6 +81,7 @@ class ConversionSummary:
     compression: str
     camera: str | None
     encoding: str | None
+    image_format: str
     imu_source: str
     num_frames: int
     message_counts: dict[str, int]
@@ -93,8 +102,9 @@ class ConversionSummary:
     def format(self) -> str:
         """A human-readable table for the end of a conversion."""
         lines = [f'wrote {self.path} ({self.storage}, {self.compression}): sequence {self.sequence}, '
-                 f'{self.num_frames} frames, camera {self.camera or "none"} ({self.encoding or "no images"}), '
-                 f'IMU {self.imu_source}']
+                 f'{self.num_frames} frames, camera {self.camera or "none"} ({self.encoding or "no images"}'
+                 + (f', {self.image_format} compressed' if self.image_format != 'raw' else '')
+                 + f'), IMU {self.imu_source}']
         width = max(len(t) for t in self.message_counts)
         lines += [f'  {topic:<{width}}  {count:>7d} msgs' for topic, count in self.message_counts.items()]
         lines.append(f'  duration {self.duration_s:.3f} s (start {self.start_ns} ns), '
@@ -149,7 +159,8 @@ def convert_kitti(kitti_root: str | Path, sequence: str | int, out: str | Path,
     return ConversionSummary(
         path=out, sequence=sequence, storage=options.storage,
         compression=f'zstd/{mode}' if options.compress else 'uncompressed',
-        camera=plan.sequence.camera, encoding=plan.sequence.encoding, imu_source=plan.imu_source,
+        camera=plan.sequence.camera, encoding=plan.sequence.encoding,
+        image_format=options.image_format if plan.sequence.camera is not None else 'raw', imu_source=plan.imu_source,
         num_frames=plan.sequence.num_frames, message_counts=counts,
         start_ns=plan.first_ns, end_ns=plan.last_ns,
         size_bytes=sum(p.stat().st_size for p in out.rglob('*') if p.is_file()),
@@ -176,6 +187,22 @@ def _check_options(options: ConversionOptions, out: Path) -> tuple[StoragePlugin
         raise ConversionError(f'unknown camera {options.camera!r}; expected auto, none or one of {", ".join(CAMERAS)}')
     if options.compress not in (None, 'zstd'):
         raise ConversionError(f'unknown compression {options.compress!r}; only zstd is supported')
+    if options.compress_mode is not None and not options.compress:
+        raise ConversionError(f'compression mode {options.compress_mode} without compression: pass --compress zstd '
+                              '(compress="zstd") too, or leave the mode out')
+    if options.imu_path is not None and options.imu == 'none':
+        raise ConversionError(f'an IMU path ({options.imu_path}) is given but the IMU source is none')
+    if options.image_format not in IMAGE_FORMATS:
+        raise ConversionError(f'unknown image format {options.image_format!r}; expected one of '
+                              f'{", ".join(IMAGE_FORMATS)}')
+    if options.image_format != 'raw' and options.camera is None:
+        raise ConversionError(f'image format {options.image_format} needs images, but the camera is none')
+    if options.jpeg_quality is not None:
+        if options.image_format != 'jpeg':
+            raise ConversionError(f'a JPEG quality applies to image format jpeg only (image format is '
+                                  f'{options.image_format})')
+        if not 0 <= options.jpeg_quality <= 100:
+            raise ConversionError(f'JPEG quality must be 0..100, got {options.jpeg_quality}')
     mode = options.compress_mode or DEFAULT_COMPRESSION_MODE[options.storage]
     if mode not in COMPRESSION_MODES:
         raise ConversionError(f'unknown compression mode {mode!r}; expected one of {", ".join(COMPRESSION_MODES)}')
@@ -209,6 +236,9 @@ def _prepare(root: Path, sequence: str, options: ConversionOptions) -> _Plan:
     except KittiDataError as err:
         raise ConversionError(str(err)) from None
     if seq.camera is None:
+        if options.image_format != 'raw':
+            raise ConversionError(f'image format {options.image_format} needs images, but {seq.sequence_dir} has no '
+                                  'image_0..image_3 folder')
         notes.append(f'no images: no image_0..image_3 folder in {seq.sequence_dir}')
     rel_ns = np.rint(seq.times * 1e9).astype(np.int64)
 
@@ -282,8 +312,10 @@ def _write(plan: _Plan, bag: Path, storage: StoragePlugin, mode: str, options: C
 
         tf_conn = connection(names.tf_static, topics.TF_TYPE, topics.TF_STATIC_QOS)
         image_conn = info_conn = imu_conn = gt_conn = None
+        raw = options.image_format == 'raw'
         if seq.camera is not None:
-            image_conn = connection(names.image, topics.IMAGE_TYPE, topics.IMAGE_QOS)
+            image_conn = connection(names.image if raw else topics.compressed_topic(names.image),
+                                    topics.IMAGE_TYPE if raw else topics.COMPRESSED_IMAGE_TYPE, topics.IMAGE_QOS)
             info_conn = connection(names.camera_info, topics.CAMERA_INFO_TYPE, topics.CAMERA_INFO_QOS)
         if plan.imu is not None:
             imu_conn = connection(names.imu, topics.IMU_TYPE, topics.IMU_QOS)
@@ -303,7 +335,8 @@ def _write(plan: _Plan, bag: Path, storage: StoragePlugin, mode: str, options: C
                         next_imu += 1
                 if image_conn is not None:
                     image = _load_image(seq, k)
-                    write(image_conn, stamp, _image_msg(stamp, image, seq.encoding, frames.camera))
+                    write(image_conn, stamp, _image_msg(stamp, image, seq.encoding, frames.camera) if raw
+                          else _compressed_msg(stamp, image, seq.encoding, frames.camera, options))
                     write(info_conn, stamp, _camera_info_msg(stamp, plan.projection, image, frames.camera))
                 if gt_conn is not None:
                     write(gt_conn, stamp, _odometry_msg(stamp, plan.gt_base[k], plan.gt_twist[k], frames))
@@ -379,6 +412,16 @@ def _image_msg(stamp_ns: int, image: np.ndarray, encoding: str | None, frame_id:
     return _types[topics.IMAGE_TYPE](
         header=_header(stamp_ns, frame_id), height=height, width=width, encoding=encoding, is_bigendian=0,
         step=width * channels, data=np.ascontiguousarray(image, dtype=np.uint8).reshape(-1))
+
+
+def _compressed_msg(stamp_ns: int, image: np.ndarray, encoding: str | None, frame_id: str,
+                    options: ConversionOptions):
+    quality = DEFAULT_JPEG_QUALITY if options.jpeg_quality is None else options.jpeg_quality
+    try:
+        fmt, data = encode_image(image, encoding or '', options.image_format, quality)
+    except CompressedImageError as err:
+        raise ConversionError(str(err)) from None
+    return _types[topics.COMPRESSED_IMAGE_TYPE](header=_header(stamp_ns, frame_id), format=fmt, data=data)
 
 
 def _camera_info_msg(stamp_ns: int, projection: np.ndarray, image: np.ndarray, frame_id: str):

@@ -1,6 +1,8 @@
 """rosbag2 -> numpy: read a KITTI bag (or any bag with the same message types) back into arrays.
 
-`read_bag` collects the topics named in `TopicNames` (missing topics give empty arrays / None); `iter_messages`
+`read_bag` collects the topics named in `TopicNames` (missing topics give empty arrays / None); images come from
+the image topic, or, when the bag has none there, decoded from `<image topic>/compressed` (`CompressedImage`, as
+image_transport's compressed plugin writes it); `iter_messages`
 yields the raw CDR messages of a bag in time order, with `topic_infos` giving each topic's type and offered QoS, for
 replaying through rclpy (`rclpy.serialization.deserialize_message(msg.rawdata, MsgType)` takes the bytes as they are).
 """
@@ -18,6 +20,7 @@ from rosbags.rosbag2.errors import ReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from vift_ros.bag import topics
+from vift_ros.bag.compressed import CompressedImageError, decode_image, parse_format
 from vift_ros.bag.topics import TopicNames
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, base_to_camera, quaternion_to_matrix
 
@@ -59,7 +62,7 @@ class BagData:
     path: Path
     image_stamps: np.ndarray                       # (N,) int64
     images: list[np.ndarray] | None                # (H, W) mono or (H, W, C); None when not loaded
-    image_encodings: list[str]                     # per image
+    image_encodings: list[str]                     # per image (compressed, not loaded: as the format names it)
     image_frame_id: str | None
     camera_info_stamps: np.ndarray                 # (N,) int64
     K: np.ndarray | None                           # (3, 3) of the first camera_info
@@ -74,6 +77,7 @@ class BagData:
     tf_static: dict[tuple[str, str], np.ndarray] = field(default_factory=dict)  # (parent, child) -> 4x4
     tf_static_count: int = 0
     topics: dict[str, TopicInfo] = field(default_factory=dict)
+    image_topic: str | None = None                 # where the images were read: the image or its compressed topic
 
     def gt_poses_camera(self, t_base_camera: np.ndarray | None = None) -> np.ndarray:
         """Ground truth back in the KITTI camera convention (camera-0 optical axes, frame 0 = identity).
@@ -105,7 +109,9 @@ def iter_messages(path: str | Path, topic_names: list[str] | None = None) -> Ite
 def read_bag(path: str | Path, topic_names: TopicNames | None = None, *, load_images: bool = True) -> BagData:
     """Read images, camera info, IMU, ground truth and `/tf_static` of a bag into numpy arrays."""
     names = topic_names or TopicNames()
-    expected = {names.image: topics.IMAGE_TYPE, names.camera_info: topics.CAMERA_INFO_TYPE, names.imu: topics.IMU_TYPE,
+    compressed = topics.compressed_topic(names.image)
+    expected = {names.image: topics.IMAGE_TYPE, compressed: topics.COMPRESSED_IMAGE_TYPE,
+                names.camera_info: topics.CAMERA_INFO_TYPE, names.imu: topics.IMU_TYPE,
                 names.ground_truth: topics.ODOMETRY_TYPE, names.tf_static: topics.TF_TYPE}
     image_stamps, images, encodings, info_stamps = [], [], [], []
     imu_stamps, imu_rows, gt_stamps, gt_poses = [], [], [], []
@@ -118,6 +124,8 @@ def read_bag(path: str | Path, topic_names: TopicNames | None = None, *, load_im
         for topic, msgtype in expected.items():
             if topic in infos and infos[topic].msgtype != msgtype:
                 raise BagReadError(f'{path}: topic {topic} has type {infos[topic].msgtype}, expected {msgtype}')
+        image_topic = next((t for t in (names.image, compressed) if infos.get(t) and infos[t].count), None)
+        expected.pop(compressed if image_topic == names.image else names.image)
         connections = [c for c in reader.connections if c.topic in expected]
         for conn, _, raw in reader.messages(connections=connections) if connections else ():
             msg = TYPESTORE.deserialize_cdr(raw, conn.msgtype)
@@ -127,12 +135,19 @@ def read_bag(path: str | Path, topic_names: TopicNames | None = None, *, load_im
                     tf_static[(transform.header.frame_id, transform.child_frame_id)] = _transform_matrix(transform)
                 continue
             stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
-            if conn.topic == names.image:
+            if conn.topic == image_topic:
                 image_stamps.append(stamp)
-                encodings.append(msg.encoding)
                 image_frame = msg.header.frame_id
-                if load_images:
-                    images.append(image_array(msg))
+                if conn.topic == names.image:
+                    encodings.append(msg.encoding)
+                    if load_images:
+                        images.append(image_array(msg))
+                elif load_images:
+                    image, encoding = compressed_image_array(msg)
+                    images.append(image)
+                    encodings.append(encoding)
+                else:
+                    encodings.append(_format_encoding(msg.format))
             elif conn.topic == names.camera_info:
                 info_stamps.append(stamp)
                 info = info or msg
@@ -155,7 +170,7 @@ def read_bag(path: str | Path, topic_names: TopicNames | None = None, *, load_im
         imu_stamps=np.asarray(imu_stamps, dtype=np.int64), imu=np.asarray(imu_rows, dtype=np.float64).reshape(-1, 6),
         imu_frame_id=imu_frame, gt_stamps=np.asarray(gt_stamps, dtype=np.int64),
         gt_poses=np.asarray(gt_poses, dtype=np.float64).reshape(-1, 4, 4), gt_frames=gt_frames,
-        tf_static=tf_static, tf_static_count=tf_count, topics=infos)
+        tf_static=tf_static, tf_static_count=tf_count, topics=infos, image_topic=image_topic)
 
 
 def image_array(msg: object) -> np.ndarray:
@@ -169,6 +184,21 @@ def image_array(msg: object) -> np.ndarray:
                            f'for {msg.width}x{msg.height} {msg.encoding}')
     rows = data.reshape(msg.height, msg.step)[:, :msg.width * channels]
     return rows.reshape(msg.height, msg.width) if channels == 1 else rows.reshape(msg.height, msg.width, channels)
+
+
+def compressed_image_array(msg: object) -> tuple[np.ndarray, str]:
+    """A `sensor_msgs/CompressedImage` (JPEG / PNG, 8-bit) as ``(image, encoding)``, see `compressed.decode_image`."""
+    try:
+        return decode_image(msg.format, msg.data)
+    except CompressedImageError as err:
+        raise BagReadError(str(err)) from None
+
+
+def _format_encoding(text: str) -> str:
+    try:
+        return parse_format(text)[0] or ''
+    except CompressedImageError as err:
+        raise BagReadError(str(err)) from None
 
 
 @contextmanager

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
+COMPRESSED_IMAGE_TYPE = 'sensor_msgs/msg/CompressedImage'
 CAMERA_INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
@@ -25,6 +26,11 @@ class TopicNames:
     imu: str = '/imu/data'
     ground_truth: str = '/ground_truth/odom'
     tf_static: str = '/tf_static'
+
+
+def compressed_topic(image_topic: str) -> str:
+    """Where image_transport's compressed plugin publishes an image topic: ``<image_topic>/compressed``."""
+    return image_topic.rstrip('/') + '/compressed'
 
 
 @dataclass(frozen=True)
