@@ -93,7 +93,9 @@ class EKFConfig:
     nhc_every: int = 2
     zupt_vel: float = 0.02
     zupt_gyro: float = 1e-3
-    zupt_max_speed: float = 1.0  # a detected stop is applied only while the filter's speed is below (m/s)
+    correct_position: bool = False  # False: updates leave position (and the clone) alone, p integrates v only
+    zupt_max_speed: float = 0.5
+    zupt_gyro_max: float = 0.01  # the rate measures the gyro bias only while |w| stays below this (rad/s)  # a detected stop is applied only while the filter's speed is below (m/s)
     stop_gyro: float = 0.0  # fixed stop detector: |w| below this (rad/s)... (0 disables; see engine)
     stop_accel_std: float = 0.0  # ... and per-interval specific-force std below this (m/s^2)
     imu_time_offset: float = -0.058
@@ -204,6 +206,9 @@ class InertialEKF:
         S = H @ PHt + np.diag(noise_var)
         S_inv = np.linalg.inv(S)
         K = PHt @ S_inv
+        if not self.config.correct_position:  # a suboptimal gain, still exact covariance with the Joseph form
+            K[PO] = 0.0
+            K[N_STATE:] = 0.0
         dx = K @ residual
         IKH = np.eye(N_AUG) - K @ H
         self.P = IKH @ P @ IKH.T + (K * noise_var) @ K.T

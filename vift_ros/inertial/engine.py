@@ -189,12 +189,13 @@ class InertialOdometry:
 
         stopped = (cues.p_stop > 0.5) if cues.p_stop is not None else self._fixed_stop(rows)
         stopped = stopped and float(np.linalg.norm(e.v)) < c.zupt_max_speed
+        still_gyro = float(np.max(np.linalg.norm(rows[:, 3:], axis=1))) < c.zupt_gyro_max
         sig_lat = c.nhc_lat if cues.sigma_lat is None else cues.sigma_lat
         sig_up = c.nhc_up if cues.sigma_up is None else cues.sigma_up
         for j in range(ROWS_PER_INTERVAL - 1):
             e.propagate(rows[j, 3:], rows[j + 1, 3:], rows[j, :3], rows[j + 1, :3], dt)
             if stopped:
-                e.update_zero_velocity(rows[j + 1, 3:])
+                e.update_zero_velocity(rows[j + 1, 3:] if still_gyro else None)
             elif (j + 1) % c.nhc_every == 0:
                 e.update_nhc(sig_lat, sig_up)
             self._record(t0 + (j + 1) * dt, rows[j + 1, 3:], rows[j + 1, :3])

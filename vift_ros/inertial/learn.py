@@ -204,7 +204,7 @@ class LearnedCues:
         self.layers = [(np.asarray(w[f'{i}.weight']), np.asarray(w[f'{i}.bias'])) for i in (0, 2, 4)]
         self.use = tuple(use)
         self.scales = {'lat': 1.0, 'up': 1.0, 'speed': 1.0, **(scales or {})}
-        self.stop_threshold = stop_threshold
+        self.stop_threshold = float(self.scales.get('stop_threshold', stop_threshold))
         lr = params.get('stop_lr')
         self.stop_lr = None if lr is None else (np.asarray(lr['mean']), np.asarray(lr['std']), np.asarray(lr['w']),
                                                 float(lr['b']))

@@ -118,8 +118,19 @@ VARIANTS = {
 }
 
 
+# cue scales chosen on the training sequences 00 01 02 08 09 (mean t_rel): learned lateral sigma = 2 sqrt(predicted)
+# with the vertical one left to the config; stop threshold 0.99 (with zupt_max_speed 0.5); speed sigma x 5
+VARIANT_SCALES = {
+    'noise': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5},
+    'noise_stop': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99},
+    'fixed_stop': {'stop_threshold': 0.99},
+    'speed': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99, 'speed': 5.0},
+}
+
+
 def make_cues(variant: str, params: dict | None, feats: np.ndarray | None, scales: dict | None = None):
-    """The cue provider of a variant (``None`` for ``fixed_v0``); ``feats`` precomputed -> batch inference."""
+    """The cue provider of a variant (``None`` for ``fixed_v0``); ``feats`` precomputed -> batch inference.
+    ``scales`` override the variant's :data:`VARIANT_SCALES`."""
     from vift_ros.inertial.learn import LearnedCues, PrecomputedCues
 
     use = VARIANTS[variant]
@@ -127,7 +138,7 @@ def make_cues(variant: str, params: dict | None, feats: np.ndarray | None, scale
         return None
     if params is None:
         raise ValueError(f'variant {variant} needs learned cue parameters')
-    learned = LearnedCues(params, use=use, scales=scales)
+    learned = LearnedCues(params, use=use, scales={**VARIANT_SCALES.get(variant, {}), **(scales or {})})
     return PrecomputedCues(learned, feats) if feats is not None else learned
 
 
