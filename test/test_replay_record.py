@@ -22,6 +22,7 @@ from vift_ros.geometry import camera_to_base, chain_poses
 from vift_ros.inference import run_streaming
 from vift_ros.model import VIFT, VIFTConfig, load_model, save_checkpoint
 from vift_ros.ros.conversions import odometry_message, odometry_to_matrix, stamp_to_ns
+from vift_ros.ros import record, replay
 from vift_ros.ros.replay import header_stamp_ns, qos_from_bag
 
 E2E_FRAMES = 14  # 13 latents: the window of 11 fills, then slides twice
@@ -212,3 +213,26 @@ def test_record_idle_timeout_without_messages_writes_nothing(ros_domain, tmp_pat
     assert result.returncode == 1 and 'nothing written' in result.stderr and not out.exists()
     bad = _run('vift_record', '--out', str(out), '--extrinsic', '0', '0', '0', '0', '0', '0', '0', timeout=60)
     assert bad.returncode == 2 and 'non-zero quaternion' in bad.stderr
+
+
+def test_options_that_would_be_ignored_are_refused(bag06_short, tmp_path, ros_domain, capsys) -> None:
+    bag = str(bag06_short)
+    for argv, message in (
+            ([bag, '--odom-topic', '/odom2', '--lockstep-timeout', '5'],
+             '--odom-topic, --lockstep-timeout apply to --lockstep only'),
+            ([bag, '--rate', '2', '--lockstep-topic', '/camera/image_raw'], '--lockstep-topic apply to --lockstep only'),
+            ([bag, '--wait-topics', '/imu/data', '--wait-for-subscribers', '0'],
+             '--wait-topics needs a positive --wait-for-subscribers'),
+            (['--out', str(tmp_path / 'b.txt'), '--frame', 'base', '--extrinsic', '0', '0', '1', '0', '0', '0', '1'],
+             '--extrinsic applies to --frame camera only'),
+            (['--out', str(tmp_path / 't.tum'), '--format', 'tum', '--no-origin'],
+             '--no-origin applies to --format kitti only')):
+        main = record.main if argv[0] == '--out' else replay.main
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err, argv
+    unplayed = _run('vift_replay', bag, '--topics', '/imu/data', '--wait-topics', '/camera/image_raw', '/imu/data')
+    assert unplayed.returncode == 2
+    assert ('--wait-topics /camera/image_raw: not played, so never waited for (played: /imu/data)'
+            in unplayed.stderr)
+    assert not list(tmp_path.iterdir())

@@ -84,7 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``vift_record``."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.frame == 'base' and args.extrinsic != parser.get_default('extrinsic'):
+        parser.error('--extrinsic applies to --frame camera only (--frame base writes odom -> base_link as received)')
+    if args.format == 'tum' and args.no_origin:
+        parser.error('--no-origin applies to --format kitti only (TUM files have no origin line)')
     if args.count is not None and args.count < 1:
         print(f'vift_record: error: --count must be >= 1, got {args.count}', file=sys.stderr)
         return 2

@@ -5,13 +5,15 @@ offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
 
 - ``--rate R`` (default 1): the recorded relative timing scaled by R.
 - ``--lockstep``: as fast as the node can go, deterministically. For each frame message (``--lockstep-topic``,
-  default the bag's Image topic, else its Odometry topic) every message stamped up to the frame is published first,
+  default the bag's Image topic, else its CompressedImage topic, else its Odometry topic) every message stamped up
+  to the frame is published first,
   then the frame, then the replay waits until ``--odom-topic`` carries an Odometry with the frame's header stamp
   (bounded by ``--lockstep-timeout``). The first frame produces no odometry and is not waited for. An inertial-only
   node steps on the IMU, so the same rule holds: IMU up to each frame stamp, then wait for that stamp on /odom.
 
-Before the first message it waits (bounded by ``--wait-for-subscribers``) until the topics in ``--wait-topics``
-(default: the Image and Imu topics played) have matched subscribers, and in lockstep for a publisher on the odometry
+Any message type installed for rclpy is played (e.g. ``sensor_msgs/CompressedImage``). Before the first message it
+waits (bounded by ``--wait-for-subscribers``) until the topics in ``--wait-topics`` (default: the Image,
+CompressedImage and Imu topics played) have matched subscribers, and in lockstep for a publisher on the odometry
 topic, then lets discovery settle for a second, so nothing is lost to it.
 """
 from __future__ import annotations
@@ -46,6 +48,7 @@ from vift_ros.ros.conversions import NS_PER_S, ns_to_stamp, stamp_to_ns
 # the node may have given up on the frame's IMU (max_imu_wait). Settling longer than one heartbeat period covers it.
 DISCOVERY_SETTLE_S = 3.5
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
+COMPRESSED_IMAGE_TYPE = 'sensor_msgs/msg/CompressedImage'
 IMU_TYPE = 'sensor_msgs/msg/Imu'
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
 
@@ -192,6 +195,10 @@ class BagReplayer:
             self.msgtypes[topic] = info.msgtype
         if not self.publishers:
             raise ReplayError(f'{options.bag}: nothing to play ({self.summary.skipped_topics})')
+        unplayed = [t for t in options.wait_topics or [] if t not in self.publishers]
+        if unplayed:
+            raise ReplayError(f'--wait-topics {", ".join(unplayed)}: not played, so never waited for (played: '
+                              f'{", ".join(self.publishers)})')
         self.frame_topic = self._frame_topic() if options.lockstep else None
         self.clock_pub = None
         if options.clock:
@@ -203,17 +210,18 @@ class BagReplayer:
             if self.options.lockstep_topic not in self.publishers:
                 raise ReplayError(f'--lockstep-topic {self.options.lockstep_topic} is not played')
             return self.options.lockstep_topic
-        for wanted in (IMAGE_TYPE, ODOMETRY_TYPE):
+        for wanted in (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE, ODOMETRY_TYPE):
             for topic, msgtype in self.msgtypes.items():
                 if msgtype == wanted:
                     return topic
-        raise ReplayError('--lockstep needs an Image or Odometry topic to pace on (or --lockstep-topic)')
+        raise ReplayError('--lockstep needs an Image, CompressedImage or Odometry topic to pace on '
+                          '(or --lockstep-topic)')
 
     def wait_for_subscribers(self) -> None:
         """Wait, bounded, until the sensor topics have subscribers (and, in lockstep, /odom has a publisher)."""
         topics = self.options.wait_topics
         if topics is None:
-            topics = [t for t, m in self.msgtypes.items() if m in (IMAGE_TYPE, IMU_TYPE)]
+            topics = [t for t, m in self.msgtypes.items() if m in (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE, IMU_TYPE)]
         deadline = time.monotonic() + self.options.wait_for_subscribers
         while True:
             unmatched = [t for t in topics if t in self.publishers and self.publishers[t].get_subscription_count() == 0]
@@ -326,9 +334,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--wait-for-subscribers', type=float, default=10.0, metavar='S',
                         help='wait up to S seconds for matched subscribers before the first message (default 10)')
     parser.add_argument('--wait-topics', nargs='+', metavar='TOPIC',
-                        help='topics that must have a subscriber (default: the Image and Imu topics played)')
+                        help='topics that must have a subscriber (default: the Image, CompressedImage and Imu '
+                             'topics played)')
     parser.add_argument('--odom-topic', default='/odom', help='odometry topic waited for in lockstep')
-    parser.add_argument('--lockstep-topic', help='frame topic of lockstep (default: the Image, else Odometry topic)')
+    parser.add_argument('--lockstep-topic',
+                        help='frame topic of lockstep (default: the Image, else CompressedImage, else Odometry topic)')
     parser.add_argument('--lockstep-timeout', type=float, default=30.0, metavar='S',
                         help='longest wait for one frame\'s odometry (default 30)')
     parser.add_argument('--summary-json', type=Path, metavar='PATH', help='also write the summary as JSON')
@@ -336,9 +346,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+LOCKSTEP_ONLY = (('odom_topic', '--odom-topic'), ('lockstep_topic', '--lockstep-topic'),
+                 ('lockstep_timeout', '--lockstep-timeout'))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``vift_replay``."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    lockstep_only = [flag for dest, flag in LOCKSTEP_ONLY if getattr(args, dest) != parser.get_default(dest)]
+    if lockstep_only and not args.lockstep:
+        parser.error(f'{", ".join(lockstep_only)} apply to --lockstep only')
+    if args.wait_topics and args.wait_for_subscribers <= 0:
+        parser.error('--wait-topics needs a positive --wait-for-subscribers (0 does not wait)')
     options = ReplayOptions(
         bag=args.bag, rate=args.rate, lockstep=args.lockstep, clock=args.clock, topics=args.topics, start=args.start,
         duration=args.duration, wait_for_subscribers=args.wait_for_subscribers, wait_topics=args.wait_topics,
