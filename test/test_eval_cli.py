@@ -8,11 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from vift_ros.eval.cli import build_parser, evaluate_files, format_table, main
 from vift_ros.eval.metrics import METRIC_KEYS, evaluate
 from vift_ros.eval.trajectory import read_times, read_trajectory, write_kitti, write_tum
 from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
+from vift_ros.model import VIFT, VIFTConfig, save_checkpoint
 
 SEQ = '07'
 
@@ -110,3 +112,43 @@ def test_console_script_help(repo_root):
     assert proc.returncode == 0, proc.stderr
     for option in ('--gt', '--est', '--align', '--json', '--plot', '--gt-times', '7dof'):
         assert option in proc.stdout
+
+
+def test_checkpoint_mode_writes_the_metrics_json_and_refuses_file_options(tmp_path, kitti_root, capsys):
+    torch.manual_seed(4)
+    small = VIFTConfig.inertial(window=6, embed_dim=16, num_layers=1, nhead=2, dim_feedforward=32, inertial_dim=16)
+    checkpoint = save_checkpoint(tmp_path / 'small.pt', VIFT(small))
+    base = ['--checkpoint', str(checkpoint), '--kitti-root', str(kitti_root), '--sequences', '04',
+            '--out', str(tmp_path / 'out'), '--no-baselines']
+    for extra, flags in ((['--align', '7dof'], '--align'), (['--plot', 'p.png', '--title', 'T'], '--plot, --title'),
+                         (['--gt', 'g.txt', '--max-dt', '0.02'], '--gt, --max-dt')):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*base, *extra])
+        assert exit_info.value.code == 2
+        assert f'{flags} apply to --gt/--est only; checkpoint mode' in capsys.readouterr().err
+    assert not (tmp_path / 'out').exists()
+    json_path = tmp_path / 'json' / 'metrics_04.json'
+    assert main([*base, '--json', str(json_path)]) == 0
+    assert f'--json: {json_path}' in capsys.readouterr().out
+    document = json.loads(json_path.read_text())
+    assert document == json.loads((tmp_path / 'out' / 'metrics.json').read_text())
+    assert list(document['sequences']) == ['04'] and document['sequences']['04']['t_rel'] is not None
+
+
+def test_file_mode_refuses_options_it_would_ignore(tmp_path, sequence, capsys):
+    gt_path, times_path, gt, est = sequence
+    write_kitti(tmp_path / 'est.txt', est)
+    base = ['--gt', str(gt_path), '--est', str(tmp_path / 'est.txt'), '--json', str(tmp_path / 'm.json')]
+    for extra, flags in ((['--sequences', '05'], '--sequences'), (['--out', 'o', '--device', 'cuda'], '--out, --device'),
+                         (['--no-baselines'], '--no-baselines')):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*base, *extra])
+        assert exit_info.value.code == 2
+        assert f'{flags} apply to checkpoint mode only' in capsys.readouterr().err
+    for extra, flags in ((['--max-dt', '0.02'], '--max-dt'), (['--gt-time-offset', '5'], '--gt-time-offset'),
+                         (['--gt-times', str(times_path)], '--gt-times')):
+        assert main([*base, *extra]) == 1
+        err = capsys.readouterr().err
+        assert f'{flags} would be ignored: {tmp_path / "est.txt"} has no stamps (KITTI)' in err, err
+    assert not (tmp_path / 'm.json').exists()
+    assert main([*base, '--gt-times', str(times_path), '--plot', str(tmp_path / 'p.png')]) == 0  # the plot uses them

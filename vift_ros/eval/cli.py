@@ -16,6 +16,13 @@ from vift_ros.eval.trajectory import FORMATS, TrajectoryError, match_frames, rea
 from vift_ros.io import atomic_write_bytes
 
 PROG = 'vift_eval'
+DEFAULT_MAX_DT = 0.01
+# Options of one mode, with their flags: each is refused in the other mode rather than ignored.
+FILE_ONLY = (('gt', '--gt'), ('est', '--est'), ('gt_format', '--gt-format'), ('est_format', '--est-format'),
+             ('gt_times', '--gt-times'), ('gt_time_offset', '--gt-time-offset'), ('max_dt', '--max-dt'),
+             ('align', '--align'), ('plot', '--plot'), ('title', '--title'))
+CHECKPOINT_ONLY = (('kitti_root', '--kitti-root'), ('sequences', '--sequences'), ('out', '--out'),
+                   ('no_baselines', '--no-baselines'), ('device', '--device'))
 COLUMN_TITLES = {'t_rel': 't_rel', 'r_rel': 'r_rel', 't_rmse': 't_rmse', 'r_rmse': 'r_rmse', 'ate': 'ATE',
                  'rpe_t': 'RPE_t', 'rpe_r': 'RPE_r'}
 
@@ -52,18 +59,28 @@ def write_json(path: str | os.PathLike, document: Mapping) -> None:
 
 def evaluate_files(gt_path: str | os.PathLike, est_path: str | os.PathLike, *, align: str = 'none',
                    gt_format: str = 'auto', est_format: str = 'auto', gt_times: str | os.PathLike | None = None,
-                   gt_time_offset: float = 0.0, max_dt: float = 0.01, json_path: str | os.PathLike | None = None,
+                   gt_time_offset: float | None = None, max_dt: float | None = None,
+                   json_path: str | os.PathLike | None = None,
                    plot_path: str | os.PathLike | None = None, title: str | None = None,
                    est_label: str = 'estimate') -> FileEvaluation:
     """Read both files, match poses (:func:`~vift_ros.eval.trajectory.match_frames`), compute every metric,
     and optionally write the JSON and the plot. Raises :class:`TrajectoryError` / ``ValueError`` on bad input.
 
     ``gt_times`` (one time per ground-truth pose, e.g. KITTI ``times.txt``) gives a KITTI ground truth the stamps a
-    TUM estimate is matched against, and the plot its 5 s markers; ``gt_time_offset`` is added to the ground-truth
-    stamps first (a bag's start time).
+    TUM estimate is matched against, and the plot its 5 s markers; ``gt_time_offset`` (default 0) is added to the
+    ground-truth stamps first (a bag's start time). ``gt_time_offset`` and ``max_dt`` (default ``DEFAULT_MAX_DT``)
+    apply to matching by stamp, so they are refused with an estimate that has none (KITTI); so is ``gt_times`` when
+    neither a TUM estimate nor a plot uses it.
     """
     gt = read_trajectory(gt_path, gt_format)
     est = read_trajectory(est_path, est_format)
+    if est.stamps is None:
+        unused = [name for name, value in (('--gt-time-offset', gt_time_offset), ('--max-dt', max_dt))
+                  if value is not None] + (['--gt-times'] if gt_times is not None and plot_path is None else [])
+        if unused:
+            raise ValueError(f'{", ".join(unused)} would be ignored: {est_path} has no stamps (KITTI), so its poses '
+                             'are matched by frame' + (' and no --plot uses the ground-truth times'
+                                                       if '--gt-times' in unused else ''))
     stamps = gt.stamps
     if gt_times is not None:
         if gt.stamps is not None:
@@ -72,8 +89,9 @@ def evaluate_files(gt_path: str | os.PathLike, est_path: str | os.PathLike, *, a
         if len(stamps) != len(gt):
             raise TrajectoryError(f'{gt_times} has {len(stamps)} times but {gt_path} has {len(gt)} poses')
     if stamps is not None:
-        stamps = stamps + gt_time_offset
-    est_index, gt_index = match_frames(gt, est, gt_stamps=stamps, max_dt=max_dt)
+        stamps = stamps + (gt_time_offset or 0.0)
+    est_index, gt_index = match_frames(gt, est, gt_stamps=stamps,
+                                       max_dt=DEFAULT_MAX_DT if max_dt is None else max_dt)
     evaluation = evaluate_detailed(gt.poses, est.poses[est_index], align=align, est_frames=gt_index)
     result = FileEvaluation(evaluation=evaluation, gt_path=str(gt_path), est_path=str(est_path), num_gt=len(gt),
                             num_est=len(est))
@@ -125,16 +143,18 @@ def build_parser() -> argparse.ArgumentParser:
     files.add_argument('--gt-times', metavar='FILE',
                        help='frame times of a KITTI ground truth (sequences/XX/times.txt): needed to match a TUM '
                             'estimate by stamp, and for the plot\'s 5 s markers')
-    files.add_argument('--gt-time-offset', type=float, default=0.0, metavar='S',
-                       help='seconds added to the ground-truth times before matching (e.g. the start time of a '
-                            'bag whose stamps are times.txt + S; default 0)')
-    files.add_argument('--max-dt', type=float, default=0.01, metavar='S',
-                       help='largest stamp difference for a TUM pose to match a ground-truth pose (default 0.01)')
+    files.add_argument('--gt-time-offset', type=float, metavar='S',
+                       help='seconds added to the ground-truth times before matching a TUM estimate (e.g. the '
+                            'start time of a bag whose stamps are times.txt + S; default 0)')
+    files.add_argument('--max-dt', type=float, metavar='S',
+                       help='largest stamp difference for a TUM pose to match a ground-truth pose '
+                            f'(default {DEFAULT_MAX_DT})')
     parser.add_argument('--align', choices=ALIGN_MODES, default='none',
                         help='none; se3 / sim3: Umeyama alignment for ATE only; 7dof: Sim(3) Umeyama on the '
                              'positions applied to the estimate before every metric (default: none)')
     parser.add_argument('--json', metavar='FILE', help='write the metrics as JSON (keys t_rel, r_rel, t_rmse, '
-                                                       'r_rmse, ate, rpe_t, rpe_r)')
+                                                       'r_rmse, ate, rpe_t, rpe_r; checkpoint mode: the '
+                                                       'document of --out/metrics.json)')
     parser.add_argument('--plot', metavar='PNG', help='write the top view and height plot')
     parser.add_argument('--title', help='plot title (default: the file names)')
     model = parser.add_argument_group('checkpoint mode (instead of --gt/--est): run a model over whole sequences')
@@ -156,9 +176,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.checkpoint:
         return _checkpoint_main(parser, args)
+    given = _given(parser, args, CHECKPOINT_ONLY)
+    if given:
+        parser.error(f'{", ".join(given)} apply to checkpoint mode only (--checkpoint)')
     if not args.gt or not args.est:
         parser.error('--gt and --est are required (or --checkpoint with --kitti-root)')
-    if args.max_dt <= 0:
+    if args.max_dt is not None and args.max_dt <= 0:
         parser.error(f'--max-dt must be positive, got {args.max_dt}')
     try:
         result = evaluate_files(args.gt, args.est, align=args.align, gt_format=args.gt_format,
@@ -179,8 +202,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _given(parser: argparse.ArgumentParser, args: argparse.Namespace, options: Sequence[tuple[str, str]]) -> list[str]:
+    """The flags of ``options`` whose values differ from their defaults."""
+    return [flag for dest, flag in options if getattr(args, dest) != parser.get_default(dest)]
+
+
 def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    """``--checkpoint C --kitti-root R --sequences ... --out DIR``: both protocols, baselines, table, plots."""
+    """``--checkpoint C --kitti-root R --sequences ... --out DIR [--json FILE]``: both protocols, baselines, table,
+    plots; ``--json`` gets the document of ``metrics.json`` too."""
+    given = _given(parser, args, FILE_ONLY)
+    if given:
+        parser.error(f'{", ".join(given)} apply to --gt/--est only; checkpoint mode scores every sequence '
+                     'without alignment and writes its trajectories and plots into --out')
     if not args.kitti_root:
         parser.error('--checkpoint needs --kitti-root')
     from vift_ros.eval.run import evaluate_checkpoint
@@ -191,10 +224,18 @@ def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     except (CheckpointError, TrajectoryError, ValueError, OSError) as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return 1
+    if args.json:
+        try:
+            write_json(args.json, report.metrics)
+        except OSError as exc:
+            print(f'{PROG}: error: cannot write --json {args.json}: {exc}', file=sys.stderr)
+            return 1
     print(report.table, end='')
     for label, path in report.files.items():
         if label.startswith('plot/') or label in ('json', 'table'):
             print(f'{label}: {path}')
+    if args.json:
+        print(f'--json: {args.json}')
     return 0
 
 
