@@ -15,6 +15,7 @@ from vift_ros.train.config import MODES, POSE_NETS, SCHEDULERS, SELECT, TEST_SEQ
 PROG = 'vift_train'
 # Defaults that differ from the paper's latent recipe when --mode inertial is chosen (see README "training").
 INERTIAL_DEFAULTS = {'data_init': True}
+IMAGE_ONLY = (('encoder', '--encoder'), ('camera', '--camera'), ('img_h', '--img-h'), ('img_w', '--img-w'))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,9 +94,22 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         device=args.device, threads=args.threads)
 
 
+def _ignored(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
+    """Why an option given (away from its default) would not change this run, or None."""
+    changed = [flag for dest, flag in IMAGE_ONLY if getattr(args, dest) != parser.get_default(dest)]
+    if args.mode == 'inertial' and changed:
+        return f'{", ".join(changed)} apply to the image modes (latent, end2end); --mode inertial uses no images'
+    if args.scheduler != 'restarts' and args.restart_epochs != parser.get_default('restart_epochs'):
+        return f'--restart-epochs applies to --scheduler restarts only (got --scheduler {args.scheduler})'
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    ignored = _ignored(parser, args)
+    if ignored:
+        parser.error(ignored)
     try:
         config = config_from_args(args)
     except ValueError as exc:
