@@ -145,6 +145,9 @@ def test_file_mode_refuses_options_it_would_ignore(tmp_path, sequence, capsys):
             main([*base, *extra])
         assert exit_info.value.code == 2
         assert f'{flags} apply to checkpoint mode only' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*base, '--title', 'no plot'])
+    assert '--title applies to --plot only' in capsys.readouterr().err
     for extra, flags in ((['--max-dt', '0.02'], '--max-dt'), (['--gt-time-offset', '5'], '--gt-time-offset'),
                          (['--gt-times', str(times_path)], '--gt-times')):
         assert main([*base, *extra]) == 1

@@ -181,6 +181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f'{", ".join(given)} apply to checkpoint mode only (--checkpoint)')
     if not args.gt or not args.est:
         parser.error('--gt and --est are required (or --checkpoint with --kitti-root)')
+    if args.title is not None and not args.plot:
+        parser.error('--title applies to --plot only')
     if args.max_dt is not None and args.max_dt <= 0:
         parser.error(f'--max-dt must be positive, got {args.max_dt}')
     try:
