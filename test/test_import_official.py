@@ -13,15 +13,18 @@ import pytest
 import torch
 from nav_msgs.msg import Odometry
 
+from bag_fixtures import kitti_copy
 from ros_harness import Harness, kitti_stream
 from test_checkpoint import lightning_checkpoint, vsvio_file
 from test_model import randomise_batch_norms
 from test_node import Sensors
 from vift_ros.geometry import base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
-from vift_ros.model import VIFT, VIFTConfig, load_model, load_official
+from vift_ros.model import VIFT, CheckpointError, VIFTConfig, load_model, load_official
 from vift_ros.model.cli import main
+from vift_ros.model.official import load_encoder
 from vift_ros.ros.conversions import odometry_to_matrix, stamp_to_ns
+from vift_ros.train.cli import main as train_main
 
 NODE_FRAMES = 11  # 10 latents: the window of an official checkpoint, full at the last frame
 
@@ -161,6 +164,31 @@ def test_tools_wrapper(repo_root) -> None:
     assert result.returncode == 0 and result.stdout.startswith('usage: vift_import_official')
     for option in ('--encoder', '--pose', '--out', '--allow-pickle', '--window', '--force'):
         assert option in result.stdout
+
+
+def test_trainer_takes_the_converted_checkpoint_as_encoder(official, converted, tmp_path, gray51_root) -> None:
+    """vift_train --encoder OUT.pt: the same start as from the encoder file, and a latent run on real frames."""
+    torch.set_num_threads(1)
+    config = VIFTConfig.paper(window=10)
+    from_checkpoint, from_file = load_encoder(converted, config), load_official(official[0], None, config=config)
+    assert from_checkpoint.metadata['random_pose_net'] is True and from_checkpoint.metadata['encoder'] == str(converted)
+    assert from_checkpoint.metadata['encoder_metadata']['imported']['encoder']['sha256'] == _sha256(official[0])
+    want = from_file.state_dict()
+    assert all(torch.equal(value, want[key]) for key, value in from_checkpoint.state_dict().items())
+    with pytest.raises(CheckpointError, match=r'visual_head.weight has shape \(512, 32768\), expected \(512, 2048\)'):
+        load_encoder(converted, VIFTConfig.paper(img_h=64, img_w=128))
+
+    root = kitti_copy(gray51_root, tmp_path / 'kitti', '06', 16)
+    out = tmp_path / 'run'
+    assert train_main(['--mode', 'latent', '--encoder', str(converted), '--kitti-root', str(root), '--camera',
+                       'image_0', '--train-sequences', '06', '--test-sequences', '--val-fraction', '0.4',
+                       '--window', '3', '--epochs', '1', '--batch-size', '4', '--embed-dim', '16', '--num-layers',
+                       '1', '--nhead', '2', '--dim-feedforward', '32', '--out', str(out), '--no-progress',
+                       '--threads', '1']) == 0
+    trained = load_model(str(out / 'best.pt'))
+    assert trained.metadata['train_config']['encoder'] == str(converted)
+    frozen = trained.feature_net.state_dict()
+    assert all(torch.equal(value, frozen[key]) for key, value in from_file.feature_net.state_dict().items())
 
 
 @pytest.fixture

@@ -2,18 +2,23 @@
 checkpoint, loaded as :func:`~vift_ros.model.load_official` loads them, written by
 :func:`~vift_ros.model.save_checkpoint` (weights only: it loads without unpickling anything).
 
-The node (``model_path``), ``vift_eval --checkpoint`` and ``vift_train`` then take the one file. Its metadata
-records where the weights came from (``metadata['imported']``: both source files with their size and SHA-256).
+The node (``model_path``), ``vift_eval --checkpoint`` and ``vift_train --encoder`` (:func:`load_encoder`) then take
+the one file. Its metadata records where the weights came from (``metadata['imported']``: both source files with
+their size and SHA-256).
 """
 from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from vift_ros.model.checkpoint import CheckpointError, load_official, save_checkpoint
-from vift_ros.model.vift import VIFT
+import torch
+
+from vift_ros.model.checkpoint import (FORMAT, CheckpointError, _check_and_load, _seeded, _unmaterialised,
+                                       load_checkpoint, load_official, save_checkpoint)
+from vift_ros.model.vift import VIFT, VIFTConfig, build_pose_net
 
 _BLOCK = 1 << 20
 
@@ -57,3 +62,30 @@ def import_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLik
     except OSError as error:
         raise CheckpointError(f'cannot write {out}: {error}') from error
     return model
+
+
+def _is_vift_ros_checkpoint(path: Path) -> bool:
+    """Whether ``path`` carries our format marker (tensors memory-mapped, not read); anything else is not."""
+    try:
+        raw = torch.load(path, map_location='cpu', weights_only=True, mmap=True)
+    except Exception:  # not ours: load_official names the problem
+        return False
+    return isinstance(raw, Mapping) and raw.get('format') == FORMAT
+
+
+def load_encoder(path: str | os.PathLike, config: VIFTConfig) -> VIFT:
+    """VIFT of ``config`` in eval mode with the encoders of ``path`` and the seeded random pose network of
+    :func:`~vift_ros.model.load_official` without a pose checkpoint: ``path`` is Visual-Selective-VIO's encoder file
+    or a vift_ros checkpoint (its ``feature_net``, e.g. ``vift_import_official``'s output). Both give the same model
+    from the same encoder weights. Used by ``vift_train --encoder``."""
+    path = Path(path)
+    if not _is_vift_ros_checkpoint(path):
+        return load_official(path, None, config=config)
+    source = load_checkpoint(path)
+    model = _unmaterialised(config)
+    _check_and_load(model.feature_net, source.feature_net.state_dict(), 'feature_net.', f'checkpoint {path}',
+                    ' (its encoder does not fit the configured image size or latent dimensions)')
+    model.pose_net = _seeded(lambda: build_pose_net(config))
+    model.metadata = {'source': 'checkpoint_encoder', 'encoder': str(path), 'random': False, 'random_pose_net': True,
+                      'encoder_metadata': {k: v for k, v in source.metadata.items() if k != 'checkpoint'}}
+    return model.eval()

@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--val-fraction', type=float, default=d.val_fraction,
                    help='tail of every training sequence held out for validation (default: %(default)s)')
     p.add_argument('--camera', default=d.camera, help='image folder for latent/end2end (default: %(default)s)')
-    p.add_argument('--encoder', help="latent/end2end: Visual-Selective-VIO encoder file, or 'random'")
+    p.add_argument('--encoder', help="latent/end2end: Visual-Selective-VIO encoder file, a vift_ros checkpoint "
+                   "(its encoder, e.g. from vift_import_official), or 'random'")
     p.add_argument('--window', type=int, default=d.window, help='latents per window (default: %(default)s = 11 '
                    'images; the paper ablation uses 64)')
     p.add_argument('--epoch-fraction', type=float, default=d.epoch_fraction,

@@ -31,8 +31,9 @@ from vift_ros.eval.metrics import evaluate
 from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
 from vift_ros.inference.streaming import rolling_poses
 from vift_ros.io import atomic_write
-from vift_ros.model import VIFT, VIFTConfig, load_model, load_official, save_checkpoint
+from vift_ros.model import VIFT, VIFTConfig, load_model, save_checkpoint
 from vift_ros.model.losses import build_loss
+from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
 from vift_ros.train.data import TrainData, build_data
 
@@ -78,8 +79,8 @@ def build_model(config: TrainConfig) -> VIFT:
     if config.encoder == 'random':
         model = VIFT(vconf)
         model.metadata = {'source': 'random_encoder', 'random': True}
-    else:
-        model = load_official(config.encoder, None, config=vconf)
+    else:  # a Visual-Selective-VIO encoder file or a vift_ros checkpoint (vift_import_official)
+        model = load_encoder(config.encoder, vconf)
     return model
 
 
