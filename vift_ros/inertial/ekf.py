@@ -94,6 +94,7 @@ class EKFConfig:
     zupt_vel: float = 0.02
     zupt_gyro: float = 1e-3
     correct_position: bool = False  # False: updates leave position (and the clone) alone, p integrates v only
+    speed_gate: bool = True  # a learned speed is used only while the filter's own speed is less certain than it
     zupt_max_speed: float = 0.5
     zupt_gyro_max: float = 0.01  # the rate measures the gyro bias only while |w| stays below this (rad/s)  # a detected stop is applied only while the filter's speed is below (m/s)
     stop_gyro: float = 0.0  # fixed stop detector: |w| below this (rad/s)... (0 disables; see engine)
@@ -243,6 +244,11 @@ class InertialEKF:
     def update_nhc(self, sigma_lat: float, sigma_up: float) -> float:
         vc, H = self.car_velocity_jacobian()
         return self._update(-vc[1:], H[1:], np.array([sigma_lat ** 2, sigma_up ** 2]))
+
+    def speed_variance(self) -> float:
+        """Variance of the forward car-frame speed."""
+        _, H = self.car_velocity_jacobian()
+        return float(H[0] @ self.P @ H[0])
 
     def update_speed(self, speed: float, sigma: float) -> float:
         vc, H = self.car_velocity_jacobian()

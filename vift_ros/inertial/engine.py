@@ -199,7 +199,8 @@ class InertialOdometry:
             elif (j + 1) % c.nhc_every == 0:
                 e.update_nhc(sig_lat, sig_up)
             self._record(t0 + (j + 1) * dt, rows[j + 1, 3:], rows[j + 1, :3])
-        if cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped:
+        if (cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped
+                and (not c.speed_gate or e.speed_variance() > cues.speed_sigma ** 2)):
             e.update_speed(cues.speed, cues.speed_sigma)
             self._record(stamp, rows[-1, 3:], rows[-1, :3])
 

@@ -119,12 +119,12 @@ VARIANTS = {
 
 
 # cue scales chosen on the training sequences 00 01 02 08 09 (mean t_rel): learned lateral sigma = 2 sqrt(predicted)
-# with the vertical one left to the config; stop threshold 0.99 (with zupt_max_speed 0.5); speed sigma x 5
+# with the vertical one left to the config; stop threshold 0.99 (with zupt_max_speed 0.5); speed sigma x 2 (gated)
 VARIANT_SCALES = {
     'noise': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5},
     'noise_stop': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99},
     'fixed_stop': {'stop_threshold': 0.99},
-    'speed': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99, 'speed': 5.0},
+    'speed': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99, 'speed': 2.0},
 }
 
 
