@@ -125,7 +125,8 @@ def test_checkpoint_mode_writes_the_metrics_json_and_refuses_file_options(tmp_pa
         with pytest.raises(SystemExit) as exit_info:
             main([*base, *extra])
         assert exit_info.value.code == 2
-        assert f'{flags} apply to --gt/--est only; checkpoint mode' in capsys.readouterr().err
+        verb = 'apply' if ',' in flags else 'applies'
+        assert f'{flags} {verb} to --gt/--est only; checkpoint mode' in capsys.readouterr().err
     assert not (tmp_path / 'out').exists()
     json_path = tmp_path / 'json' / 'metrics_04.json'
     assert main([*base, '--json', str(json_path)]) == 0
@@ -139,12 +140,13 @@ def test_file_mode_refuses_options_it_would_ignore(tmp_path, sequence, capsys):
     gt_path, times_path, gt, est = sequence
     write_kitti(tmp_path / 'est.txt', est)
     base = ['--gt', str(gt_path), '--est', str(tmp_path / 'est.txt'), '--json', str(tmp_path / 'm.json')]
-    for extra, flags in ((['--sequences', '05'], '--sequences'), (['--out', 'o', '--device', 'cuda'], '--out, --device'),
-                         (['--no-baselines'], '--no-baselines')):
+    for extra, flags in ((['--sequences', '05'], '--sequences'), (['--no-baselines'], '--no-baselines'),
+                         (['--out', 'o', '--device', 'cuda'], '--out, --device')):
         with pytest.raises(SystemExit) as exit_info:
             main([*base, *extra])
         assert exit_info.value.code == 2
-        assert f'{flags} apply to checkpoint mode only' in capsys.readouterr().err
+        verb = 'apply' if ',' in flags else 'applies'
+        assert f'{flags} {verb} to checkpoint mode only' in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([*base, '--title', 'no plot'])
     assert '--title applies to --plot only' in capsys.readouterr().err

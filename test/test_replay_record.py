@@ -220,7 +220,8 @@ def test_options_that_would_be_ignored_are_refused(bag06_short, tmp_path, ros_do
     for argv, message in (
             ([bag, '--odom-topic', '/odom2', '--lockstep-timeout', '5'],
              '--odom-topic, --lockstep-timeout apply to --lockstep only'),
-            ([bag, '--rate', '2', '--lockstep-topic', '/camera/image_raw'], '--lockstep-topic apply to --lockstep only'),
+            ([bag, '--rate', '2', '--lockstep-topic', '/camera/image_raw'],
+             '--lockstep-topic applies to --lockstep only'),
             ([bag, '--wait-topics', '/imu/data', '--wait-for-subscribers', '0'],
              '--wait-topics needs a positive --wait-for-subscribers'),
             (['--out', str(tmp_path / 'b.txt'), '--frame', 'base', '--extrinsic', '0', '0', '1', '0', '0', '0', '1'],

@@ -178,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _checkpoint_main(parser, args)
     given = _given(parser, args, CHECKPOINT_ONLY)
     if given:
-        parser.error(f'{", ".join(given)} apply to checkpoint mode only (--checkpoint)')
+        parser.error(f'{", ".join(given)} {_apply(given)} to checkpoint mode only (--checkpoint)')
     if not args.gt or not args.est:
         parser.error('--gt and --est are required (or --checkpoint with --kitti-root)')
     if args.title is not None and not args.plot:
@@ -209,12 +209,16 @@ def _given(parser: argparse.ArgumentParser, args: argparse.Namespace, options: S
     return [flag for dest, flag in options if getattr(args, dest) != parser.get_default(dest)]
 
 
+def _apply(flags: Sequence[str]) -> str:
+    return 'applies' if len(flags) == 1 else 'apply'
+
+
 def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """``--checkpoint C --kitti-root R --sequences ... --out DIR [--json FILE]``: both protocols, baselines, table,
     plots; ``--json`` gets the document of ``metrics.json`` too."""
     given = _given(parser, args, FILE_ONLY)
     if given:
-        parser.error(f'{", ".join(given)} apply to --gt/--est only; checkpoint mode scores every sequence '
+        parser.error(f'{", ".join(given)} {_apply(given)} to --gt/--est only; checkpoint mode scores every sequence '
                      'without alignment and writes its trajectories and plots into --out')
     if not args.kitti_root:
         parser.error('--checkpoint needs --kitti-root')

@@ -356,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     lockstep_only = [flag for dest, flag in LOCKSTEP_ONLY if getattr(args, dest) != parser.get_default(dest)]
     if lockstep_only and not args.lockstep:
-        parser.error(f'{", ".join(lockstep_only)} apply to --lockstep only')
+        verb = 'applies' if len(lockstep_only) == 1 else 'apply'
+        parser.error(f'{", ".join(lockstep_only)} {verb} to --lockstep only')
     if args.wait_topics and args.wait_for_subscribers <= 0:
         parser.error('--wait-topics needs a positive --wait-for-subscribers (0 does not wait)')
     options = ReplayOptions(

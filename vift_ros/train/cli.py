@@ -99,7 +99,8 @@ def _ignored(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str |
     """Why an option given (away from its default) would not change this run, or None."""
     changed = [flag for dest, flag in IMAGE_ONLY if getattr(args, dest) != parser.get_default(dest)]
     if args.mode == 'inertial' and changed:
-        return f'{", ".join(changed)} apply to the image modes (latent, end2end); --mode inertial uses no images'
+        verb = 'applies' if len(changed) == 1 else 'apply'
+        return f'{", ".join(changed)} {verb} to the image modes (latent, end2end); --mode inertial uses no images'
     if args.scheduler != 'restarts' and args.restart_epochs != parser.get_default('restart_epochs'):
         return f'--restart-epochs applies to --scheduler restarts only (got --scheduler {args.scheduler})'
     return None
