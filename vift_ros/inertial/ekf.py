@@ -94,6 +94,7 @@ class EKFConfig:
     zupt_vel: float = 0.02
     zupt_gyro: float = 1e-3
     correct_position: bool = False  # False: updates leave position (and the clone) alone, p integrates v only
+    speed_init_late: bool = False  # initial speed cue applied once the cue's window is full (not at frame 1)
     speed_gate: bool = True  # a learned speed is used only while the filter's own speed is less certain than it
     zupt_max_speed: float = 0.5
     zupt_gyro_max: float = 0.01  # the rate measures the gyro bias only while |w| stays below this (rad/s)  # a detected stop is applied only while the filter's speed is below (m/s)

@@ -83,6 +83,7 @@ class InertialOdometry:
         self._rows: deque[np.ndarray] = deque(maxlen=self.history)
         self._last_stamp: float | None = None
         self._initialised = False
+        self._late_speed_done = False
         self._samples: deque[tuple] = deque(maxlen=2 * ROWS_PER_INTERVAL + 2)  # (tau, R, p, v, w, a)
         self._pending_stamps: list[float] = []  # frame stamps whose pose is not out yet (positive offsets)
         self._prev_T: np.ndarray | None = None
@@ -147,8 +148,9 @@ class InertialOdometry:
         ``w x (speed x)`` of the (learned or zero) initial speed; the roll / pitch uncertainty grows with what the
         levelling cannot know (the turn rate times the speed uncertainty, the deviation of |f| from g)."""
         c, e = self.config, self.ekf
-        speed = cues.speed if cues.speed is not None else 0.0
-        speed_sigma = c.init_speed if cues.speed_sigma is None else cues.speed_sigma
+        late = c.speed_init_late and cues.speed is not None and not cues.speed_update
+        speed = cues.speed if cues.speed is not None and not late else 0.0
+        speed_sigma = c.init_speed if cues.speed_sigma is None or late else cues.speed_sigma
         w = rows[:, 3:].mean(axis=0)
         f = rows[:, :3].mean(axis=0) - np.cross(w, [speed, 0.0, 0.0])
         tilt = math.hypot(float(np.linalg.norm(w[:2]) + abs(w[2])) * speed_sigma / c.gravity,
@@ -199,6 +201,12 @@ class InertialOdometry:
             elif (j + 1) % c.nhc_every == 0:
                 e.update_nhc(sig_lat, sig_up)
             self._record(t0 + (j + 1) * dt, rows[j + 1, 3:], rows[j + 1, :3])
+        if (c.speed_init_late and cues.speed is not None and cues.speed_sigma is not None and not cues.speed_update
+                and len(self._rows) == self.history and not self._late_speed_done):
+            # the learned initial speed, once the cue has a full window (its features are padded before)
+            self._late_speed_done = True
+            if not stopped:
+                e.update_speed(cues.speed, cues.speed_sigma)
         if (cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped
                 and (not c.speed_gate or e.speed_variance() > cues.speed_sigma ** 2)):
             e.update_speed(cues.speed, cues.speed_sigma)
