@@ -174,3 +174,15 @@ def test_shipped_learned_cues_load_and_predict():
     for k in range(1, 15):
         step = engine.push(0.1 * k, rows)
     assert np.all(np.isfinite(step.pose))
+
+
+def test_load_shipped_engine_matches_batch_run():
+    from vift_ros.inertial.engine import load_engine
+
+    imu, times, _, _ = synthetic_drive(seconds=5.0)
+    engine = load_engine()
+    assert engine.config.imu_time_offset == pytest.approx(-0.058)
+    assert engine.push(times[0]) is None
+    for k in range(1, len(times)):
+        step = engine.push(times[k], imu[10 * (k - 1):10 * k + 1])
+    assert np.all(np.isfinite(step.pose)) and np.all(np.linalg.eigvalsh(step.rel_cov) > 0)

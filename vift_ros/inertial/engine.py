@@ -257,4 +257,24 @@ def run_inertial(imu: np.ndarray, stamps: np.ndarray, config: EKFConfig | None =
     return {'rel': rel, 'poses': poses, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'stopped': stopped}
 
 
-__all__ = ['Cues', 'InertialOdometry', 'InertialStepResult', 'run_inertial']
+def load_engine(config_path: str | None = None, cues_path: str | None = None, variant: str = 'fixed',
+                history: int = 10) -> InertialOdometry:
+    """The shipped engine: ``vift_ros/models/inertial_ekf.json`` (tuned and calibrated :class:`EKFConfig`) and, for
+    the learned variants, ``inertial_cues.json`` (``variant`` as in :data:`vift_ros.inertial.study.VARIANTS`;
+    ``fixed``, the default, takes only the learned initial speed; ``fixed_v0`` no learned part at all)."""
+    import json
+    from pathlib import Path
+
+    from vift_ros.inertial.study import make_cues
+
+    models = Path(__file__).resolve().parents[1] / 'models'
+    values = json.loads(Path(config_path or models / 'inertial_ekf.json').read_text())
+    scales = values.pop('cue_scales', {})
+    config = EKFConfig.from_dict(values)
+    params = None
+    if variant != 'fixed_v0':
+        params = json.loads(Path(cues_path or models / 'inertial_cues.json').read_text())
+    return InertialOdometry(config, make_cues(variant, params, None, scales or None), history=history)
+
+
+__all__ = ['Cues', 'InertialOdometry', 'InertialStepResult', 'load_engine', 'run_inertial']
