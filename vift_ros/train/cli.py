@@ -7,7 +7,6 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 from vift_ros.model.losses import LOSSES
 from vift_ros.train.config import MODES, POSE_NETS, SCHEDULERS, SELECT, TEST_SEQUENCES, TRAIN_SEQUENCES, TrainConfig
@@ -86,7 +85,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(
         mode=args.mode, kitti_root=args.kitti_root, out=args.out, train_sequences=tuple(args.train_sequences),
         val_fraction=args.val_fraction, test_sequences=tuple(args.test_sequences), camera=args.camera,
-        window=args.window, epoch_fraction=args.epoch_fraction, chunk=args.chunk, epochs=args.epochs, batch_size=args.batch_size,
+        window=args.window, epoch_fraction=args.epoch_fraction, chunk=args.chunk, epochs=args.epochs,
+        batch_size=args.batch_size,
         lr=args.lr, weight_decay=args.weight_decay, scheduler=args.scheduler, restart_epochs=args.restart_epochs,
         warmup_epochs=args.warmup_epochs, loss=args.loss, angle_weight=args.angle_weight, pose_net=args.pose_net,
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,

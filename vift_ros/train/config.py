@@ -52,7 +52,8 @@ class TrainConfig:
     img_w: int = 512
     dropout: float = 0.0
     data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
-    encoder: str | None = None          # latent / end2end: Visual-Selective-VIO encoder file, or 'random'
+    encoder: str | None = None          # latent / end2end: Visual-Selective-VIO encoder file, a vift_ros
+                                        # checkpoint (vift_import_official), or 'random'
     select: str = 'val_loss'
     seed: int = 42
     device: str = 'cpu'
