@@ -15,6 +15,7 @@ vift_node:
     camera_extrinsic: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
     # IMU frame in the body frame VIFT was trained in (x forward, y left, z up) [qx, qy, qz, qw].
     imu_orientation: [0.0, 0.0, 0.0, 1.0]
+    imu_time_offset: 0.0         # [s] added to IMU stamps; negative = IMU stamps late (KITTI .mat: -0.058)
     image_qos: sensor_data       # sensor_data (best effort: works with any publisher) | reliable
     image_queue_depth: 5
     imu_qos: reliable            # reliable | sensor_data (needed for best-effort IMU drivers)

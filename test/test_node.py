@@ -153,6 +153,36 @@ def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) 
         np.testing.assert_allclose(pushed[k][1], by_hand, atol=1e-12)
 
 
+@pytest.mark.parametrize('offset', [-0.2, 0.0])
+def test_imu_time_offset_realigns_late_imu_stamps(ros, visual_ckpt, stream, offset) -> None:
+    """Real KITTI IMU stamped 0.2 s late: imu_time_offset=-0.2 gives exactly the odometry of the true stamps."""
+    late_ns = 200_000_000
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, imu_time_offset=offset, image_qos='reliable',
+                   image_queue_depth=20)  # the 8 images of the run without offset are sent back to back
+    odom = ros.subscribe(Odometry, '/odom')
+    sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
+    for k in range(8):
+        idx = stream.imu_between(stream.frame_ns[k - 1] if k else None, stream.frame_ns[k])
+        sensors.imu_samples(stream.imu_ns[idx] + late_ns, stream.imu[idx])
+        sensors.image.publish(numpy_to_image(stream.images[k], 'mono8', int(stream.frame_ns[k])))
+        if offset and k:
+            odom.wait_for(k)
+    odom.wait_until(lambda m: stamp_to_ns(m.header.stamp) == stream.frame_ns[7], what='odometry of the last frame')
+    got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in odom.messages]))
+    torch.set_num_threads(1)
+    true_stamps = chain_poses(run_streaming(load_checkpoint(visual_ckpt), stream.images, stream.imu[:71],
+                                            stream.frame_ns / 1e9))[1:]
+    stamps = [stamp_to_ns(m.header.stamp) for m in odom.messages]
+    if offset:
+        assert stamps == stream.frame_ns[1:].tolist()
+        np.testing.assert_allclose(got, true_stamps, atol=1e-6)
+    else:  # the late stamps leave frames 1 and 2 without IMU (window restarts) and feed later frames later motion
+        assert stamps == stream.frame_ns[3:].tolist()
+        assert np.abs(got - true_stamps[2:]).max() > 1e-3
+
+
 def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_ckpt, stream) -> None:
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, min_frame_interval=0.09,
                    diagnostics_period=0.2)

@@ -84,6 +84,27 @@ def test_first_frame_starts_a_window_and_later_frames_get_resampled_imu() -> Non
     assert s.next() == Wait(None)
 
 
+def test_imu_time_offset_shifts_every_imu_stamp_before_use() -> None:
+    late = 37 * MS  # the IMU stamps its samples 37 ms late
+    s = make(imu_time_offset_ns=-late)
+    for stamp in imu_grid(0, 200):
+        row = signal(stamp)  # the motion at the true time, stamped late
+        s.add_imu(int(stamp) + late, row[:3], row[3:])
+    frame_at(s, 0), frame_at(s, 100), frame_at(s, 200)
+    out = steps(s)
+    assert stamps_ms(out) == [0, 100, 200] and s.counts.resets == {}
+    for prev, step in zip(out, out[1:]):  # exactly the rows of the unshifted signal
+        t = prev.frame.stamp_ns + np.linspace(0, 100 * MS, 11).astype(np.int64)
+        np.testing.assert_allclose(step.imu, signal(t), atol=1e-12)
+    unshifted = make()  # without the offset the same samples cover a later stretch: not the motion of the frames
+    for stamp in imu_grid(0, 200):
+        row = signal(stamp)
+        unshifted.add_imu(int(stamp) + late, row[:3], row[3:])
+    frame_at(unshifted, 0), frame_at(unshifted, 100), frame_at(unshifted, 200)
+    assert [st.imu is None for st in steps(unshifted)] == [True, True, False]  # frame 100 starts before the IMU
+    assert unshifted.counts.resets == {'IMU missing': 1}
+
+
 def test_frame_waits_for_its_imu_until_max_imu_wait_then_is_dropped() -> None:
     clock = FakeClock()
     s = make(clock, max_imu_wait_s=0.5)

@@ -4,6 +4,7 @@ Stamps are int nanoseconds. Images (or, for inertial-only models, steps on the I
 bounded queue; :meth:`FrameScheduler.next` hands them out in order, each with the IMU rows of the interval since the
 previous frame, resampled by an :class:`ImuBuffer`. The rules:
 
+- IMU stamps are shifted by ``imu_time_offset_ns`` (the IMU's latency against the camera) before anything else.
 - Duplicate and out-of-order image stamps are dropped; images closer than ``min_frame_interval_ns`` to the last queued
   one are skipped. A backwards jump larger than ``max_frame_gap_ns`` (a looping bag) restarts the trajectory.
 - A queue longer than ``max_queue`` drops its oldest frames and restarts the window.
@@ -46,6 +47,7 @@ class SchedulerConfig:
     imu: ImuBufferConfig = field(default_factory=ImuBufferConfig)
     imu_len: int = SAMPLES_PER_INTERVAL
     inertial_step_samples: int | None = None
+    imu_time_offset_ns: int = 0  # added to every IMU stamp (negative: the IMU stamps are late)
 
     def __post_init__(self) -> None:
         if self.max_queue < 1:
@@ -147,7 +149,8 @@ class FrameScheduler:
 
     # ------------------------------------------------------------------------------------------------ inputs
     def add_imu(self, stamp_ns: int, acc: np.ndarray, gyro: np.ndarray) -> list[Event]:
-        """Buffer one IMU sample (vehicle frame); for inertial-only models queue the steps it completes."""
+        """Buffer one IMU sample (vehicle frame, sensor stamp); for inertial-only models queue the steps it completes."""
+        stamp_ns += self.config.imu_time_offset_ns
         events = []
         last = self.imu.last_stamp
         if last is not None and last - stamp_ns > self.config.max_frame_gap_ns:

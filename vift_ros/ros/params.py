@@ -48,6 +48,8 @@ class NodeConfig:
     imu_orientation: list = _param([0.0, 0.0, 0.0, 1.0],
                                    'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
                                    'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
+    imu_time_offset: float = _param(0.0, 'added to every IMU stamp before use [s]; negative when the IMU stamps are '
+                                          'late against the camera (KITTI .mat IMU: -0.058; README: how to measure)')
     image_qos: str = _param('sensor_data', "image subscription reliability: 'sensor_data' (best effort, receives "
                                            "from any publisher) or 'reliable'")
     image_queue_depth: int = _param(5, 'image subscription KEEP_LAST depth')
@@ -99,6 +101,8 @@ class NodeConfig:
         quat = np.asarray(self.imu_orientation, dtype=np.float64)
         if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
             raise bad('imu_orientation', '4 finite numbers [qx, qy, qz, qw], not all zero')
+        if not np.isfinite(self.imu_time_offset):
+            raise bad('imu_time_offset', 'a finite number [s]')
         for name in ('imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap', 'diagnostics_period',
                      'stale_input_timeout', 'warmup_covariance_scale'):
             value = getattr(self, name)
@@ -124,7 +128,8 @@ class NodeConfig:
             max_queue=self.max_queue, max_frame_gap_ns=ns(self.max_frame_gap),
             min_frame_interval_ns=ns(self.min_frame_interval), max_imu_wait_s=self.max_imu_wait,
             imu=ImuBufferConfig(horizon_ns=ns(self.imu_buffer_sec), max_gap_ns=ns(self.max_imu_gap)),
-            imu_len=imu_len, inertial_step_samples=self.inertial_step_samples if inertial else None)
+            imu_len=imu_len, inertial_step_samples=self.inertial_step_samples if inertial else None,
+            imu_time_offset_ns=ns(self.imu_time_offset))
 
 
 def parameter_table() -> list[tuple[str, Any, str]]:
