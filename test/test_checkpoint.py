@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import vift_ros.model
 from test_model import randomise_batch_norms, vift_pose_shapes, vsvio_feature_shapes
 from vift_ros.model import (VIFT, CheckpointError, VIFTConfig, load_checkpoint, load_model, load_official,
                             save_checkpoint)
@@ -295,14 +296,38 @@ def test_load_model_random_is_seeded_and_flagged():
 
 def test_load_model_default_and_path(tmp_path, monkeypatch):
     missing = tmp_path / 'models' / 'default.pt'
-    monkeypatch.setattr(checkpoint_module, 'default_model_path', lambda: missing)
-    with pytest.raises(CheckpointError, match=f'no packaged default model at {missing}'):
+    monkeypatch.setattr(checkpoint_module, 'default_model_path', lambda name='default': missing)
+    with pytest.raises(CheckpointError, match=f"no packaged model 'default' at {missing}"):
         load_model('default')
     model = VIFT(VIFTConfig.inertial(embed_dim=32, nhead=2, num_layers=1))
     save_checkpoint(missing, model, {'name': 'packaged'})
+    assert torch.load(missing, weights_only=True)['engine'] == 'vift'
     assert load_model('default').metadata['name'] == 'packaged'
     assert load_model(str(missing)).metadata['name'] == 'packaged'
-    assert checkpoint_module.default_model_path is not None
+    with pytest.raises(ValueError, match="no packaged model 'nope'"):
+        vift_ros.model.default_model_path('nope')  # the unpatched function
+
+
+def test_packaged_models():
+    """'default' is the inertial filter, 'vift-inertial' VIFT's inertial branch; files without 'engine' are VIFT."""
+    from vift_ros.inertial.package import InertialFilter
+
+    assert isinstance(load_model('default'), InertialFilter)
+    old = load_model('vift-inertial')
+    assert isinstance(old, VIFT) and old.config.modality == 'inertial'
+
+
+def test_checkpoint_without_engine_key_is_vift(tmp_path):
+    model = VIFT(VIFTConfig.inertial(embed_dim=32, nhead=2, num_layers=1))
+    path = save_checkpoint(tmp_path / 'm.pt', model)
+    raw = torch.load(path, weights_only=True)
+    del raw['engine']
+    torch.save(raw, path)
+    assert isinstance(load_checkpoint(path), VIFT)
+    raw['engine'] = 'other'
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError, match="unknown engine 'other'"):
+        load_checkpoint(path)
 
 
 def test_inertial_config_takes_only_the_inertial_encoder_from_the_vsvio_file(shapes_only_encoder, tmp_path):

@@ -7,10 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vift_ros.eval.baselines import R_CAM_IMU
 from vift_ros.geometry import chain_poses
 from vift_ros.inertial.alignment import gyro_gt_shift_profile
-from vift_ros.inertial.engine import Cues, InertialOdometry, run_inertial
+from vift_ros.inertial.engine import R_CAM_IMU, Cues, InertialOdometry, run_inertial
 from vift_ros.inertial.ekf import EKFConfig, InertialEKF
 
 G = 9.81
@@ -159,11 +158,11 @@ def test_time_offset_reports_poses_on_the_motion_timeline(offset):
     assert abs(np.linalg.norm(out['poses'][-1, :3, 3] - out['poses'][-2, :3, 3]) - 0.8) < 0.01
 
 
-def test_shipped_learned_cues_load_and_predict():
+def test_shipped_learned_cues_predict():
     from vift_ros.inertial.learn import LearnedCues
+    from vift_ros.model import load_model
 
-    path = Path(__file__).resolve().parents[1] / 'vift_ros' / 'models' / 'inertial_cues.json'
-    cues = LearnedCues.load(path)
+    cues = LearnedCues(load_model('default').cues)
     rows = np.zeros((11, 6))
     rows[:, 2] = G
     out = cues.predict(rows, 0.1)
@@ -176,13 +175,18 @@ def test_shipped_learned_cues_load_and_predict():
     assert np.all(np.isfinite(step.pose))
 
 
-def test_load_shipped_engine_matches_batch_run():
-    from vift_ros.inertial.engine import load_engine
+def test_packaged_filter_engine_matches_batch_run():
+    from vift_ros.model import load_model
 
     imu, times, _, _ = synthetic_drive(seconds=5.0)
-    engine = load_engine()
-    assert engine.config.imu_time_offset == pytest.approx(-0.058)
+    model = load_model('default')
+    assert model.config.imu_time_offset == 0.0 and model.variant == 'fixed'
+    engine = model.engine()
     assert engine.push(times[0]) is None
     for k in range(1, len(times)):
-        step = engine.push(times[k], imu[10 * (k - 1):10 * k + 1])
+        step = engine.push(times[k], imu[10 * (k - 1):10 * k + 1], image=None, encoding='mono8')
+    batch = run_inertial(imu, times, model.config, model.engine().cues)
+    np.testing.assert_allclose(step.pose, batch['poses'][-1], atol=1e-9)
     assert np.all(np.isfinite(step.pose)) and np.all(np.linalg.eigvalsh(step.rel_cov) > 0)
+    assert np.all(np.linalg.eigvalsh(step.pose_cov) > 0)
+    np.testing.assert_allclose(step.pose_cov[3:, 3:], step.position_cov)

@@ -100,7 +100,7 @@ class EKFConfig:
     zupt_gyro_max: float = 0.01  # the rate measures the gyro bias only while |w| stays below this (rad/s)  # a detected stop is applied only while the filter's speed is below (m/s)
     stop_gyro: float = 0.0  # fixed stop detector: |w| below this (rad/s)... (0 disables; see engine)
     stop_accel_std: float = 0.0  # ... and per-interval specific-force std below this (m/s^2)
-    imu_time_offset: float = -0.058
+    imu_time_offset: float = 0.0  # a property of the data (KITTI .mat: vift_ros.data.kitti), not of the filter
     cov_scale_rot: float = 1.0  # output calibration: relative rotation covariance x this
     cov_scale_trans: float = 1.0  # relative translation covariance x this
     cov_scale_pos: float = 1.0  # absolute position covariance x this

@@ -9,7 +9,9 @@ No ground truth: the first interval levels the attitude from the mean specific f
 start at zero; the initial speed comes from the learned cues when given (else 0 with a large uncertainty). The
 time offset ``config.imu_time_offset`` is applied explicitly: poses are reported at the frame stamps on the motion's
 timeline, i.e. at IMU time ``stamp - offset`` (extrapolated from the newest state with its rates when that lies in
-the future, interpolated in the sample history when in the past).
+the future, interpolated in the sample history when in the past). The packaged filter (``load_model('default')``,
+:mod:`vift_ros.inertial.package`) keeps it at 0; on KITTI ``.mat`` data apply
+:data:`vift_ros.data.kitti.KITTI_MAT_IMU_TIME_OFFSET_S`.
 
 Optional ``cues``: an object with ``predict(rows (M, 6), dt) -> Cues`` that sees the causal IMU history (oldest
 first, newest interval last) and returns learned constraint noise, a forward speed with its uncertainty and / or a
@@ -24,11 +26,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vift_ros.eval.baselines import R_CAM_IMU
-from vift_ros.geometry import matrix_to_pose6
-from vift_ros.inertial.ekf import EKFConfig, InertialEKF, so3_exp, so3_log
+from vift_ros.geometry import R_BASE_CAMERA_KITTI, matrix_to_pose6
+from vift_ros.inference.streaming import check_stamp
+from vift_ros.inertial.ekf import PO, TH, EKFConfig, InertialEKF, so3_exp, so3_log
 
 ROWS_PER_INTERVAL = 11
+R_CAM_IMU = R_BASE_CAMERA_KITTI.T  # vehicle (IMU) axes -> KITTI camera axes
 _CAM6 = np.zeros((6, 6))
 _CAM6[:3, :3] = R_CAM_IMU
 _CAM6[3:, 3:] = R_CAM_IMU
@@ -52,8 +55,10 @@ class InertialStepResult:
 
     ``rel_pose`` (6,) maps the new camera frame into the previous one; ``pose`` (4, 4) is the camera pose in the first
     frame's camera axes; ``rel_cov`` (6, 6) the covariance of the relative pose error ``[rotation vector (new camera
-    frame, right perturbation), translation (previous camera frame)]``; ``position_cov`` (3, 3) of the absolute
-    position in the first camera frame's axes; ``speed`` (m/s) the filter's forward speed; ``stopped`` whether a
+    frame, right perturbation), translation (previous camera frame)]``; ``pose_cov`` (6, 6) of the absolute pose
+    error ``[rotation vector, position]``, both in the first camera frame's axes (left perturbation
+    ``R_true = Exp(d) R``, the ROS PoseWithCovariance convention); ``position_cov`` (3, 3) its position block;
+    ``speed`` (m/s) the filter's forward speed; ``stopped`` whether a
     zero-velocity update ran in this interval.
     """
 
@@ -62,6 +67,7 @@ class InertialStepResult:
     pose: np.ndarray
     rel_cov: np.ndarray
     position_cov: np.ndarray
+    pose_cov: np.ndarray
     speed: float
     stopped: bool
     latency_s: float
@@ -69,7 +75,13 @@ class InertialStepResult:
 
 
 class InertialOdometry:
-    """Streaming error-state EKF odometry from the IMU alone. ``history`` intervals of rows are kept for ``cues``."""
+    """Streaming error-state EKF odometry from the IMU alone. ``history`` intervals of rows are kept for ``cues``.
+
+    Follows the engine protocol of StreamingVIO (``push``, ``reset``, ``modality``, ``imu_len``, ``window``: ``None``,
+    the filter has no window)."""
+
+    modality = 'inertial'
+    window = None
 
     def __init__(self, config: EKFConfig | None = None, cues=None, history: int = 10) -> None:
         self.config = config or EKFConfig()
@@ -159,14 +171,11 @@ class InertialOdometry:
                      roll_pitch_sigma=math.hypot(c.init_roll_pitch, min(tilt, 0.5)))
 
     # ------------------------------------------------------------------------------------------------ push
-    def push(self, stamp: float, imu=None) -> InertialStepResult | None:
-        """Add one frame; ``None`` for the first frame after construction/reset (its ``imu`` is ignored)."""
+    def push(self, stamp: float, imu=None, image=None, encoding: str | None = None) -> InertialStepResult | None:
+        """Add one frame; ``None`` for the first frame after construction/reset (its ``imu`` is ignored).
+        ``image`` / ``encoding`` are accepted for the engine protocol and ignored."""
         started = time.perf_counter()
-        stamp = float(stamp)
-        if not math.isfinite(stamp):
-            raise ValueError(f'stamp must be finite, got {stamp}')
-        if self._last_stamp is not None and stamp <= self._last_stamp:
-            raise ValueError(f'stamps must increase: got {stamp} after {self._last_stamp}')
+        stamp = check_stamp(stamp, self._last_stamp)
         if self._last_stamp is None:
             self._last_stamp = stamp
             self.frames = 1
@@ -226,15 +235,28 @@ class InertialOdometry:
         rel_cov[:3, 3:] *= off
         rel_cov[3:, :3] *= off
         A = self._ref_rot_cam.T
-        pos_cov = c.cov_scale_pos * (A @ e.position_covariance @ A.T)
+        pose_cov = _pose_covariance(A, e.P, c)
         e.clone()
         self._prev_T = T
         self._last_stamp = stamp
         self.frames += 1
         speed = float((e.C @ e.R.T @ e.v)[0])
         return InertialStepResult(stamp=stamp, rel_pose=matrix_to_pose6(rel), pose=self._ref_inv @ T,
-                                  rel_cov=rel_cov, position_cov=pos_cov, speed=speed, stopped=bool(stopped),
+                                  rel_cov=rel_cov, position_cov=pose_cov[3:, 3:].copy(), pose_cov=pose_cov,
+                                  speed=speed, stopped=bool(stopped),
                                   latency_s=time.perf_counter() - started)
+
+
+def _pose_covariance(A: np.ndarray, P: np.ndarray, c: EKFConfig) -> np.ndarray:
+    """Covariance of ``[attitude (left, first camera axes), position]`` from the filter's ``P``: ``A`` maps world to
+    first camera axes; the blocks are scaled by ``cov_scale_rot`` / ``cov_scale_pos`` (the calibrated scales; the
+    attitude block reuses the relative rotation's)."""
+    J = np.zeros((6, P.shape[0]))
+    J[:3, TH], J[3:, PO] = A, A
+    cov = J @ P @ J.T
+    cov = 0.5 * (cov + cov.T)
+    scale = np.sqrt(np.repeat([c.cov_scale_rot, c.cov_scale_pos], 3))
+    return cov * np.outer(scale, scale)
 
 
 def run_inertial(imu: np.ndarray, stamps: np.ndarray, config: EKFConfig | None = None, cues=None,
@@ -257,24 +279,4 @@ def run_inertial(imu: np.ndarray, stamps: np.ndarray, config: EKFConfig | None =
     return {'rel': rel, 'poses': poses, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'stopped': stopped}
 
 
-def load_engine(config_path: str | None = None, cues_path: str | None = None, variant: str = 'fixed',
-                history: int = 10) -> InertialOdometry:
-    """The shipped engine: ``vift_ros/models/inertial_ekf.json`` (tuned and calibrated :class:`EKFConfig`) and, for
-    the learned variants, ``inertial_cues.json`` (``variant`` as in :data:`vift_ros.inertial.study.VARIANTS`;
-    ``fixed``, the default, takes only the learned initial speed; ``fixed_v0`` no learned part at all)."""
-    import json
-    from pathlib import Path
-
-    from vift_ros.inertial.study import make_cues
-
-    models = Path(__file__).resolve().parents[1] / 'models'
-    values = json.loads(Path(config_path or models / 'inertial_ekf.json').read_text())
-    scales = values.pop('cue_scales', {})
-    config = EKFConfig.from_dict(values)
-    params = None
-    if variant != 'fixed_v0':
-        params = json.loads(Path(cues_path or models / 'inertial_cues.json').read_text())
-    return InertialOdometry(config, make_cues(variant, params, None, scales or None), history=history)
-
-
-__all__ = ['Cues', 'InertialOdometry', 'InertialStepResult', 'load_engine', 'run_inertial']
+__all__ = ['Cues', 'InertialOdometry', 'InertialStepResult', 'run_inertial']

@@ -26,7 +26,8 @@ class StepResult:
 
     ``rel_pose`` (6,) ``[rx, ry, rz, tx, ty, tz]`` maps the new camera frame into the previous one; ``pose`` (4, 4)
     is the new camera pose in the first frame's camera axes; ``window_fill`` latents are in the window,
-    ``warming_up`` while it holds fewer than ``window``; ``latency_s`` is the wall time of the push.
+    ``warming_up`` while it holds fewer than ``window``; ``latency_s`` is the wall time of the push; ``rel_cov`` and
+    ``pose_cov`` are ``None`` (VIFT has no uncertainty; see ``InertialStepResult``).
     """
 
     stamp: float
@@ -35,6 +36,8 @@ class StepResult:
     window_fill: int
     warming_up: bool
     latency_s: float
+    rel_cov: None = None  # the inertial engine's covariances; VIFT gives none
+    pose_cov: None = None
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
@@ -63,6 +66,16 @@ def imu_tensor(imu: np.ndarray | torch.Tensor, rows: int, what: str = 'imu') -> 
     if bad.size:
         raise ValueError(f'{what} has a non-finite value in row {bad[0]}: {array[bad[0]].tolist()}')
     return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+
+
+def check_stamp(stamp: float, last: float | None) -> float:
+    """``stamp`` as a float; ValueError unless it is finite and later than ``last`` (the previous accepted stamp)."""
+    stamp = float(stamp)
+    if not math.isfinite(stamp):
+        raise ValueError(f'stamp must be finite, got {stamp}')
+    if last is not None and stamp <= last:
+        raise ValueError(f'stamps must increase: got {stamp} after {last}')
+    return stamp
 
 
 def rolling_poses(model: torch.nn.Module, latents: torch.Tensor, window: int, start: int = 0,
@@ -96,6 +109,7 @@ class StreamingVIO:
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         config = model.config
+        self.modality = config.modality
         self.visual = config.modality == 'visual_inertial'
         self.image_size = (config.img_h, config.img_w)
         self.imu_len = config.imu_len
@@ -154,11 +168,7 @@ class StreamingVIO:
         Nothing changes when a ``ValueError`` is raised.
         """
         started = time.perf_counter()
-        stamp = float(stamp)
-        if not math.isfinite(stamp):
-            raise ValueError(f'stamp must be finite, got {stamp}')
-        if self._last_stamp is not None and stamp <= self._last_stamp:
-            raise ValueError(f'stamps must increase: got {stamp} after {self._last_stamp}')
+        stamp = check_stamp(stamp, self._last_stamp)
         first = self._last_stamp is None
         imu_rows = None
         if not first:

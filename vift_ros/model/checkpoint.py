@@ -33,9 +33,15 @@ class CheckpointError(Exception):
     """A weight file is missing, unreadable, unsafe to unpickle, or does not fit the model."""
 
 
-def default_model_path() -> Path:
-    """The packaged default checkpoint, ``vift_ros/models/default.pt``."""
-    return Path(__file__).resolve().parents[1] / 'models' / 'default.pt'
+PACKAGED = {'default': 'default.pt', 'vift-inertial': 'vift_inertial.pt'}  # load_model names -> vift_ros/models/
+
+
+def default_model_path(name: str = 'default') -> Path:
+    """A packaged checkpoint: ``'default'`` (the inertial filter, ``vift_ros/models/default.pt``) or
+    ``'vift-inertial'`` (VIFT's inertial branch, ``vift_inertial.pt``)."""
+    if name not in PACKAGED:
+        raise ValueError(f'no packaged model {name!r}; one of {", ".join(PACKAGED)}')
+    return Path(__file__).resolve().parents[1] / 'models' / PACKAGED[name]
 
 
 class _Unavailable:
@@ -216,6 +222,7 @@ def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str,
     payload = {
         'format': FORMAT,
         'version': VERSION,
+        'engine': 'vift',
         'config': model.config.to_dict(),
         'state_dict': {key: value.detach().cpu() for key, value in model.state_dict().items()},
         'metadata': _plain({**model.metadata, **(metadata or {})}, 'metadata'),
@@ -225,8 +232,9 @@ def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str,
     return path
 
 
-def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu') -> VIFT:
-    """A model saved by ``save_checkpoint``, in eval mode on ``device``."""
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu'):
+    """A model saved by ``save_checkpoint`` (``engine`` 'vift', the default for files without the key), in eval mode
+    on ``device``, or an ``InertialFilter`` (``engine`` 'inertial_ekf', ``vift_ros.inertial.package``; CPU only)."""
     raw = _read(path, 'checkpoint', allow_pickle=False)
     if not isinstance(raw, Mapping) or raw.get('format') != FORMAT:
         raise CheckpointError(f"{path} is not a vift_ros checkpoint (no 'format': {FORMAT!r} marker); for "
@@ -234,6 +242,13 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu')
     version = raw.get('version')
     if not isinstance(version, int) or not 1 <= version <= VERSION:
         raise CheckpointError(f'{path} has format version {version!r}; this vift_ros reads versions 1..{VERSION}')
+    engine = raw.get('engine', 'vift')
+    if engine == 'inertial_ekf':
+        from vift_ros.inertial.package import filter_from_payload  # the filter imports this module
+
+        return filter_from_payload(raw, path)
+    if engine != 'vift':
+        raise CheckpointError(f"{path}: unknown engine {engine!r}; this vift_ros reads 'vift' and 'inertial_ekf'")
     for key, kind in (('config', Mapping), ('state_dict', Mapping), ('metadata', Mapping)):
         if not isinstance(raw.get(key), kind):
             raise CheckpointError(f"{path}: '{key}' is missing or not a dict (got {type(raw.get(key)).__name__})")
@@ -247,17 +262,18 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu')
     return model.to(device).eval()
 
 
-def load_model(spec: str | os.PathLike, device: str | torch.device = 'cpu') -> VIFT:
-    """``'random'``: paper-size model with seeded (seed 0) random weights, ``metadata['random'] = True``;
-    ``'default'``: the packaged ``default_model_path()``; anything else: a path to a ``save_checkpoint`` file."""
+def load_model(spec: str | os.PathLike, device: str | torch.device = 'cpu'):
+    """``'random'``: paper-size VIFT with seeded (seed 0) random weights, ``metadata['random'] = True``;
+    ``'default'``: the packaged inertial filter (``InertialFilter``); ``'vift-inertial'``: the packaged VIFT inertial
+    branch; anything else: a path to a checkpoint file (``load_checkpoint``). ``make_engine`` runs either kind."""
     if spec == 'random':
         model = _seeded(lambda: VIFT(VIFTConfig.paper()))
         model.metadata = {'source': 'random', 'random': True, 'seed': 0}
         return model.to(device).eval()
-    if spec == 'default':
-        path = default_model_path()
+    if isinstance(spec, str) and spec in PACKAGED:
+        path = default_model_path(spec)
         if not path.is_file():
-            raise CheckpointError(f'no packaged default model at {path} yet: pass a checkpoint path, or '
+            raise CheckpointError(f'no packaged model {spec!r} at {path}: pass a checkpoint path, or '
                                   "'random' for untrained weights")
         return load_checkpoint(path, device)
     return load_checkpoint(spec, device)
