@@ -7,6 +7,7 @@ vift_node:
     device: auto                 # auto | cpu | cuda
     num_threads: 0               # torch CPU threads, 0 = torch default
     image_topic: /camera/image_raw
+    image_transport: raw         # raw | compressed (CompressedImage JPEG/PNG on image_topic/compressed)
     imu_topic: /imu/data
     odom_topic: /odom
     odom_frame: odom

@@ -96,6 +96,12 @@ class Harness:
         self.executor.add_node(node)
         return node
 
+    def remove(self, node: Node) -> None:
+        """Stop spinning ``node`` and destroy it (a test that runs several vift_node one after the other)."""
+        self._nodes.remove(node)
+        self.executor.remove_node(node)
+        node.destroy_node()
+
     def start_vift(self, **params):
         """An in-process VIFTNode with the given parameter overrides.
 

@@ -9,8 +9,9 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from scipy.spatial.transform import Rotation
-from sensor_msgs.msg import Image, Imu
+from sensor_msgs.msg import CompressedImage, Image, Imu
 
+from vift_ros.bag.compressed import decode_image
 from vift_ros.geometry import matrix_to_quaternion, quaternion_to_matrix
 
 NS_PER_S = 1_000_000_000
@@ -50,6 +51,11 @@ def image_to_numpy(msg: Image) -> np.ndarray:
     pixels = flat.reshape(msg.height, msg.step)[:, :row]
     shape = (msg.height, msg.width) if channels == 1 else (msg.height, msg.width, channels)
     return np.ascontiguousarray(pixels).reshape(shape)
+
+
+def compressed_to_numpy(msg: CompressedImage) -> tuple[np.ndarray, str]:
+    """``(pixels, encoding)`` of a JPEG or PNG CompressedImage (mono8, rgb8 or bgr8); ValueError when undecodable."""
+    return decode_image(msg.format, msg.data)
 
 
 def numpy_to_image(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str = '') -> Image:

@@ -29,14 +29,14 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import Image, Imu
+from sensor_msgs.msg import CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
 from vift_ros.geometry import camera_to_base, invert_se3, pose6_to_matrix, quaternion_to_matrix
 from vift_ros.inference.imu import NS_PER_S
 from vift_ros.inference.scheduler import Event, FrameScheduler, Step
 from vift_ros.inference.streaming import resolve_device
-from vift_ros.ros.conversions import (UnsupportedEncodingError, body_twist, extrinsic_to_matrix, image_to_numpy,
+from vift_ros.ros.conversions import (body_twist, compressed_to_numpy, extrinsic_to_matrix, image_to_numpy,
                                       imu_to_numpy, ns_to_stamp, odometry_message, pose_stamped, stamp_to_ns,
                                       transform_stamped)
 from vift_ros.ros.diagnostics import NodeDiagnostics
@@ -72,7 +72,7 @@ class VIFTNode(Node):
         # Shared between callbacks and the worker, guarded by _cond.
         self._cond = threading.Condition()
         self._scheduler = FrameScheduler(cfg.scheduler(self.model.config.imu_len, self.inertial), time.monotonic)
-        topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_topic, 'imu': cfg.imu_topic}
+        topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_input, 'imu': cfg.imu_topic}
         self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.model.config.modality,
                                             time.monotonic(), cfg.stale_input_timeout)
         self._stop = False
@@ -138,10 +138,12 @@ class VIFTNode(Node):
             self.get_logger().info(f'inertial-only model: images are not used; one step per '
                                    f'{cfg.inertial_step_samples} IMU sample periods on {cfg.imu_topic}')
             return
+        compressed = cfg.image_transport == 'compressed'
         self.create_subscription(
-            Image, cfg.image_topic, self._on_image, qos_profile(cfg.image_qos, cfg.image_queue_depth),
+            CompressedImage if compressed else Image, cfg.image_input,
+            self._on_compressed if compressed else self._on_image, qos_profile(cfg.image_qos, cfg.image_queue_depth),
             event_callbacks=SubscriptionEventCallbacks(
-                incompatible_qos=self._qos_warning(cfg.image_topic, 'image_qos')))
+                incompatible_qos=self._qos_warning(cfg.image_input, 'image_qos')))
 
     def _qos_warning(self, topic: str, parameter: str):
         def warn(_status) -> None:
@@ -163,16 +165,31 @@ class VIFTNode(Node):
         received = time.monotonic()
         try:
             pixels = image_to_numpy(msg)
-        except (UnsupportedEncodingError, ValueError) as err:
+        except ValueError as err:  # UnsupportedEncodingError or a malformed message
             with self._cond:
                 self._scheduler.counts.drop('unsupported image')
             if self.config.image_topic not in self._refused_topics:
                 self._refused_topics.add(self.config.image_topic)
                 self.get_logger().error(f'{self.config.image_topic}: {err}; these images are dropped')
             return
+        self._add_image(msg.header.stamp, received, pixels, msg.encoding)
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        received = time.monotonic()
+        try:
+            pixels, encoding = compressed_to_numpy(msg)
+        except ValueError as err:  # CompressedImageError: bad format string or data OpenCV cannot decode
+            with self._cond:
+                self._scheduler.counts.drop('undecodable image')
+            self.get_logger().error(f'{self.config.image_input}: {err}; image dropped',
+                                    throttle_duration_sec=LOG_THROTTLE_S)
+            return
+        self._add_image(msg.header.stamp, received, pixels, encoding)
+
+    def _add_image(self, stamp, received: float, pixels: np.ndarray, encoding: str) -> None:
         with self._cond:
             self._diagnostics.received('image', received)
-            self._log(self._scheduler.add_image(stamp_to_ns(msg.header.stamp), pixels, msg.encoding))
+            self._log(self._scheduler.add_image(stamp_to_ns(stamp), pixels, encoding))
             self._cond.notify_all()
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:

@@ -16,6 +16,7 @@ from vift_ros.inference.scheduler import SchedulerConfig
 from vift_ros.ros.conversions import extrinsic_to_matrix
 
 QOS_CHOICES = ('sensor_data', 'reliable')
+IMAGE_TRANSPORTS = ('raw', 'compressed')
 DEVICES = ('auto', 'cpu', 'cuda')
 
 
@@ -38,6 +39,8 @@ class NodeConfig:
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
     num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores)')
     image_topic: str = _param('/camera/image_raw', 'sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)')
+    image_transport: str = _param('raw', "'raw' (sensor_msgs/Image on image_topic) or 'compressed' "
+                                         "(sensor_msgs/CompressedImage, JPEG or PNG, on image_topic/compressed)")
     imu_topic: str = _param('/imu/data', 'sensor_msgs/Imu input (linear_acceleration with gravity, angular_velocity)')
     odom_topic: str = _param('/odom', 'nav_msgs/Odometry output, one per processed frame after the first')
     odom_frame: str = _param('odom', 'header.frame_id of the odometry (the base frame at the first frame)')
@@ -86,6 +89,8 @@ class NodeConfig:
             return ValueError(f'parameter {name}={getattr(self, name)!r}: expected {expected}')
         if self.device not in DEVICES:
             raise bad('device', ' | '.join(DEVICES))
+        if self.image_transport not in IMAGE_TRANSPORTS:
+            raise bad('image_transport', ' | '.join(IMAGE_TRANSPORTS))
         for name in ('image_qos', 'imu_qos'):
             if getattr(self, name) not in QOS_CHOICES:
                 raise bad(name, ' | '.join(QOS_CHOICES))
@@ -119,6 +124,11 @@ class NodeConfig:
             extrinsic_to_matrix(self.camera_extrinsic)
         except ValueError as err:
             raise ValueError(f'parameter camera_extrinsic: {err}') from None
+
+    @property
+    def image_input(self) -> str:
+        """The topic images are subscribed on: ``image_topic``, or ``image_topic/compressed`` (image_transport)."""
+        return self.image_topic if self.image_transport == 'raw' else self.image_topic.rstrip('/') + '/compressed'
 
     def scheduler(self, imu_len: int, inertial: bool) -> SchedulerConfig:
         """The frame scheduler's limits from these parameters (stamps in int ns)."""
@@ -192,5 +202,5 @@ def help_epilog() -> str:
     rows = [f'  {name} (default {default!r})\n      {description}' for name, default, description in parameter_table()]
     return ('ROS parameters (set with --ros-args -p name:=value or --params-file config/vift.yaml):\n'
             + '\n'.join(rows)
-            + '\n\nTopics: subscribes image_topic, imu_topic; publishes odom_topic (nav_msgs/Odometry), ~/path, '
-              '/diagnostics, /tf (publish_tf). Service: ~/reset (std_srvs/Trigger).')
+            + '\n\nTopics: subscribes image_topic (or image_topic/compressed), imu_topic; publishes odom_topic '
+              '(nav_msgs/Odometry), ~/path, /diagnostics, /tf (publish_tf). Service: ~/reset (std_srvs/Trigger).')
