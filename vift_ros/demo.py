@@ -1,8 +1,10 @@
 """``make demo``: the packaged model on real KITTI 05 through the whole ROS pipeline, then its metrics.
 
 KITTI 05 (IMU + ground truth; the repository has no images for it) -> ``vift_kitti_to_bag`` -> ``vift_replay
---lockstep`` -> ``vift_node`` (default model, inertial mode) -> ``vift_record`` -> ``vift_eval``. The ROS processes
-run in their own DDS domain with localhost-only discovery, so they never meet other ROS processes on the machine.
+--lockstep`` -> ``vift_node`` (default model: the inertial filter) -> ``vift_record`` -> ``vift_eval``. The node gets
+``imu_time_offset:=`` the KITTI ``.mat`` IMU offset (``KITTI_MAT_IMU_TIME_OFFSET_S``: the bag's IMU is late by
+58 ms). The ROS processes run in their own DDS domain with localhost-only discovery, so they never meet other ROS
+processes on the machine.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
 from vift_ros.processes import claim_domain, console_script, isolated_ros_env, start_logged, stop, wait_for_log
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,9 +46,11 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
     _run([console_script('vift_kitti_to_bag'), '--kitti-root', str(kitti_root), '--sequence', sequence,
           '--out', str(bag),
           '--camera', 'none', '--force', '--quiet'], env, out / 'convert.log', 600)
-    print(f'[2/4] vift_node (model_path:={model}) and vift_record on ROS_DOMAIN_ID={domain}', flush=True)
+    print(f'[2/4] vift_node (model_path:={model}, imu_time_offset:={KITTI_MAT_IMU_TIME_OFFSET_S}) and vift_record '
+          f'on ROS_DOMAIN_ID={domain}', flush=True)
     node = start_logged([console_script('vift_node'), '--ros-args', '-p', f'model_path:={model}',
-                         '-p', 'device:=cpu'], out / 'node.log', env)
+                         '-p', 'device:=cpu', '-p', f'imu_time_offset:={KITTI_MAT_IMU_TIME_OFFSET_S}'],
+                        out / 'node.log', env)
     record = start_logged([console_script('vift_record'), '--topic', '/odom', '--out', str(traj),
                            '--count', str(frames - 1), '--idle-timeout', '1800'], out / 'record.log', env)
     try:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
+from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
 from vift_ros.eval.metrics import ALIGN_MODES, METRIC_KEYS, METRIC_UNITS, Evaluation, evaluate_detailed
 from vift_ros.eval.trajectory import FORMATS, TrajectoryError, match_frames, read_times, read_trajectory
 from vift_ros.io import atomic_write_bytes
@@ -22,7 +23,8 @@ FILE_ONLY = (('gt', '--gt'), ('est', '--est'), ('gt_format', '--gt-format'), ('e
              ('gt_times', '--gt-times'), ('gt_time_offset', '--gt-time-offset'), ('max_dt', '--max-dt'),
              ('align', '--align'), ('plot', '--plot'), ('title', '--title'))
 CHECKPOINT_ONLY = (('kitti_root', '--kitti-root'), ('sequences', '--sequences'), ('out', '--out'),
-                   ('no_baselines', '--no-baselines'), ('device', '--device'))
+                   ('no_baselines', '--no-baselines'), ('device', '--device'),
+                   ('imu_time_offset', '--imu-time-offset'))
 COLUMN_TITLES = {'t_rel': 't_rel', 'r_rel': 'r_rel', 't_rmse': 't_rmse', 'r_rmse': 'r_rmse', 'ate': 'ATE',
                  'rpe_t': 'RPE_t', 'rpe_r': 'RPE_r'}
 
@@ -158,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--plot', metavar='PNG', help='write the top view and height plot')
     parser.add_argument('--title', help='plot title (default: the file names)')
     model = parser.add_argument_group('checkpoint mode (instead of --gt/--est): run a model over whole sequences')
-    model.add_argument('--checkpoint', metavar='C', help="a vift_ros checkpoint, or 'default' (the packaged model)")
+    model.add_argument('--checkpoint', metavar='C', help="a vift_ros checkpoint, 'default' (the packaged inertial "
+                                                         "filter) or 'vift-inertial' (the packaged VIFT inertial branch)")
     model.add_argument('--kitti-root', metavar='R', help='KITTI root: poses/, imus/, sequences/XX/times.txt '
                                                          '(+ image_2/ for a visual-inertial checkpoint)')
     model.add_argument('--sequences', nargs='+', default=['05', '07', '10'], metavar='XX',
@@ -167,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help='trajectories, metrics.json, table.md and plots (default: out/eval)')
     model.add_argument('--no-baselines', action='store_true', help='skip the strapdown / gyro baselines')
     model.add_argument('--device', default='cpu', help='cpu or cuda (default: cpu)')
+    model.add_argument('--imu-time-offset', type=float, metavar='S', default=KITTI_MAT_IMU_TIME_OFFSET_S,
+                       help='IMU time offset of the data given to the inertial filter (s; default '
+                            f'{KITTI_MAT_IMU_TIME_OFFSET_S}: the KITTI .mat IMU is late against the ground truth)')
     return parser
 
 
@@ -226,7 +232,8 @@ def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     from vift_ros.model import CheckpointError
     try:
         report = evaluate_checkpoint(args.checkpoint, args.kitti_root, args.sequences, args.out,
-                                     baselines=not args.no_baselines, device=args.device)
+                                     baselines=not args.no_baselines, device=args.device,
+                                     imu_time_offset=args.imu_time_offset)
     except (CheckpointError, TrajectoryError, ValueError, OSError) as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return 1

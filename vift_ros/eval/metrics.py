@@ -8,6 +8,7 @@ frames. Ground-truth distances always come from the complete ground truth.
 
 The segment metric follows the devkit line by line, in float64 where the devkit accumulates distances in float32
 (on KITTI 05 that moves t_rel in the sixth significant digit, through a few last-frame ties).
+Filter diagnostics: :func:`nees` (covariance consistency) and :func:`standstill_drift`.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import numpy as np
 from evo.core.geometry import GeometryException, umeyama_alignment
 from scipy.spatial.transform import Rotation
 
-from vift_ros.geometry import matrix_to_pose6
+from vift_ros.geometry import matrix_to_pose6, relative_poses
 
 KITTI_LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 KITTI_STEP = 10
@@ -258,3 +259,30 @@ def evaluate(gt: np.ndarray, est: np.ndarray, align: str = 'none',
     NaN where a metric has nothing to average (no segment of 100 m, no consecutive pair).
     """
     return evaluate_detailed(gt, est, align, est_frames).metrics()
+
+
+STANDSTILL_M = 0.05  # ground-truth motion per frame below which a frame counts as standing still
+
+
+def nees(gt: np.ndarray, est: np.ndarray, rel_cov: np.ndarray, pos_cov: np.ndarray) -> tuple[float, float]:
+    """Mean normalised estimation error squared per degree of freedom: ``(nees, nees_pose)``.
+
+    ``nees``: of the relative pose error ``e = [log(R_est^T R_gt), t_gt - t_est]`` of every frame interval against
+    ``rel_cov`` (N-1, 6, 6) (rotation right-perturbed in the new frame, translation in the previous one), / 6;
+    ``nees_pose``: of the absolute position error (in the first frame's axes) of frames 1.. against ``pos_cov``
+    (N-1, 3, 3), / 3. ``gt``, ``est`` (N, 4, 4) start at the same pose. 1 for a consistent filter.
+    """
+    rel_gt, rel_est = relative_poses(gt), relative_poses(est)
+    e_rot = Rotation.from_matrix(np.swapaxes(rel_est[:, :3, :3], 1, 2) @ rel_gt[:, :3, :3]).as_rotvec()
+    e = np.concatenate([e_rot, rel_gt[:, :3, 3] - rel_est[:, :3, 3]], axis=1)
+    rel_terms = np.einsum('ni,ni->n', e, np.linalg.solve(rel_cov, e[..., None])[..., 0])
+    e_pos = (gt[1:, :3, 3] - est[1:, :3, 3]) @ gt[0, :3, :3]  # R0^T (p_gt - p_est)
+    pos_terms = np.einsum('ni,ni->n', e_pos, np.linalg.solve(pos_cov, e_pos[..., None])[..., 0])
+    return float(np.mean(rel_terms) / 6.0), float(np.mean(pos_terms) / 3.0)
+
+
+def standstill_drift(gt: np.ndarray, est: np.ndarray, threshold: float = STANDSTILL_M) -> tuple[float, int]:
+    """``(metres, frames)``: the distance the estimate travels over the frame intervals where the ground truth moves
+    less than ``threshold`` metres, and how many such intervals there are."""
+    still = np.linalg.norm(relative_poses(gt)[:, :3, 3], axis=1) < threshold
+    return float(np.sum(np.linalg.norm(relative_poses(est)[still, :3, 3], axis=1))), int(still.sum())

@@ -1,9 +1,15 @@
 """Run a checkpoint over whole KITTI sequences in both protocols, with the inertial baselines, and report.
 
-- ``sequences``: the streaming protocol of the node (:func:`vift_ros.inference.run_streaming`: one frame at a time,
-  rolling window, newest output).
-- ``offline_sequences``: VIFT's test protocol (:func:`vift_ros.inference.run_vift_protocol`).
-- ``baselines``: :mod:`vift_ros.eval.baselines` on the same sequences (they need the IMU and the ground truth).
+- ``sequences``: the streaming protocol of the node: for VIFT :func:`vift_ros.inference.run_streaming` (one frame at
+  a time, rolling window, newest output); for the inertial filter its engine, one push per frame, with the IMU time
+  offset ``imu_time_offset`` (default: the KITTI ``.mat`` offset, ``KITTI_MAT_IMU_TIME_OFFSET_S``).
+- ``offline_sequences``: VIFT's test protocol (:func:`vift_ros.inference.run_vift_protocol`); the filter has no other
+  protocol, so there it holds the streaming run's metrics (``offline_is_streaming``).
+- ``baselines``: :mod:`vift_ros.eval.baselines` on the same sequences (they need the IMU and the ground truth); for
+  the filter also the packaged VIFT inertial branch (``vift-inertial``, streaming).
+
+Every sequence row has ``nees`` / ``nees_pose`` (the filter's covariance consistency, ``None`` for VIFT) and
+``standstill_drift_m`` (:mod:`vift_ros.eval.metrics`).
 
 An inertial checkpoint needs only ``poses/XX.txt``, ``imus/XX.mat`` and ``sequences/XX/times.txt`` under the root.
 Outputs in ``out``: ``XX.txt`` (streaming) and ``XX_offline.txt`` KITTI trajectories, ``metrics.json``,
@@ -22,23 +28,30 @@ import numpy as np
 from tqdm import tqdm
 
 from vift_ros.data import KittiSequence
+from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
 from vift_ros.eval.baselines import BASELINES
-from vift_ros.eval.metrics import METRIC_KEYS, evaluate
+from vift_ros.eval.metrics import METRIC_KEYS, evaluate, nees, standstill_drift
 from vift_ros.eval.plot import plot_trajectories
 from vift_ros.eval.trajectory import write_kitti
 from vift_ros.geometry import chain_poses
+from vift_ros.inertial.engine import run_inertial
+from vift_ros.inertial.package import InertialFilter, save_filter
 from vift_ros.inference import run_streaming, run_vift_protocol
 from vift_ros.model import VIFT, default_model_path, load_model, save_checkpoint
 
-TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate')
+TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate', 'nees', 'nees_pose', 'standstill_drift_m')
 HEADERS = {'t_rel': 't_rel (%)', 'r_rel': 'r_rel (°/100 m)', 't_rmse': 't_rmse (m)', 'r_rmse': 'r_rmse (°)',
-           'ate': 'ATE (m)'}
+           'ate': 'ATE (m)', 'nees': 'NEES', 'nees_pose': 'NEES pose', 'standstill_drift_m': 'standstill drift (m)'}
+BASELINE_MODEL = 'vift-inertial'  # the packaged VIFT inertial branch, a baseline row of the filter
 # 'sequences' is computed by StreamingVIO (run_streaming), the node's engine; test_demo and test_node check that
 # the node over ROS publishes the same poses, hence the label.
 METHOD_NAMES = {'sequences': 'model, streaming (StreamingVIO = node)',
                 'offline_sequences': 'model, VIFT offline protocol',
                 'strapdown': 'baseline: strapdown (GT init, gravity known)',
-                'gyro_oracle_speed': 'baseline: gyro rotation + GT speed (oracle)'}
+                'gyro_oracle_speed': 'baseline: gyro integral rotation + GT speed (oracle; r_rel = the gyro integral)',
+                BASELINE_MODEL: 'baseline: VIFT inertial branch (vift-inertial, streaming)'}
+FILTER_NAMES = {'sequences': 'model, streaming (InertialOdometry = node)',
+                'offline_sequences': 'model, offline (= streaming: the filter has one protocol)'}
 
 
 @dataclass
@@ -51,8 +64,18 @@ class EvalReport:
     files: dict[str, Path] = field(default_factory=dict)
 
 
-def _clean(metrics: dict[str, float]) -> dict[str, float | None]:
-    return {k: (float(v) if math.isfinite(v) else None) for k, v in metrics.items()}
+def _clean(metrics: dict[str, float | None]) -> dict[str, float | None]:
+    return {k: (float(v) if v is not None and math.isfinite(v) else None) for k, v in metrics.items()}
+
+
+def _score(gt: np.ndarray, est: np.ndarray, rel_cov: np.ndarray | None = None,
+           pos_cov: np.ndarray | None = None) -> dict[str, float | None]:
+    """:func:`evaluate`'s metrics plus ``nees`` / ``nees_pose`` (``None`` without covariances) and the standstill
+    drift."""
+    values: dict[str, float | None] = dict(evaluate(gt, est))
+    values['nees'], values['nees_pose'] = (None, None) if rel_cov is None else nees(gt, est, rel_cov, pos_cov)
+    values['standstill_drift_m'] = standstill_drift(gt, est)[0]
+    return _clean(values)
 
 
 def _cell(value: float | None) -> str:
@@ -61,6 +84,7 @@ def _cell(value: float | None) -> str:
 
 def format_tables(metrics: dict[str, Any]) -> str:
     """Markdown: the paper's Table 1 layout (t_rel / r_rel per sequence), then all metrics per sequence."""
+    names_of = {**METHOD_NAMES, **(FILTER_NAMES if metrics.get('engine') == 'inertial_ekf' else {})}
     rows = [('sequences', metrics['sequences']), ('offline_sequences', metrics['offline_sequences'])]
     rows += [(name, values) for name, values in metrics.get('baselines', {}).items()]
     names = list(metrics['sequences'])
@@ -68,18 +92,24 @@ def format_tables(metrics: dict[str, Any]) -> str:
     lines = [head, '|' + '---|' * (1 + 2 * len(names))]
     for key, values in rows:
         cells = [f'{_cell(values[s]["t_rel"])} | {_cell(values[s]["r_rel"])}' for s in names]
-        lines.append(f'| {METHOD_NAMES.get(key, key)} | ' + ' | '.join(cells) + ' |')
+        lines.append(f'| {names_of.get(key, key)} | ' + ' | '.join(cells) + ' |')
     lines += ['', '| method | sequence | ' + ' | '.join(HEADERS[k] for k in TABLE_KEYS) + ' |',
               '|' + '---|' * (2 + len(TABLE_KEYS))]
     for key, values in rows:
         for s in names:
-            lines.append(f'| {METHOD_NAMES.get(key, key)} | {s} | '
-                         + ' | '.join(_cell(values[s][k]) for k in TABLE_KEYS) + ' |')
+            lines.append(f'| {names_of.get(key, key)} | {s} | '
+                         + ' | '.join(_cell(values[s].get(k)) for k in TABLE_KEYS) + ' |')
+    if metrics.get('imu_time_offset_s') is not None:
+        lines += ['', f"IMU time offset applied to the filter: {metrics['imu_time_offset_s']:+.3f} s."]
     return '\n'.join(lines) + '\n'
 
 
-def _open(root: str | os.PathLike, name: str, model: VIFT) -> KittiSequence:
-    camera = None if model.config.modality == 'inertial' else \
+def _modality(model: VIFT | InertialFilter) -> str:
+    return model.modality if isinstance(model, InertialFilter) else model.config.modality
+
+
+def _open(root: str | os.PathLike, name: str, model: VIFT | InertialFilter) -> KittiSequence:
+    camera = None if _modality(model) == 'inertial' else \
         model.metadata.get('train_config', {}).get('camera', 'image_2')  # the images it was trained on
     seq = KittiSequence(root, name, camera=camera)
     if seq.poses is None or seq.imu is None:
@@ -91,40 +121,56 @@ def _open(root: str | os.PathLike, name: str, model: VIFT) -> KittiSequence:
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.PathLike, sequences: Sequence[str],
                         out: str | os.PathLike, *, baselines: bool = True, plots: bool = True,
-                        update_checkpoint: bool = False, device: str = 'cpu', progress: bool = True) -> EvalReport:
-    """Evaluate ``checkpoint`` (a path or ``'default'``) on ``sequences`` of ``kitti_root``; write into ``out``.
-
-    ``update_checkpoint`` stores the test metrics in the checkpoint's metadata (``test``) and rewrites it.
+                        update_checkpoint: bool = False, device: str = 'cpu', progress: bool = True,
+                        imu_time_offset: float = KITTI_MAT_IMU_TIME_OFFSET_S) -> EvalReport:
+    """Evaluate ``checkpoint`` (a path, ``'default'`` or ``'vift-inertial'``) on ``sequences`` of ``kitti_root``;
+    write into ``out``. ``imu_time_offset`` (s) is the data's IMU offset given to the filter engine (VIFT models take
+    none: they learnt the data's timing). ``update_checkpoint`` stores the test metrics in the checkpoint's metadata
+    (``test``) and rewrites it.
     """
     model = load_model(str(checkpoint), device=device)
     if model.metadata.get('random'):
         raise ValueError('refusing to report metrics of random weights; pass a trained checkpoint')
+    is_filter = isinstance(model, InertialFilter)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    metrics: dict[str, Any] = {'sequences': {}, 'offline_sequences': {}, 'baselines': {},
-                               'checkpoint': str(checkpoint), 'window': model.config.window,
-                               'modality': model.config.modality, 'kitti_root': str(kitti_root)}
+    metrics: dict[str, Any] = {
+        'sequences': {}, 'offline_sequences': {}, 'baselines': {}, 'checkpoint': str(checkpoint),
+        'engine': 'inertial_ekf' if is_filter else 'vift', 'window': None if is_filter else model.config.window,
+        'modality': _modality(model), 'kitti_root': str(kitti_root),
+        'imu_time_offset_s': float(imu_time_offset) if is_filter else None, 'offline_is_streaming': is_filter}
+    reference = load_model(BASELINE_MODEL, device=device) if is_filter and baselines else None
     files: dict[str, Path] = {}
     for name in tqdm(list(sequences), desc='sequences', unit='seq', disable=not progress):
         seq = _open(kitti_root, name, model)
-        images = seq if model.config.modality != 'inertial' else None
         gt = seq.poses
-        estimates = {
-            'sequences': run_streaming(model, images, seq.imu, stamps=seq.times, device=device),
-            'offline_sequences': run_vift_protocol(model, images, seq.imu, device=device),
-        }
-        chained = {}
-        for key, rel in estimates.items():
-            chained[key] = chain_poses(rel, start=gt[0])
-            metrics[key][name] = _clean(evaluate(gt, chained[key]))
+        if is_filter:
+            engine = model.engine(imu_time_offset)
+            run = run_inertial(seq.imu, seq.times, engine.config, engine.cues)
+            streamed = chain_poses(run['rel'], start=gt[0])
+            metrics['sequences'][name] = metrics['offline_sequences'][name] = _score(gt, streamed, run['rel_cov'],
+                                                                                     run['pos_cov'])
+            chained = {'sequences': streamed, 'offline_sequences': streamed}
+        else:
+            images = seq if model.config.modality != 'inertial' else None
+            chained = {'sequences': chain_poses(run_streaming(model, images, seq.imu, stamps=seq.times,
+                                                              device=device), start=gt[0]),
+                       'offline_sequences': chain_poses(run_vift_protocol(model, images, seq.imu, device=device),
+                                                        start=gt[0])}
+            for key, poses in chained.items():
+                metrics[key][name] = _score(gt, poses)
+        for key, poses in chained.items():
             path = out / (f'{name}.txt' if key == 'sequences' else f'{name}_offline.txt')
-            write_kitti(path, chained[key])
+            write_kitti(path, poses)
             files[f'{key}/{name}'] = path
-        extra = {'VIFT offline protocol': chained['offline_sequences']}
+        extra = {} if is_filter else {'VIFT offline protocol': chained['offline_sequences']}
         if baselines:
-            for base, function in BASELINES.items():
-                poses = chain_poses(function(seq.imu, seq.times, gt), start=gt[0])
-                metrics['baselines'].setdefault(base, {})[name] = _clean(evaluate(gt, poses))
+            runs = {base: (lambda f=function: f(seq.imu, seq.times, gt)) for base, function in BASELINES.items()}
+            if reference is not None:
+                runs[BASELINE_MODEL] = lambda: run_streaming(reference, None, seq.imu, stamps=seq.times, device=device)
+            for base, run_baseline in runs.items():
+                poses = chain_poses(run_baseline(), start=gt[0])
+                metrics['baselines'].setdefault(base, {})[name] = _score(gt, poses)
                 if base != 'strapdown':  # strapdown drifts by kilometres and would squash the plot
                     extra[METHOD_NAMES[base].replace('baseline: ', '')] = poses
         if plots:
@@ -139,7 +185,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
     if update_checkpoint:
         model.metadata['test'] = {k: metrics[k] for k in ('sequences', 'offline_sequences', 'baselines')}
         model.metadata.pop('checkpoint', None)
-        save_checkpoint(default_model_path() if str(checkpoint) == 'default' else checkpoint, model.cpu())
+        path = default_model_path(str(checkpoint)) if str(checkpoint) in ('default', BASELINE_MODEL) else checkpoint
+        if is_filter:
+            save_filter(path, model.config, model.variant, model.cues, model.metadata, model.cue_scales)
+        else:
+            save_checkpoint(path, model.cpu())
     return EvalReport(metrics, table, out, files)
 
 

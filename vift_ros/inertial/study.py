@@ -3,10 +3,7 @@
 Ground truth is used here only to *score* a run (and, in :mod:`vift_ros.inertial.learn`, as training labels on the
 training sequences); the engine itself never sees it.
 
-- ``nees``: mean over frames of ``e^T S^-1 e / 6``, ``e = [log(R_est^T R_gt), t_gt - t_est]`` the error of the
-  per-frame relative pose (camera axes) and ``S`` the engine's ``rel_cov`` of that frame.
-- ``nees_pose``: the same for the absolute position (3-vector, ``/ 3``) against ``position_cov``.
-- ``standstill_drift_m``: distance the estimate travels over the frames where the ground truth moves < 0.05 m.
+- ``nees``, ``nees_pose``, ``standstill_drift_m``: :func:`vift_ros.eval.metrics.nees` / ``standstill_drift``.
 - ``gyro_r_rel``: r_rel of the gyro integral (rotation of :func:`vift_ros.eval.baselines.gyro_oracle_speed`).
 """
 from __future__ import annotations
@@ -20,14 +17,13 @@ from scipy.spatial.transform import Rotation
 
 from vift_ros.data import KittiSequence
 from vift_ros.eval.baselines import gyro_oracle_speed
-from vift_ros.eval.metrics import evaluate
+from vift_ros.eval.metrics import STANDSTILL_M, evaluate, nees, standstill_drift
 from vift_ros.geometry import chain_poses, pose6_to_matrix, relative_poses
 from vift_ros.inertial.engine import run_inertial
 
 TRAIN_SEQUENCES = ('00', '01', '02', '08', '09')  # tuning / training
 VALIDATION_SEQUENCES = ('04', '06')  # selection and covariance calibration
 TEST_SEQUENCES = ('05', '07', '10')  # report only
-STANDSTILL_M = 0.05
 
 
 @dataclass
@@ -45,30 +41,16 @@ def load(root: str, name: str) -> SequenceData:
     return SequenceData(name, seq.imu, seq.times, seq.poses)
 
 
-def nees_terms(gt: np.ndarray, rel: np.ndarray, rel_cov: np.ndarray, poses: np.ndarray,
-               pos_cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame normalised squared errors (N-1,) of the relative pose (6-dof) and absolute position (3)."""
-    rel_gt = relative_poses(gt)
-    rel_est = pose6_to_matrix(rel)
-    e_rot = Rotation.from_matrix(np.swapaxes(rel_est[:, :3, :3], 1, 2) @ rel_gt[:, :3, :3]).as_rotvec()
-    e = np.concatenate([e_rot, rel_gt[:, :3, 3] - rel_est[:, :3, 3]], axis=1)
-    rel_terms = np.einsum('ni,ni->n', e, np.linalg.solve(rel_cov, e[..., None])[..., 0])
-    e_pos = gt[1:, :3, 3] - poses[1:, :3, 3]
-    pos_terms = np.einsum('ni,ni->n', e_pos, np.linalg.solve(pos_cov, e_pos[..., None])[..., 0])
-    return rel_terms, pos_terms
-
-
 def score(data: SequenceData, out: dict[str, np.ndarray]) -> dict[str, float]:
     gt = data.poses
     est = chain_poses(out['rel'], start=gt[0])
     metrics = evaluate(gt, est)
-    rel_terms, pos_terms = nees_terms(gt, out['rel'], out['rel_cov'], est, out['pos_cov'])
+    nees_rel, nees_pos = nees(gt, est, out['rel_cov'], out['pos_cov'])
+    drift, still_frames = standstill_drift(gt, est)
     gt_step = np.linalg.norm(relative_poses(gt)[:, :3, 3], axis=1)
     still = gt_step < STANDSTILL_M
-    drift = float(np.sum(np.linalg.norm(out['rel'][still, 3:], axis=1)))
     return {'t_rel': metrics['t_rel'], 'r_rel': metrics['r_rel'], 'ate': metrics['ate'],
-            'nees': float(np.mean(rel_terms) / 6.0), 'nees_pose': float(np.mean(pos_terms) / 3.0),
-            'standstill_drift_m': drift, 'standstill_frames': int(still.sum()),
+            'nees': nees_rel, 'nees_pose': nees_pos, 'standstill_drift_m': drift, 'standstill_frames': still_frames,
             'stop_frames_detected': int(np.sum(out['stopped'])),
             'stop_recall': float(np.mean(out['stopped'][still])) if still.any() else math.nan,
             'stop_false': int(np.sum(out['stopped'] & (gt_step > 0.3)))}
@@ -104,7 +86,7 @@ def format_table(rows: list[tuple[str, str, dict[str, float]]]) -> str:
 
 
 __all__ = ['COLUMNS', 'SequenceData', 'TEST_SEQUENCES', 'TRAIN_SEQUENCES', 'VALIDATION_SEQUENCES', 'format_table',
-           'gyro_r_rel', 'load', 'nees_terms', 'run_and_score', 'score']
+           'gyro_r_rel', 'load', 'run_and_score', 'score']
 
 
 # --------------------------------------------------------------------------------------------------- variants
@@ -151,8 +133,8 @@ def nees_parts(data: SequenceData, out: dict[str, np.ndarray]) -> dict[str, floa
     e_t = rel_gt[:, :3, 3] - rel_est[:, :3, 3]
     rot = np.einsum('ni,ni->n', e_rot, np.linalg.solve(out['rel_cov'][:, :3, :3], e_rot[..., None])[..., 0])
     tra = np.einsum('ni,ni->n', e_t, np.linalg.solve(out['rel_cov'][:, 3:, 3:], e_t[..., None])[..., 0])
-    _, pos = nees_terms(gt, out['rel'], out['rel_cov'], chain_poses(out['rel'], start=gt[0]), out['pos_cov'])
-    return {'rot': float(rot.mean() / 3), 'trans': float(tra.mean() / 3), 'pos': float(pos.mean() / 3)}
+    _, pos = nees(gt, chain_poses(out['rel'], start=gt[0]), out['rel_cov'], out['pos_cov'])
+    return {'rot': float(rot.mean() / 3), 'trans': float(tra.mean() / 3), 'pos': pos}
 
 
 def calibrate_scales(parts: list[dict[str, float]], current: dict[str, float]) -> dict[str, float]:
