@@ -60,7 +60,10 @@ def test_both_protocols_baselines_and_files(checkpoint, inertial_root, tmp_path)
     assert metrics['sequences']['04']['t_rel'] == pytest.approx(evaluate(seq.poses, streamed)['t_rel'], rel=1e-6)
     assert (tmp_path / 'eval' / '04.png').stat().st_size > 10_000
     assert report.table.startswith('| method | 04 t_rel | 04 r_rel |')
-    assert 'baseline: gyro rotation + GT speed (oracle)' in (tmp_path / 'eval' / 'table.md').read_text()
+    assert 'baseline: gyro integral rotation + GT speed (oracle' in (tmp_path / 'eval' / 'table.md').read_text()
+    assert metrics['engine'] == 'vift' and metrics['imu_time_offset_s'] is None
+    row = metrics['sequences']['04']
+    assert row['nees'] is None and row['nees_pose'] is None and row['standstill_drift_m'] >= 0
 
 
 def test_vift_eval_checkpoint_mode(checkpoint, inertial_root, tmp_path, capsys):
