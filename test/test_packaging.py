@@ -122,7 +122,7 @@ def test_installed_node_starts_on_the_packaged_default_model_and_stops_on_sigint
     log = tmp_path / 'node.log'
     proc = start_logged([str(exe), '--ros-args', '-p', 'model_path:=default', '-p', 'device:=cpu'], log, env)
     try:
-        wait_for_log(log, "model 'default': modality=inertial, window=32 latents, device=cpu", proc, timeout=120)
+        wait_for_log(log, "model 'default': modality=inertial, window=none (filter), device=cpu", proc, timeout=120)
         wait_for_log(log, 'inertial-only model: images are not used', proc, timeout=60)  # subscribed: spinning
     finally:
         code = stop(proc)
@@ -174,28 +174,21 @@ def _section(text: str, name: str) -> str:
 
 
 def test_model_card_and_readme_figures_come_from_the_packaged_checkpoint(repo_root) -> None:
-    """Every figure the card and the README quote about default.pt is what its metadata (or the model) says."""
-    meta = torch.load(default_model_path(), weights_only=True)['metadata']
+    """Every figure the card and the README quote about default.pt (the inertial filter) is its metadata's."""
+    raw = torch.load(default_model_path(), weights_only=True)
+    assert raw['engine'] == 'inertial_ekf' and raw['ekf_config']['imu_time_offset'] == 0.0
+    meta = raw['metadata']
     card = ' '.join((repo_root / 'vift_ros' / 'models' / 'README.md').read_text().split())
     readme = (repo_root / 'README.md').read_text()
-    params = sum(p.numel() for p in load_model('default').parameters())
-    epochs, ran, best = meta['train_config']['epochs'], meta['epochs_trained'], meta['best_epoch'] + 1
-    for figure in (f'{params:,} parameters', f'{meta["data"]["train_windows"]:,} training windows',
-                   f'{meta["data"]["val_windows"]:,} validation windows', f'{ran} of the {epochs} scheduled epochs',
-                   f'epoch {best} (validation t_rel {meta["val"]["val_t_rel"]:.2f} %, r_rel '
-                   f'{meta["val"]["val_r_rel"]:.2f} °/100 m)', f'{meta["training_wall_minutes"]:.1f} min wall'):
-        assert figure in card, figure
     streamed = meta['test']['sequences']
     quoted = re.findall(r'(\d\d) (?:t_rel )?(\d+\.\d\d) %, (?:r_rel )?(\d+\.\d\d)', card)
     assert {s: (f'{v["t_rel"]:.2f}', f'{v["r_rel"]:.2f}') for s, v in streamed.items()} == \
         {s: (t, r) for s, t, r in quoted}
-    # README: the results tables are exactly what vift_eval prints for the stored test metrics (docs/results too),
-    # and the validation and training-time figures are the metadata's.
+    nees = ' / '.join(f'{streamed[s]["nees"]:.2f}' for s in ('05', '07', '10'))
+    assert f'NEES 05 / 07 / 10: {nees}' in card
+    assert meta['command'] in card and meta['variant'] == 'fixed'
+    assert meta['cue_train_sequences'] == ['00', '01', '02', '08', '09'] and meta['calibrated_on'] == ['04', '06']
+    # README: the results table is exactly what vift_eval prints for the stored test metrics (docs/results too)
     table = format_tables(meta['test'])
     assert table in _section(readme, 'results')
     assert table == (repo_root / 'docs' / 'results' / 'table.md').read_text()
-    assert (f'selected epoch {best}: t_rel {meta["val"]["val_t_rel"]:.1f} %, r_rel {meta["val"]["val_r_rel"]:.2f}'
-            in ' '.join(_section(readme, 'results').split()))
-    assert (f'{meta["training_wall_minutes"]:.1f} min wall, {meta["training_epoch_seconds"] / 60:.1f} min of epoch '
-            f'time' in _section(readme, 'training'))
-    assert meta['training_command'] in ' '.join(_section(readme, 'training').replace('\\\n', ' ').split())

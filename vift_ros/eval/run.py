@@ -183,7 +183,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
     (out / 'table.md').write_text(table)
     files['json'], files['table'] = out / 'metrics.json', out / 'table.md'
     if update_checkpoint:
-        model.metadata['test'] = {k: metrics[k] for k in ('sequences', 'offline_sequences', 'baselines')}
+        model.metadata['test'] = {k: metrics[k] for k in ('sequences', 'offline_sequences', 'baselines', 'engine',
+                                                          'imu_time_offset_s')}
         model.metadata.pop('checkpoint', None)
         path = default_model_path(str(checkpoint)) if str(checkpoint) in ('default', BASELINE_MODEL) else checkpoint
         if is_filter:
