@@ -23,10 +23,13 @@ from std_srvs.srv import Trigger
 
 from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, Harness, T0_NS, console_script, kitti_stream,
                          start_process, stop_process, wait_for_log)
-from vift_ros.geometry import base_to_camera, chain_poses
+from vift_ros.data.kitti import KittiSequence, imu_row_times
+from vift_ros.geometry import T_BASE_CAMERA_KITTI, base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
-from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
-from vift_ros.ros.conversions import ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
+from vift_ros.inference.engines import make_engine
+from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_checkpoint
+from vift_ros.ros.conversions import (ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix,
+                                      pose_covariance_to_base, stamp_to_ns, twist_covariance_to_base)
 from vift_ros.ros.node import NodeConfig, parameter_table
 
 BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -323,6 +326,44 @@ def test_inertial_model_steps_on_the_imu_and_reports_diagnostics(ros, inertial_c
     values = _diag_values(status)
     assert values['dropped_frames'] == '0' and float(values['inference_latency_ms_mean']) > 0
     assert values['modality'] == 'inertial'
+
+
+def test_default_filter_model_equals_the_offline_engine_with_its_covariances(ros, kitti_root) -> None:
+    """model_path:=default (the inertial EKF) on 80 real frame intervals of KITTI 07: the node publishes the offline
+    engine's poses, and its own covariances re-expressed in base_link axes, REP-103 order."""
+    frames = 81
+    seq = KittiSequence(kitti_root, '07')
+    # Stamps on a 10 us grid: the IMU rows then sit exactly on the 11 resampling times of each interval (no sub-ns
+    # interpolation), so the node must reproduce the engine fed the raw rows.
+    frame_ns = T0_NS + np.round(seq.times[:frames] * 1e5).astype(np.int64) * 10_000
+    imu_ns, imu = imu_row_times(frame_ns), seq.imu[:10 * (frames - 1) + 1]
+    ros.start_vift(model_path='default', device='cpu')
+    odom = ros.subscribe(Odometry, '/odom')
+    sensors = Sensors(ros)
+    ros.wait_matched(sensors.imu)
+    sensors.imu_samples(imu_ns[:1], imu[:1])
+    for k in range(1, frames):  # lockstep: the 10 rows of interval k, then its odometry
+        sensors.imu_samples(imu_ns[10 * k - 9:10 * k + 1], imu[10 * k - 9:10 * k + 1])
+        odom.wait_for(k, what=f'odometry of frame {k}')
+    msgs = odom.messages
+    assert [stamp_to_ns(m.header.stamp) for m in msgs] == frame_ns[1:].tolist()
+    engine = make_engine(load_model('default'))
+    stamps_s = [int(ns) / 1_000_000_000 for ns in frame_ns]  # as the node: int / int, correctly rounded
+    assert engine.push(stamps_s[0]) is None
+    for k, msg in enumerate(msgs, start=1):
+        result = engine.push(stamps_s[k], imu=imu[10 * (k - 1):10 * k + 1])
+        base_pose = odometry_to_matrix(msg)[1]
+        np.testing.assert_allclose(base_to_camera(base_pose[None])[0], result.pose, atol=1e-6)
+        expected_pose_cov = pose_covariance_to_base(result.pose_cov, T_BASE_CAMERA_KITTI, base_pose)
+        expected_twist_cov = twist_covariance_to_base(result.rel_cov, T_BASE_CAMERA_KITTI,
+                                                      (frame_ns[k] - frame_ns[k - 1]) / 1e9)
+        np.testing.assert_allclose(np.reshape(msg.pose.covariance, (6, 6)), expected_pose_cov, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(np.reshape(msg.twist.covariance, (6, 6)), expected_twist_cov, rtol=1e-6,
+                                   atol=1e-12)
+    # REP-103 order: the forward (base x) position variance is the camera-z one, and it grows with the distance.
+    last = np.reshape(msgs[-1].pose.covariance, (6, 6))
+    assert last[0, 0] == pytest.approx(result.pose_cov[5, 5]) and last[0, 0] > np.reshape(msgs[0].pose.covariance,
+                                                                                         (6, 6))[0, 0]
 
 
 def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> None:

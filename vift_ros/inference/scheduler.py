@@ -233,6 +233,11 @@ class FrameScheduler:
         return Event('IMU timeout', f'frame {frame.stamp_ns} ns dropped: IMU did not cover it within max_imu_wait='
                                     f'{self.config.max_imu_wait_s} s ({latest}); the window restarts')
 
+    @property
+    def origin(self) -> np.ndarray:
+        """Camera pose (4, 4) at which the current window started, in the trajectory's first camera frame."""
+        return self._origin
+
     def chain(self, window_pose: np.ndarray, warming_up: bool) -> np.ndarray:
         """Camera pose of a processed frame from its pose in the current window (which starts at identity)."""
         self._last_pose = self._origin @ np.asarray(window_pose, dtype=np.float64)

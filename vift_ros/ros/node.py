@@ -1,14 +1,16 @@
-"""vift_node: VIFT visual-inertial odometry as a ROS 2 node.
+"""vift_node: VIFT visual-inertial odometry (or the inertial filter) as a ROS 2 node.
 
 Callbacks convert messages and hand them to a :class:`FrameScheduler` (frame queue, IMU buffer and the window and
-trajectory rules: see ``vift_ros.inference.scheduler``). One worker thread takes the frames it hands out, runs
-:class:`StreamingVIO` and publishes ``nav_msgs/Odometry``, ``~/path``, TF and ``/diagnostics``
+trajectory rules: see ``vift_ros.inference.scheduler``). One worker thread takes the frames it hands out, runs the
+engine of ``make_engine`` and publishes ``nav_msgs/Odometry``, ``~/path``, TF and ``/diagnostics``
 (``vift_ros.ros.diagnostics``). The parameters are in ``vift_ros.ros.params``.
 
-Covariance (row-major 6x6, REP-103 order x, y, z, roll, pitch, yaw, in ``base_frame`` axes): the pose covariance is
-``pose_covariance_diagonal * n`` with ``n`` the frames since the trajectory started (per-frame variances add up like
-a random walk), the twist covariance ``twist_covariance_diagonal``; both times ``warmup_covariance_scale`` while the
-window is still filling. VIFT gives no uncertainty, so these are documented priors, never zero or NaN.
+Covariance (row-major 6x6, REP-103 order x, y, z, roll, pitch, yaw, in ``base_frame`` axes). Engines with their own
+uncertainty (the inertial filter): its pose covariance re-expressed in ``odom`` axes, and its relative-pose
+covariance over dt^2 in ``base_frame`` axes (``conversions.pose_covariance_to_base`` / ``twist_covariance_to_base``).
+VIFT gives none, so documented priors: pose ``pose_covariance_diagonal * n`` with ``n`` the frames since the
+trajectory started (a random walk), twist ``twist_covariance_diagonal``; both times ``warmup_covariance_scale`` while
+the window is still filling. Never zero or NaN.
 """
 from __future__ import annotations
 
@@ -37,8 +39,8 @@ from vift_ros.inference.imu import NS_PER_S
 from vift_ros.inference.scheduler import Event, FrameScheduler, Step
 from vift_ros.inference.streaming import resolve_device
 from vift_ros.ros.conversions import (body_twist, compressed_to_numpy, extrinsic_to_matrix, image_to_numpy,
-                                      imu_to_numpy, ns_to_stamp, odometry_message, pose_stamped, stamp_to_ns,
-                                      transform_stamped)
+                                      imu_to_numpy, ns_to_stamp, odometry_message, pose_covariance_to_base,
+                                      pose_stamped, stamp_to_ns, transform_stamped, twist_covariance_to_base)
 from vift_ros.ros.diagnostics import NodeDiagnostics
 from vift_ros.ros.params import (NodeConfig, NodeSetupError, declare_parameters, help_epilog, parameter_table,
                                  qos_profile)
@@ -63,7 +65,7 @@ class VIFTNode(Node):
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
         self.model, self.engine = self._load_engine(device)
-        self.inertial = self.model.config.modality == 'inertial'
+        self.inertial = self.engine.modality == 'inertial'
         self._t_base_camera = extrinsic_to_matrix(cfg.camera_extrinsic)
         self._r_body_imu = quaternion_to_matrix(np.asarray(cfg.imu_orientation, dtype=np.float64))
         self._pose_cov_diag = np.asarray(cfg.pose_covariance_diagonal, dtype=np.float64)
@@ -71,9 +73,9 @@ class VIFTNode(Node):
 
         # Shared between callbacks and the worker, guarded by _cond.
         self._cond = threading.Condition()
-        self._scheduler = FrameScheduler(cfg.scheduler(self.model.config.imu_len, self.inertial), time.monotonic)
+        self._scheduler = FrameScheduler(cfg.scheduler(self.engine.imu_len, self.inertial), time.monotonic)
         topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_input, 'imu': cfg.imu_topic}
-        self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.model.config.modality,
+        self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.engine.modality,
                                             time.monotonic(), cfg.stale_input_timeout)
         self._stop = False
         self._logged: dict[str, float] = {}  # scheduler event reason -> last logged
@@ -98,12 +100,13 @@ class VIFTNode(Node):
         self.get_logger().info('parameters:\n' + '\n'.join(lines))
 
     def _load_engine(self, device: str):
-        from vift_ros.inference import StreamingVIO
+        from vift_ros.inference.engines import make_engine
         from vift_ros.model import load_model
 
         spec = self.config.model_path
         try:
             model = load_model(spec, device=device)
+            engine = make_engine(model, window=self.config.window_size or None, device=device)
         except Exception as err:  # noqa: BLE001 - any loader failure is fatal, with the loader's own message
             raise NodeSetupError(
                 f'cannot load model_path={spec!r}: {err}. Set model_path:=/path/to/checkpoint.pt, or '
@@ -111,12 +114,10 @@ class VIFTNode(Node):
         if spec == 'random':
             self.get_logger().warning('model_path=random: RANDOM WEIGHTS (seeded, paper size). The odometry is '
                                       'meaningless; use this only for tests and benchmarks.')
-        cfg = model.config
-        window = self.config.window_size or cfg.window
-        self.get_logger().info(
-            f'model {spec!r}: modality={cfg.modality}, window={window} latents, device={device}, '
-            f'metadata={getattr(model, "metadata", {})}')
-        return model, StreamingVIO(model, window=window, device=device)
+        window = f'{engine.window} latents' if engine.window else 'none (filter)'
+        self.get_logger().info(f'model {spec!r}: modality={engine.modality}, window={window}, device={device}, '
+                               f'metadata={getattr(model, "metadata", {})}')
+        return model, engine
 
     def _make_tf_broadcaster(self):
         if not self.config.publish_tf:
@@ -242,23 +243,28 @@ class VIFTNode(Node):
         if result is None:
             return
         with self._cond:
+            origin = self._scheduler.origin
             camera_pose = self._scheduler.chain(result.pose, result.warming_up)
             frames = self._scheduler.frames_in_trajectory
-        self._publish(frame.stamp_ns, camera_pose, np.asarray(result.rel_pose, dtype=np.float64),
-                      step.interval_ns / NS_PER_S, frames, bool(result.warming_up))
+        self._publish(frame.stamp_ns, camera_pose, result, origin, step.interval_ns / NS_PER_S, frames)
         with self._cond:
             self._diagnostics.published(float(result.latency_s), time.monotonic() - frame.received)
 
-    def _publish(self, stamp_ns: int, camera_pose: np.ndarray, rel_pose6: np.ndarray, dt_s: float, frames: int,
-                 warming_up: bool) -> None:
+    def _publish(self, stamp_ns: int, camera_pose: np.ndarray, result, origin: np.ndarray, dt_s: float,
+                 frames: int) -> None:
         cfg = self.config
         t_bc = self._t_base_camera
         base_pose = camera_to_base(camera_pose[None], t_bc)[0]
-        twist = body_twist(t_bc @ pose6_to_matrix(rel_pose6) @ invert_se3(t_bc), dt_s)
-        scale = cfg.warmup_covariance_scale if warming_up else 1.0
+        twist = body_twist(t_bc @ pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64)) @ invert_se3(t_bc),
+                           dt_s)
+        if result.pose_cov is not None:  # the engine's own uncertainty
+            pose_cov = pose_covariance_to_base(result.pose_cov, t_bc, base_pose, origin[:3, :3])
+            twist_cov = twist_covariance_to_base(result.rel_cov, t_bc, dt_s)
+        else:  # VIFT: the documented priors
+            scale = cfg.warmup_covariance_scale if result.warming_up else 1.0
+            pose_cov, twist_cov = np.diag(self._pose_cov_diag * frames * scale), np.diag(self._twist_cov_diag * scale)
         self._odom_pub.publish(odometry_message(stamp_ns, cfg.odom_frame, cfg.base_frame, base_pose, twist,
-                                                np.diag(self._pose_cov_diag * frames * scale),
-                                                np.diag(self._twist_cov_diag * scale)))
+                                                pose_cov, twist_cov))
         self._path.append(pose_stamped(stamp_ns, cfg.odom_frame, base_pose))
         path = Path(poses=list(self._path))
         path.header.stamp, path.header.frame_id = ns_to_stamp(stamp_ns), cfg.odom_frame
