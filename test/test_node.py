@@ -304,6 +304,13 @@ def test_reset_service_restarts_window_and_trajectory(ros, inertial_ckpt, stream
     expected = chain_poses(run_streaming(load_checkpoint(inertial_ckpt), None, stream.imu[40:71]))[1:]
     got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in after]))
     np.testing.assert_allclose(got, expected, atol=1e-6)
+    # The first odometry after the reset is flagged with variances of 1e6 (RESTART_VARIANCE); no other one is.
+    for msg in odom.messages:
+        covs = [np.reshape(msg.pose.covariance, (6, 6)), np.reshape(msg.twist.covariance, (6, 6))]
+        if msg is after[0]:
+            assert all(np.array_equal(cov, np.eye(6) * 1e6) for cov in covs)
+        else:
+            assert all(cov.max() <= 100 for cov in covs)  # the priors, at most x warmup_covariance_scale
 
 
 def test_inertial_model_steps_on_the_imu_and_reports_diagnostics(ros, inertial_ckpt, stream) -> None:

@@ -268,6 +268,22 @@ def test_window_restart_continues_the_pose_and_reset_returns_to_identity() -> No
     np.testing.assert_allclose(s.chain(move, True), move)
 
 
+def test_first_pose_after_a_window_or_trajectory_restart_is_flagged() -> None:
+    s = make()
+    feed_imu(s, imu_grid(0, 1200))
+    flags = []
+    for ms in (0, 100, 200, 900, 1000, 1100, 1200):  # 700 ms frame gap: the window restarts at 900
+        if ms == 1100:
+            s.reset()  # the trajectory restarts at 1100
+        frame_at(s, ms)
+        for step in steps(s):
+            if step.imu is not None:  # the engine gives a result from the second frame of a window on: chain it
+                s.chain(np.eye(4), warming_up=False)
+                flags.append((ms, s.after_restart))
+    assert flags == [(100, False), (200, False), (1000, True), (1200, True)]  # the very first window is not flagged
+    assert s.counts.resets == {'frame gap': 1, 'reset service': 1}
+
+
 def test_trajectory_reset_supersedes_a_pending_window_restart() -> None:
     s = make(max_queue=1)
     feed_imu(s, imu_grid(0, 200))

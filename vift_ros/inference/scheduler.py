@@ -14,7 +14,8 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
 - Inertial-only models step every ``inertial_step_samples`` IMU sample periods, counted on the IMU stamps: a lost
   sample still counts, so it shifts no later step. After an IMU gap the count starts again at the next sample.
 - A window restart continues the pose from the last one (``odom`` stays continuous); a trajectory restart
-  (:meth:`FrameScheduler.reset` or a backwards time jump) starts again at identity.
+  (:meth:`FrameScheduler.reset` or a backwards time jump) starts again at identity. The first pose chained after
+  either (not after the very first window) is flagged: :attr:`FrameScheduler.after_restart`.
 
 Drops and restarts are counted in :attr:`FrameScheduler.counts` under stable reason keys and returned as
 :class:`Event` for the log. Not thread-safe: the caller serialises all calls.
@@ -137,6 +138,9 @@ class FrameScheduler:
         self._last_pose = np.eye(4)
         self.frames_in_trajectory = 0
         self.warming_up = True
+        self._started = False  # a frame was handed out
+        self._restarted = False  # the current window follows an earlier one; no pose chained in it yet
+        self.after_restart = False  # the last chained pose is the first after a window or trajectory restart
 
     @property
     def inertial(self) -> bool:
@@ -243,6 +247,7 @@ class FrameScheduler:
         self._last_pose = self._origin @ np.asarray(window_pose, dtype=np.float64)
         self.frames_in_trajectory += 1
         self.warming_up = bool(warming_up)
+        self.after_restart, self._restarted = self._restarted, False
         return self._last_pose
 
     # ------------------------------------------------------------------------------------------------ rules
@@ -307,6 +312,8 @@ class FrameScheduler:
 
     def _hand_out(self, imu: np.ndarray | None, interval_ns: int | None = None, restart: Event | None = None) -> Step:
         frame = self._pending.popleft()
+        if imu is None:
+            self._restarted, self._started = self._started, True
         self._prev_ns = frame.stamp_ns
         step = Step(frame, imu, interval_ns, self._new_trajectory, restart)
         self._new_trajectory = False

@@ -10,7 +10,9 @@ uncertainty (the inertial filter): its pose covariance re-expressed in ``odom`` 
 covariance over dt^2 in ``base_frame`` axes (``conversions.pose_covariance_to_base`` / ``twist_covariance_to_base``).
 VIFT gives none, so documented priors: pose ``pose_covariance_diagonal * n`` with ``n`` the frames since the
 trajectory started (a random walk), twist ``twist_covariance_diagonal``; both times ``warmup_covariance_scale`` while
-the window is still filling. Never zero or NaN.
+the window is still filling. Never zero or NaN. The first message after a window or trajectory restart (not the
+first of the node) carries ``RESTART_VARIANCE`` (1e6) on both diagonals instead: its pose and twist rest on one
+frame interval of a fresh window.
 """
 from __future__ import annotations
 
@@ -42,13 +44,14 @@ from vift_ros.ros.conversions import (body_twist, compressed_to_numpy, extrinsic
                                       imu_to_numpy, ns_to_stamp, odometry_message, pose_covariance_to_base,
                                       pose_stamped, stamp_to_ns, transform_stamped, twist_covariance_to_base)
 from vift_ros.ros.diagnostics import NodeDiagnostics
-from vift_ros.ros.params import (NodeConfig, NodeSetupError, declare_parameters, help_epilog, parameter_table,
-                                 qos_profile)
+from vift_ros.ros.params import (NodeConfig, NodeSetupError, declare_parameters, help_epilog, parameter_log,
+                                 parameter_table, qos_profile, qos_warning)
 
 __all__ = ['NodeConfig', 'NodeSetupError', 'VIFTNode', 'main', 'parameter_table']  # the schema is re-exported
 
 NODE_NAME = 'vift_node'
 LOG_THROTTLE_S = 5.0  # scheduler warnings: at most one per reason in this time
+RESTART_VARIANCE = 1e6  # diagonal of both covariances of the first odometry after a window or trajectory restart
 
 
 class VIFTNode(Node):
@@ -57,7 +60,7 @@ class VIFTNode(Node):
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
         self.config = cfg = declare_parameters(self)
-        self._log_parameters()
+        self.get_logger().info(parameter_log(cfg, self.get_parameter('use_sim_time').value))
         try:
             device = str(resolve_device(cfg.device))
         except ValueError as err:
@@ -94,11 +97,6 @@ class VIFTNode(Node):
         self._worker.start()
 
     # ----------------------------------------------------------------------------------------------- set-up
-    def _log_parameters(self) -> None:
-        lines = [f'  {name}: {getattr(self.config, name)!r}' for name, _, _ in parameter_table()]
-        lines.append(f"  use_sim_time: {self.get_parameter('use_sim_time').value!r}")
-        self.get_logger().info('parameters:\n' + '\n'.join(lines))
-
     def _load_engine(self, device: str):
         from vift_ros.inference.engines import make_engine
         from vift_ros.model import load_model
@@ -134,7 +132,7 @@ class VIFTNode(Node):
         cfg = self.config
         self.create_subscription(
             Imu, cfg.imu_topic, self._on_imu, qos_profile(cfg.imu_qos, cfg.imu_queue_depth),
-            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._qos_warning(cfg.imu_topic, 'imu_qos')))
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=qos_warning(self, cfg.imu_topic, 'imu_qos')))
         if self.inertial:
             self.get_logger().info(f'inertial-only model: images are not used; one step per '
                                    f'{cfg.inertial_step_samples} IMU sample periods on {cfg.imu_topic}')
@@ -144,15 +142,7 @@ class VIFTNode(Node):
             CompressedImage if compressed else Image, cfg.image_input,
             self._on_compressed if compressed else self._on_image, qos_profile(cfg.image_qos, cfg.image_queue_depth),
             event_callbacks=SubscriptionEventCallbacks(
-                incompatible_qos=self._qos_warning(cfg.image_input, 'image_qos')))
-
-    def _qos_warning(self, topic: str, parameter: str):
-        def warn(_status) -> None:
-            self.get_logger().error(
-                f'{topic}: a publisher offers a QoS incompatible with {parameter}={getattr(self.config, parameter)!r}'
-                f' (typically a best-effort publisher): no data will arrive. Set {parameter}:=sensor_data.',
-                throttle_duration_sec=10.0)
-        return warn
+                incompatible_qos=qos_warning(self, cfg.image_input, 'image_qos')))
 
     # ------------------------------------------------------------------------------------------- callbacks
     def _on_imu(self, msg: Imu) -> None:
@@ -245,19 +235,21 @@ class VIFTNode(Node):
         with self._cond:
             origin = self._scheduler.origin
             camera_pose = self._scheduler.chain(result.pose, result.warming_up)
-            frames = self._scheduler.frames_in_trajectory
-        self._publish(frame.stamp_ns, camera_pose, result, origin, step.interval_ns / NS_PER_S, frames)
+            frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
+        self._publish(frame.stamp_ns, camera_pose, result, origin, step.interval_ns / NS_PER_S, frames, restarted)
         with self._cond:
             self._diagnostics.published(float(result.latency_s), time.monotonic() - frame.received)
 
     def _publish(self, stamp_ns: int, camera_pose: np.ndarray, result, origin: np.ndarray, dt_s: float,
-                 frames: int) -> None:
+                 frames: int, restarted: bool) -> None:
         cfg = self.config
         t_bc = self._t_base_camera
         base_pose = camera_to_base(camera_pose[None], t_bc)[0]
         twist = body_twist(t_bc @ pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64)) @ invert_se3(t_bc),
                            dt_s)
-        if result.pose_cov is not None:  # the engine's own uncertainty
+        if restarted:  # first message after a restart: no fusion filter may take it for confident
+            pose_cov = twist_cov = np.eye(6) * RESTART_VARIANCE
+        elif result.pose_cov is not None:  # the engine's own uncertainty
             pose_cov = pose_covariance_to_base(result.pose_cov, t_bc, base_pose, origin[:3, :3])
             twist_cov = twist_covariance_to_base(result.rel_cov, t_bc, dt_s)
         else:  # VIFT: the documented priors

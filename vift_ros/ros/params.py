@@ -177,6 +177,22 @@ def qos_profile(kind: str, depth: int) -> QoSProfile:
     return QoSProfile(depth=depth, reliability=reliability)
 
 
+def qos_warning(node: Node, topic: str, parameter: str):
+    """An ``incompatible_qos`` event callback that names the parameter to change (throttled error line)."""
+    def warn(_status) -> None:
+        node.get_logger().error(
+            f'{topic}: a publisher offers a QoS incompatible with {parameter}={getattr(node.config, parameter)!r}'
+            f' (typically a best-effort publisher): no data will arrive. Set {parameter}:=sensor_data.',
+            throttle_duration_sec=10.0)
+    return warn
+
+
+def parameter_log(config: NodeConfig, use_sim_time: bool) -> str:
+    """The start-up log of every parameter, one ``  name: value`` line each."""
+    lines = [f'  {name}: {getattr(config, name)!r}' for name, _, _ in parameter_table()]
+    return 'parameters:\n' + '\n'.join([*lines, f'  use_sim_time: {use_sim_time!r}'])
+
+
 def declare_parameters(node: Node) -> NodeConfig:
     """Declare every parameter on ``node`` (read-only, with its description) and return the checked values."""
     values = {}
