@@ -482,6 +482,10 @@ def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, 
     proc = start_process('vift_node', '--ros-args', '-p', 'device:=tpu', log=log)
     assert proc.wait(60) == 1
     assert "parameter device='tpu': expected auto | cpu | cuda" in log.read_text()
+    log = tmp_path / 'window.log'  # the default inertial filter has no window of latents
+    proc = start_process('vift_node', '--ros-args', '-p', 'window_size:=5', log=log)
+    assert proc.wait(60) == 1
+    assert "parameter window_size=5 with model_path='default'" in log.read_text()
     mixed = tmp_path / 'mixed.yaml'  # rcl itself refuses lists mixing integers and floats
     mixed.write_text('vift_node:\n  ros__parameters:\n    pose_covariance_diagonal: [1, 1, 1, 0.5, 0.5, 0.5]\n')
     result = subprocess.run([console_script('vift_node'), '--ros-args', '--params-file', str(mixed)],

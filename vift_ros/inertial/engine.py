@@ -82,6 +82,7 @@ class InertialOdometry:
 
     modality = 'inertial'
     window = None
+    applies_time_offset = True  # config.imu_time_offset: poses at the frame stamps, no later IMU needed
 
     def __init__(self, config: EKFConfig | None = None, cues=None, history: int = 10) -> None:
         self.config = config or EKFConfig()

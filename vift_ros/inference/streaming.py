@@ -110,6 +110,7 @@ class StreamingVIO:
         self.model = model.to(self.device).eval()
         config = model.config
         self.modality = config.modality
+        self.applies_time_offset = False  # the caller shifts IMU stamps (see inference.engines)
         self.visual = config.modality == 'visual_inertial'
         self.image_size = (config.img_h, config.img_w)
         self.imu_len = config.imu_len

@@ -76,7 +76,8 @@ class VIFTNode(Node):
 
         # Shared between callbacks and the worker, guarded by _cond.
         self._cond = threading.Condition()
-        self._scheduler = FrameScheduler(cfg.scheduler(self.engine.imu_len, self.inertial), time.monotonic)
+        self._scheduler = FrameScheduler(cfg.scheduler(self.engine.imu_len, self.inertial,
+                                                       shift_imu=not self.engine.applies_time_offset), time.monotonic)
         topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_input, 'imu': cfg.imu_topic}
         self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.engine.modality,
                                             time.monotonic(), cfg.stale_input_timeout)
@@ -104,11 +105,16 @@ class VIFTNode(Node):
         spec = self.config.model_path
         try:
             model = load_model(spec, device=device)
-            engine = make_engine(model, window=self.config.window_size or None, device=device)
         except Exception as err:  # noqa: BLE001 - any loader failure is fatal, with the loader's own message
             raise NodeSetupError(
                 f'cannot load model_path={spec!r}: {err}. Set model_path:=/path/to/checkpoint.pt, or '
                 f'model_path:=random for a smoke test with random weights') from None
+        try:
+            engine = make_engine(model, window=self.config.window_size or None, device=device,
+                                 imu_time_offset=self.config.imu_time_offset)
+        except ValueError as err:
+            raise NodeSetupError(f'parameter window_size={self.config.window_size} with model_path={spec!r}: '
+                                 f'{err}') from None
         if spec == 'random':
             self.get_logger().warning('model_path=random: RANDOM WEIGHTS (seeded, paper size). The odometry is '
                                       'meaningless; use this only for tests and benchmarks.')

@@ -52,7 +52,8 @@ class NodeConfig:
                                    'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
                                    'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
     imu_time_offset: float = _param(0.0, 'added to every IMU stamp before use [s]; negative when the IMU stamps are '
-                                          'late against the camera (KITTI .mat IMU: -0.058; README: how to measure)')
+                                          'late against the camera (KITTI .mat IMU: -0.058; README: how to measure). '
+                                          'The inertial filter applies it itself (poses at the step stamps)')
     image_qos: str = _param('sensor_data', "image subscription reliability: 'sensor_data' (best effort, receives "
                                            "from any publisher) or 'reliable'")
     image_queue_depth: int = _param(5, 'image subscription KEEP_LAST depth')
@@ -130,8 +131,9 @@ class NodeConfig:
         """The topic images are subscribed on: ``image_topic``, or ``image_topic/compressed`` (image_transport)."""
         return self.image_topic if self.image_transport == 'raw' else self.image_topic.rstrip('/') + '/compressed'
 
-    def scheduler(self, imu_len: int, inertial: bool) -> SchedulerConfig:
-        """The frame scheduler's limits from these parameters (stamps in int ns)."""
+    def scheduler(self, imu_len: int, inertial: bool, shift_imu: bool = True) -> SchedulerConfig:
+        """The frame scheduler's limits from these parameters (stamps in int ns); ``shift_imu`` False when the engine
+        applies ``imu_time_offset`` itself (the inertial filter)."""
         def ns(seconds: float) -> int:
             return round(seconds * NS_PER_S)
         return SchedulerConfig(
@@ -139,7 +141,7 @@ class NodeConfig:
             min_frame_interval_ns=ns(self.min_frame_interval), max_imu_wait_s=self.max_imu_wait,
             imu=ImuBufferConfig(horizon_ns=ns(self.imu_buffer_sec), max_gap_ns=ns(self.max_imu_gap)),
             imu_len=imu_len, inertial_step_samples=self.inertial_step_samples if inertial else None,
-            imu_time_offset_ns=ns(self.imu_time_offset))
+            imu_time_offset_ns=ns(self.imu_time_offset) if shift_imu else 0)
 
 
 def parameter_table() -> list[tuple[str, Any, str]]:
