@@ -15,8 +15,7 @@ from nav_msgs.msg import Odometry
 
 from bag_fixtures import kitti_copy
 from ros_harness import Harness, kitti_stream
-from test_checkpoint import lightning_checkpoint, vsvio_file
-from test_model import randomise_batch_norms
+from test_checkpoint import lightning_checkpoint, official_files, source_model, vsvio_file  # noqa: F401 (fixtures)
 from test_node import Sensors
 from vift_ros.geometry import base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
@@ -52,27 +51,9 @@ class WeightedLoss(torch.nn.Module):
 
 
 @pytest.fixture(scope='module')
-def source_model() -> VIFT:
-    torch.manual_seed(11)
-    model = VIFT(VIFTConfig.paper(window=10))
-    randomise_batch_norms(model, seed=12)
-    return model.eval()
-
-
-@pytest.fixture(scope='module')
-def official(source_model, tmp_path_factory) -> tuple[Path, Path]:
-    """The encoder file and a plain (weights_only-loadable) VIFT checkpoint."""
-    folder = tmp_path_factory.mktemp('official')
-    encoder, pose = folder / 'vf_512_if_256_3e-05.model', folder / 'epoch_199.ckpt'
-    torch.save(vsvio_file(source_model.feature_net.state_dict()), encoder)
-    torch.save(lightning_checkpoint(source_model.pose_net.state_dict()), pose)
-    return encoder, pose
-
-
-@pytest.fixture(scope='module')
-def converted(official, tmp_path_factory) -> Path:
+def converted(official_files, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp('converted') / 'vift_paper.pt'
-    assert main(['--encoder', str(official[0]), '--pose', str(official[1]), '--out', str(out)]) == 0
+    assert main(['--encoder', str(official_files[0]), '--pose', str(official_files[1]), '--out', str(out)]) == 0
     return out
 
 
@@ -94,9 +75,9 @@ def _assert_same_model(got: VIFT, want: VIFT) -> None:
         torch.testing.assert_close(got.encode(pair, imu), want.encode(pair, imu), atol=0, rtol=0)
 
 
-def test_converted_checkpoint_equals_load_official(official, converted, capsys) -> None:
+def test_converted_checkpoint_equals_load_official(official_files, converted, capsys) -> None:
     torch.set_num_threads(1)
-    encoder, pose = official
+    encoder, pose = official_files
     model = load_model(str(converted))
     _assert_same_model(model, load_official(encoder, pose))
     assert model.config.window == 10 and not model.training
@@ -109,9 +90,9 @@ def test_converted_checkpoint_equals_load_official(official, converted, capsys) 
     assert raw['format'] == 'vift_ros.checkpoint'
 
 
-def test_pickling_checkpoint_is_refused_and_its_payload_never_runs(official, source_model, tmp_path,
+def test_pickling_checkpoint_is_refused_and_its_payload_never_runs(official_files, source_model, tmp_path,
                                                                    capsys) -> None:
-    encoder = official[0]
+    encoder = official_files[0]
     marker = tmp_path / 'payload_ran'
     hydra = tmp_path / 'hydra.ckpt'
     torch.save(lightning_checkpoint(source_model.pose_net.state_dict(),
@@ -135,8 +116,8 @@ def test_pickling_checkpoint_is_refused_and_its_payload_never_runs(official, sou
     assert model.metadata['imported']['pose']['sha256'] == _sha256(hydra)
 
 
-def test_errors_write_nothing_and_window_is_passed_on(official, tmp_path, capsys) -> None:
-    encoder, pose = official
+def test_errors_write_nothing_and_window_is_passed_on(official_files, tmp_path, capsys) -> None:
+    encoder, pose = official_files
     out = tmp_path / 'out.pt'
     assert main(['--encoder', str(tmp_path / 'missing.model'), '--pose', str(pose), '--out', str(out)]) == 1
     assert 'Visual-Selective-VIO encoder file not found' in capsys.readouterr().err
@@ -166,13 +147,13 @@ def test_tools_wrapper(repo_root) -> None:
         assert option in result.stdout
 
 
-def test_trainer_takes_the_converted_checkpoint_as_encoder(official, converted, tmp_path, gray51_root) -> None:
+def test_trainer_takes_the_converted_checkpoint_as_encoder(official_files, converted, tmp_path, gray51_root) -> None:
     """vift_train --encoder OUT.pt: the same start as from the encoder file, and a latent run on real frames."""
     torch.set_num_threads(1)
     config = VIFTConfig.paper(window=10)
-    from_checkpoint, from_file = load_encoder(converted, config), load_official(official[0], None, config=config)
+    from_checkpoint, from_file = load_encoder(converted, config), load_official(official_files[0], None, config=config)
     assert from_checkpoint.metadata['random_pose_net'] is True and from_checkpoint.metadata['encoder'] == str(converted)
-    assert from_checkpoint.metadata['encoder_metadata']['imported']['encoder']['sha256'] == _sha256(official[0])
+    assert from_checkpoint.metadata['encoder_metadata']['imported']['encoder']['sha256'] == _sha256(official_files[0])
     want = from_file.state_dict()
     assert all(torch.equal(value, want[key]) for key, value in from_checkpoint.state_dict().items())
     with pytest.raises(CheckpointError, match=r'visual_head.weight has shape \(512, 32768\), expected \(512, 2048\)'):
@@ -198,7 +179,7 @@ def ros(ros_domain):
     harness.close()
 
 
-def test_node_runs_the_converted_checkpoint_like_load_official(ros, official, converted, gray51_root) -> None:
+def test_node_runs_the_converted_checkpoint_like_load_official(ros, official_files, converted, gray51_root) -> None:
     stream = kitti_stream(gray51_root, NODE_FRAMES)
     ros.start_vift(model_path=str(converted), device='cpu', num_threads=1)
     odom = ros.subscribe(Odometry, '/odom')
@@ -212,7 +193,7 @@ def test_node_runs_the_converted_checkpoint_like_load_official(ros, official, co
     msgs = odom.wait_for(NODE_FRAMES - 1)
     assert [stamp_to_ns(m.header.stamp) for m in msgs] == stream.frame_ns[1:].tolist()
     torch.set_num_threads(1)
-    model = load_official(*official)
+    model = load_official(*official_files)
     expected = chain_poses(run_streaming(model, stream.images, stream.imu, stream.frame_ns / 1e9))[1:]
     got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in msgs]))
     np.testing.assert_allclose(got[:, :3, 3], expected[:, :3, 3], atol=1e-5, rtol=0)
