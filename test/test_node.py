@@ -30,6 +30,7 @@ from vift_ros.inference.engines import make_engine
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_checkpoint
 from vift_ros.ros.conversions import (ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix,
                                       pose_covariance_to_base, stamp_to_ns, twist_covariance_to_base)
+from vift_ros.processes import NODE_READY
 from vift_ros.ros.node import NodeConfig, parameter_table
 
 BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -464,7 +465,7 @@ def test_params_file_is_loaded(ros_domain, repo_root, inertial_ckpt, tmp_path) -
     proc = start_process('vift_node', '--ros-args', '--params-file', str(repo_root / 'config' / 'vift.yaml'),
                          '--params-file', str(custom), '-p', f'model_path:={inertial_ckpt}', log=log)
     try:
-        text = wait_for_log(log, 'modality=inertial', proc)
+        text = wait_for_log(log, NODE_READY, proc)  # fully started: a SIGINT now is a clean stop
     finally:
         assert stop_process(proc) == 0
     assert "odom_topic: '/vio/odom'" in text and 'max_queue: 3' in text and "imu_qos: 'sensor_data'" in text

@@ -16,7 +16,7 @@ import torch
 
 from vift_ros.eval.run import format_tables
 from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model, save_checkpoint
-from vift_ros.processes import console_script, isolated_ros_env, start_logged, stop, wait_for_log
+from vift_ros.processes import NODE_READY, console_script, isolated_ros_env, start_logged, stop, wait_for_log
 from vift_ros.ros.node import parameter_table
 
 PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'vift_ros', 'launch', 'config')
@@ -102,7 +102,7 @@ def test_ros2_run_finds_and_starts_the_node(colcon_install, ros_domain, tmp_path
     proc = start_logged([str(exe), '--ros-args', '-p', f'model_path:={ckpt}', '-p', 'device:=cpu'], log,
                         isolated_ros_env(ros_domain, env))
     try:
-        text = wait_for_log(log, 'modality=inertial', proc)
+        text = wait_for_log(log, NODE_READY, proc)  # fully started: a SIGINT now is a clean stop
     finally:
         assert stop(proc) == 0
     assert f"model_path: '{ckpt}'" in text
@@ -123,7 +123,7 @@ def test_installed_node_starts_on_the_packaged_default_model_and_stops_on_sigint
     proc = start_logged([str(exe), '--ros-args', '-p', 'model_path:=default', '-p', 'device:=cpu'], log, env)
     try:
         wait_for_log(log, "model 'default': modality=inertial, window=none (filter), device=cpu", proc, timeout=120)
-        wait_for_log(log, 'inertial-only model: images are not used', proc, timeout=60)  # subscribed: spinning
+        wait_for_log(log, NODE_READY, proc, timeout=60)  # fully started: a SIGINT now is a clean stop
     finally:
         code = stop(proc)
     text = log.read_text(errors='replace')

@@ -16,7 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
-from vift_ros.processes import claim_domain, console_script, isolated_ros_env, start_logged, stop, wait_for_log
+from vift_ros.processes import (NODE_READY, claim_domain, console_script, isolated_ros_env, start_logged, stop,
+                                wait_for_log)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -54,7 +55,7 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
     record = start_logged([console_script('vift_record'), '--topic', '/odom', '--out', str(traj),
                            '--count', str(frames - 1), '--idle-timeout', '1800'], out / 'record.log', env)
     try:
-        wait_for_log(out / 'node.log', 'inertial-only model', node, 120)
+        wait_for_log(out / 'node.log', NODE_READY, node, 120)
         wait_for_log(out / 'record.log', 'matched a publisher on /odom', record, 120)  # nothing of /odom is lost
         print(f'[3/4] vift_replay --lockstep {bag.name}', flush=True)
         _run([console_script('vift_replay'), str(bag), '--lockstep', '--quiet', '--wait-for-subscribers', '60',

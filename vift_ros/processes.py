@@ -26,6 +26,8 @@ DOMAINS = range(1, 102)
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vift_ros-domain-locks'
 PACKAGE = 'vift_ros'
 
+NODE_READY = 'ready: subscribed, publishing odometry'  # vift_node's last start-up log line
+
 
 class DomainClaim:
     """An exclusive claim on ``domain``; released by :meth:`release`, at the end of a ``with`` block, or at exit."""

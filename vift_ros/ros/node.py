@@ -40,6 +40,7 @@ from vift_ros.geometry import camera_to_base, invert_se3, pose6_to_matrix, quate
 from vift_ros.inference.imu import NS_PER_S
 from vift_ros.inference.scheduler import Event, FrameScheduler, Step
 from vift_ros.inference.streaming import resolve_device
+from vift_ros.processes import NODE_READY
 from vift_ros.ros.conversions import (body_twist, compressed_to_numpy, extrinsic_to_matrix, image_to_numpy,
                                       imu_to_numpy, ns_to_stamp, odometry_message, pose_covariance_to_base,
                                       pose_stamped, stamp_to_ns, transform_stamped, twist_covariance_to_base)
@@ -96,6 +97,7 @@ class VIFTNode(Node):
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._worker = threading.Thread(target=self._run_worker, name='vift_inference', daemon=True)
         self._worker.start()
+        self.get_logger().info(NODE_READY)
 
     # ----------------------------------------------------------------------------------------------- set-up
     def _load_engine(self, device: str):
@@ -310,6 +312,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:  # noqa: BLE001 - Ctrl-C during start-up shuts the context down under the constructor
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()
