@@ -35,7 +35,7 @@ def _console_scripts(repo_root: Path) -> dict[str, str]:
 @pytest.fixture(scope='module')
 def colcon_install(repo_root, tmp_path_factory) -> Path:
     """`colcon build` of a copy of the package (packaged model included) in a temporary workspace; returns the
-    install base. colcon runs on this interpreter (`python -m colcon`, as the README's full install does), so the
+    install base. colcon runs on this interpreter (`python -m colcon`, as docs/install.md's full install does), so the
     installed console scripts start with it."""
     ws = tmp_path_factory.mktemp('ws')
     src = ws / 'src' / 'vift_ros'
@@ -162,11 +162,17 @@ def test_launch_file_compiles_and_names_only_existing_things(repo_root) -> None:
 
 
 
-def test_readme_node_section_documents_every_parameter(repo_root) -> None:
-    text = (repo_root / 'README.md').read_text()
-    section = text[text.index('<!-- section:node -->'):text.index('<!-- /section:node -->')]
-    for name, _, _ in parameter_table():
+def test_node_docs_document_every_parameter(repo_root) -> None:
+    """docs/node.md (linked from the README) has a parameter table row for every declared parameter, and no row for
+    a parameter that does not exist."""
+    text = (repo_root / 'docs' / 'node.md').read_text()
+    section = _section(text, 'node')
+    declared = {name for name, _, _ in parameter_table()} | {'use_sim_time'}
+    for name in declared:
         assert f'| `{name}` |' in section, name
+    rows = set(re.findall(r'^\| `(\w+)` \|', section, flags=re.M))
+    assert rows == declared, rows ^ declared
+    assert '(docs/node.md)' in (repo_root / 'README.md').read_text()
 
 
 def _section(text: str, name: str) -> str:
@@ -188,7 +194,13 @@ def test_model_card_and_readme_figures_come_from_the_packaged_checkpoint(repo_ro
     assert f'NEES 05 / 07 / 10: {nees}' in card
     assert meta['command'] in card and meta['variant'] == 'fixed'
     assert meta['cue_train_sequences'] == ['00', '01', '02', '08', '09'] and meta['calibrated_on'] == ['04', '06']
-    # README: the results table is exactly what vift_eval prints for the stored test metrics (docs/results too)
+    # docs/results.md: the results tables are exactly what vift_eval prints for the stored test metrics (and
+    # docs/results/table.md); the README quotes the first (t_rel / r_rel per sequence) verbatim
     table = format_tables(meta['test'])
-    assert table in _section(readme, 'results')
+    assert table in _section((repo_root / 'docs' / 'results.md').read_text(), 'results')
     assert table == (repo_root / 'docs' / 'results' / 'table.md').read_text()
+    summary = table.split('\n\n')[0].strip()
+    assert summary.startswith('| method | 05 t_rel') and summary in _section(readme, 'results')
+    s07, nees = streamed['07'], sorted(f'{streamed[s]["nees"]:.2f}' for s in ('05', '07', '10'))
+    assert f't_rel {s07["t_rel"]:.2f} %, r_rel {s07["r_rel"]:.2f} deg/100 m' in readme  # the quick start's eval line
+    assert f'relative-pose NEES is {nees[0]}–{nees[-1]}' in readme
