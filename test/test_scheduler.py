@@ -294,6 +294,95 @@ def test_trajectory_reset_supersedes_a_pending_window_restart() -> None:
     assert step.new_trajectory and s.counts.resets == {'reset service': 1} and s.counts.drops == {'queue overflow': 1}
 
 
+# -------------------------------------------------------------------------------------------- drop-outs
+def bridged(**overrides) -> FrameScheduler:
+    return make(bridge=True, **overrides)
+
+
+def test_camera_drop_out_is_bridged_at_the_usual_rate_on_the_imu_clock() -> None:
+    s = bridged()
+    out = run(s, [0, 100, 200, 300], imu_stop_ms=1000)  # images stop after 300 ms, the 100 Hz IMU goes on to 1 s
+    assert [st.bridged for st in out] == [False] * 4 + [True] * 6
+    # last frame + k * usual interval, each once the IMU is 1.5 intervals past the last frame or bridge step
+    assert stamps_ms(out[4:]) == [400, 500, 600, 700, 800, 900] and isinstance(s.next(), Wait)
+    assert all(st.frame.pixels is None and st.imu is None and st.interval_ns == 100 * MS for st in out[4:])
+    np.testing.assert_allclose(out[5].fallback_imu, signal(T0 + np.linspace(400, 500, 11).astype(np.int64) * MS))
+    assert all(st.fallback_imu is st.imu for st in out[1:4])  # the inertial engine runs on the same intervals
+    assert out[4].restart.reason == 'camera drop-out' and all(st.restart is None for st in out[5:])
+    assert s.bridging and s.counts.resets == {'camera drop-out': 1} and s.counts.drops == {}
+    frame_at(s, 1000)  # images return: a new window, the inertial engine carries on from the last bridge step
+    feed_imu(s, imu_grid(1010, 1100))
+    frame_at(s, 1100)
+    resumed, after = steps(s)
+    assert not s.bridging and resumed.imu is None and not resumed.bridged and not resumed.new_trajectory
+    np.testing.assert_allclose(resumed.fallback_imu, signal(T0 + np.linspace(900, 1000, 11).astype(np.int64) * MS))
+    assert after.imu is not None and after.fallback_imu is after.imu and s.counts.resets == {'camera drop-out': 1}
+
+
+def test_bridging_waits_for_the_usual_interval_and_the_imu() -> None:
+    s = bridged()
+    assert not [st for st in run(s, [0, 100], imu_stop_ms=1000) if st.bridged]  # one interval: no usual rate yet
+    s = bridged()
+    run(s, [0, 100, 200, 300], imu_stop_ms=440)
+    assert isinstance(s.next(), Wait) and not s.bridging  # the image of 400 may still come
+    feed_imu(s, imu_grid(450, 450))
+    [step] = steps(s)
+    assert step.bridged and stamps_ms([step]) == [400]
+    s = make()  # bridge off (fallback:=none): nothing until images return, then the frame-gap rules
+    assert len(run(s, [0, 100, 200, 300], imu_stop_ms=1000)) == 4 and isinstance(s.next(), Wait)
+
+
+def test_lost_frame_is_bridged_and_the_next_image_resumes() -> None:
+    s = bridged()
+    out = run(s, [0, 100, 200, 300, 400, 600, 700])  # 500 lost
+    assert stamps_ms(out) == [0, 100, 200, 300, 400, 500, 600, 700]
+    assert [st.bridged for st in out] == [False] * 5 + [True, False, False]
+    assert out[6].imu is None and out[6].fallback_imu is not None and out[7].imu is not None
+    assert s.counts.resets == {'camera drop-out': 1}  # not 'frame skipped'
+
+
+def test_late_image_within_half_an_interval_of_a_bridge_step_is_dropped() -> None:
+    s = bridged()
+    run(s, [0, 100, 200, 300], imu_stop_ms=460)  # bridge step at 400
+    frame_at(s, 440)
+    event = s.next()
+    assert isinstance(event, Event) and event.reason == 'bridged over' and s.counts.drops == {'bridged over': 1}
+    feed_imu(s, imu_grid(470, 500))
+    frame_at(s, 500)
+    [step] = steps(s)
+    assert step.imu is None and step.interval_ns == 100 * MS and step.fallback_imu is not None
+
+
+def test_bridged_poses_chain_and_the_next_window_starts_at_the_bridged_pose() -> None:
+    s = bridged()
+    out = run(s, [0, 100, 200, 300], imu_stop_ms=560)
+    move = np.eye(4)
+    move[2, 3] = 1.0
+    s.chain(move, False)  # the last VIO pose: 1 m forward
+    assert [st.bridged for st in out] == [False] * 4 + [True, True]
+    np.testing.assert_allclose(s.bridge(move)[2, 3], 2.0)
+    np.testing.assert_allclose(s.bridge(move)[2, 3], 3.0)
+    assert s.counts.bridged == 2 and s.frames_in_trajectory == 3
+    frame_at(s, 600)
+    feed_imu(s, imu_grid(570, 700))
+    frame_at(s, 700)
+    steps(s)
+    np.testing.assert_allclose(s.chain(move, False)[2, 3], 4.0)  # the new window starts at the last bridged pose
+
+
+def test_imu_gap_while_bridging_stops_bridging_and_restarts_the_window() -> None:
+    s = bridged(imu=ImuBufferConfig(max_gap_ns=50 * MS))
+    run(s, [0, 100, 200, 300], imu_stop_ms=460)
+    feed_imu(s, [T0 + 600 * MS])  # 140 ms IMU gap inside the next bridge interval
+    event = s.next()
+    assert isinstance(event, Event) and event.reason == 'IMU gap' and not s.bridging
+    assert isinstance(s.next(), Wait) and s.counts.resets == {'camera drop-out': 1, 'IMU gap': 1}
+    frame_at(s, 700)
+    feed_imu(s, imu_grid(610, 700))
+    [step] = steps(s)
+    assert step.imu is None and step.fallback_imu is None  # the inertial engine restarts too
+
+
 # -------------------------------------------------------------------------------------------- inertial
 def inertial(**overrides) -> FrameScheduler:
     return make(inertial_step_samples=10, **overrides)
@@ -373,3 +462,5 @@ def test_config_is_checked() -> None:
         SchedulerConfig(max_queue=0)
     with pytest.raises(ValueError, match='inertial_step_samples must be >= 1 or None, got 0'):
         SchedulerConfig(inertial_step_samples=0)
+    with pytest.raises(ValueError, match='bridge is for image frames'):
+        SchedulerConfig(bridge=True, inertial_step_samples=10)

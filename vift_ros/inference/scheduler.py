@@ -13,6 +13,14 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
   ``max_imu_wait_s`` (on the injected clock; the frame is dropped) restart the window.
 - Inertial-only models step every ``inertial_step_samples`` IMU sample periods, counted on the IMU stamps: a lost
   sample still counts, so it shifts no later step. After an IMU gap the count starts again at the next sample.
+- Camera drop-out bridging (``bridge``, visual-inertial models): once the usual frame interval is known, when no
+  image has come for ``BRIDGE_RATIO`` (1.5) times it while the IMU has advanced that far, :meth:`FrameScheduler.next`
+  hands out bridge steps (``Step.bridged``, no pixels) at the usual rate, stamps ``last frame + k * interval``, with
+  the IMU rows of each step, for an inertial engine; the caller chains their motion with :meth:`FrameScheduler.bridge`.
+  The drop-out counts one window restart ('camera drop-out'). An image within half an interval of the last bridge
+  step is dropped ('bridged over'); the next one restarts the window from the bridged pose, with the rows since the
+  last bridge step in ``Step.fallback_imu`` (the inertial engine runs on: ``fallback_imu`` is ``imu`` for every other
+  frame, and None when the inertial engine must restart too).
 - A window restart continues the pose from the last one (``odom`` stays continuous); a trajectory restart
   (:meth:`FrameScheduler.reset` or a backwards time jump) starts again at identity. The first pose chained after
   either (not after the very first window) is flagged: :attr:`FrameScheduler.after_restart`.
@@ -35,6 +43,7 @@ from vift_ros.inference.imu import (NS_PER_S, SAMPLES_PER_INTERVAL, ImuBuffer, I
 SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a frame was lost upstream
 HISTORY = 20  # recent intervals kept to estimate the usual frame interval and IMU sample period
 MIN_HISTORY = 3  # intervals needed before the estimate is used
+BRIDGE_RATIO = 1.5  # no image for this many usual intervals (on the IMU clock): bridge the camera drop-out
 
 
 @dataclass(frozen=True)
@@ -49,10 +58,13 @@ class SchedulerConfig:
     imu_len: int = SAMPLES_PER_INTERVAL
     inertial_step_samples: int | None = None
     imu_time_offset_ns: int = 0  # added to every IMU stamp (negative: the IMU stamps are late)
+    bridge: bool = False  # bridge camera drop-outs with inertial steps (visual-inertial models)
 
     def __post_init__(self) -> None:
         if self.max_queue < 1:
             raise ValueError(f'SchedulerConfig.max_queue must be >= 1, got {self.max_queue}')
+        if self.bridge and self.inertial_step_samples is not None:
+            raise ValueError('SchedulerConfig.bridge is for image frames; an inertial-only scheduler has no drop-outs')
         if self.inertial_step_samples is not None and self.inertial_step_samples < 1:
             raise ValueError(f'SchedulerConfig.inertial_step_samples must be >= 1 or None, '
                              f'got {self.inertial_step_samples}')
@@ -80,13 +92,17 @@ class Event:
 class Step:
     """Process ``frame``: ``imu`` (imu_len, 6) covers the ``interval_ns`` since the previous frame; ``imu`` None: the
     frame starts a new window (reset the model first). ``new_trajectory``: the first frame since a trajectory
-    (re)start; ``restart``: the rule (frame gap, IMU gap or missing) that restarts the window at this frame, if any."""
+    (re)start; ``restart``: the rule (frame gap, IMU gap or missing) that restarts the window at this frame, if any.
+    ``fallback_imu``: the rows for an inertial engine run alongside (None: restart it); ``bridged``: a bridge step of
+    a camera drop-out (``frame.pixels`` None; only the inertial engine runs)."""
 
     frame: Frame
     imu: np.ndarray | None
     interval_ns: int | None
     new_trajectory: bool
     restart: Event | None = None
+    fallback_imu: np.ndarray | None = None
+    bridged: bool = False
 
 
 @dataclass(frozen=True)
@@ -101,6 +117,7 @@ class Counts:
     """Totals since construction: images skipped on request, frames dropped and restarts, by reason."""
 
     skipped: int = 0
+    bridged: int = 0  # poses chained from an inertial engine (FrameScheduler.bridge)
     drops: dict[str, int] = field(default_factory=dict)
     resets: dict[str, int] = field(default_factory=dict)
 
@@ -111,7 +128,7 @@ class Counts:
         self.resets[reason] = self.resets.get(reason, 0) + 1
 
     def copy(self) -> Counts:
-        return Counts(self.skipped, dict(self.drops), dict(self.resets))
+        return Counts(self.skipped, self.bridged, dict(self.drops), dict(self.resets))
 
 
 class FrameScheduler:
@@ -133,6 +150,7 @@ class FrameScheduler:
         self._sample_periods: deque[float] = deque(maxlen=HISTORY)
         self._prev_ns: int | None = None  # last frame handed out in the current window
         self._intervals: deque[int] = deque(maxlen=HISTORY)
+        self._bridge_ns: int | None = None  # stamp of the last bridge step while the camera is out
         self._new_trajectory = True
         self._origin = np.eye(4)  # camera pose at which the current window started
         self._last_pose = np.eye(4)
@@ -145,6 +163,11 @@ class FrameScheduler:
     @property
     def inertial(self) -> bool:
         return self.config.inertial_step_samples is not None
+
+    @property
+    def bridging(self) -> bool:
+        """A camera drop-out is being bridged (bridge steps were handed out since the last image)."""
+        return self._bridge_ns is not None
 
     @property
     def pending(self) -> int:
@@ -204,9 +227,14 @@ class FrameScheduler:
     def next(self) -> Step | Wait | Event:
         """The next decision: a frame to process, a wait, or a dropped frame (IMU timeout; ask again at once)."""
         self._apply_resets()
+        bridge = self._bridge_step()
+        if bridge is not None:
+            return bridge
         if not self._pending:
             return Wait(None)
         frame = self._pending[0]
+        if self._bridge_ns is not None:
+            return self._resume(frame)
         if self._prev_ns is None:
             return self._hand_out(None)
         interval = frame.stamp_ns - self._prev_ns
@@ -226,7 +254,7 @@ class FrameScheduler:
                                                                   'the window restarts'))
             self.imu.prune(frame.stamp_ns)
             self._intervals.append(interval)
-            return self._hand_out(rows, interval)
+            return self._hand_out(rows, interval, fallback_imu=rows)
         waited = self._clock() - frame.received
         if waited < self.config.max_imu_wait_s:
             return Wait(self.config.max_imu_wait_s - waited)
@@ -250,7 +278,67 @@ class FrameScheduler:
         self.after_restart, self._restarted = self._restarted, False
         return self._last_pose
 
+    def bridge(self, rel_pose: np.ndarray) -> np.ndarray:
+        """Camera pose of a bridged frame: the inertial engine's relative pose (4, 4) chained onto the last pose; the
+        next window starts there."""
+        self._last_pose = self._origin = self._last_pose @ np.asarray(rel_pose, dtype=np.float64)
+        self.frames_in_trajectory += 1
+        self.counts.bridged += 1
+        self.after_restart = False
+        return self._last_pose
+
     # ------------------------------------------------------------------------------------------------ rules
+    def _nominal_ns(self) -> int | None:
+        return round(float(np.median(self._intervals))) if len(self._intervals) >= MIN_HISTORY else None
+
+    def _bridge_step(self) -> Step | Event | None:
+        """The next bridge step once the camera is out (module docstring), an IMU-gap restart, or None."""
+        anchor = self._prev_ns if self._bridge_ns is None else self._bridge_ns
+        nominal = self._nominal_ns()
+        last_imu = self.imu.last_stamp
+        if not self.config.bridge or anchor is None or nominal is None or last_imu is None:
+            return None
+        stamp_ns = anchor + nominal
+        due = stamp_ns + round((BRIDGE_RATIO - 1) * nominal)
+        if last_imu < due or (self._pending and self._pending[0].stamp_ns <= due):
+            return None
+        try:
+            rows = self.imu.interval_samples(anchor, stamp_ns, self.config.imu_len)
+        except ImuError as err:
+            self._restart_window('IMU gap')
+            return Event('IMU gap', f'camera drop-out at {stamp_ns} ns: {err}; bridging stops, the window restarts')
+        restart = None
+        if self._bridge_ns is None:
+            self._restart_window('camera drop-out')
+            restart = Event('camera drop-out', f'no image {(last_imu - anchor) / NS_PER_S:.3f} s after the last '
+                                               f'frame: bridging on the IMU every {nominal / NS_PER_S:.3f} s')
+        self._bridge_ns = stamp_ns
+        self.imu.prune(stamp_ns)
+        return Step(Frame(stamp_ns, None, '', self._clock()), None, nominal, False, restart, rows, bridged=True)
+
+    def _resume(self, frame: Frame) -> Step | Wait | Event:
+        """The first image after bridge steps: dropped within half an interval of the last one, else a new window
+        (the inertial engine carries on over the rows since the last bridge step)."""
+        half = (self._nominal_ns() or 0) // 2
+        if frame.stamp_ns <= self._bridge_ns + half:
+            self._pending.popleft()
+            self.counts.drop('bridged over')
+            return Event('bridged over', f'image {frame.stamp_ns} ns dropped: within half a frame interval of the '
+                                         f'bridge step at {self._bridge_ns} ns')
+        last_imu = self.imu.last_stamp
+        if last_imu is None or last_imu < frame.stamp_ns:
+            waited = self._clock() - frame.received
+            if waited < self.config.max_imu_wait_s:
+                return Wait(self.config.max_imu_wait_s - waited)
+            rows = None
+        else:
+            try:
+                rows = self.imu.interval_samples(self._bridge_ns, frame.stamp_ns, self.config.imu_len)
+            except ImuError:
+                rows = None
+        interval, self._bridge_ns = frame.stamp_ns - self._bridge_ns, None
+        return self._hand_out(None, interval, fallback_imu=rows)
+
     def _inertial_steps(self, stamp_ns: int, previous_ns: int | None) -> list[int]:
         """Stamps of the steps up to the new sample: every ``inertial_step_samples``-th IMU sample period."""
         every = self.config.inertial_step_samples
@@ -305,16 +393,17 @@ class FrameScheduler:
             self._restart_window(reason)
 
     def _restart_window(self, reason: str) -> None:
-        self._prev_ns = None
+        self._prev_ns = self._bridge_ns = None
         self._origin = self._last_pose
         self.warming_up = True
         self.counts.restart(reason)
 
-    def _hand_out(self, imu: np.ndarray | None, interval_ns: int | None = None, restart: Event | None = None) -> Step:
+    def _hand_out(self, imu: np.ndarray | None, interval_ns: int | None = None, restart: Event | None = None,
+                  fallback_imu: np.ndarray | None = None) -> Step:
         frame = self._pending.popleft()
         if imu is None:
             self._restarted, self._started = self._started, True
         self._prev_ns = frame.stamp_ns
-        step = Step(frame, imu, interval_ns, self._new_trajectory, restart)
+        step = Step(frame, imu, interval_ns, self._new_trajectory, restart, fallback_imu)
         self._new_trajectory = False
         return step

@@ -1,7 +1,8 @@
 """vift_node's ``/diagnostics`` status: input and output rates, drops and restarts by reason, latency, level, message.
 
 Level and message: WARN ``waiting for data: nothing on TOPIC`` while a needed input has been silent for the
-node's ``stale_input_timeout``; WARN ``degraded: REASON xN, ...`` when frames were dropped or the window restarted since the last
+node's ``stale_input_timeout`` (the IMU; an image topic only while no camera drop-out is bridged); WARN ``inertial
+fallback: ...`` while a camera drop-out is bridged by the inertial engine; WARN ``degraded: REASON xN, ...`` when frames were dropped or the window restarted since the last
 message; else OK ``warming up`` (window filling) or ``tracking``.
 """
 from __future__ import annotations
@@ -39,7 +40,7 @@ class NodeDiagnostics:
         self._name = name
         self._stale_after = stale_after
         self._topics = topics
-        self._fixed = {'model': model, 'modality': modality}
+        self.info = {'model': model, 'modality': modality}  # fixed or node-set values, reported as they are
         self._last_input: dict[str, float] = {}
         self._period = Period()
         self._period_start = now
@@ -64,7 +65,7 @@ class NodeDiagnostics:
         totals = scheduler.counts
         drops, resets = _since(totals.drops, self._reported.drops), _since(totals.resets, self._reported.resets)
         self._reported = totals.copy()
-        level, message = self._classify(now, drops, resets, scheduler.warming_up)
+        level, message = self._classify(now, drops, resets, scheduler)
         values = {
             'image_rate_hz': f'{period.inputs.get("image", 0) / elapsed:.2f}',
             'imu_rate_hz': f'{period.inputs.get("imu", 0) / elapsed:.2f}',
@@ -73,6 +74,7 @@ class NodeDiagnostics:
             'frames_published': str(self.frames_published),
             'dropped_frames': str(sum(totals.drops.values())),
             'skipped_frames': str(totals.skipped),
+            'bridged_frames': str(totals.bridged),
             'drops': ', '.join(f'{k}: {v}' for k, v in sorted(totals.drops.items())) or 'none',
             'resets': ', '.join(f'{k}: {v}' for k, v in sorted(totals.resets.items())) or 'none',
             'imu_rejected_non_finite': str(scheduler.imu.counters.rejected_non_finite),
@@ -83,20 +85,23 @@ class NodeDiagnostics:
             values.update({'inference_latency_ms_mean': f'{1e3 * lat[:, 0].mean():.1f}',
                            'inference_latency_ms_max': f'{1e3 * lat[:, 0].max():.1f}',
                            'receipt_to_publish_ms_mean': f'{1e3 * lat[:, 1].mean():.1f}'})
-        values.update(self._fixed)
+        values.update(self.info)
         status = DiagnosticStatus(level=level, name=f'{self._name}: odometry', message=message, hardware_id='vift',
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])
         return DiagnosticArray(status=[status])
 
     def _classify(self, now: float, drops: dict[str, int], resets: dict[str, int],
-                  warming_up: bool) -> tuple[bytes, str]:
-        silent = [topic for kind, topic in self._topics.items()
-                  if kind not in self._last_input or now - self._last_input[kind] > self._stale_after]
+                  scheduler: FrameScheduler) -> tuple[bytes, str]:
+        silent = {kind: topic for kind, topic in self._topics.items()
+                  if kind not in self._last_input or now - self._last_input[kind] > self._stale_after}
+        if scheduler.bridging and 'imu' not in silent:
+            return DiagnosticStatus.WARN, (f'inertial fallback: camera drop-out bridged on the IMU '
+                                           f'({scheduler.counts.bridged} frames bridged so far)')
         if silent:
-            return DiagnosticStatus.WARN, 'waiting for data: nothing on ' + ', '.join(silent)
+            return DiagnosticStatus.WARN, 'waiting for data: nothing on ' + ', '.join(silent.values())
         problems = {**drops, **{f'reset ({k})': v for k, v in resets.items()}}
         if problems:
             return DiagnosticStatus.WARN, 'degraded: ' + ', '.join(f'{k} x{v}' for k, v in sorted(problems.items()))
-        if warming_up:
+        if scheduler.warming_up:
             return DiagnosticStatus.OK, 'warming up'
         return DiagnosticStatus.OK, 'tracking'

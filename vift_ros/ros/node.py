@@ -5,6 +5,13 @@ trajectory rules: see ``vift_ros.inference.scheduler``). One worker thread takes
 engine of ``make_engine`` and publishes ``nav_msgs/Odometry``, ``~/path``, TF and ``/diagnostics``
 (``vift_ros.ros.diagnostics``). The parameters are in ``vift_ros.ros.params``.
 
+Camera drop-out (``fallback:=inertial``, visual-inertial models): an inertial engine (``fallback_model_path``, the
+packaged filter by default) runs beside the model on the same IMU intervals (about a millisecond a frame), so it is
+warm when images stop; the scheduler's bridge steps (the usual frame rate on the IMU clock) and the first image after
+them (whose new window has no pose yet) publish its relative motion chained onto the last pose, with its covariance.
+``camera_info_topic``: the input camera is compared once with the checkpoint's training camera
+(``vift_ros.inference.camera``); a strong difference is warned about, both are in ``/diagnostics``.
+
 Covariance (row-major 6x6, REP-103 order x, y, z, roll, pitch, yaw, in ``base_frame`` axes). Engines with their own
 uncertainty (the inertial filter): its pose covariance re-expressed in ``odom`` axes, and its relative-pose
 covariance over dt^2 in ``base_frame`` axes (``conversions.pose_covariance_to_base`` / ``twist_covariance_to_base``).
@@ -33,10 +40,11 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import CompressedImage, Image, Imu
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
 from vift_ros.geometry import camera_to_base, invert_se3, pose6_to_matrix, quaternion_to_matrix
+from vift_ros.inference.camera import Camera, camera_mismatch, model_camera
 from vift_ros.inference.imu import NS_PER_S
 from vift_ros.inference.scheduler import Event, FrameScheduler, Step
 from vift_ros.inference.streaming import resolve_device
@@ -69,6 +77,9 @@ class VIFTNode(Node):
             torch.set_num_threads(cfg.num_threads)
         self.model, self.engine = self._load_engine(device)
         self.inertial = self.engine.modality == 'inertial'
+        self._fallback = None if self.inertial or cfg.fallback == 'none' else self._load_fallback()
+        self._model_camera = model_camera(getattr(self.model, 'metadata', None))
+        self._camera_warned = False
         self._t_base_camera = extrinsic_to_matrix(cfg.camera_extrinsic)
         self._r_body_imu = quaternion_to_matrix(np.asarray(cfg.imu_orientation, dtype=np.float64))
         self._pose_cov_diag = np.asarray(cfg.pose_covariance_diagonal, dtype=np.float64)
@@ -77,10 +88,14 @@ class VIFTNode(Node):
         # Shared between callbacks and the worker, guarded by _cond.
         self._cond = threading.Condition()
         self._scheduler = FrameScheduler(cfg.scheduler(self.engine.imu_len, self.inertial,
-                                                       shift_imu=not self.engine.applies_time_offset), time.monotonic)
+                                                       shift_imu=not self.engine.applies_time_offset,
+                                                       bridge=self._fallback is not None), time.monotonic)
         topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_input, 'imu': cfg.imu_topic}
         self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.engine.modality,
                                             time.monotonic(), cfg.stale_input_timeout)
+        self._diagnostics.info['fallback'] = cfg.fallback_model_path if self._fallback is not None else 'none'
+        if not self.inertial:
+            self._diagnostics.info['model_camera'] = getattr(self._model_camera, 'describe', lambda: 'unknown')()
         self._stop = False
         self._logged: dict[str, float] = {}  # scheduler event reason -> last logged
         self._refused_topics: set[str] = set()
@@ -123,6 +138,24 @@ class VIFTNode(Node):
                                f'metadata={getattr(model, "metadata", {})}')
         return model, engine
 
+    def _load_fallback(self):
+        """The inertial engine that bridges camera drop-outs (fallback:=inertial). The scheduler has shifted the IMU
+        stamps by imu_time_offset already, so the engine applies none."""
+        from vift_ros.inference.engines import make_engine
+        from vift_ros.model import load_model
+
+        spec = self.config.fallback_model_path
+        try:
+            engine = make_engine(load_model(spec), imu_time_offset=0.0)
+        except Exception as err:  # noqa: BLE001 - as for model_path
+            raise NodeSetupError(f'cannot load fallback_model_path={spec!r}: {err}. Set fallback_model_path:=default '
+                                 f'(the packaged inertial filter), or fallback:=none') from None
+        if engine.modality != 'inertial':
+            raise NodeSetupError(f'fallback_model_path={spec!r} is a {engine.modality} model; the fallback needs an '
+                                 f'inertial one (default: the packaged inertial filter)')
+        self.get_logger().info(f'fallback: camera drop-outs are bridged by {spec!r} on {self.config.imu_topic}')
+        return engine
+
     def _make_tf_broadcaster(self):
         if not self.config.publish_tf:
             return None
@@ -149,6 +182,9 @@ class VIFTNode(Node):
             self._on_compressed if compressed else self._on_image, qos_profile(cfg.image_qos, cfg.image_queue_depth),
             event_callbacks=SubscriptionEventCallbacks(
                 incompatible_qos=qos_warning(self, cfg.image_input, 'image_qos')))
+        if cfg.camera_info_topic:  # best effort matches reliable and best-effort publishers alike
+            self.create_subscription(CameraInfo, cfg.camera_info_topic, self._on_camera_info,
+                                     qos_profile('sensor_data', 1))
 
     # ------------------------------------------------------------------------------------------- callbacks
     def _on_imu(self, msg: Imu) -> None:
@@ -188,6 +224,15 @@ class VIFTNode(Node):
             self._diagnostics.received('image', received)
             self._log(self._scheduler.add_image(stamp_to_ns(stamp), pixels, encoding))
             self._cond.notify_all()
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        camera = Camera(int(msg.width), int(msg.height), float(msg.k[0]))
+        with self._cond:
+            self._diagnostics.info['camera_info'] = camera.describe()
+        mismatch = camera_mismatch(camera, self._model_camera)
+        if mismatch and not self._camera_warned:
+            self._camera_warned = True
+            self.get_logger().warning(f'{self.config.camera_info_topic}: {mismatch}')
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         with self._cond:
@@ -229,24 +274,41 @@ class VIFTNode(Node):
         return None
 
     def _process(self, step: Step) -> None:
-        frame = step.frame
-        if step.imu is None:  # a new window
-            self.engine.reset()
+        frame, result = step.frame, None
         if step.new_trajectory:
             self._path.clear()
-        result = self.engine.push(frame.stamp_ns / NS_PER_S, imu=step.imu, image=frame.pixels,
-                                  encoding=frame.encoding or None)
+        if not step.bridged:
+            if step.imu is None:  # a new window
+                self.engine.reset()
+            result = self.engine.push(frame.stamp_ns / NS_PER_S, imu=step.imu, image=frame.pixels,
+                                      encoding=frame.encoding or None)
+        if result is not None:
+            with self._cond:
+                r_origin = self._scheduler.origin[:3, :3]
+                camera_pose = self._scheduler.chain(result.pose, result.warming_up)
+                frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
+        fallback = self._push_fallback(step)
+        if result is None and fallback is not None:  # a bridge step, or the first image after them
+            result, restarted = fallback, False
+            with self._cond:
+                camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(fallback.rel_pose, dtype=np.float64)))
+                frames = self._scheduler.frames_in_trajectory
+            r_origin = camera_pose[:3, :3] @ fallback.pose[:3, :3].T  # the fallback's start axes in the trajectory's
         if result is None:
             return
-        with self._cond:
-            origin = self._scheduler.origin
-            camera_pose = self._scheduler.chain(result.pose, result.warming_up)
-            frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
-        self._publish(frame.stamp_ns, camera_pose, result, origin, step.interval_ns / NS_PER_S, frames, restarted)
+        self._publish(frame.stamp_ns, camera_pose, result, r_origin, step.interval_ns / NS_PER_S, frames, restarted)
         with self._cond:
             self._diagnostics.published(float(result.latency_s), time.monotonic() - frame.received)
 
-    def _publish(self, stamp_ns: int, camera_pose: np.ndarray, result, origin: np.ndarray, dt_s: float,
+    def _push_fallback(self, step: Step):
+        """Step the inertial engine beside the model (restarted where the scheduler has no rows for it)."""
+        if self._fallback is None:
+            return None
+        if step.fallback_imu is None:
+            self._fallback.reset()
+        return self._fallback.push(step.frame.stamp_ns / NS_PER_S, imu=step.fallback_imu)
+
+    def _publish(self, stamp_ns: int, camera_pose: np.ndarray, result, r_origin: np.ndarray, dt_s: float,
                  frames: int, restarted: bool) -> None:
         cfg = self.config
         t_bc = self._t_base_camera
@@ -256,7 +318,7 @@ class VIFTNode(Node):
         if restarted:  # first message after a restart: no fusion filter may take it for confident
             pose_cov = twist_cov = np.eye(6) * RESTART_VARIANCE
         elif result.pose_cov is not None:  # the engine's own uncertainty
-            pose_cov = pose_covariance_to_base(result.pose_cov, t_bc, base_pose, origin[:3, :3])
+            pose_cov = pose_covariance_to_base(result.pose_cov, t_bc, base_pose, r_origin)
             twist_cov = twist_covariance_to_base(result.rel_cov, t_bc, dt_s)
         else:  # VIFT: the documented priors
             scale = cfg.warmup_covariance_scale if result.warming_up else 1.0

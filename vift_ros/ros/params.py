@@ -18,6 +18,7 @@ from vift_ros.ros.conversions import extrinsic_to_matrix
 QOS_CHOICES = ('sensor_data', 'reliable')
 IMAGE_TRANSPORTS = ('raw', 'compressed')
 DEVICES = ('auto', 'cpu', 'cuda')
+FALLBACKS = ('inertial', 'none')
 
 
 class NodeSetupError(RuntimeError):
@@ -54,6 +55,14 @@ class NodeConfig:
     imu_time_offset: float = _param(0.0, 'added to every IMU stamp before use [s]; negative when the IMU stamps are '
                                           'late against the camera (KITTI .mat IMU: -0.058; README: how to measure). '
                                           'The inertial filter applies it itself (poses at the step stamps)')
+    camera_info_topic: str = _param('/camera/camera_info', 'sensor_msgs/CameraInfo input, optional (visual-inertial '
+                                    "models; '' = off): warns once when the size or fx differs by more than 10 % from "
+                                    "the checkpoint's training camera (metadata 'camera'), both in /diagnostics")
+    fallback: str = _param('inertial', "camera drop-out with a visual-inertial model: 'inertial' (publish the inertial "
+                                       "engine of fallback_model_path on the IMU at the usual frame rate, chained onto "
+                                       "the last pose) or 'none' (no odometry until images return)")
+    fallback_model_path: str = _param('default', "the inertial engine of fallback:=inertial, run beside the model: "
+                                                 "'default' (the packaged inertial filter) or a checkpoint path")
     image_qos: str = _param('sensor_data', "image subscription reliability: 'sensor_data' (best effort, receives "
                                            "from any publisher) or 'reliable'")
     image_queue_depth: int = _param(5, 'image subscription KEEP_LAST depth')
@@ -90,6 +99,8 @@ class NodeConfig:
             return ValueError(f'parameter {name}={getattr(self, name)!r}: expected {expected}')
         if self.device not in DEVICES:
             raise bad('device', ' | '.join(DEVICES))
+        if self.fallback not in FALLBACKS:
+            raise bad('fallback', ' | '.join(FALLBACKS))
         if self.image_transport not in IMAGE_TRANSPORTS:
             raise bad('image_transport', ' | '.join(IMAGE_TRANSPORTS))
         for name in ('image_qos', 'imu_qos'):
@@ -118,7 +129,7 @@ class NodeConfig:
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != (6,) or not np.all(np.isfinite(value)) or np.any(value <= 0):
                 raise bad(name, '6 positive finite numbers')
-        for name in ('image_topic', 'imu_topic', 'odom_topic', 'odom_frame', 'base_frame'):
+        for name in ('image_topic', 'imu_topic', 'odom_topic', 'odom_frame', 'base_frame', 'fallback_model_path'):
             if not getattr(self, name):
                 raise bad(name, 'a non-empty name')
         try:
@@ -131,9 +142,9 @@ class NodeConfig:
         """The topic images are subscribed on: ``image_topic``, or ``image_topic/compressed`` (image_transport)."""
         return self.image_topic if self.image_transport == 'raw' else self.image_topic.rstrip('/') + '/compressed'
 
-    def scheduler(self, imu_len: int, inertial: bool, shift_imu: bool = True) -> SchedulerConfig:
+    def scheduler(self, imu_len: int, inertial: bool, shift_imu: bool = True, bridge: bool = False) -> SchedulerConfig:
         """The frame scheduler's limits from these parameters (stamps in int ns); ``shift_imu`` False when the engine
-        applies ``imu_time_offset`` itself (the inertial filter)."""
+        applies ``imu_time_offset`` itself (the inertial filter); ``bridge``: a fallback engine bridges drop-outs."""
         def ns(seconds: float) -> int:
             return round(seconds * NS_PER_S)
         return SchedulerConfig(
@@ -141,7 +152,7 @@ class NodeConfig:
             min_frame_interval_ns=ns(self.min_frame_interval), max_imu_wait_s=self.max_imu_wait,
             imu=ImuBufferConfig(horizon_ns=ns(self.imu_buffer_sec), max_gap_ns=ns(self.max_imu_gap)),
             imu_len=imu_len, inertial_step_samples=self.inertial_step_samples if inertial else None,
-            imu_time_offset_ns=ns(self.imu_time_offset) if shift_imu else 0)
+            imu_time_offset_ns=ns(self.imu_time_offset) if shift_imu else 0, bridge=bridge)
 
 
 def parameter_table() -> list[tuple[str, Any, str]]:
@@ -220,5 +231,5 @@ def help_epilog() -> str:
     rows = [f'  {name} (default {default!r})\n      {description}' for name, default, description in parameter_table()]
     return ('ROS parameters (set with --ros-args -p name:=value or --params-file config/vift.yaml):\n'
             + '\n'.join(rows)
-            + '\n\nTopics: subscribes image_topic (or image_topic/compressed), imu_topic; publishes odom_topic '
+            + '\n\nTopics: subscribes image_topic (or image_topic/compressed), imu_topic, camera_info_topic; publishes odom_topic '
               '(nav_msgs/Odometry), ~/path, /diagnostics, /tf (publish_tf). Service: ~/reset (std_srvs/Trigger).')
