@@ -17,6 +17,9 @@ vift_node:
     # IMU frame in the body frame VIFT was trained in (x forward, y left, z up) [qx, qy, qz, qw].
     imu_orientation: [0.0, 0.0, 0.0, 1.0]
     imu_time_offset: 0.0         # [s] added to IMU stamps; negative = IMU stamps late (KITTI .mat: -0.058)
+    camera_info_topic: /camera/camera_info  # '' = off; warns once when the camera differs from the model's training one
+    fallback: inertial           # inertial (bridge camera drop-outs with the inertial engine) | none
+    fallback_model_path: default # the inertial engine of fallback: default (packaged filter) or a checkpoint path
     image_qos: sensor_data       # sensor_data (best effort: works with any publisher) | reliable
     image_queue_depth: 5
     imu_qos: reliable            # reliable | sensor_data (needed for best-effort IMU drivers)

@@ -265,7 +265,8 @@ def test_backwards_time_jump_restarts_the_trajectory(ros, visual_ckpt, stream) -
 
 
 def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> None:
-    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
+    # fallback:=none: no bridging (test_bridge.py), the lost frame only restarts the window
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2, fallback='none')
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros)
