@@ -209,7 +209,7 @@ def test_interval_above_max_frame_gap_restarts_the_window() -> None:
 
 def test_frame_lost_upstream_is_detected_from_the_usual_interval() -> None:
     s = make()
-    out = run(s, [0, 100, 200, 300, 400, 600, 700])  # 500 lost: 0.2 s < max_frame_gap, but twice the usual 0.1 s
+    out = live(s, [0, 100, 200, 300, 400, 600, 700], imu_stop_ms=700)  # 500 lost: 0.2 s < max_frame_gap, but twice the usual 0.1 s
     assert [st.imu is None for st in out] == [True, False, False, False, False, True, False]
     assert out[5].restart.reason == 'frame skipped' and 'usual interval 0.100 s' in out[5].restart.message
     assert s.counts.resets == {'frame skipped': 1} and s.counts.drops == {}
@@ -299,9 +299,21 @@ def bridged(**overrides) -> FrameScheduler:
     return make(bridge=True, **overrides)
 
 
+def live(s: FrameScheduler, frame_ms: list[float], imu_stop_ms: float, lead_ms: float = 0) -> list[Step]:
+    """Images at ``frame_ms``, each arriving once the 100 Hz IMU is ``lead_ms`` past it; then the IMU alone up to
+    ``imu_stop_ms``; returns the steps handed out."""
+    fed = frame_ms[0] - 10
+    for ms in frame_ms:
+        feed_imu(s, imu_grid(fed + 10, ms + lead_ms))
+        fed = ms + lead_ms
+        frame_at(s, ms)
+    feed_imu(s, imu_grid(fed + 10, imu_stop_ms))
+    return steps(s)
+
+
 def test_camera_drop_out_is_bridged_at_the_usual_rate_on_the_imu_clock() -> None:
     s = bridged()
-    out = run(s, [0, 100, 200, 300], imu_stop_ms=1000)  # images stop after 300 ms, the 100 Hz IMU goes on to 1 s
+    out = live(s, [0, 100, 200, 300], imu_stop_ms=1000)  # images stop after 300 ms, the 100 Hz IMU goes on to 1 s
     assert [st.bridged for st in out] == [False] * 4 + [True] * 6
     # last frame + k * usual interval, each once the IMU is 1.5 intervals past the last frame or bridge step
     assert stamps_ms(out[4:]) == [400, 500, 600, 700, 800, 900] and isinstance(s.next(), Wait)
@@ -321,20 +333,31 @@ def test_camera_drop_out_is_bridged_at_the_usual_rate_on_the_imu_clock() -> None
 
 def test_bridging_waits_for_the_usual_interval_and_the_imu() -> None:
     s = bridged()
-    assert not [st for st in run(s, [0, 100], imu_stop_ms=1000) if st.bridged]  # one interval: no usual rate yet
+    assert not [st for st in live(s, [0, 100], imu_stop_ms=1000) if st.bridged]  # one interval: no usual rate yet
     s = bridged()
-    run(s, [0, 100, 200, 300], imu_stop_ms=440)
+    live(s, [0, 100, 200, 300], imu_stop_ms=440)
     assert isinstance(s.next(), Wait) and not s.bridging  # the image of 400 may still come
     feed_imu(s, imu_grid(450, 450))
     [step] = steps(s)
     assert step.bridged and stamps_ms([step]) == [400]
     s = make()  # bridge off (fallback:=none): nothing until images return, then the frame-gap rules
-    assert len(run(s, [0, 100, 200, 300], imu_stop_ms=1000)) == 4 and isinstance(s.next(), Wait)
+    assert len(live(s, [0, 100, 200, 300], imu_stop_ms=1000)) == 4 and isinstance(s.next(), Wait)
+
+
+def test_images_late_against_the_imu_are_not_taken_for_lost() -> None:
+    s = bridged()
+    out = live(s, [0, 100, 200, 300, 400, 500, 600], imu_stop_ms=800, lead_ms=200)  # each image 200 ms after its IMU
+    assert len(out) == 7 and not any(st.bridged for st in out) and s.counts.drops == {}
+    feed_imu(s, imu_grid(810, 940))
+    assert isinstance(s.next(), Wait)  # 1.5 usual intervals after 600, but the images come 200 ms after their IMU
+    feed_imu(s, imu_grid(950, 950))
+    [step] = steps(s)
+    assert step.bridged and stamps_ms([step]) == [700]
 
 
 def test_lost_frame_is_bridged_and_the_next_image_resumes() -> None:
     s = bridged()
-    out = run(s, [0, 100, 200, 300, 400, 600, 700])  # 500 lost
+    out = live(s, [0, 100, 200, 300, 400, 600, 700], imu_stop_ms=700)  # 500 lost
     assert stamps_ms(out) == [0, 100, 200, 300, 400, 500, 600, 700]
     assert [st.bridged for st in out] == [False] * 5 + [True, False, False]
     assert out[6].imu is None and out[6].fallback_imu is not None and out[7].imu is not None
@@ -343,7 +366,7 @@ def test_lost_frame_is_bridged_and_the_next_image_resumes() -> None:
 
 def test_late_image_within_half_an_interval_of_a_bridge_step_is_dropped() -> None:
     s = bridged()
-    run(s, [0, 100, 200, 300], imu_stop_ms=460)  # bridge step at 400
+    live(s, [0, 100, 200, 300], imu_stop_ms=460)  # bridge step at 400
     frame_at(s, 440)
     event = s.next()
     assert isinstance(event, Event) and event.reason == 'bridged over' and s.counts.drops == {'bridged over': 1}
@@ -355,7 +378,7 @@ def test_late_image_within_half_an_interval_of_a_bridge_step_is_dropped() -> Non
 
 def test_bridged_poses_chain_and_the_next_window_starts_at_the_bridged_pose() -> None:
     s = bridged()
-    out = run(s, [0, 100, 200, 300], imu_stop_ms=560)
+    out = live(s, [0, 100, 200, 300], imu_stop_ms=560)
     move = np.eye(4)
     move[2, 3] = 1.0
     s.chain(move, False)  # the last VIO pose: 1 m forward
@@ -372,7 +395,7 @@ def test_bridged_poses_chain_and_the_next_window_starts_at_the_bridged_pose() ->
 
 def test_imu_gap_while_bridging_stops_bridging_and_restarts_the_window() -> None:
     s = bridged(imu=ImuBufferConfig(max_gap_ns=50 * MS))
-    run(s, [0, 100, 200, 300], imu_stop_ms=460)
+    live(s, [0, 100, 200, 300], imu_stop_ms=460)
     feed_imu(s, [T0 + 600 * MS])  # 140 ms IMU gap inside the next bridge interval
     event = s.next()
     assert isinstance(event, Event) and event.reason == 'IMU gap' and not s.bridging

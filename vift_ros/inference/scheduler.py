@@ -14,7 +14,8 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
 - Inertial-only models step every ``inertial_step_samples`` IMU sample periods, counted on the IMU stamps: a lost
   sample still counts, so it shifts no later step. After an IMU gap the count starts again at the next sample.
 - Camera drop-out bridging (``bridge``, visual-inertial models): once the usual frame interval is known, when no
-  image has come for ``BRIDGE_RATIO`` (1.5) times it while the IMU has advanced that far, :meth:`FrameScheduler.next`
+  image has come for ``BRIDGE_RATIO`` (1.5) times it while the IMU has advanced that far (plus the most the IMU was
+  ahead of an arriving image among the recent ones: late images are not taken for lost), :meth:`FrameScheduler.next`
   hands out bridge steps (``Step.bridged``, no pixels) at the usual rate, stamps ``last frame + k * interval``, with
   the IMU rows of each step, for an inertial engine; the caller chains their motion with :meth:`FrameScheduler.bridge`.
   The drop-out counts one window restart ('camera drop-out'). An image within half an interval of the last bridge
@@ -151,6 +152,7 @@ class FrameScheduler:
         self._prev_ns: int | None = None  # last frame handed out in the current window
         self._intervals: deque[int] = deque(maxlen=HISTORY)
         self._bridge_ns: int | None = None  # stamp of the last bridge step while the camera is out
+        self._leads: deque[int] = deque(maxlen=HISTORY)  # how far the IMU was ahead of each arriving image
         self._new_trajectory = True
         self._origin = np.eye(4)  # camera pose at which the current window started
         self._last_pose = np.eye(4)
@@ -213,6 +215,8 @@ class FrameScheduler:
             self.counts.skipped += 1  # rate limiting by request, not a problem
             return []
         self._last_image_ns = stamp_ns
+        if self.imu.last_stamp is not None:
+            self._leads.append(max(0, self.imu.last_stamp - stamp_ns))
         return events + self._enqueue(Frame(stamp_ns, pixels, encoding, self._clock()))
 
     def reset(self, reason: str = 'reset service') -> None:
@@ -296,10 +300,11 @@ class FrameScheduler:
         anchor = self._prev_ns if self._bridge_ns is None else self._bridge_ns
         nominal = self._nominal_ns()
         last_imu = self.imu.last_stamp
-        if not self.config.bridge or anchor is None or nominal is None or last_imu is None:
+        if (not self.config.bridge or anchor is None or nominal is None or last_imu is None
+                or len(self._leads) < MIN_HISTORY):
             return None
         stamp_ns = anchor + nominal
-        due = stamp_ns + round((BRIDGE_RATIO - 1) * nominal)
+        due = stamp_ns + round((BRIDGE_RATIO - 1) * nominal) + max(self._leads)
         if last_imu < due or (self._pending and self._pending[0].stamp_ns <= due):
             return None
         try:
