@@ -5,12 +5,11 @@ trajectory rules: see ``vift_ros.inference.scheduler``). One worker thread takes
 engine of ``make_engine`` and publishes ``nav_msgs/Odometry``, ``~/path``, TF and ``/diagnostics``
 (``vift_ros.ros.diagnostics``). The parameters are in ``vift_ros.ros.params``.
 
-Camera drop-out (``fallback:=inertial``, visual-inertial models): an inertial engine (``fallback_model_path``, the
-packaged filter by default) runs beside the model on the same IMU intervals (about a millisecond a frame), so it is
-warm when images stop; the scheduler's bridge steps (the usual frame rate on the IMU clock) and the first image after
-them (whose new window has no pose yet) publish its relative motion chained onto the last pose, with its covariance.
-``camera_info_topic``: the input camera is compared once with the checkpoint's training camera
-(``vift_ros.inference.camera``); a strong difference is warned about, both are in ``/diagnostics``.
+Camera drop-out (``fallback:=inertial``, visual-inertial models): an inertial engine (``fallback_model_path``) runs
+beside the model on the same IMU intervals (2-4 ms a frame on a CPU), so it is warm when images stop; the scheduler's
+bridge steps and the first image after them (a new window, no pose yet) publish its motion chained onto the last pose,
+with its covariance. ``camera_info_topic``: the camera is compared with the checkpoint's training camera
+(``vift_ros.inference.camera``); a strong difference is warned about once, both are in ``/diagnostics``.
 
 Covariance (row-major 6x6, REP-103 order x, y, z, roll, pitch, yaw, in ``base_frame`` axes). Engines with their own
 uncertainty (the inertial filter): its pose covariance re-expressed in ``odom`` axes, and its relative-pose

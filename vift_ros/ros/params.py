@@ -231,5 +231,6 @@ def help_epilog() -> str:
     rows = [f'  {name} (default {default!r})\n      {description}' for name, default, description in parameter_table()]
     return ('ROS parameters (set with --ros-args -p name:=value or --params-file config/vift.yaml):\n'
             + '\n'.join(rows)
-            + '\n\nTopics: subscribes image_topic (or image_topic/compressed), imu_topic, camera_info_topic; publishes odom_topic '
-              '(nav_msgs/Odometry), ~/path, /diagnostics, /tf (publish_tf). Service: ~/reset (std_srvs/Trigger).')
+            + '\n\nTopics: subscribes image_topic (or image_topic/compressed), imu_topic, camera_info_topic; publishes '
+              'odom_topic (nav_msgs/Odometry), ~/path, /diagnostics, /tf (publish_tf). '
+              'Service: ~/reset (std_srvs/Trigger).')
