@@ -53,8 +53,8 @@ class NodeConfig:
                                    'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
                                    'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
     imu_time_offset: float = _param(0.0, 'added to every IMU stamp before use [s]; negative when the IMU stamps are '
-                                          'late against the camera (KITTI .mat IMU: -0.058; README: how to measure). '
-                                          'The inertial filter applies it itself (poses at the step stamps)')
+                                          'late against the camera (KITTI .mat IMU: -0.058; docs/node.md: how to '
+                                          'measure). The inertial filter applies it itself (poses at the step stamps)')
     camera_info_topic: str = _param('/camera/camera_info', 'sensor_msgs/CameraInfo input, optional (visual-inertial '
                                     "models; '' = off): warns once when the size or fx differs by more than 10 % from "
                                     "the checkpoint's training camera (metadata 'camera'), both in /diagnostics")
@@ -69,7 +69,8 @@ class NodeConfig:
     imu_qos: str = _param('reliable', "IMU subscription reliability: 'reliable' or 'sensor_data' (needed for "
                                       "best-effort IMU publishers)")
     imu_queue_depth: int = _param(1000, 'IMU subscription KEEP_LAST depth (covers seconds of IMU)')
-    window_size: int = _param(0, 'latents in the rolling window; 0 = the checkpoint value (32 packaged, 10 VIFT)')
+    window_size: int = _param(0, 'latents in the rolling window; 0 = the checkpoint value (32 vift-inertial, '
+                                 '10 VIFT); must stay 0 for the inertial filter')
     imu_buffer_sec: float = _param(10.0, 'IMU history kept [s]')
     max_imu_wait: float = _param(0.5, 'longest wait for the IMU to cover an image [s, wall time]; then it is dropped')
     max_imu_gap: float = _param(0.05, 'largest IMU gap interpolated across inside a frame interval [s]; larger gaps '

@@ -12,7 +12,7 @@ from vift_ros.model.losses import LOSSES
 from vift_ros.train.config import MODES, POSE_NETS, SCHEDULERS, SELECT, TEST_SEQUENCES, TRAIN_SEQUENCES, TrainConfig
 
 PROG = 'vift_train'
-# Defaults that differ from the paper's latent recipe when --mode inertial is chosen (see README "training").
+# Defaults that differ from the paper's latent recipe when --mode inertial is chosen (see docs/training.md).
 INERTIAL_DEFAULTS = {'data_init': True}
 IMAGE_ONLY = (('encoder', '--encoder'), ('camera', '--camera'), ('img_h', '--img-h'), ('img_w', '--img-w'))
 
