@@ -39,3 +39,13 @@ def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
             monkeypatch.setenv(name, value)
         monkeypatch.delenv('ROS_LOCALHOST_ONLY', raising=False)
         yield claim.domain
+
+
+@pytest.fixture
+def ros(ros_domain: int):
+    """A spinning rclpy context on the test's own domain, with collecting subscribers (test/ros_harness.py)."""
+    from ros_harness import Harness  # imports rclpy: only for the tests that use it
+
+    harness = Harness()
+    yield harness
+    harness.close()

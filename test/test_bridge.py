@@ -14,7 +14,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo
 
-from ros_harness import Harness, kitti_stream
+from ros_harness import kitti_stream
 from test_node import Sensors, _diag_values
 from vift_ros.data.kitti import read_poses
 from vift_ros.geometry import base_to_camera, chain_poses
@@ -33,13 +33,6 @@ def visual_ckpt(tmp_path_factory):
     return str(save_checkpoint(tmp_path_factory.mktemp('models') / 'visual.pt',
                                VIFT(VIFTConfig.paper(img_h=64, img_w=128)),
                                {'note': 'random small visual model', 'camera': KITTI_CAMERA}))
-
-
-@pytest.fixture
-def ros(ros_domain):
-    harness = Harness()
-    yield harness
-    harness.close()
 
 
 @pytest.fixture(scope='module')

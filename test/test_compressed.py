@@ -10,7 +10,7 @@ import pytest
 from rosbags.rosbag2 import Writer
 from sensor_msgs.msg import CompressedImage
 
-from ros_harness import DEADLINE_S, Harness, console_script
+from ros_harness import DEADLINE_S, console_script
 from test_kitti_data import COLOUR4, partial_colour_root
 from vift_ros.bag import cli
 from vift_ros.bag.compressed import CompressedImageError, compressed_format, decode_image, encode_image
@@ -148,13 +148,6 @@ def test_image_format_option_errors(tmp_path, gray51_root, kitti_root, capsys) -
     with pytest.raises(ConversionError, match=r'image format jpeg needs images, but .*sequences/05 has no image_0'):
         convert_kitti(kitti_root, '05', tmp_path / 'bag', ConversionOptions(image_format='jpeg', frames=(0, 5)))
     assert not (tmp_path / 'bag').exists()
-
-
-@pytest.fixture
-def ros(ros_domain):
-    harness = Harness()
-    yield harness
-    harness.close()
 
 
 def test_replay_publishes_compressed_images(ros, tmp_path, gray51_root) -> None:

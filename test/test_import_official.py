@@ -14,8 +14,8 @@ import torch
 from nav_msgs.msg import Odometry
 
 from bag_fixtures import kitti_copy
-from ros_harness import Harness, kitti_stream
-from test_checkpoint import lightning_checkpoint, official_files, source_model, vsvio_file  # noqa: F401 (fixtures)
+from ros_harness import kitti_stream
+from test_checkpoint import lightning_checkpoint, official_files, source_model  # noqa: F401 (fixtures)
 from test_node import Sensors
 from vift_ros.geometry import base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
@@ -170,13 +170,6 @@ def test_trainer_takes_the_converted_checkpoint_as_encoder(official_files, conve
     assert trained.metadata['train_config']['encoder'] == str(converted)
     frozen = trained.feature_net.state_dict()
     assert all(torch.equal(value, frozen[key]) for key, value in from_file.feature_net.state_dict().items())
-
-
-@pytest.fixture
-def ros(ros_domain):
-    harness = Harness()
-    yield harness
-    harness.close()
 
 
 def test_node_runs_the_converted_checkpoint_like_load_official(ros, official_files, converted, gray51_root) -> None:

@@ -50,13 +50,6 @@ def visual_ckpt(tmp_path_factory):
                                VIFT(VIFTConfig.paper(img_h=64, img_w=128)), {'note': 'random small visual model'}))
 
 
-@pytest.fixture
-def ros(ros_domain):
-    harness = Harness()
-    yield harness
-    harness.close()
-
-
 @pytest.fixture(scope='module')
 def stream(gray51_root):
     return kitti_stream(gray51_root, 8)

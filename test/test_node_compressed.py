@@ -23,13 +23,6 @@ JPEG_TOLERANCE = 1e-5
 CORRUPT_BEFORE = 3  # the corrupt message comes just before this frame
 
 
-@pytest.fixture
-def ros(ros_domain):
-    harness = Harness()
-    yield harness
-    harness.close()
-
-
 @pytest.fixture(scope='module')
 def stream(gray51_root):
     return kitti_stream(gray51_root, FRAMES)

@@ -14,7 +14,7 @@ from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu
 
-from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, Harness, console_script, start_process, stop_process,
+from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, console_script, start_process, stop_process,
                          wait_for_log)
 from vift_ros.bag import ConversionOptions, convert_kitti, iter_messages, read_bag, topic_infos
 from vift_ros.eval.trajectory import read_trajectory
@@ -47,13 +47,6 @@ def bag06_short(gray51_root, tmp_path_factory):
 def inertial_ckpt(tmp_path_factory):
     torch.manual_seed(3)
     return str(save_checkpoint(tmp_path_factory.mktemp('models') / 'inertial.pt', VIFT(VIFTConfig.inertial())))
-
-
-@pytest.fixture
-def ros(ros_domain):
-    harness = Harness()
-    yield harness
-    harness.close()
 
 
 def _run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
