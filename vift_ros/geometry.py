@@ -19,6 +19,9 @@ R_BASE_CAMERA_KITTI = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0
 T_BASE_CAMERA_KITTI = np.eye(4)
 T_BASE_CAMERA_KITTI[:3, :3] = R_BASE_CAMERA_KITTI
 T_BASE_CAMERA_KITTI.setflags(write=False)
+# KITTI IMU / vehicle axes (x forward, y left, z up: the base axes) into camera axes: cam x = -imu y,
+# cam y = -imu z, cam z = imu x.
+R_CAM_IMU = R_BASE_CAMERA_KITTI.T
 
 
 def euler_to_matrix(euler: np.ndarray) -> np.ndarray:

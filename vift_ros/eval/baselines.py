@@ -15,11 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vift_ros.data.kitti import IMU_ROWS_PER_FRAME, imu_row_times
-from vift_ros.geometry import R_BASE_CAMERA_KITTI, invert_se3, matrix_to_pose6, relative_poses
-
-# IMU/vehicle axes (x forward, y left, z up, the REP-103 base axes) into KITTI camera axes (x right, y down,
-# z forward): cam x = -imu y, cam y = -imu z, cam z = imu x.
-R_CAM_IMU = R_BASE_CAMERA_KITTI.T
+from vift_ros.geometry import R_CAM_IMU, invert_se3, matrix_to_pose6, relative_poses
 
 
 def _check(imu: np.ndarray, times: np.ndarray, poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -44,8 +44,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vift_ros.data.kitti import imu_row_times
-from vift_ros.geometry import relative_poses
-from vift_ros.inertial.engine import R_CAM_IMU
+from vift_ros.geometry import R_CAM_IMU, relative_poses
 
 SAMPLES_PER_FRAME = 10
 

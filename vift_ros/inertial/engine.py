@@ -26,12 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vift_ros.geometry import R_BASE_CAMERA_KITTI, matrix_to_pose6
+from vift_ros.geometry import R_CAM_IMU, matrix_to_pose6
 from vift_ros.inference.streaming import check_stamp
 from vift_ros.inertial.ekf import PO, TH, EKFConfig, InertialEKF, so3_exp, so3_log
 
 ROWS_PER_INTERVAL = 11
-R_CAM_IMU = R_BASE_CAMERA_KITTI.T  # vehicle (IMU) axes -> KITTI camera axes
 _CAM6 = np.zeros((6, 6))
 _CAM6[:3, :3] = R_CAM_IMU
 _CAM6[3:, 3:] = R_CAM_IMU

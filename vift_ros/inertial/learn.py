@@ -23,8 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vift_ros.eval.baselines import R_CAM_IMU
-from vift_ros.geometry import relative_poses
+from vift_ros.geometry import R_CAM_IMU, relative_poses
 from vift_ros.inertial.engine import Cues
 
 WINDOW = 10  # intervals
@@ -264,3 +263,35 @@ class PrecomputedCues:
 
 __all__ = ['LearnedCues', 'PrecomputedCues', 'features', 'sequence_features', 'sequence_labels', 'train',
            'train_stop']
+
+
+VARIANTS = {
+    'fixed_v0': (),  # fixed constraint noise, starts at speed 0 (no learning at all)
+    'fixed': ('speed_init',),  # fixed noise, initial speed from the learned cue
+    'noise': ('speed_init', 'noise'),  # learned constraint noise
+    'noise_stop': ('speed_init', 'noise', 'stop'),  # + learned stop detector (ZUPT)
+    'fixed_stop': ('speed_init', 'stop'),  # fixed noise + learned stop detector
+    'speed': ('speed', 'noise', 'stop'),  # + the learned speed as a measurement every frame
+}
+
+
+# cue scales chosen on the training sequences 00 01 02 08 09 (mean t_rel): learned lateral sigma = 2 sqrt(predicted)
+# with the vertical one left to the config; stop threshold 0.99 (with zupt_max_speed 0.5); speed sigma x 2 (gated)
+VARIANT_SCALES = {
+    'noise': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5},
+    'noise_stop': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99},
+    'fixed_stop': {'stop_threshold': 0.99},
+    'speed': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99, 'speed': 2.0},
+}
+
+
+def make_cues(variant: str, params: dict | None, feats: np.ndarray | None, scales: dict | None = None):
+    """The cue provider of a variant (``None`` for ``fixed_v0``); ``feats`` precomputed -> batch inference.
+    ``scales`` override the variant's :data:`VARIANT_SCALES`."""
+    use = VARIANTS[variant]
+    if not use:
+        return None
+    if params is None:
+        raise ValueError(f'variant {variant} needs learned cue parameters')
+    learned = LearnedCues(params, use=use, scales={**VARIANT_SCALES.get(variant, {}), **(scales or {})})
+    return PrecomputedCues(learned, feats) if feats is not None else learned

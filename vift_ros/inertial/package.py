@@ -6,7 +6,7 @@ A filter checkpoint is a torch file that loads with ``weights_only=True`` (dicts
     {'format': 'vift_ros.checkpoint', 'version': 1, 'engine': 'inertial_ekf', 'ekf_config': EKFConfig.to_dict(),
      'variant': 'fixed', 'cues': <LearnedCues parameters> | None, 'cue_scales': {...}, 'metadata': {...}}
 
-``variant`` names the learned parts used (:data:`vift_ros.inertial.study.VARIANTS`).
+``variant`` names the learned parts used (:data:`vift_ros.inertial.learn.VARIANTS`).
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ class InertialFilter:
     def engine(self, imu_time_offset: float | None = None) -> InertialOdometry:
         """An :class:`InertialOdometry`; ``imu_time_offset`` (s) replaces the config's (e.g. the KITTI ``.mat``
         offset, :data:`vift_ros.data.kitti.KITTI_MAT_IMU_TIME_OFFSET_S`)."""
-        from vift_ros.inertial.study import make_cues
+        from vift_ros.inertial.learn import make_cues
 
         config = self.config if imu_time_offset is None else dataclasses.replace(
             self.config, imu_time_offset=float(imu_time_offset))
@@ -50,7 +50,7 @@ class InertialFilter:
 def save_filter(path: str | os.PathLike, config: EKFConfig, variant: str, cues: Mapping | None,
                 metadata: Mapping[str, Any], cue_scales: Mapping | None = None) -> Path:
     """Write a filter checkpoint atomically (checked: the variant must exist and get the cues it needs)."""
-    from vift_ros.inertial.study import VARIANTS, make_cues
+    from vift_ros.inertial.learn import VARIANTS, make_cues
 
     if variant not in VARIANTS:
         raise ValueError(f'unknown variant {variant!r}; one of {", ".join(VARIANTS)}')

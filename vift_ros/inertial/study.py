@@ -20,6 +20,7 @@ from vift_ros.eval.baselines import gyro_oracle_speed
 from vift_ros.eval.metrics import STANDSTILL_M, evaluate, nees, standstill_drift
 from vift_ros.geometry import chain_poses, pose6_to_matrix, relative_poses
 from vift_ros.inertial.engine import run_inertial
+from vift_ros.inertial.learn import VARIANTS, make_cues  # noqa: F401 (re-exported for the study CLI)
 
 TRAIN_SEQUENCES = ('00', '01', '02', '08', '09')  # tuning / training
 VALIDATION_SEQUENCES = ('04', '06')  # selection and covariance calibration
@@ -90,40 +91,6 @@ __all__ = ['COLUMNS', 'SequenceData', 'TEST_SEQUENCES', 'TRAIN_SEQUENCES', 'VALI
 
 
 # --------------------------------------------------------------------------------------------------- variants
-VARIANTS = {
-    'fixed_v0': (),  # fixed constraint noise, starts at speed 0 (no learning at all)
-    'fixed': ('speed_init',),  # fixed noise, initial speed from the learned cue
-    'noise': ('speed_init', 'noise'),  # learned constraint noise
-    'noise_stop': ('speed_init', 'noise', 'stop'),  # + learned stop detector (ZUPT)
-    'fixed_stop': ('speed_init', 'stop'),  # fixed noise + learned stop detector
-    'speed': ('speed', 'noise', 'stop'),  # + the learned speed as a measurement every frame
-}
-
-
-# cue scales chosen on the training sequences 00 01 02 08 09 (mean t_rel): learned lateral sigma = 2 sqrt(predicted)
-# with the vertical one left to the config; stop threshold 0.99 (with zupt_max_speed 0.5); speed sigma x 2 (gated)
-VARIANT_SCALES = {
-    'noise': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5},
-    'noise_stop': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99},
-    'fixed_stop': {'stop_threshold': 0.99},
-    'speed': {'lat': 2.0, 'up': 0.0, 'gamma': 0.5, 'stop_threshold': 0.99, 'speed': 2.0},
-}
-
-
-def make_cues(variant: str, params: dict | None, feats: np.ndarray | None, scales: dict | None = None):
-    """The cue provider of a variant (``None`` for ``fixed_v0``); ``feats`` precomputed -> batch inference.
-    ``scales`` override the variant's :data:`VARIANT_SCALES`."""
-    from vift_ros.inertial.learn import LearnedCues, PrecomputedCues
-
-    use = VARIANTS[variant]
-    if not use:
-        return None
-    if params is None:
-        raise ValueError(f'variant {variant} needs learned cue parameters')
-    learned = LearnedCues(params, use=use, scales={**VARIANT_SCALES.get(variant, {}), **(scales or {})})
-    return PrecomputedCues(learned, feats) if feats is not None else learned
-
-
 def nees_parts(data: SequenceData, out: dict[str, np.ndarray]) -> dict[str, float]:
     """Mean NEES per dof of the rotation block, the translation block (of ``rel_cov``) and the position."""
     gt = data.poses
