@@ -155,7 +155,8 @@ def test_imu_time_offset_realigns_late_imu_stamps(ros, visual_ckpt, stream, offs
     """Real KITTI IMU stamped 0.2 s late: imu_time_offset=-0.2 gives exactly the odometry of the true stamps."""
     late_ns = 200_000_000
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, imu_time_offset=offset, image_qos='reliable',
-                   image_queue_depth=20)  # the 8 images of the run without offset are sent back to back
+                   image_queue_depth=20, max_queue=20)  # the 8 images without offset are sent back to back:
+    # every one is queued, however far inference falls behind (max_queue=5 dropped frames on a loaded CI machine)
     odom = ros.subscribe(Odometry, '/odom')
     sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
     ros.wait_matched(sensors.image)
@@ -370,7 +371,7 @@ def test_default_filter_model_equals_the_offline_engine_with_its_covariances(ros
 
 def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> None:
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2, image_qos='reliable',
-                   image_queue_depth=20)
+                   image_queue_depth=20, max_queue=20)  # images are sent back to back: none may overflow the queue
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
