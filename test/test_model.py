@@ -262,8 +262,42 @@ def test_config_round_trip_and_validation():
     with pytest.raises(ValueError, match=r"unknown VIFTConfig fields: \['heads'\]"):
         VIFTConfig.from_dict({'heads': 4})
     with pytest.raises(ValueError, match='modality must be one of'):
-        VIFTConfig(modality='visual')
+        VIFTConfig(modality='stereo')
     with pytest.raises(ValueError, match=r'embed_dim \(100\) must be even and divisible by nhead \(6\)'):
         VIFTConfig(embed_dim=100)
     with pytest.raises(ValueError, match='window must be a positive int'):
         VIFTConfig(window=0)
+
+
+def test_lite_encoder_scales_channels_and_flops() -> None:
+    """Paper encoder: 15.53 GFLOP per pair (issue 11's 15.5); the lite one keeps the layers with a quarter of the
+    channels on a 64 x 208 input."""
+    from vift_ros.model.vift import encoder_flops
+    paper, lite = VIFTConfig.paper(), VIFTConfig.lite()
+    # conv1 of the paper encoder by hand: 2 * 6 * 64 * 7 * 7 MACs at 128 x 256 outputs.
+    assert encoder_flops(paper) > 2 * 6 * 64 * 49 * 128 * 256
+    assert encoder_flops(paper) == pytest.approx(15.53e9, rel=1e-3)
+    model = VIFT(lite)
+    shapes = {name: tuple(p.shape) for name, p in model.feature_net.named_parameters() if name.endswith('0.weight')}
+    assert shapes['conv1.0.weight'] == (16, 6, 7, 7) and shapes['conv6.0.weight'] == (256, 128, 3, 3)
+    assert conv_output_size(64, 208, 0.25) == (256, 1, 4)
+    assert model.feature_net.visual_head.in_features == 256 * 4
+    assert 100 < encoder_flops(paper) / encoder_flops(lite) < 140
+    latents = model.encode(torch.rand(2, 6, 64, 208) - 0.5, torch.randn(2, 11, 6))
+    assert latents.shape == (2, lite.latent_dim) == (2, 768)
+    with pytest.raises(ValueError, match=r'encoder_width must be in \(0, 1\]'):
+        VIFTConfig(encoder_width=0)
+
+
+def test_visual_modality_has_no_inertial_encoder() -> None:
+    config = VIFTConfig.lite(modality='visual')
+    model = VIFT(config).eval()
+    assert config.latent_dim == config.visual_dim and not config.uses_imu and config.uses_images
+    assert not any(name.startswith('inertial_encoder') for name in model.feature_net.state_dict())
+    pair = torch.rand(1, 6, 64, 208) - 0.5
+    # the IMU is checked for its shape but does not change the latent
+    still = model.encode(pair, torch.zeros(1, 11, 6))
+    moving = model.encode(pair, torch.randn(1, 11, 6))
+    assert torch.equal(still, moving) and still.shape == (1, 512)
+    with pytest.raises(ValueError, match='the visual model needs an image pair'):
+        model.encode(None, torch.zeros(1, 11, 6))

@@ -20,7 +20,7 @@ from vift_ros.inference import preprocess_image, run_streaming
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint
 from vift_ros.train import TrainConfig, build_model, streaming_poses, train
 from vift_ros.train.cli import main as train_main
-from vift_ros.train.data import cache_latents
+from vift_ros.train.data import build_data, cache_latents
 
 TINY = dict(embed_dim=16, num_layers=1, nhead=2, dim_feedforward=32, inertial_dim=16)
 
@@ -218,3 +218,63 @@ def test_latent_data_init_keeps_the_encoder_whose_latents_were_cached(tmp_path, 
     assert saved.metadata['train_config']['data_init']
     for key, value in saved.feature_net.state_dict().items():
         torch.testing.assert_close(value, cached_with[key], msg=key)
+
+
+def test_image_cache_is_the_test_time_preprocessing(gray51_root):
+    from vift_ros.train.data import ImageCache
+    reader = KittiSequence(gray51_root, '06', camera='image_0', frames=(3, 9))
+    cache = ImageCache({'06': reader}, (64, 208))
+    for frame in (3, 8):
+        expected = preprocess_image(reader.load_image(frame - 3), 'mono8', size=(64, 208))
+        assert torch.equal(cache('06', frame), expected)
+    assert torch.equal(cache.clip('06', 4, 7)[1], cache('06', 5))
+
+
+def test_lite_visual_only_end2end_in_chunks_streams_like_the_engine(tmp_path, gray51_root, short_root):
+    """The visual-only ablation of the lite model, trained end to end in runs of consecutive windows with
+    photometric jitter; the validation's batched streaming equals run_streaming on the real frames."""
+    config = TrainConfig(mode='end2end', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                         train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'visual'), window=3,
+                         batch_size=4, chunk=2, epochs=1, img_h=64, img_w=208, encoder_width=0.25, use_imu=False,
+                         augment=True, data_init=True, loss='l1', threads=2, **TINY)
+    result = train(config, progress=False)
+    assert np.isfinite(result.history[0]['train_loss']) and result.history[0]['windows'] % 4 == 0
+    model = load_checkpoint(Path(result.out) / 'best.pt')
+    assert model.config.modality == 'visual' and model.config.encoder_width == 0.25
+    reader = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 14))
+    images = torch.stack([preprocess_image(reader.load_image(i), 'mono8', size=(64, 208)) for i in range(14)])
+    frames = [reader.load_image(i) for i in range(14)]
+    np.testing.assert_allclose(streaming_poses(model, reader.imu, chunk=5, images=images, pairs=4),
+                               run_streaming(model, frames, reader.imu), atol=1e-5)
+    assert_vift_eval_scores(Path(result.out) / 'best.pt', short_root, '06', tmp_path / 'eval')
+
+
+def test_chunked_end2end_batches_hold_the_same_windows(gray51_root):
+    """A run of ``chunk`` consecutive windows encodes each frame pair once and cuts the same windows, images
+    included, as gathering the windows one by one."""
+    from vift_ros.data.windows import unfold_windows
+    from vift_ros.train.loop import WindowModel, dataset_batch
+    config = TrainConfig(mode='end2end', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                         train_sequences=('06',), test_sequences=(), window=3, batch_size=4, chunk=2,
+                         img_h=64, img_w=208, encoder_width=0.25, **TINY)
+    data = build_data(config)
+    model = build_model(config).eval()
+    wrapped = WindowModel(model, 'end2end')
+    first = data.train.chunk_starts(2)[[0, 5]]
+    chunked = dataset_batch(data.train, first, 'end2end', chunk=2)
+    single = dataset_batch(data.train, np.stack([first, first + 1], axis=1).ravel(), 'end2end')
+    assert chunked['images'].shape == (2, 3 + 2, 3, 64, 208)
+    np.testing.assert_array_equal(unfold_windows(chunked['images'][:, 1:], 3).numpy(),
+                                  single['images'][:, 1:].numpy())
+    with torch.no_grad():
+        torch.testing.assert_close(wrapped(chunked), wrapped(single), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(chunked['gt'], single['gt'])
+
+
+def test_cli_lite_and_visual_only_options(capsys):
+    with pytest.raises(SystemExit):
+        train_main(['--mode', 'end2end', '--encoder', 'random', '--lite', '--img-h', '32'])
+    assert '--lite sets the encoder width and image size: drop --img-h' in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_main(['--mode', 'latent', '--encoder', 'random', '--no-imu'])
+    assert 'use_imu=False (the visual-only model) needs mode end2end' in capsys.readouterr().err

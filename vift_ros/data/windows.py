@@ -181,7 +181,8 @@ class WindowDataset(Dataset):
 
     def chunk_batch(self, first: np.ndarray | Sequence[int], chunk: int) -> dict[str, torch.Tensor]:
         """Runs of ``chunk`` consecutive windows (stride 1) starting at windows ``first``, stored once per run:
-        ``imu`` (C, 10(S+chunk-1)+1, 6), ``gt`` (C, S+chunk-1, 6), ``rot`` and ``weight`` (C, chunk).
+        ``imu`` (C, 10(S+chunk-1)+1, 6), ``gt`` (C, S+chunk-1, 6), ``rot`` and ``weight`` (C, chunk), and with an
+        image loader ``images`` (C, S+chunk, 3, H, W).
         :func:`unfold_windows` turns per-run latents / poses back into the ``C * chunk`` windows."""
         if self.stride != 1:
             raise ValueError('chunk_batch needs a dataset with stride 1')
@@ -192,13 +193,20 @@ class WindowDataset(Dataset):
         span = self.latents + chunk - 1
         rows = torch.arange(SAMPLES_PER_FRAME * span + 1)
         steps = torch.arange(span)
-        imu, gt = [], []
+        imu, gt, images = [], [], []
         for k, start in zip(self.seq_index[first], self.starts[first]):
             imu.append(self._imu[k][SAMPLES_PER_FRAME * int(start) + rows])
             gt.append(self._gt[k][int(start) + steps])
+            if self.image_loader is not None:
+                seq = self.sequences[k]
+                images.append(torch.stack([self.image_loader(seq.name, seq.first_frame + int(start) + f)
+                                           for f in range(span + 1)]))
         runs = first[:, None] + np.arange(chunk)[None, :]
-        return {'imu': torch.stack(imu), 'gt': torch.stack(gt), 'rot': torch.from_numpy(self.rotations[runs]),
-                'weight': torch.from_numpy(self.weights[runs])}
+        out = {'imu': torch.stack(imu), 'gt': torch.stack(gt), 'rot': torch.from_numpy(self.rotations[runs]),
+               'weight': torch.from_numpy(self.weights[runs])}
+        if images:
+            out['images'] = torch.stack(images)
+        return out
 
 
 def unfold_windows(values: torch.Tensor, latents: int) -> torch.Tensor:

@@ -80,9 +80,9 @@ def _sequence_inputs(model: torch.nn.Module, images: Any,
     config = model.config
     per_interval = config.imu_len - 1
     rows = np.asarray(imu).shape[0] if np.asarray(imu).ndim == 2 else 0
-    if config.modality == 'visual_inertial':
+    if config.uses_images:
         if images is None:
-            raise ValueError('the visual-inertial model needs images, got None')
+            raise ValueError(f"the {config.modality.replace('_', '-')} model needs images, got None")
         num_frames, getter = _image_getter(images, (config.img_h, config.img_w))
     else:
         if rows < 1 or (rows - 1) % per_interval:

@@ -58,13 +58,21 @@ def preprocess_image(img: np.ndarray, encoding: str = 'rgb8', size: tuple[int, i
     Mono is resized, then replicated to 3 channels (identical to resizing the replicated RGB image); alpha is dropped
     before resizing.
     """
+    return to_model_input(resize_image(img, encoding, size))
+
+
+def resize_image(img: np.ndarray, encoding: str = 'rgb8', size: tuple[int, int] = IMAGE_SIZE) -> torch.Tensor:
+    """The uint8 tensor (3, H, W) that :func:`preprocess_image` scales: RGB (mono replicated) resized as upstream."""
     height, width = size
     pixels = _to_rgb_or_mono(img, encoding)
     resized = np.array(Image.fromarray(pixels).resize((width, height), Image.Resampling.BILINEAR))
     tensor = torch.from_numpy(resized)
-    tensor = tensor.unsqueeze(0).expand(3, -1, -1) if tensor.ndim == 2 else tensor.permute(2, 0, 1)
-    # TF.to_tensor: permute to (C, H, W), contiguous, float32, divide by 255; then VIFT subtracts 0.5.
-    return tensor.contiguous().to(torch.float32).div(255) - 0.5
+    return (tensor.unsqueeze(0).expand(3, -1, -1) if tensor.ndim == 2 else tensor.permute(2, 0, 1)).contiguous()
+
+
+def to_model_input(resized: torch.Tensor) -> torch.Tensor:
+    """uint8 (..., 3, H, W) from :func:`resize_image` -> float32 in [-0.5, 0.5] (``TF.to_tensor`` - 0.5)."""
+    return resized.to(torch.float32).div(255) - 0.5
 
 
 def preprocess_batch(images: Sequence[np.ndarray], encoding: str = 'rgb8',

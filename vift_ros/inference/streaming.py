@@ -111,7 +111,7 @@ class StreamingVIO:
         config = model.config
         self.modality = config.modality
         self.applies_time_offset = False  # the caller shifts IMU stamps (see inference.engines)
-        self.visual = config.modality == 'visual_inertial'
+        self.visual = config.uses_images
         self.image_size = (config.img_h, config.img_w)
         self.imu_len = config.imu_len
         self._latents: deque[torch.Tensor] = deque(maxlen=self.window)

@@ -14,14 +14,16 @@ from typing import Any
 import torch
 from torch import nn
 
-MODALITIES = ('visual_inertial', 'inertial')
+MODALITIES = ('visual_inertial', 'inertial', 'visual')
 POSE_NETS = ('transformer', 'mlp')
 
 
 @dataclass
 class VIFTConfig:
     """Dimensions of a VIFT model. ``window`` is the number of latents (frame pairs) the pose transformer sees;
-    ``pose_net`` ``'mlp'`` is the paper's MLP ablation in place of the pose transformer."""
+    ``pose_net`` ``'mlp'`` is the paper's MLP ablation in place of the pose transformer. ``modality`` ``'visual'``
+    drops the inertial encoder (the visual-only ablation); ``encoder_width`` scales the image encoder's channels
+    (1.0: the paper's encoder, the one the published weights fit)."""
 
     modality: str = 'visual_inertial'
     window: int = 11
@@ -37,6 +39,7 @@ class VIFTConfig:
     imu_len: int = 11
     imu_dropout: float = 0.0
     pose_net: str = 'transformer'
+    encoder_width: float = 1.0
 
     def __post_init__(self) -> None:
         if self.modality not in MODALITIES:
@@ -51,6 +54,8 @@ class VIFTConfig:
         if self.embed_dim % self.nhead or self.embed_dim % 2:
             raise ValueError(f'VIFTConfig.embed_dim ({self.embed_dim}) must be even and divisible by nhead '
                              f'({self.nhead})')
+        if not 0.0 < self.encoder_width <= 1.0:
+            raise ValueError(f'VIFTConfig.encoder_width must be in (0, 1], got {self.encoder_width!r}')
         for name in ('dropout', 'imu_dropout'):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f'VIFTConfig.{name} must be in [0, 1), got {getattr(self, name)!r}')
@@ -65,10 +70,24 @@ class VIFTConfig:
         """Inertial-only variant: the 256-d inertial latent alone feeds the pose transformer (no image encoder)."""
         return cls(**{'modality': 'inertial', **overrides})
 
+    @classmethod
+    def lite(cls, **overrides: Any) -> 'VIFTConfig':
+        """The lite model: the paper's encoders and pose transformer with a quarter of the image encoder's channels
+        and a 64 x 208 input (about KITTI's aspect ratio), 1/120 of the paper encoder's FLOPs per pair."""
+        return cls(**{'encoder_width': 0.25, 'img_h': 64, 'img_w': 208, **overrides})
+
+    @property
+    def uses_images(self) -> bool:
+        return self.modality != 'inertial'
+
+    @property
+    def uses_imu(self) -> bool:
+        return self.modality != 'visual'
+
     @property
     def latent_dim(self) -> int:
-        """Size of one latent: visual_dim + inertial_dim, or inertial_dim for the inertial modality."""
-        return self.inertial_dim + (self.visual_dim if self.modality == 'visual_inertial' else 0)
+        """Size of one latent: [visual | inertial], each present where the modality uses it."""
+        return self.visual_dim * self.uses_images + self.inertial_dim * self.uses_imu
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -106,27 +125,52 @@ IMAGE_LAYERS = (
 )
 
 
-def conv_output_size(height: int, width: int) -> tuple[int, int, int]:
+def image_layers(encoder_width: float = 1.0) -> tuple[tuple[str, int, int, int, int, float], ...]:
+    """``IMAGE_LAYERS`` with every channel count but the 6 input channels scaled by ``encoder_width`` (multiples
+    of 8)."""
+    def scaled(channels: int) -> int:
+        return channels if channels == 6 or encoder_width == 1.0 else max(8, 8 * round(channels * encoder_width / 8))
+    return tuple((name, scaled(c_in), scaled(c_out), k, s, p) for name, c_in, c_out, k, s, p in IMAGE_LAYERS)
+
+
+def conv_output_size(height: int, width: int, encoder_width: float = 1.0) -> tuple[int, int, int]:
     """(C, H, W) of the conv6 feature map for an input of height x width, (1024, 4, 8) for 256 x 512."""
     for _, _, _, kernel, stride, _ in IMAGE_LAYERS:
         pad = (kernel - 1) // 2
         height = (height + 2 * pad - kernel) // stride + 1
         width = (width + 2 * pad - kernel) // stride + 1
-    return IMAGE_LAYERS[-1][2], height, width
+    return image_layers(encoder_width)[-1][2], height, width
+
+
+def encoder_flops(config: 'VIFTConfig') -> int:
+    """Multiply-adds x 2 of encoding one frame pair (image encoder and its head, inertial encoder), as used."""
+    flops, height, width = 0, config.img_h, config.img_w
+    if config.uses_images:
+        for _, c_in, c_out, kernel, stride, _ in image_layers(config.encoder_width):
+            pad = (kernel - 1) // 2
+            height = (height + 2 * pad - kernel) // stride + 1
+            width = (width + 2 * pad - kernel) // stride + 1
+            flops += 2 * c_in * c_out * kernel * kernel * height * width
+        channels, height, width = conv_output_size(config.img_h, config.img_w, config.encoder_width)
+        flops += 2 * channels * height * width * config.visual_dim
+    if config.uses_imu:
+        flops += sum(2 * c_in * c_out * 3 * config.imu_len for c_in, c_out in ((6, 64), (64, 128), (128, 256)))
+        flops += 2 * 256 * config.imu_len * config.inertial_dim
+    return flops
 
 
 class ImageEncoder(nn.Module):
     """VSVIO's visual encoder: 6-channel image pair (frame t RGB, frame t+1 RGB) -> ``visual_dim`` latent."""
 
-    def __init__(self, visual_dim: int = 512, img_h: int = 256, img_w: int = 512) -> None:
+    def __init__(self, visual_dim: int = 512, img_h: int = 256, img_w: int = 512, encoder_width: float = 1.0) -> None:
         super().__init__()
-        for name, c_in, c_out, kernel, stride, dropout in IMAGE_LAYERS:
+        for name, c_in, c_out, kernel, stride, dropout in image_layers(encoder_width):
             self.add_module(name, _conv_block(c_in, c_out, kernel, stride, dropout))
-        channels, height, width = conv_output_size(img_h, img_w)
+        channels, height, width = conv_output_size(img_h, img_w, encoder_width)
         self.visual_head = nn.Linear(channels * height * width, visual_dim)
 
     def encode_image(self, pair: torch.Tensor) -> torch.Tensor:
-        """(B, 6, H, W) -> conv6 feature map (B, 1024, H/64, W/64)."""
+        """(B, 6, H, W) -> conv6 feature map (B, 1024 x encoder_width, H/64, W/64)."""
         for name, *_ in IMAGE_LAYERS:
             pair = getattr(self, name)(pair)
         return pair
@@ -152,15 +196,18 @@ class InertialEncoder(nn.Module):
 
 
 class FeatureNet(ImageEncoder):
-    """VSVIO's ``Feature_net`` (its ``Encoder``): the image encoder's layers plus ``inertial_encoder``."""
+    """VSVIO's ``Feature_net`` (its ``Encoder``): the image encoder's layers plus ``inertial_encoder`` (none for the
+    visual modality)."""
 
     def __init__(self, config: VIFTConfig) -> None:
-        super().__init__(config.visual_dim, config.img_h, config.img_w)
-        self.inertial_encoder = InertialEncoder(config.inertial_dim, config.imu_len, config.imu_dropout)
+        super().__init__(config.visual_dim, config.img_h, config.img_w, config.encoder_width)
+        if config.uses_imu:
+            self.inertial_encoder = InertialEncoder(config.inertial_dim, config.imu_len, config.imu_dropout)
 
     def forward(self, pair: torch.Tensor, imu: torch.Tensor) -> torch.Tensor:
-        """-> (B, visual_dim + inertial_dim) = [visual | inertial]."""
-        return torch.cat([super().forward(pair), self.inertial_encoder(imu)], dim=1)
+        """-> (B, visual_dim + inertial_dim) = [visual | inertial], or (B, visual_dim) without the IMU."""
+        visual = super().forward(pair)
+        return torch.cat([visual, self.inertial_encoder(imu)], dim=1) if hasattr(self, 'inertial_encoder') else visual
 
 
 class InertialFeatureNet(nn.Module):
@@ -241,7 +288,7 @@ class VIFT(nn.Module):
     def __init__(self, config: VIFTConfig | None = None) -> None:
         super().__init__()
         self.config = config or VIFTConfig.paper()
-        visual = self.config.modality == 'visual_inertial'
+        visual = self.config.uses_images
         self.feature_net: FeatureNet | InertialFeatureNet = (FeatureNet if visual else InertialFeatureNet)(self.config)
         self.pose_net = build_pose_net(self.config)
         self.metadata: dict[str, Any] = {}
@@ -252,14 +299,15 @@ class VIFT(nn.Module):
 
     def encode(self, pair: torch.Tensor | None, imu: torch.Tensor) -> torch.Tensor:
         """Latent of frame pairs: pair (B, 6, img_h, img_w) float in [-0.5, 0.5] (frame t RGB, frame t+1 RGB;
-        ignored, may be None, for the inertial modality), imu (B, imu_len, 6) -> (B, latent_dim)."""
+        ignored, may be None, for the inertial modality), imu (B, imu_len, 6) (checked, not used by the visual
+        modality) -> (B, latent_dim)."""
         cfg = self.config
         if imu.ndim != 3 or tuple(imu.shape[1:]) != (cfg.imu_len, 6):
             raise ValueError(f'imu must be (B, {cfg.imu_len}, 6), got {tuple(imu.shape)}')
         if cfg.modality == 'inertial':
             return self.feature_net(None, imu)
         if pair is None:
-            raise ValueError('the visual_inertial model needs an image pair, got None')
+            raise ValueError(f'the {cfg.modality} model needs an image pair, got None')
         if pair.ndim != 4 or tuple(pair.shape[1:]) != (6, cfg.img_h, cfg.img_w):
             raise ValueError(f'pair must be (B, 6, {cfg.img_h}, {cfg.img_w}), got {tuple(pair.shape)}')
         if pair.shape[0] != imu.shape[0]:
@@ -280,7 +328,7 @@ class VIFT(nn.Module):
         batch = imu.shape[0]
         imu_windows = imu.unfold(1, self.config.imu_len, per_interval).transpose(2, 3).flatten(0, 1)
         pairs = None
-        if images is not None and self.config.modality == 'visual_inertial':
+        if images is not None and self.config.uses_images:
             pairs = torch.cat([images[:, :-1], images[:, 1:]], dim=2).flatten(0, 1)
         return self.encode(pairs, imu_windows).reshape(batch, steps, self.latent_dim)
 

@@ -14,7 +14,9 @@ from vift_ros.train.config import MODES, POSE_NETS, SCHEDULERS, SELECT, TEST_SEQ
 PROG = 'vift_train'
 # Defaults that differ from the paper's latent recipe when --mode inertial is chosen (see docs/training.md).
 INERTIAL_DEFAULTS = {'data_init': True}
-IMAGE_ONLY = (('encoder', '--encoder'), ('camera', '--camera'), ('img_h', '--img-h'), ('img_w', '--img-w'))
+IMAGE_ONLY = (('encoder', '--encoder'), ('camera', '--camera'), ('img_h', '--img-h'), ('img_w', '--img-w'),
+              ('encoder_width', '--encoder-width'), ('lite', '--lite'))
+LITE = {'encoder_width': 0.25, 'img_h': 64, 'img_w': 208}  # VIFTConfig.lite()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog='Examples:\n'
                '  vift_train --mode latent --encoder vf_512_if_256_3e-05.model --kitti-root data/kitti_full\n'
                '  vift_train --mode inertial --kitti-root data/kitti --out runs/inertial --window 32 --epochs 30\n'
+               '  vift_train --mode end2end --encoder random --lite --kitti-root rendered --chunk 8 --batch-size 64\n'
                '  torchrun --nproc_per_node 2 -m vift_ros.train.cli --mode inertial ... (DDP; gloo on CPU)\n'
                'Resume an interrupted run with the same arguments plus --resume.',
         formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -51,8 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--epoch-fraction', type=float, default=d.epoch_fraction,
                    help='share of the training windows drawn each epoch (default: %(default)s)')
     p.add_argument('--chunk', type=int, default=d.chunk,
-                   help='inertial: draw runs of this many consecutive windows and encode each latent once per run '
-                        '(same windows, fewer encoder passes; default: %(default)s)')
+                   help='inertial, end2end: draw runs of this many consecutive windows and encode each latent once '
+                        'per run (same windows, fewer encoder passes; default: %(default)s)')
     p.add_argument('--epochs', type=int, default=d.epochs)
     p.add_argument('--batch-size', type=int, default=d.batch_size)
     p.add_argument('--lr', type=float, default=d.lr)
@@ -68,6 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--pose-net', choices=POSE_NETS, default=d.pose_net, help='mlp: the paper\'s MLP baseline')
     for name in ('embed_dim', 'num_layers', 'nhead', 'dim_feedforward', 'inertial_dim', 'img_h', 'img_w'):
         p.add_argument('--' + name.replace('_', '-'), type=int, default=getattr(d, name))
+    p.add_argument('--encoder-width', type=float, default=d.encoder_width,
+                   help='image encoder channel multiplier (default: %(default)s, the paper)')
+    p.add_argument('--lite', action='store_true', help='the lite image encoder (VIFTConfig.lite): '
+                   + ', '.join(f'--{k.replace("_", "-")} {v}' for k, v in LITE.items()))
+    p.add_argument('--imu', action=argparse.BooleanOptionalAction, default=d.use_imu,
+                   help='end2end: --no-imu trains the visual-only ablation (no inertial encoder)')
+    p.add_argument('--augment', action='store_true', help='end2end: photometric jitter per window')
     p.add_argument('--dropout', type=float, default=d.dropout)
     p.add_argument('--data-init', action=argparse.BooleanOptionalAction, default=None,
                    help='standardise the IMU in the first conv\'s initial weights and start the output at the mean '
@@ -82,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     data_init = args.data_init if args.data_init is not None else (args.mode == 'inertial')
+    if args.lite:
+        args.encoder_width, args.img_h, args.img_w = LITE['encoder_width'], LITE['img_h'], LITE['img_w']
     return TrainConfig(
         mode=args.mode, kitti_root=args.kitti_root, out=args.out, train_sequences=tuple(args.train_sequences),
         val_fraction=args.val_fraction, test_sequences=tuple(args.test_sequences), camera=args.camera,
@@ -91,7 +103,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         warmup_epochs=args.warmup_epochs, loss=args.loss, angle_weight=args.angle_weight, pose_net=args.pose_net,
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
         dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
-        dropout=args.dropout, data_init=data_init, encoder=args.encoder, select=args.select, seed=args.seed,
+        encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, dropout=args.dropout, data_init=data_init, encoder=args.encoder, select=args.select, seed=args.seed,
         device=args.device, threads=args.threads)
 
 
@@ -101,6 +113,9 @@ def _ignored(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str |
     if args.mode == 'inertial' and changed:
         verb = 'applies' if len(changed) == 1 else 'apply'
         return f'{", ".join(changed)} {verb} to the image modes (latent, end2end); --mode inertial uses no images'
+    sized = [flag for dest, flag in IMAGE_ONLY[2:5] if getattr(args, dest) != parser.get_default(dest)]
+    if args.lite and sized:
+        return f'--lite sets the encoder width and image size: drop {", ".join(sized)}'
     if args.scheduler != 'restarts' and args.restart_epochs != parser.get_default('restart_epochs'):
         return f'--restart-epochs applies to --scheduler restarts only (got --scheduler {args.scheduler})'
     return None

@@ -31,7 +31,8 @@ class TrainConfig:
     camera: str = 'image_2'
     window: int = 10                    # latents per training window (11 images)
     epoch_fraction: float = 1.0         # share of the training windows drawn (without replacement) each epoch
-    chunk: int = 1                      # inertial: runs of this many consecutive windows share their encoder pass
+    chunk: int = 1                      # inertial/end2end: runs of this many consecutive windows share their encoder
+                                        # pass
     epochs: int = 200
     batch_size: int = 128
     lr: float = 1e-4
@@ -50,6 +51,9 @@ class TrainConfig:
     inertial_dim: int = 256
     img_h: int = 256
     img_w: int = 512
+    encoder_width: float = 1.0          # image encoder channel multiplier (VIFTConfig.lite: 0.25 at 64 x 208)
+    use_imu: bool = True                # False: the visual-only ablation (no inertial encoder)
+    augment: bool = False               # end2end: photometric jitter (gain, bias per channel) per window
     dropout: float = 0.0
     data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
     encoder: str | None = None          # latent / end2end: Visual-Selective-VIO encoder file, a vift_ros
@@ -75,9 +79,13 @@ class TrainConfig:
             raise ValueError(f'TrainConfig.epoch_fraction must be in (0, 1], got {self.epoch_fraction}')
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f'TrainConfig.val_fraction must be in (0, 1), got {self.val_fraction}')
-        if self.chunk > 1 and (self.mode != 'inertial' or self.batch_size % self.chunk):
-            raise ValueError(f'chunk {self.chunk} needs mode inertial and a batch size divisible by it '
+        if self.chunk > 1 and (self.mode == 'latent' or self.batch_size % self.chunk):
+            raise ValueError(f'chunk {self.chunk} needs mode inertial or end2end and a batch size divisible by it '
                              f'(got mode {self.mode!r}, batch {self.batch_size})')
+        if not self.use_imu and self.mode != 'end2end':
+            raise ValueError(f'use_imu=False (the visual-only model) needs mode end2end, got {self.mode!r}')
+        if self.augment and self.mode != 'end2end':
+            raise ValueError(f'augment applies to mode end2end (images are trained on), got {self.mode!r}')
         if not self.train_sequences:
             raise ValueError('TrainConfig.train_sequences is empty')
         overlap = sorted(set(self.train_sequences) & set(self.test_sequences))
@@ -90,7 +98,9 @@ class TrainConfig:
 
     @property
     def modality(self) -> str:
-        return 'inertial' if self.mode == 'inertial' else 'visual_inertial'
+        if self.mode == 'inertial':
+            return 'inertial'
+        return 'visual_inertial' if self.use_imu else 'visual'
 
     def to_dict(self) -> dict[str, Any]:
         values = dataclasses.asdict(self)

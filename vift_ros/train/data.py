@@ -1,6 +1,7 @@
 """Training data of ``vift_train``: sequences, the validation split, latent caching and image loading."""
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -10,7 +11,7 @@ from tqdm import tqdm
 
 from vift_ros.data import KittiSequence
 from vift_ros.data.windows import SequenceArrays, WindowDataset, split_tail
-from vift_ros.inference import preprocess_image
+from vift_ros.inference.preprocess import resize_image, to_model_input
 from vift_ros.model import VIFT
 from vift_ros.model.losses import balancing_weights
 from vift_ros.train.config import TrainConfig
@@ -24,6 +25,7 @@ class TrainData:
     val: WindowDataset
     val_sequences: list[SequenceArrays]
     described: dict
+    images: 'ImageCache | None' = None
 
 
 def open_sequences(config: TrainConfig) -> tuple[list[SequenceArrays], dict[str, KittiSequence]]:
@@ -37,12 +39,46 @@ def open_sequences(config: TrainConfig) -> tuple[list[SequenceArrays], dict[str,
     return [SequenceArrays.from_kitti(r) for r in readers.values()], readers
 
 
-def image_loader(readers: dict[str, KittiSequence], size: tuple[int, int]) -> Callable[[str, int], torch.Tensor]:
-    """``(sequence, frame) -> (3, H, W)`` float tensor preprocessed as upstream at test time."""
-    def load(name: str, frame: int) -> torch.Tensor:
-        image = readers[name].load_image(frame - readers[name].first_frame)
-        return preprocess_image(image, 'mono8' if image.ndim == 2 else 'rgb8', size=size)
-    return load
+class ImageCache:
+    """Every frame of the training sequences decoded once and resized to the model input, kept as uint8.
+
+    ``cache(sequence, frame)`` is the (3, H, W) float tensor :func:`vift_ros.inference.preprocess_image` gives
+    (upstream's test-time preprocessing), bit for bit; 17,000 frames at 64 x 208 take 0.7 GB.
+    """
+
+    def __init__(self, readers: dict[str, KittiSequence], size: tuple[int, int], workers: int = 2) -> None:
+        self.frames: dict[str, torch.Tensor] = {}
+        self.first = {name: reader.first_frame for name, reader in readers.items()}
+        for name, reader in readers.items():
+            def resized(index: int, reader: KittiSequence = reader) -> torch.Tensor:
+                image = reader.load_image(index)
+                return resize_image(image, 'mono8' if image.ndim == 2 else 'rgb8', size)
+            with ThreadPoolExecutor(workers) as pool:  # PNG decoding and PIL resizing release the GIL
+                frames = list(tqdm(pool.map(resized, range(reader.num_frames)), total=reader.num_frames,
+                                   desc=f'images {name}', unit='frame', leave=False))
+            self.frames[name] = torch.stack(frames)
+
+    def __call__(self, name: str, frame: int) -> torch.Tensor:
+        return to_model_input(self.frames[name][frame - self.first[name]])
+
+    def clip(self, name: str, start: int, stop: int) -> torch.Tensor:
+        """Frames ``start .. stop-1`` (T, 3, H, W) as floats."""
+        first = self.first[name]
+        return to_model_input(self.frames[name][start - first:stop - first])
+
+
+def image_loader(readers: dict[str, KittiSequence], size: tuple[int, int]) -> ImageCache:
+    """``(sequence, frame) -> (3, H, W)`` float tensor preprocessed as upstream at test time (cached)."""
+    return ImageCache(readers, size)
+
+
+def jitter(images: torch.Tensor, generator: torch.Generator, gain: float = 0.25, bias: float = 0.08) -> torch.Tensor:
+    """Photometric augmentation of windows (B, T, 3, H, W) in [-0.5, 0.5]: one random gain and bias per channel
+    and window (the same for all its frames), clipped back into range."""
+    shape = (images.shape[0], 1, images.shape[2], 1, 1)
+    scale = 1.0 + gain * (2 * torch.rand(shape, generator=generator) - 1)
+    shift = bias * (2 * torch.rand(shape, generator=generator) - 1)
+    return ((images + 0.5) * scale - 0.5 + shift).clamp_(-0.5, 0.5)
 
 
 @torch.inference_mode()
@@ -98,7 +134,7 @@ def build_data(config: TrainConfig, latent_model: VIFT | None = None,
         'val': {s.name: [s.first_frame, s.first_frame + s.num_frames] for s in tails},
         'train_windows': len(train), 'val_windows': len(val),
     }
-    return TrainData(train, val, list(tails), described)
+    return TrainData(train, val, list(tails), described, images=loader)
 
 
 def part_key(seq: SequenceArrays) -> str:

@@ -35,7 +35,7 @@ from vift_ros.model import VIFT, VIFTConfig, load_model, save_checkpoint
 from vift_ros.model.losses import build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
-from vift_ros.train.data import TrainData, build_data
+from vift_ros.train.data import TrainData, build_data, jitter
 
 STATE_FILE = 'state.pt'
 
@@ -75,7 +75,8 @@ def build_model(config: TrainConfig) -> VIFT:
                   pose_net=config.pose_net)
     if config.mode == 'inertial':
         return VIFT(VIFTConfig.inertial(**kwargs))
-    vconf = VIFTConfig.paper(img_h=config.img_h, img_w=config.img_w, **kwargs)
+    vconf = VIFTConfig.paper(modality=config.modality, img_h=config.img_h, img_w=config.img_w,
+                             encoder_width=config.encoder_width, **kwargs)
     if config.encoder == 'random':
         model = VIFT(vconf)
         model.metadata = {'source': 'random_encoder', 'random': True}
@@ -91,14 +92,15 @@ def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True
     the standardised input: the gyro (about 0.1 rad/s) starts on the same footing as the specific force (about
     10 m/s^2). The last layer's bias starts at the mean relative pose of the training data. Only the initial weights
     change; the network is the same and still takes raw IMU. ``encoder=False`` (latent mode: the encoder is frozen and
-    its latents already cached) leaves the convolution alone and only sets the output bias.
+    its latents already cached) or a model without an inertial encoder (visual only) leaves the convolution alone and
+    only sets the output bias.
     """
     imu = np.concatenate([s.imu for s in sequences])
     mean, std = imu.mean(axis=0), imu.std(axis=0)
     gt_mean = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences]).mean(axis=0)
-    conv = model.feature_net.inertial_encoder.encoder_conv[0]
     with torch.no_grad():
-        if encoder:
+        if encoder and model.config.uses_imu:
+            conv = model.feature_net.inertial_encoder.encoder_conv[0]
             conv.weight /= torch.as_tensor(std, dtype=conv.weight.dtype)[None, :, None]
             conv.bias -= (conv.weight * torch.as_tensor(mean, dtype=conv.weight.dtype)[None, :, None]).sum(dim=(1, 2))
         last = [m for m in model.pose_net.modules() if isinstance(m, nn.Linear)][-1]
@@ -163,10 +165,12 @@ def dataset_batch(dataset: WindowDataset, indices: np.ndarray, mode: str, chunk:
 
 
 @torch.no_grad()
-def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chunk: int = 512) -> np.ndarray:
-    """Relative poses (N-1, 6) of an inertial model over a whole sequence in the node's streaming protocol, batched.
+def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chunk: int = 512,
+                    images: torch.Tensor | None = None, pairs: int = 64) -> np.ndarray:
+    """Relative poses (N-1, 6) of a model over a whole sequence in the node's streaming protocol, batched.
 
-    ``imu`` has ``imu_len - 1`` rows per frame interval. All latents are encoded in one pass, then
+    ``imu`` has ``imu_len - 1`` rows per frame interval; ``images`` (N, 3, H, W) preprocessed, for models that use
+    them. The latents are encoded ``pairs`` frame pairs at a time, then
     :func:`vift_ros.inference.streaming.rolling_poses` runs ``chunk`` windows at a time: the numbers of
     :func:`vift_ros.inference.run_streaming` (a test checks it), on the model's device, leaving its train/eval mode.
     """
@@ -174,7 +178,12 @@ def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chu
     model.eval()
     device = next(model.parameters()).device
     rows = torch.as_tensor(np.asarray(imu, dtype=np.float32), device=device)
-    latents = model.encode_sequence(None, rows[None])[0]
+    per_interval = model.config.imu_len - 1
+    steps = (rows.shape[0] - 1) // per_interval
+    latents = torch.cat([
+        model.encode_sequence(None if images is None else images[None, start:stop + 1].to(device),
+                              rows[None, per_interval * start:per_interval * stop + 1])[0]
+        for start, stop in ((s, min(s + pairs, steps)) for s in range(0, steps, pairs))])
     poses = rolling_poses(model, latents, int(window or model.config.window), chunk=chunk)
     model.train(was_training)
     return poses.double().cpu().numpy()
@@ -193,10 +202,12 @@ def validate(model: VIFT, wrapped: WindowModel, data: TrainData, loss_fn: nn.Mod
             total += float(loss_fn(wrapped(batch), batch['gt'])) * len(indices)
             count += len(indices)
     result = {'val_loss': total / count}
-    if config.mode == 'inertial':
+    if config.mode in ('inertial', 'end2end'):
         t_rel, r_rel, speed = [], [], []
         for seq in data.val_sequences:
-            est = streaming_poses(model, seq.imu)
+            images = None if data.images is None else data.images.clip(seq.name, seq.first_frame,
+                                                                         seq.first_frame + seq.num_frames)
+            est = streaming_poses(model, seq.imu, images=images)
             gt_rel = matrix_to_pose6(relative_poses(seq.poses))
             speed.append(abs(np.linalg.norm(est[:, 3:], axis=1).sum() / np.linalg.norm(gt_rel[:, 3:], axis=1).sum()
                              - 1.0))
@@ -324,11 +335,15 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
         batches = [indices[b:b + runs] for b in range(0, len(indices), runs)]
         batches = [b for b in batches if len(b) == runs or len(batches) == 1]
         tic, total, seen = time.time(), 0.0, 0
+        augment = torch.Generator().manual_seed(config.seed * 100_003 + epoch)
         bar = tqdm(batches, desc=f'epoch {epoch + 1}/{config.epochs}', unit='batch', disable=not progress or rank,
                    leave=False)
         for chunk in bar:
             shard = chunk[rank::world]  # every rank takes its share of the same global batch
-            batch = to_device(dataset_batch(data.train, shard, config.mode, config.chunk), device)
+            batch = dataset_batch(data.train, shard, config.mode, config.chunk)
+            if config.augment:
+                batch['images'] = jitter(batch['images'], augment)
+            batch = to_device(batch, device)
             loss = loss_fn(wrapped(batch), batch['gt'], batch['weight'] if balanced else None)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
