@@ -272,7 +272,7 @@ def test_malformed_checkpoints_are_named(tmp_path):
     good = torch.load(save_checkpoint(tmp_path / 'good.pt', model), weights_only=True)
     cases = {
         'no_marker': ({'state_dict': good['state_dict']}, "not a vift_ros checkpoint .*use load_official"),
-        'future': ({**good, 'version': 99}, 'format version 99; this vift_ros reads versions 1..1'),
+        'future': ({**good, 'version': 99}, 'format version 99; this vift_ros reads versions 1..2'),
         'no_config': ({k: v for k, v in good.items() if k != 'config'}, "'config' is missing or not a dict"),
         'bad_config': ({**good, 'config': {**good['config'], 'nhead': 0}}, "invalid 'config'.*nhead"),
         'missing_key': ({**good, 'state_dict': {k: v for k, v in good['state_dict'].items()
@@ -339,3 +339,29 @@ def test_inertial_config_takes_only_the_inertial_encoder_from_the_vsvio_file(sha
     assert model.latent_dim == 256 and torch.equal(model.feature_net.inertial_encoder.proj.bias, torch.arange(256.0))
     assert {key.split('.')[0] for key in model.state_dict()} == {'feature_net', 'pose_net'}
     assert not any('conv1' in key for key in model.state_dict())
+
+
+@pytest.mark.parametrize('storage', ['fp16', 'int8'])
+def test_compact_storage_restores_fp32_weights(tmp_path, storage):
+    model = VIFT(VIFTConfig.lite(window=4)).eval()
+    full = save_checkpoint(tmp_path / 'full.pt', model)
+    small = save_checkpoint(tmp_path / f'{storage}.pt', model, storage=storage)
+    loaded = load_checkpoint(small)
+    assert small.stat().st_size < full.stat().st_size * (0.55 if storage == 'fp16' else 0.3)
+    assert loaded.metadata['storage'] == storage
+    for key, value in model.state_dict().items():
+        got = loaded.state_dict()[key]
+        assert got.dtype == value.dtype
+        if value.is_floating_point():  # fp16: 2^-11 relative; int8: half a step of the row's max-abs / 127
+            tol = value.abs().max() / 254 + 1e-7 if storage == 'int8' else value.abs().max() * 2 ** -10 + 1e-7
+            assert (got - value).abs().max() <= tol, key
+
+
+def test_int8_scales_that_do_not_fit_are_refused(tmp_path):
+    path = save_checkpoint(tmp_path / 'q.pt', VIFT(VIFTConfig.lite(window=4)), storage='int8')
+    raw = torch.load(path, weights_only=True)
+    key = next(iter(raw['scales']))
+    raw['scales'][key] = raw['scales'][key][:-1]
+    torch.save(raw, tmp_path / 'bad.pt')
+    with pytest.raises(CheckpointError, match=f'the int8 weight {key} and its scales do not fit'):
+        load_checkpoint(tmp_path / 'bad.pt')

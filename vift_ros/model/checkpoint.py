@@ -22,7 +22,8 @@ from vift_ros.io import atomic_write
 from vift_ros.model.vift import VIFT, VIFTConfig, build_pose_net
 
 FORMAT = 'vift_ros.checkpoint'
-VERSION = 1
+VERSION = 2  # 2 adds 'scales' (int8 storage); files without quantized weights are written as version 1
+STORAGES = ('fp32', 'fp16', 'int8')
 ENCODER_PREFIX = 'Feature_net.'
 POSE_PREFIX = 'net.'
 MAX_LISTED = 20
@@ -33,12 +34,14 @@ class CheckpointError(Exception):
     """A weight file is missing, unreadable, unsafe to unpickle, or does not fit the model."""
 
 
-PACKAGED = {'default': 'default.pt', 'vift-inertial': 'vift_inertial.pt'}  # load_model names -> vift_ros/models/
+PACKAGED = {'default': 'default.pt', 'vift-inertial': 'vift_inertial.pt',  # load_model names -> vift_ros/models/
+            'vio-rendered': 'vio_rendered.pt'}
 
 
 def default_model_path(name: str = 'default') -> Path:
-    """A packaged checkpoint: ``'default'`` (the inertial filter, ``vift_ros/models/default.pt``) or
-    ``'vift-inertial'`` (VIFT's inertial branch, ``vift_inertial.pt``)."""
+    """A packaged checkpoint: ``'default'`` (the inertial filter, ``vift_ros/models/default.pt``),
+    ``'vift-inertial'`` (VIFT's inertial branch, ``vift_inertial.pt``) or ``'vio-rendered'`` (the lite VIO trained
+    on rendered KITTI, ``vio_rendered.pt``)."""
     if name not in PACKAGED:
         raise ValueError(f'no packaged model {name!r}; one of {", ".join(PACKAGED)}')
     return Path(__file__).resolve().parents[1] / 'models' / PACKAGED[name]
@@ -216,17 +219,59 @@ def _plain(value: Any, where: str) -> Any:
                     'bools, None, tensors, lists and dicts')
 
 
-def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str, Any] | None = None) -> Path:
-    """Write ``model`` (config, weights, ``model.metadata`` updated by ``metadata``) to one file, atomically."""
+def _stored(state: Mapping[str, torch.Tensor], storage: str) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """The state dict as stored: floats as fp16 (``fp16``, ``int8``); with ``int8`` every 2-d weight of more than
+    65536 entries is int8 with one fp32 scale per output row (symmetric, max-abs), returned in ``scales``."""
+    if storage not in STORAGES:
+        raise ValueError(f'storage must be one of {STORAGES}, got {storage!r}')
+    stored, scales = {}, {}
+    for key, value in state.items():
+        value = value.detach().cpu()
+        if storage != 'fp32' and value.is_floating_point():
+            if storage == 'int8' and value.ndim == 2 and value.numel() > 65536:
+                scale = value.abs().amax(dim=1).clamp_min(1e-12) / 127.0
+                stored[key] = torch.round(value / scale[:, None]).to(torch.int8)
+                scales[key] = scale.float()
+                continue
+            value = value.half()
+        stored[key] = value
+    return stored, scales
+
+
+def _restored(state: Mapping[str, Any], scales: Mapping[str, Any], path: str | os.PathLike) -> dict[str, Any]:
+    """Undo :func:`_stored`'s int8 quantisation (the other dtypes are cast when the weights are loaded)."""
+    unknown = sorted(set(scales) - set(state))
+    if unknown:
+        raise CheckpointError(f"{path}: 'scales' names weights the state dict lacks: {unknown[:MAX_LISTED]}")
+    restored = dict(state)
+    for key, scale in scales.items():
+        weight = state[key]
+        if not (torch.is_tensor(weight) and torch.is_tensor(scale) and weight.ndim == 2
+                and scale.shape == (weight.shape[0],)):
+            raise CheckpointError(f'{path}: the int8 weight {key} and its scales do not fit each other')
+        restored[key] = weight.float() * scale.float()[:, None]
+    return restored
+
+
+def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str, Any] | None = None,
+                    storage: str = 'fp32') -> Path:
+    """Write ``model`` (config, weights, ``model.metadata`` updated by ``metadata``) to one file, atomically.
+
+    ``storage`` ``fp16`` halves the file, ``int8`` stores the large matrices (the pose transformer) as int8 with
+    per-row scales and the rest as fp16 (about a quarter); loading restores fp32 weights either way."""
     path = Path(path)
+    state, scales = _stored(model.state_dict(), storage)
+    compact = {'storage': storage} if storage != 'fp32' else {}
     payload = {
         'format': FORMAT,
-        'version': VERSION,
+        'version': VERSION if scales else 1,
         'engine': 'vift',
         'config': model.config.to_dict(),
-        'state_dict': {key: value.detach().cpu() for key, value in model.state_dict().items()},
-        'metadata': _plain({**model.metadata, **(metadata or {})}, 'metadata'),
+        'state_dict': state,
+        'metadata': _plain({**model.metadata, **(metadata or {}), **compact}, 'metadata'),
     }
+    if scales:
+        payload['scales'] = scales
     with atomic_write(path) as stream:
         torch.save(payload, stream)
     return path
@@ -256,8 +301,11 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu')
         config = VIFTConfig.from_dict(dict(raw['config']))
     except (TypeError, ValueError) as error:
         raise CheckpointError(f"{path}: invalid 'config': {error}") from error
+    scales = raw.get('scales', {})
+    if not isinstance(scales, Mapping):
+        raise CheckpointError(f"{path}: 'scales' is not a dict (got {type(scales).__name__})")
     model = _unmaterialised(config)
-    _check_and_load(model, raw['state_dict'], '', f'checkpoint {path}')
+    _check_and_load(model, _restored(raw['state_dict'], scales, path), '', f'checkpoint {path}')
     model.metadata = {**raw['metadata'], 'checkpoint': str(path)}
     return model.to(device).eval()
 
