@@ -10,6 +10,10 @@ setup: $(STAMP)
 
 $(STAMP): requirements-venv.txt requirements-pip.txt setup.py setup.cfg
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+	@# vift_render_kitti renders headless with EGL + Mesa llvmpipe: install them where missing (Debian/Ubuntu, as root)
+	@ldconfig -p 2>/dev/null | grep -q libEGL_mesa.so.0 || ! command -v apt-get >/dev/null || \
+		{ apt-get update -qq && apt-get install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1 \
+			libgl1-mesa-dri; } || echo 'warning: could not install libegl1/libgl1-mesa-dri (vift_render_kitti)'
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements-venv.txt
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .

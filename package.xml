@@ -6,8 +6,9 @@
   <description>
     VIFT (Causal Transformer for Fusion and Pose Estimation in Deep Visual Inertial Odometry) as a ROS 2 odometry node,
     with KITTI to rosbag2 conversion, replay, record, training and evaluation tools.
-    PyTorch (torch==2.13.0), rosbags and evo are required at run time; they have no rosdep keys and are installed
-    with pip from requirements-pip.txt into a venv created with --system-site-packages (see README, "Install").
+    PyTorch (torch==2.13.0), rosbags, evo and moderngl (vift_render_kitti) are required at run time; they have no
+    rosdep keys and are installed with pip from requirements-pip.txt into a venv created with --system-site-packages
+    (see README, "Install").
   </description>
   <maintainer email="vift_ros@example.com">vift_ros maintainers</maintainer>
   <license>MIT</license>
