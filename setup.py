@@ -9,7 +9,8 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
-    package_data={PACKAGE: ['models/*.pt', 'models/*.md']},
+    package_data={PACKAGE: ['models/*.pt', 'models/*.md', 'data/calib/README.md', 'data/calib/SHA256SUMS',
+                            'data/calib/*/calib.txt']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
@@ -31,6 +32,7 @@ setup(
             'vift_kitti_to_bag = vift_ros.bag.cli:main',
             'vift_train = vift_ros.train.cli:main',
             'vift_import_official = vift_ros.model.cli:main',
+            'vift_render_kitti = vift_ros.render.cli:main',
         ],
     },
 )

@@ -72,12 +72,15 @@ def test_colcon_install_tree_has_the_ament_layout(colcon_install) -> None:
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'vift_ros').is_file()
     for name in ('package.xml', 'launch/vift.launch.py', 'config/vift.yaml'):
         assert (prefix / 'share' / 'vift_ros' / name).is_file(), name
-    for exe in ('vift_node', 'vift_replay', 'vift_record', 'vift_eval', 'vift_kitti_to_bag'):
+    for exe in ('vift_node', 'vift_replay', 'vift_record', 'vift_eval', 'vift_kitti_to_bag', 'vift_render_kitti'):
         path = prefix / 'lib' / 'vift_ros' / exe
         assert path.is_file() and os.access(path, os.X_OK), path
     installed = _installed_site(colcon_install) / 'vift_ros' / 'models'
     assert (installed / 'default.pt').read_bytes() == default_model_path().read_bytes()
     assert (installed / 'README.md').is_file()
+    calib = _installed_site(colcon_install) / 'vift_ros' / 'data' / 'calib'  # vift_render_kitti's calibrations
+    assert sorted(p.parent.name for p in calib.glob('*/calib.txt')) == [f'{s:02d}' for s in range(11)]
+    assert (calib / 'README.md').is_file() and (calib / 'SHA256SUMS').is_file()
 
 
 def test_ros2_run_finds_and_starts_the_node(colcon_install, ros_domain, tmp_path) -> None:
