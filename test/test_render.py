@@ -81,13 +81,18 @@ def test_frames_keep_the_real_rows_and_scale_the_intrinsics(rendered, kitti_root
         np.testing.assert_allclose(scaled[key], native[key] * factors, rtol=1e-11)
 
 
-def test_whole_sequence_copies_times_poses_imu_and_calib_byte_for_byte(kitti_root, tmp_path) -> None:
+def test_whole_sequence_copies_the_inputs_and_a_selection_renders_its_frames(kitti_root, tmp_path) -> None:
     out = tmp_path / 'whole'
     render_kitti(kitti_root, [SEQUENCE], out, size=(64, 20))
     assert (out / 'imus/04.mat').read_bytes() == (kitti_root / 'imus/04.mat').read_bytes()
     assert (out / 'poses/04.txt').read_text() == (kitti_root / 'poses/04.txt').read_text()
     assert (out / 'sequences/04/times.txt').read_text() == (kitti_root / 'sequences/04/times.txt').read_text()
     assert len(list((out / 'sequences/04/image_2').iterdir())) == 271
+    part = tmp_path / 'part'
+    render_kitti(kitti_root, [SEQUENCE], part, frames=FRAMES, size=(64, 20))  # the same world: the same pixels
+    for k in range(FRAMES[1] - FRAMES[0]):
+        assert (part / f'sequences/04/image_2/{k:06d}.png').read_bytes() == \
+            (out / f'sequences/04/image_2/{FRAMES[0] + k:06d}.png').read_bytes()
     native = tmp_path / 'native'
     render_kitti(kitti_root, [SEQUENCE], native, frames=(0, 1))
     assert (native / 'sequences/04/calib.txt').read_bytes() == shipped_calib(SEQUENCE).read_bytes()
