@@ -170,6 +170,17 @@ def test_nothing_stands_on_the_path_of_the_looping_sequence_00(kitti_root) -> No
     assert distance.min() >= clearance - 1e-3, distance.min()
 
 
+def test_the_other_pass_of_a_loop_that_does_not_close_in_height_is_left_out(kitti_root) -> None:
+    """09 ends 3.2 m below where it started (ground truth): near its end the first frames' ground is not drawn, near
+    its start the last frames', never the ground around the camera itself."""
+    poses = read_poses(kitti_root / 'poses/09.txt')
+    world = generate_world(poses, seed=(0, 9))
+    path = road_path(poses)
+    own = np.searchsorted(world.chunk_ids, np.floor((path.frame_s - path.s[0]) / 40.0))
+    assert world.hidden[1582, own[0]] and world.hidden[0, own[-1]] and not world.hidden[800].any()
+    assert not world.hidden[np.arange(len(poses)), own].any()
+
+
 def test_kitti_to_bag_converts_a_rendered_root(rendered, tmp_path) -> None:
     bag = tmp_path / 'bag'
     assert bag_cli.main(['--kitti-root', str(rendered), '--sequence', SEQUENCE, '--out', str(bag), '--quiet']) == 0

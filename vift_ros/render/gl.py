@@ -16,9 +16,12 @@ NEAR = 0.25     # m
 FAR = 500.0     # m
 CULL = 400.0    # m: chunks whose bounding sphere starts farther than this are not drawn
 
-# Within a chunk: what usually hides the most first (depth test rejects the rest before shading).
+# Within a chunk: what usually hides the most first (depth test rejects the rest before shading); the terrain is
+# drawn after all chunks.
 DRAW_ORDER = (Material.ROAD, Material.SIDEWALK, Material.KERB, Material.CAR, Material.GLASS, Material.PLAIN,
-              Material.TRUNK, Material.CROWN, Material.FACADE, Material.ROOF, Material.TERRAIN, Material.MARKER)
+              Material.TRUNK, Material.CROWN, Material.FACADE, Material.ROOF, Material.MARKER)
+# What World.hidden leaves in a chunk: what reaches into the ground (the ground and what stands on it go).
+KEPT = (Material.TRUNK, Material.CROWN, Material.FACADE, Material.ROOF)
 _MATERIALS = '\n'.join(f'#define M_{m.name} {int(m)}' for m in Material)
 
 VERTEX_SHADER = '''
@@ -144,7 +147,11 @@ void main() {{
     colour += sun_col * pow(max(dot(reflect(-sun_dir, n), view), 0.0), 24.0) * shine;
 #endif
     colour = mix(sky_horizon, colour, exp(-length(v_pos - cam_pos) * fog_density));
-    frag = vec4(clamp(colour * gain, 0.0, 1.0).bgr, 1.0);
+#if MAT == M_ROAD || MAT == M_KERB || MAT == M_SIDEWALK
+    frag = vec4(clamp(colour * gain, 0.0, 1.0).bgr, 1.0);  // alpha 1: the terrain, drawn last, keeps off
+#else
+    frag = vec4(clamp(colour * gain, 0.0, 1.0).bgr, 0.0);
+#endif
 #endif
 }}
 '''
@@ -273,8 +280,9 @@ class Renderer:
         chunks = np.flatnonzero(inside)
         return chunks[np.argsort(distance[chunks], kind='stable')]
 
-    def render(self, T_world_cam0: np.ndarray) -> None:
-        """Draw the frame of camera-0 pose ``T_world_cam0`` (4, 4) into the framebuffer."""
+    def render(self, T_world_cam0: np.ndarray, hidden: np.ndarray | None = None) -> None:
+        """Draw the frame of camera-0 pose ``T_world_cam0`` (4, 4) into the framebuffer; of the chunks where
+        ``hidden`` (K,) is true (``World.hidden`` of the pose) only the KEPT materials."""
         view = view_matrix(T_world_cam0, self.t, self.world.origin)
         mvp = self.projection @ view
         camera = -view[:3, :3].T @ view[:3, 3]
@@ -282,21 +290,33 @@ class Renderer:
         self.ctx.viewport = (0, 0, self.width, self.height)
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.depth_func = '<='
-        self.fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self.texture.use(0)
         matrix = mvp.T.astype('f4').tobytes()
         for program in self.programs:
             program['mvp'].write(matrix)
             if 'cam_pos' in program:
                 program['cam_pos'].value = tuple(camera)
-        for chunk in self.visible_chunks(view):
-            for material in DRAW_ORDER:
-                first, count = self.world.ranges[chunk, material]
-                if count:
-                    self.vaos[material].render(self.ctx.TRIANGLES, vertices=int(count), first=int(first))
+        chunks = self.visible_chunks(view)
+        shown = [c for c in chunks if hidden is None or not hidden[c]]
+        for chunk in chunks:
+            for material in DRAW_ORDER if chunk in shown else KEPT:
+                self._draw(chunk, material)
+        # The terrain last, never over road, kerb or sidewalk pixels (alpha 1): another pass's terrain may lie
+        # above a road between its vertices; it still hides what objects have below the ground.
+        self.ctx.enable(self.ctx.BLEND)
+        self.ctx.blend_func = self.ctx.ONE_MINUS_DST_ALPHA, self.ctx.DST_ALPHA
+        for chunk in shown:
+            self._draw(chunk, Material.TERRAIN)
+        self.ctx.disable(self.ctx.BLEND)
         ray = view[:3, :3].T @ np.linalg.inv(self.K)
         self.sky['ray'].write(ray.T.astype('f4').tobytes())
         self.sky_vao.render(self.ctx.TRIANGLES)
+
+    def _draw(self, chunk: int, material: Material) -> None:
+        first, count = self.world.ranges[chunk, material]
+        if count:
+            self.vaos[material].render(self.ctx.TRIANGLES, vertices=int(count), first=int(first))
 
     def read_into(self, out: np.ndarray) -> None:
         """Copy the framebuffer into ``out`` (height, width, 3) uint8 BGR, C-contiguous (top row first)."""

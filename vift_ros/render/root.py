@@ -194,7 +194,7 @@ def _render_sequence(ctx: moderngl.Context, item: _Input, root: Path, seed: int,
                 slot = k % ring
                 if pending[slot] is not None:
                     pending[slot].result()
-                renderer.render(item.seq.poses[frame])
+                renderer.render(item.seq.poses[frame], world.hidden[frame])
                 renderer.read_into(buffers[slot])
                 pending[slot] = pool.submit(_write_png, folder / 'image_2' / f'{k:06d}.png', buffers[slot])
                 bar.update(1)

@@ -30,6 +30,8 @@ RIBBON_STEP = 2.0      # m between rows of road, kerb and sidewalk quads
 TERRAIN_STEP = 6.0     # m between rows of terrain quads
 CEILING_RADIUS = 60.0  # m: roads that bound the terrain height (_Street._terrain_ceiling)
 CEILING_SLOPE = 0.1    # terrain rises at most this much per metre away from any road
+CONFLICT_HEIGHT = 0.5  # m: overlapping passes further apart in height hide each other's ground (hidden_ribbons)
+WINDOW = (-40.0, 120.0)  # m of path around a pose (arc length) whose ground is always drawn
 PASS_LIFT = 0.02       # m, road lift per earlier pass over the same place (no z-fighting on loops)
 FLOATS = 14            # pos 3, normal 3, colour 4 (rgb + parameter), attr 4 (material, a, b, id)
 TEXTURE_SIZE = 512
@@ -60,12 +62,14 @@ class Style:
 
 @dataclass(frozen=True)
 class RoadPath:
-    """The road centre line: arc length ``s`` (M,), points, unit tangent / right / up (M, 3), in world metres."""
+    """The road centre line: arc length ``s`` (M,), points, unit tangent / right / up (M, 3), in world metres;
+    ``frame_s`` (N,) the arc length of each pose."""
     s: np.ndarray
     points: np.ndarray
     tangent: np.ndarray
     right: np.ndarray
     up: np.ndarray
+    frame_s: np.ndarray
 
 
 @dataclass
@@ -73,7 +77,8 @@ class World:
     """Triangles sorted by chunk and material: ``vertices`` (V, FLOATS) float32 in metres relative to ``origin``
     (world frame); ``ranges`` (K, len(Material), 2) = (first vertex, count) per chunk and material; ``spheres``
     (K, 4) = chunk bounding spheres (centre relative to origin, radius); ``up`` / ``e1`` / ``e2`` the vertical and
-    two horizontal unit axes; ``half_width`` the road's."""
+    two horizontal unit axes; ``half_width`` the road's; ``chunk_ids`` (K,) the chunks' numbers along the path;
+    ``hidden`` (N, K) per pose, the chunks whose ground is not drawn (``_Street.hidden_ribbons``), or None."""
     vertices: np.ndarray
     ranges: np.ndarray
     spheres: np.ndarray
@@ -83,6 +88,8 @@ class World:
     e2: np.ndarray
     style: Style
     half_width: float
+    chunk_ids: np.ndarray
+    hidden: np.ndarray | None = None
 
 
 @dataclass
@@ -151,7 +158,7 @@ class MeshBuilder:
             centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
             spheres[k] = (*centre, np.sqrt(((pts - centre) ** 2).sum(axis=1).max()))
         return World(verts.astype(np.float32), np.stack([first, counts], axis=-1), spheres, origin, up, e1, e2,
-                     style, half_width)
+                     style, half_width, chunks)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -162,9 +169,10 @@ def road_path(poses: np.ndarray, step: float = STEP, extend: float = EXTEND) -> 
     """Road centre line of camera-0 poses (N, 4, 4): camera centre + 1.65 m along the camera's down axis, resampled
     by arc length (standstill frames add nothing), lightly smoothed, extended ``extend`` m straight at both ends."""
     centres = poses[:, :3, 3] + CAMERA_HEIGHT * poses[:, :3, 1]
-    moved = np.concatenate([[True], np.linalg.norm(np.diff(centres, axis=0), axis=1) > 1e-6])
-    centres, down = centres[moved], poses[moved, :3, 1]
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    frame_s = np.concatenate([[0.0], np.cumsum(np.where(steps > 1e-6, steps, 0.0))])
+    moved = np.concatenate([[True], steps > 1e-6])
+    centres, down, arc = centres[moved], poses[moved, :3, 1], frame_s[moved]
     length = arc[-1]
     if length < step:  # (almost) no motion: a straight road along the first camera's forward axis
         forward = poses[0, :3, 2] - (poses[0, :3, 2] @ poses[0, :3, 1]) * poses[0, :3, 1]
@@ -188,7 +196,7 @@ def road_path(poses: np.ndarray, step: float = STEP, extend: float = EXTEND) -> 
     dn = np.concatenate([np.repeat(dn[:1], count, 0), dn, np.repeat(dn[-1:], count, 0)])
     right = _unit(np.cross(dn, tangent))
     up = np.cross(right, tangent)
-    return RoadPath(s, pts, tangent, right, up)
+    return RoadPath(s, pts, tangent, right, up, frame_s)
 
 
 def _noise_texture(rng: np.random.Generator) -> np.ndarray:
@@ -352,6 +360,29 @@ class _Street:
             ground -= np.maximum(ground @ self.up - ceiling, 0.0)[..., None] * self.up
             normals = np.repeat(p.up[coarse, None], len(u), axis=1)
             self._grid(coarse, ground, normals, Material.TERRAIN, u, np.ones((len(coarse) - 1, len(u) - 1), bool))
+
+    def hidden_ribbons(self, chunk_ids: np.ndarray) -> np.ndarray:
+        """(N, K) per pose, the chunks whose ground (road, kerbs, sidewalks, terrain) and what stands on it (cars,
+        poles) would float above or sink below the road around the camera: where two passes' road corridors overlap
+        more than CONFLICT_HEIGHT apart in height (the ground truth does not close every loop in height: 3.2 m on
+        09), the pass away from the camera (chunks not within WINDOW of the pose's arc length) is left out.
+        Buildings and trees reach SINK into the ground and stay."""
+        p, hw, sw = self.path, self.layout.half_width, self.layout.sidewalk
+        height = p.points @ self.up + self.lift
+        i, j = self.kd.query_pairs(hw + sw + 1.0, output_type='ndarray').T
+        clash = (np.abs(p.s[i] - p.s[j]) > 60.0) & (np.abs(height[i] - height[j]) > CONFLICT_HEIGHT)
+        index = {raw: k for k, raw in enumerate(chunk_ids)}
+        conflict = np.zeros((len(chunk_ids), len(chunk_ids)), bool)
+        for a, b in {(int(self.chunk[x]), int(self.chunk[y])) for x, y in zip(i[clash], j[clash])}:
+            if a in index and b in index:
+                conflict[index[a], index[b]] = conflict[index[b], index[a]] = True
+        first = np.searchsorted(chunk_ids, np.floor((p.frame_s + WINDOW[0] - p.s[0]) / CHUNK))
+        last = np.searchsorted(chunk_ids, np.floor((p.frame_s + WINDOW[1] - p.s[0]) / CHUNK), side='right')
+        hidden = np.zeros((len(p.frame_s), len(chunk_ids)), bool)
+        for n, (a, b) in enumerate(zip(first, last)):
+            hidden[n] = conflict[a:b].any(axis=0)
+            hidden[n, a:b] = False
+        return hidden
 
     # --- objects -------------------------------------------------------------------------------------------------
     def _frame(self, s: float) -> int:
@@ -546,7 +577,9 @@ def generate_world(poses: np.ndarray, seed: int | tuple[int, ...]) -> World:
     street.ribbons()
     street.populate()
     origin = np.round(path.points.mean(axis=0))
-    return street.mesh.build(origin, up, e1, e2, style, street.layout.half_width)
+    world = street.mesh.build(origin, up, e1, e2, style, street.layout.half_width)
+    world.hidden = street.hidden_ribbons(world.chunk_ids)
+    return world
 
 
 def marker_world(positions: np.ndarray, sizes: np.ndarray, right: np.ndarray, down: np.ndarray,
@@ -564,4 +597,4 @@ def marker_world(positions: np.ndarray, sizes: np.ndarray, right: np.ndarray, do
         quad = np.array([position - h - v, position + h - v, position + h + v, position - h + v])
         mesh.add(quad[[0, 1, 2, 0, 2, 3]].reshape(2, 3, 3), np.broadcast_to(normal, (2, 3, 3)), np.ones(4),
                  np.array([Material.MARKER, 0, 0, 0], float), np.zeros(2))
-    return mesh.build(np.round(np.atleast_2d(positions)[0]), up, e1, e2, make_style(rng, up, e1, e2), half_width=4.0)
+    return mesh.build(np.round(np.atleast_2d(positions)[0]), up, e1, e2, make_style(rng, up, e1, e2), 4.0)
