@@ -1,10 +1,11 @@
-# vift_ros: `make demo` runs the default pipeline, `make test` runs the test suite. Both set up .venv first.
+# vift_ros: `make demo` runs the default pipeline, `make demo-vio` the VIO on rendered images, `make test` runs the
+# test suite. All set up .venv first.
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test demo bench clean
+.PHONY: setup test demo demo-vio bench clean
 
 setup: $(STAMP)
 
@@ -24,6 +25,9 @@ test: setup
 
 demo: setup
 	$(PY) -m vift_ros.demo
+
+demo-vio: setup
+	$(PY) -m vift_ros.demo --vio
 
 bench: setup
 	$(PY) bench/bench_kitti_to_bag.py

@@ -5,6 +5,10 @@ KITTI 05 (IMU + ground truth; the repository has no images for it) -> ``vift_kit
 ``imu_time_offset:=`` the KITTI ``.mat`` IMU offset (``KITTI_MAT_IMU_TIME_OFFSET_S``: the bag's IMU is late by
 58 ms). The ROS processes run in their own DDS domain with localhost-only discovery, so they never meet other ROS
 processes on the machine.
+
+``make demo-vio`` (``--vio``): first renders a minute of 05 (``vift_render_kitti``, a world seed the model never saw
+in training), then runs the same pipeline with images and ``model_path:=vio-rendered``. VIFT models learnt the
+``.mat`` IMU timing as it is, so that node gets ``imu_time_offset:=0``.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from vift_ros.processes import (NODE_READY, claim_domain, console_script, isolat
                                 wait_for_log)
 
 REPO = Path(__file__).resolve().parents[1]
+DEMO_SEED = 7  # a world the packaged vio-rendered model was not trained on (training seed: see its model card)
 
 
 def _run(args: list[str], env: dict[str, str], log: Path, timeout: float) -> None:
@@ -31,27 +36,28 @@ def _run(args: list[str], env: dict[str, str], log: Path, timeout: float) -> Non
 
 
 def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', out: Path = REPO / 'out' / 'demo',
-             model: str = 'default', domain: int | None = None) -> Path:
+             model: str = 'default', domain: int | None = None, camera: str = 'none',
+             imu_time_offset: float = KITTI_MAT_IMU_TIME_OFFSET_S) -> Path:
     """Run the pipeline on ``sequence`` in ROS domain ``domain`` (default: one claimed for the run); returns the plot
-    path. Logs and files go to ``out``."""
+    path. Logs and files go to ``out``; ``camera`` is the image folder put in the bag (``none``: IMU only)."""
     if domain is None:
         with claim_domain() as claim:
-            return run_demo(sequence, kitti_root, out, model, claim.domain)
+            return run_demo(sequence, kitti_root, out, model, claim.domain, camera, imu_time_offset)
     out.mkdir(parents=True, exist_ok=True)
     env = isolated_ros_env(domain)
     frames = sum(1 for line in (kitti_root / 'sequences' / sequence / 'times.txt').read_text().splitlines()
                  if line.strip())
     bag, traj = out / f'kitti_{sequence}_bag', out / f'{sequence}_node.txt'
     tic = time.monotonic()
-    print(f'[1/4] vift_kitti_to_bag: KITTI {sequence} ({frames} frames, IMU + ground truth) -> {bag}', flush=True)
+    content = 'IMU + ground truth' if camera == 'none' else f'{camera}, IMU + ground truth'
+    print(f'[1/4] vift_kitti_to_bag: KITTI {sequence} ({frames} frames, {content}) -> {bag}', flush=True)
     _run([console_script('vift_kitti_to_bag'), '--kitti-root', str(kitti_root), '--sequence', sequence,
-          '--out', str(bag),
-          '--camera', 'none', '--force', '--quiet'], env, out / 'convert.log', 600)
-    print(f'[2/4] vift_node (model_path:={model}, imu_time_offset:={KITTI_MAT_IMU_TIME_OFFSET_S}) and vift_record '
+          '--out', str(bag), '--camera', camera, '--force', '--quiet'], env, out / 'convert.log', 600)
+    print(f'[2/4] vift_node (model_path:={model}, imu_time_offset:={imu_time_offset}) and vift_record '
           f'on ROS_DOMAIN_ID={domain}', flush=True)
     node = start_logged([console_script('vift_node'), '--ros-args', '-p', f'model_path:={model}',
-                         '-p', 'device:=cpu', '-p', f'imu_time_offset:={KITTI_MAT_IMU_TIME_OFFSET_S}'],
-                        out / 'node.log', env)
+                         '-p', 'device:=cpu', '-p', f'imu_time_offset:={imu_time_offset}',
+                         '-p', 'image_qos:=reliable'], out / 'node.log', env)
     record = start_logged([console_script('vift_record'), '--topic', '/odom', '--out', str(traj),
                            '--count', str(frames - 1), '--idle-timeout', '1800'], out / 'record.log', env)
     try:
@@ -72,11 +78,24 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
     code = eval_main(['--gt', str(kitti_root / 'poses' / f'{sequence}.txt'), '--est', str(traj), '--gt-times',
                       str(kitti_root / 'sequences' / sequence / 'times.txt'),
                       '--json', str(out / f'{sequence}_node.json'),
-                      '--plot', str(plot), '--title', f'KITTI {sequence}: vift_node, {model} model (IMU only)'])
+                      '--plot', str(plot), '--title', f'KITTI {sequence}: vift_node, {model} model ({content})'])
     if code:
         raise RuntimeError(f'vift_eval failed with exit code {code}')
     print(f'demo finished in {time.monotonic() - tic:.0f} s; plot: {plot}')
     return plot
+
+
+def run_demo_vio(out: Path = REPO / 'out' / 'demo_vio', frames: tuple[int, int] = (0, 600), seed: int = DEMO_SEED,
+                 model: str = 'vio-rendered') -> Path:
+    """Render frames ``frames`` of 05 (world ``seed``) into ``out/kitti``, then :func:`run_demo` with images."""
+    from vift_ros.render import render_kitti
+
+    tic = time.monotonic()
+    print(f'[0/4] vift_render_kitti: 05 frames {frames[0]}:{frames[1]}, world seed {seed} -> {out / "kitti"}',
+          flush=True)
+    render_kitti(REPO / 'data' / 'kitti', ['05'], out / 'kitti', seed=seed, frames=frames, overwrite=True)
+    print(f'rendered in {time.monotonic() - tic:.0f} s', flush=True)
+    return run_demo('05', out / 'kitti', out, model, camera='image_2', imu_time_offset=0.0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -85,11 +104,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--sequence', default='05', help='KITTI sequence (default: %(default)s)')
     parser.add_argument('--kitti-root', type=Path, default=REPO / 'data' / 'kitti')
     parser.add_argument('--out', type=Path, default=REPO / 'out' / 'demo', help='work folder (default: out/demo)')
-    parser.add_argument('--model', default='default', help="node model_path (default: the packaged model)")
+    parser.add_argument('--model', help="node model_path (default: the packaged model; with --vio: vio-rendered)")
+    parser.add_argument('--vio', action='store_true', help='render a minute of 05 and run the VIO model on it')
     args = parser.parse_args(argv)
+    if args.vio and (args.sequence != '05' or args.kitti_root != REPO / 'data' / 'kitti'):
+        parser.error('--vio renders its own stretch of 05: drop --sequence / --kitti-root')
     try:
-        run_demo(args.sequence, args.kitti_root, args.out, args.model)
-    except (RuntimeError, FileNotFoundError, subprocess.TimeoutExpired) as exc:
+        if args.vio:
+            run_demo_vio(args.out if args.out != REPO / 'out' / 'demo' else REPO / 'out' / 'demo_vio',
+                         model=args.model or 'vio-rendered')
+        else:
+            run_demo(args.sequence, args.kitti_root, args.out, args.model or 'default')
+    except (RuntimeError, ValueError, FileNotFoundError, subprocess.TimeoutExpired) as exc:
         print(f'demo: error: {exc}', file=sys.stderr)
         return 1
     return 0
