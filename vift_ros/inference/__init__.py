@@ -8,8 +8,10 @@ from vift_ros.inference.engines import make_engine
 from vift_ros.inference.offline import run_streaming, run_vift_protocol, vift_partitions
 from vift_ros.inference.preprocess import IMAGE_SIZE, image_pair, infer_encoding, preprocess_batch, preprocess_image
 from vift_ros.inference.scheduler import FrameScheduler, SchedulerConfig
-from vift_ros.inference.streaming import StepResult, StreamingVIO, check_stamp, resolve_device
+from vift_ros.inference.precision import PRECISIONS, Precision, resolve_precision
+from vift_ros.inference.streaming import PreparedImage, StepResult, StreamingVIO, check_stamp, resolve_device
 
-__all__ = ['IMAGE_SIZE', 'FrameScheduler', 'SchedulerConfig', 'StepResult', 'StreamingVIO', 'check_stamp',
+__all__ = ['IMAGE_SIZE', 'PRECISIONS', 'FrameScheduler', 'Precision', 'PreparedImage', 'SchedulerConfig', 'StepResult',
+           'StreamingVIO', 'check_stamp', 'resolve_precision',
            'image_pair', 'infer_encoding', 'make_engine', 'preprocess_batch', 'preprocess_image', 'resolve_device',
            'run_streaming', 'run_vift_protocol', 'vift_partitions']

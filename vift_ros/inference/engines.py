@@ -9,25 +9,44 @@ the first frame after construction / ``reset()``), ``reset()``, ``modality`` ('v
 IMU time offset (s added to IMU stamps, negative when they are late): the filter applies it itself, reporting poses
 at the frame stamps by extrapolating its state (``applies_time_offset`` True), so a frame never waits for IMU stamped
 after it; StreamingVIO cannot (False): its caller shifts the IMU stamps before resampling the intervals.
+
+Precision (``precision`` 'fp32' | 'bf16' | 'auto', ``vift_ros.inference.precision``): every engine has a
+``precision`` attribute (a ``Precision``: the name it runs in and why). StreamingVIO resolves it; the filter is not
+a network and always runs in float64 (``fp64``), whatever was asked.
 """
 from __future__ import annotations
 
 import torch
 
+from vift_ros.inference.precision import Precision, check_precision
 from vift_ros.inference.streaming import StreamingVIO
 
+FILTER_PRECISION = 'fp64'
 
-def make_engine(model, window: int | None = None, device: str | torch.device = 'cpu', imu_time_offset: float = 0.0):
-    """``StreamingVIO(model, window, device)`` for a VIFT model, ``InertialOdometry`` for an ``InertialFilter``
-    (which runs on the CPU and has no window: ``window`` must then be ``None``). ``imu_time_offset`` reaches only the
-    filter (see the module docstring); for a VIFT model it must be applied to the IMU stamps by the caller."""
+
+def filter_precision(requested: str) -> Precision:
+    """What the inertial filter runs in for any ``precision`` asked: float64, and why."""
+    check_precision(requested)
+    note = '' if requested == 'fp32' else f' (precision {requested} does not apply: bf16 makes no sense for it)'
+    return Precision(FILTER_PRECISION, requested, f'the inertial filter is not a network: it runs in float64{note}')
+
+
+def make_engine(model, window: int | None = None, device: str | torch.device = 'cpu', imu_time_offset: float = 0.0,
+                precision: str = 'fp32'):
+    """``StreamingVIO(model, window, device, precision)`` for a VIFT model, ``InertialOdometry`` for an
+    ``InertialFilter`` (which runs on the CPU in float64 and has no window: ``window`` must then be ``None``).
+    ``imu_time_offset`` reaches only the filter (see the module docstring); for a VIFT model it must be applied to
+    the IMU stamps by the caller. ValueError for a bad ``precision``."""
     from vift_ros.inertial.package import InertialFilter  # the inertial engine imports this package
 
     if isinstance(model, InertialFilter):
         if window is not None:
             raise ValueError(f'window={window}: the inertial filter has no window of latents; leave it unset')
-        return model.engine(imu_time_offset)
-    return StreamingVIO(model, window, device)
+        resolved = filter_precision(precision)
+        engine = model.engine(imu_time_offset)
+        engine.precision = resolved
+        return engine
+    return StreamingVIO(model, window, device, precision)
 
 
-__all__ = ['make_engine']
+__all__ = ['FILTER_PRECISION', 'filter_precision', 'make_engine']

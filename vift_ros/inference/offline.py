@@ -129,12 +129,14 @@ def run_vift_protocol(model: torch.nn.Module, images: Any, imu: np.ndarray, wind
 
 
 def run_streaming(model: torch.nn.Module, images: Any, imu: np.ndarray, stamps: np.ndarray | None = None,
-                  window: int | None = None, device: str | torch.device = 'cpu', progress: bool = False) -> np.ndarray:
+                  window: int | None = None, device: str | torch.device = 'cpu', progress: bool = False,
+                  precision: str = 'fp32') -> np.ndarray:
     """Relative poses (N-1, 6) of a sequence fed frame by frame through :class:`StreamingVIO`.
 
-    Same inputs as :func:`run_vift_protocol`; ``stamps`` (N,) default to 0, 1, 2, ... seconds.
+    Same inputs as :func:`run_vift_protocol`; ``stamps`` (N,) default to 0, 1, 2, ... seconds; ``precision`` as
+    the engine's ('fp32', 'bf16', 'auto').
     """
-    engine = StreamingVIO(model, window=window, device=device)
+    engine = StreamingVIO(model, window=window, device=device, precision=precision)
     num_frames, load, imu_rows = _sequence_inputs(engine.model, images, imu)
     if stamps is None:
         stamps = np.arange(num_frames, dtype=np.float64)

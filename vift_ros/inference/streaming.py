@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from vift_ros.geometry import pose6_to_matrix
-from vift_ros.inference.preprocess import infer_encoding, preprocess_image
+from vift_ros.inference.precision import Precision, bf16_image_encoder, resolve_precision
+from vift_ros.inference.preprocess import infer_encoding, resize_image
 
 
 @dataclass(frozen=True)
@@ -78,6 +78,16 @@ def check_stamp(stamp: float, last: float | None) -> float:
     return stamp
 
 
+def model_precision(config, precision: str | Precision, device: str | torch.device = 'cpu') -> Precision:
+    """The precision a VIFT model of ``config`` runs in for ``precision`` (``resolve_precision``): bf16 applies to
+    the image encoder only, so a model without one (the inertial modality) runs in fp32, and the reason says so."""
+    resolved = resolve_precision(precision, device)
+    if resolved.name == 'bf16' and not config.uses_images:
+        return Precision('fp32', resolved.requested, f'{resolved.requested} -> fp32: the {config.modality} model has '
+                                                     'no image encoder, the only part that runs in bf16')
+    return resolved
+
+
 def rolling_poses(model: torch.nn.Module, latents: torch.Tensor, window: int, start: int = 0,
                   chunk: int = 512) -> torch.Tensor:
     """Relative poses (L - start, 6) of latents (L, D) from output ``start`` on, by the streaming protocol.
@@ -95,14 +105,31 @@ def rolling_poses(model: torch.nn.Module, latents: torch.Tensor, window: int, st
     return torch.cat(out)
 
 
+@dataclass(frozen=True)
+class PreparedImage:
+    """A frame resized to the model's input size (uint8 (3, H, W), :func:`resize_image`), made by
+    :meth:`StreamingVIO.prepare_image`; :meth:`StreamingVIO.push` takes it in place of the raw image. The node
+    prepares each image in its subscription callback, while the worker is still inferring the previous frame."""
+
+    pixels: torch.Tensor
+
+
 class StreamingVIO:
     """Frame-by-frame VIFT with a rolling window of latents and the chained absolute pose.
 
     ``window`` is the number of latents (default ``model.config.window``: 11 for our checkpoints, 10 for official
     VIFT ones). The model is moved to ``device`` (``'cpu'``, ``'cuda'``, ``'auto'``) and put in eval mode.
+    ``precision`` ``'fp32'`` (the model as it is), ``'bf16'`` (the image encoder in bfloat16, see
+    ``vift_ros.inference.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
+    resolved one and why. Poses are float64 either way.
+
+    Per frame nothing large is allocated: the frame pair is written into one preallocated encoder input (the new
+    frame into channels 3-5, then moved to 0-2 for the next pair), and latents into a mirrored ring buffer of
+    ``2 x window`` rows whose last ``window`` rows are always one contiguous slice.
     """
 
-    def __init__(self, model: torch.nn.Module, window: int | None = None, device: str | torch.device = 'cpu') -> None:
+    def __init__(self, model: torch.nn.Module, window: int | None = None, device: str | torch.device = 'cpu',
+                 precision: str | Precision = 'fp32') -> None:
         self.window = int(model.config.window if window is None else window)
         if self.window < 1:
             raise ValueError(f'window must be at least 1 latent, got {window}')
@@ -114,15 +141,30 @@ class StreamingVIO:
         self.visual = config.uses_images
         self.image_size = (config.img_h, config.img_w)
         self.imu_len = config.imu_len
-        self._latents: deque[torch.Tensor] = deque(maxlen=self.window)
+        self.precision = model_precision(config, precision, self.device)
+        self._image_encoder = None
+        if self.visual:
+            height, width = self.image_size
+            if self.precision.name == 'bf16':
+                self._image_encoder = bf16_image_encoder(model, self.device)
+                self._pair = torch.empty(1, 6, height, width, dtype=torch.bfloat16, device=self.device,
+                                         memory_format=torch.channels_last).zero_()
+                self._scratch = torch.zeros(3, height, width, dtype=torch.float32, device=self.device)
+            else:  # the model's own modules, on exactly the input encode_sequence builds
+                self._pair = torch.zeros(1, 6, height, width, dtype=torch.float32, device=self.device)
+                self._scratch = None
+        self._ring = torch.zeros(2 * self.window, self.latent_dim, device=self.device)
         self.reset()
+
+    @property
+    def latent_dim(self) -> int:
+        return int(self.model.latent_dim)
 
     def reset(self, start_pose: np.ndarray | None = None) -> None:
         """Forget the window and the previous frame; the trajectory restarts at ``start_pose`` (default identity)."""
         if start_pose is not None and np.asarray(start_pose).shape != (4, 4):
             raise ValueError(f'start_pose must be a (4, 4) transform, got shape {np.asarray(start_pose).shape}')
-        self._latents.clear()
-        self._previous_image: torch.Tensor | None = None
+        self._pushed = 0  # latents written into the ring since the reset
         self._last_stamp: float | None = None
         self._pose = np.eye(4) if start_pose is None else np.array(start_pose, dtype=np.float64)
         self.frames = 0
@@ -135,38 +177,83 @@ class StreamingVIO:
     @property
     def window_fill(self) -> int:
         """Latents currently in the window."""
-        return len(self._latents)
+        return min(self._pushed, self.window)
 
     @property
     def last_stamp(self) -> float | None:
         """Stamp of the last accepted frame, ``None`` after construction or :meth:`reset`."""
         return self._last_stamp
 
-    def _image_tensor(self, image: np.ndarray | torch.Tensor | None, encoding: str | None) -> torch.Tensor:
+    def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> PreparedImage:
+        """Resize a raw uint8 image (as :meth:`push` takes it) to the model's input; touches no engine state, so
+        another thread may call it while :meth:`push` runs. ValueError for a bad image or encoding."""
+        if not isinstance(image, np.ndarray):
+            raise ValueError(f'image must be a uint8 numpy array, got {type(image).__name__}')
+        return PreparedImage(resize_image(image, encoding or infer_encoding(image), self.image_size))
+
+    def _image_tensor(self, image: np.ndarray | torch.Tensor | PreparedImage | None,
+                      encoding: str | None) -> torch.Tensor:
+        """The checked frame: uint8 (3, H, W) resized, or a float (3, H, W) already preprocessed."""
         if image is None:
             raise ValueError('the visual-inertial model needs an image with every frame, got None')
-        if isinstance(image, torch.Tensor):
+        if isinstance(image, PreparedImage):
+            tensor = image.pixels
+            if tuple(tensor.shape) != (3, *self.image_size) or tensor.dtype != torch.uint8:
+                raise ValueError(f'a prepared image must be uint8 {(3, *self.image_size)}, got {tensor.dtype} '
+                                 f'{tuple(tensor.shape)}: prepare it with this engine')
+        elif isinstance(image, torch.Tensor):
             expected = (3, *self.image_size)
             if tuple(image.shape) != expected or not image.is_floating_point():
                 raise ValueError(f'a preprocessed image must be a float tensor of shape {expected}, got '
                                  f'{image.dtype} {tuple(image.shape)}')
-            tensor = image.to(torch.float32)
+            tensor = image
         elif isinstance(image, np.ndarray):
-            tensor = preprocess_image(image, encoding or infer_encoding(image), self.image_size)
+            tensor = resize_image(image, encoding or infer_encoding(image), self.image_size)
         else:
             raise ValueError(f'image must be a uint8 numpy array or a preprocessed tensor, got {type(image).__name__}')
         return tensor.to(self.device)
 
+    def _write_frame(self, frame: torch.Tensor, channels: slice) -> None:
+        """Write a checked frame into channels 0-2 or 3-5 of the encoder input, as :func:`preprocess_image` scales
+        it (uint8 / 255 - 0.5, in float32; rounded once to bf16 for the bf16 encoder)."""
+        target = self._pair[0, channels]
+        work = target if self._scratch is None else self._scratch
+        if frame.dtype == torch.uint8:
+            torch.div(frame, 255, out=work)
+            work.sub_(0.5)
+        else:
+            work.copy_(frame)
+        if work is not target:
+            target.copy_(work)
+
+    def _encode(self, imu: torch.Tensor) -> torch.Tensor:
+        """Latent (latent_dim,) of the pair in the encoder input and the interval's IMU (1, imu_len, 6)."""
+        if self._image_encoder is None:
+            return self.model.encode(self._pair if self.visual else None, imu)[0]
+        visual = self._image_encoder(self._pair)
+        features = self.model.feature_net
+        if hasattr(features, 'inertial_encoder'):  # as FeatureNet.forward: [visual | inertial]
+            return torch.cat([visual, features.inertial_encoder(imu)], dim=1)[0]
+        return visual[0]
+
+    @torch.inference_mode()
+    def encoder_pass(self, imu: torch.Tensor) -> torch.Tensor:
+        """One encoder pass on the frame pair now in the encoder input and ``imu`` (1, imu_len, 6) float32 on the
+        engine's device: the latent (latent_dim,), nothing else changes (what ``vift_bench`` times as the encoder)."""
+        return self._encode(imu)
+
     @torch.inference_mode()
     def push(self, stamp: float, imu: np.ndarray | torch.Tensor | None = None,
-             image: np.ndarray | torch.Tensor | None = None, encoding: str | None = None) -> StepResult | None:
+             image: np.ndarray | torch.Tensor | PreparedImage | None = None,
+             encoding: str | None = None) -> StepResult | None:
         """Add one frame; returns its :class:`StepResult`, or ``None`` for the first frame after construction/reset.
 
         ``imu`` (11, 6) holds the samples of the interval since the previous frame, both ends included (ignored on
         the first frame). ``image`` (visual-inertial models only; ignored by inertial ones) is a raw uint8 array,
         whose ``encoding`` (``rgb8``, ``bgr8``, ``mono8``, ``rgba8``, ``bgra8``) defaults to mono8 / rgb8 / rgba8 by
-        shape, or a tensor (3, H, W) from :func:`preprocess_image`. Stamps (seconds) must increase strictly.
-        Nothing changes when a ``ValueError`` is raised.
+        shape, a :class:`PreparedImage` (:meth:`prepare_image`), or a tensor (3, H, W) from
+        :func:`preprocess_image`. Stamps (seconds) must increase strictly. Nothing changes when a ``ValueError`` is
+        raised.
         """
         started = time.perf_counter()
         stamp = check_stamp(stamp, self._last_stamp)
@@ -178,19 +265,29 @@ class StreamingVIO:
             imu_rows = imu_tensor(imu, self.imu_len).to(self.device)
         current = self._image_tensor(image, encoding) if self.visual else None
         if first:
-            self._previous_image, self._last_stamp = current, stamp
+            if self.visual:
+                self._write_frame(current, slice(0, 3))
+            self._last_stamp = stamp
             self.frames = 1
             return None
 
-        frames = torch.stack((self._previous_image, current))[None] if self.visual else None
-        latent = self.model.encode_sequence(frames, imu_rows[None])[0, 0]
-        window = torch.stack([*self._latents, latent][-self.window:])
-        rel_pose = rolling_poses(self.model, window, self.window, start=len(window) - 1)[0].double().cpu().numpy()
+        if self.visual:
+            self._write_frame(current, slice(3, 6))
+        latent = self._encode(imu_rows[None])
+        count, size = self._pushed, self.window
+        slot = count % size
+        self._ring[slot] = latent
+        self._ring[slot + size] = latent
+        fill = min(count + 1, size)
+        latents = self._ring[:fill] if count < size else self._ring[slot + 1:slot + 1 + size]
+        # rolling_poses' newest output of this window: one pass over the window, its last position
+        rel_pose = self.model.poses(latents[None])[0, -1].double().cpu().numpy()
         pose = self._pose @ pose6_to_matrix(rel_pose)
 
-        self._latents.append(latent)
-        self._previous_image, self._last_stamp, self._pose = current, stamp, pose
+        if self.visual:  # the new frame is the next pair's first
+            self._pair[:, 0:3] = self._pair[:, 3:6]
+        self._pushed = count + 1
+        self._last_stamp, self._pose = stamp, pose
         self.frames += 1
-        fill = len(self._latents)
         return StepResult(stamp=stamp, rel_pose=rel_pose, pose=pose.copy(), window_fill=fill,
                           warming_up=fill < self.window, latency_s=time.perf_counter() - started)

@@ -1,0 +1,147 @@
+"""Precision (fp32 | bf16 | auto): parsing, the hardware fallback and its reason, the filter's float64, and bf16
+engines that agree with fp32 within a stated tolerance on the real frames.
+
+Tolerances (measured on the real frames of 06 on the AMX development machine: latent 4e-3, poses below 1e-5 with
+random weights): the bf16 image encoder's visual latent within ``LATENT_RTOL`` of the fp32 one (largest difference
+over the largest magnitude), relative poses within ``POSE_ATOL`` (rad, m per frame) of the fp32 engine's.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vift_ros.data import KittiSequence
+from vift_ros.inference import StreamingVIO, make_engine
+from vift_ros.inference.precision import (BF16_CPU_FLAGS, PRECISIONS, CpuInfo, FoldedImageEncoder, check_precision,
+                                          cpu_info, resolve_precision)
+from vift_ros.model import VIFT, VIFTConfig, load_model
+
+LATENT_RTOL = 2e-2
+POSE_ATOL = 1e-3
+
+AMX = CpuInfo('Xeon with AMX', frozenset({'avx2', 'avx512f', 'avx512_bf16', 'amx_bf16'}), 'AVX512')
+AVX512_BF16 = CpuInfo('Xeon', frozenset({'avx2', 'avx512f', 'avx512_bf16'}), 'AVX512')
+AVX2 = CpuInfo('Core with AVX2 only', frozenset({'avx2', 'fma'}), 'AVX2')
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """One intra-op thread, as in test_streaming: OpenMP threads fighting for 2 shared cores are many times slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_precision_parsing_and_the_hardware_fallback() -> None:
+    assert PRECISIONS == ('fp32', 'bf16', 'auto')
+    for bad in ('fp16', 'BF16', '', 'float32'):
+        with pytest.raises(ValueError, match=r"precision .*: expected one of fp32 \| bf16 \| auto"):
+            check_precision(bad)
+    with pytest.raises(ValueError, match='expected one of'):
+        resolve_precision('int8', 'cpu', AMX)
+    assert resolve_precision('auto', 'cpu', AMX).name == 'bf16'
+    assert 'amx_bf16' in resolve_precision('auto', 'cpu', AMX).reason
+    assert resolve_precision('auto', 'cpu', AVX512_BF16).name == 'bf16'
+    chosen = resolve_precision('auto', 'cpu', AVX2)  # an AVX2-only CPU: fp32, and why
+    assert chosen.name == 'fp32' and chosen.requested == 'auto' and chosen.dtype == torch.float32
+    assert all(flag in chosen.reason for flag in BF16_CPU_FLAGS) and 'AVX2' in chosen.reason
+    assert 'slower' in chosen.reason
+    for cpu in (AMX, AVX2):  # explicit choices are honoured; bf16 without native support says it is slow
+        assert resolve_precision('fp32', 'cpu', cpu).name == 'fp32'
+        assert resolve_precision('bf16', 'cpu', cpu).dtype == torch.bfloat16
+    assert 'emulated' in resolve_precision('bf16', 'cpu', AVX2).reason
+    assert 'emulated' not in resolve_precision('bf16', 'cpu', AMX).reason
+
+
+def test_cpu_info_reads_the_flags(tmp_path: Path) -> None:
+    cpuinfo = tmp_path / 'cpuinfo'
+    cpuinfo.write_text('processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: fpu avx2 fma\n\n'
+                       'processor\t: 1\nmodel name\t: Some CPU\nflags\t\t: fpu avx2 fma\n')
+    info = cpu_info(cpuinfo)
+    assert info.model == 'Some CPU' and info.flags == {'fpu', 'avx2', 'fma'} and not info.native_bf16
+    assert info.reported_flags() == {'avx2': True, 'avx512f': False, 'avx512_bf16': False, 'amx_bf16': False}
+    assert resolve_precision('auto', 'cpu', info).name == 'fp32'
+    missing = cpu_info(tmp_path / 'none')  # not Linux: no flags, so auto stays fp32
+    assert missing.model == 'unknown' and not missing.flags
+
+
+def test_the_filter_runs_in_float64_and_models_without_images_in_fp32() -> None:
+    engine = make_engine(load_model('default'), precision='bf16')
+    assert engine.precision.name == 'fp64' and 'float64' in engine.precision.reason
+    assert 'bf16' in engine.precision.reason
+    assert make_engine(load_model('default')).precision.name == 'fp64'
+    with pytest.raises(ValueError, match='expected one of'):
+        make_engine(load_model('default'), precision='fp16')
+    torch.manual_seed(0)
+    inertial = StreamingVIO(VIFT(VIFTConfig.inertial(window=3)), precision='bf16')
+    assert inertial.precision.name == 'fp32' and 'no image encoder' in inertial.precision.reason
+
+
+def test_folded_encoder_equals_the_model_in_fp32() -> None:
+    """BatchNorm folded into the convolutions (trained-like statistics, not the identity) changes nothing in fp32."""
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite()).eval()
+    for module in model.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.2, 0.2)
+            module.running_var.uniform_(0.5, 2.0)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.1, 0.1)
+    pair = torch.rand(2, 6, 64, 208) - 0.5
+    features = model.feature_net
+    with torch.inference_mode():
+        reference = features.visual_head(features.encode_image(pair).flatten(1))
+        for channels_last in (False, True):
+            folded = FoldedImageEncoder(features, torch.float32, channels_last)(pair)
+            assert folded.dtype == torch.float32
+            torch.testing.assert_close(folded, reference, rtol=1e-4, atol=1e-5 * float(reference.abs().max()))
+
+
+def _run(model: VIFT, precision: str, images, seq: KittiSequence, prepared: bool = False):
+    engine = StreamingVIO(model, window=4, precision=precision)
+    rel, latents = [], []
+    for i, image in enumerate(images):
+        imu = seq.imu_interval(i - 1) if i else None
+        result = engine.push(seq.times[i], imu=imu, image=engine.prepare_image(image) if prepared else image)
+        if result is not None:
+            rel.append(result.rel_pose)
+            imu_tensor = torch.from_numpy(imu.astype(np.float32))[None]
+            latents.append(engine.encoder_pass(imu_tensor))  # after a push the input holds the pair (i, i)
+    return engine, np.stack(rel), torch.stack(latents)
+
+
+@pytest.mark.parametrize('size', ['lite', 'paper'])
+def test_bf16_and_fp32_engines_agree_on_the_real_frames(gray51_root: Path, size: str) -> None:
+    if size == 'paper' and not cpu_info().native_bf16:
+        pytest.skip('paper-size bf16 without AMX / AVX512-BF16 is emulated and slow; the lite case covers it')
+    seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 7))
+    images = [seq.load_image(i) for i in range(seq.num_frames)]
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite()).eval() if size == 'lite' else load_model('random')
+    fp32, rel32, lat32 = _run(model, 'fp32', images, seq)
+    bf16, rel16, lat16 = _run(model, 'bf16', images, seq, prepared=True)
+    assert (fp32.precision.name, bf16.precision.name) == ('fp32', 'bf16')
+    assert rel16.dtype == np.float64 and rel16.shape == rel32.shape == (6, 6)
+    visual = model.config.visual_dim
+    error = float((lat16[:, :visual] - lat32[:, :visual]).abs().max() / lat32[:, :visual].abs().max())
+    print(f'{size}: bf16 visual latent error {error:.2e}, pose error {np.abs(rel16 - rel32).max():.2e}')
+    assert 0 < error < LATENT_RTOL  # bf16 does differ, by little
+    torch.testing.assert_close(lat16[:, visual:], lat32[:, visual:], rtol=0, atol=0)  # the IMU half stays fp32
+    np.testing.assert_allclose(rel16, rel32, atol=POSE_ATOL, rtol=0)
+
+
+def test_prepared_images_give_the_same_poses(gray51_root: Path) -> None:
+    """StreamingVIO.prepare_image (the node's callback-thread resize) then push == push of the raw image, bit for
+    bit in fp32."""
+    seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 4))
+    images = [seq.load_image(i) for i in range(seq.num_frames)]
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite()).eval()
+    _, raw, _ = _run(model, 'fp32', images, seq)
+    _, prepared, _ = _run(model, 'fp32', images, seq, prepared=True)
+    assert np.array_equal(raw, prepared)

@@ -1,0 +1,172 @@
+"""Numeric precision of the VIFT engine (``fp32`` | ``bf16`` | ``auto``) and the bf16 form of the image encoder.
+
+``auto`` picks bf16 where the hardware computes it natively: a CPU with AMX-BF16 or AVX512-BF16 (``/proc/cpuinfo``
+flags ``amx_bf16`` / ``avx512_bf16``), or a CUDA device that supports it; anywhere else fp32, and
+:attr:`Precision.reason` says why (an AVX2-only CPU would emulate bf16 and run slower than fp32).
+
+bf16 applies to the image encoder only, which holds nearly all the FLOPs (15.5 GFLOP per pair at paper size against
+about 0.25 GFLOP for the pose transformer over a window). :class:`Bf16ImageEncoder` is an inference copy of it:
+every BatchNorm folded into its convolution (eval mode: exact up to rounding), weights and activations in bfloat16,
+channels_last (NHWC) memory format, so that oneDNN runs every convolution on AMX / AVX512-BF16 without re-laying out
+the weights or the activations. Its latent is returned in float32. The inertial encoder (the IMU needs float32's
+mantissa: gravity is 9.81 m/s^2 against changes of mm/s^2) and the pose transformer stay float32, and poses are
+float64 as with fp32. What was measured to pick this form (autocast, unfolded BatchNorm, torch.compile, ...):
+``vift_bench`` (``vift_ros.bench.variants``) and the README.
+
+The inertial filter (``InertialFilter``, the packaged default) is not a network: it always runs in float64, and
+``make_engine`` says so when bf16 is asked for it.
+"""
+from __future__ import annotations
+
+import copy
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+PRECISIONS = ('fp32', 'bf16', 'auto')
+BF16_CPU_FLAGS = ('amx_bf16', 'avx512_bf16')  # native bf16 dot products (AMX tiles, AVX512 VDPBF16PS)
+REPORTED_FLAGS = ('avx2', 'avx512f', 'avx512_bf16', 'amx_bf16')
+CPUINFO = Path('/proc/cpuinfo')
+
+
+@dataclass(frozen=True)
+class CpuInfo:
+    """The CPU model name, its flags (``/proc/cpuinfo``) and torch's CPU capability (``DEFAULT``, ``AVX2``,
+    ``AVX512``)."""
+
+    model: str
+    flags: frozenset[str]
+    capability: str
+
+    @property
+    def bf16_flags(self) -> list[str]:
+        """The flags of :data:`BF16_CPU_FLAGS` this CPU has."""
+        return [flag for flag in BF16_CPU_FLAGS if flag in self.flags]
+
+    @property
+    def native_bf16(self) -> bool:
+        return bool(self.bf16_flags)
+
+    def reported_flags(self) -> dict[str, bool]:
+        """``{flag: present}`` for the flags that matter here (:data:`REPORTED_FLAGS`)."""
+        return {flag: flag in self.flags for flag in REPORTED_FLAGS}
+
+
+def cpu_info(path: str | os.PathLike = CPUINFO) -> CpuInfo:
+    """What :func:`resolve_precision` decides on. Without a readable ``/proc/cpuinfo`` (not Linux) the flags are
+    empty, so ``auto`` picks fp32."""
+    model, flags = 'unknown', frozenset()
+    try:
+        text = Path(path).read_text(errors='replace')
+    except OSError:
+        text = ''
+    for line in text.splitlines():
+        key, _, value = line.partition(':')
+        key = key.strip()
+        if key == 'model name' and model == 'unknown':
+            model = value.strip()
+        elif key in ('flags', 'Features') and not flags:  # x86 / ARM spelling
+            flags = frozenset(value.split())
+    try:
+        capability = str(torch.backends.cpu.get_cpu_capability())
+    except Exception:  # noqa: BLE001 - an informative field only
+        capability = 'unknown'
+    return CpuInfo(model, flags, capability)
+
+
+@dataclass(frozen=True)
+class Precision:
+    """A resolved precision: ``name`` 'fp32' or 'bf16', what was ``requested`` and the ``reason`` (logged by the node
+    and printed by ``vift_bench``)."""
+
+    name: str
+    requested: str
+    reason: str
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return torch.bfloat16 if self.name == 'bf16' else torch.float32
+
+
+def check_precision(value: str) -> str:
+    """``value`` if it is one of :data:`PRECISIONS`, else ValueError naming the choices."""
+    if value not in PRECISIONS:
+        raise ValueError(f'precision {value!r}: expected one of {" | ".join(PRECISIONS)}')
+    return value
+
+
+def resolve_precision(requested: str | Precision, device: str | torch.device = 'cpu',
+                      cpu: CpuInfo | None = None) -> Precision:
+    """``fp32`` / ``bf16`` as asked, ``auto`` by the hardware (module docstring); ``cpu`` defaults to
+    :func:`cpu_info`. An explicit bf16 on hardware without native bf16 is honoured, with a reason that says it will be
+    slow."""
+    if isinstance(requested, Precision):
+        return requested
+    check_precision(requested)
+    device = torch.device(device)
+    if device.type == 'cuda':
+        supported = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        where = f'CUDA device {torch.cuda.get_device_name(device) if torch.cuda.is_available() else "(none)"}'
+        if requested == 'fp32':
+            return Precision('fp32', requested, f'fp32 as requested ({where})')
+        if requested == 'bf16':
+            note = '' if supported else ', which does not support bf16 natively: expect it slow'
+            return Precision('bf16', requested, f'bf16 as requested ({where}{note})')
+        if supported:
+            return Precision('bf16', requested, f'auto -> bf16: the {where} supports bf16')
+        return Precision('fp32', requested, f'auto -> fp32: the {where} does not support bf16')
+    cpu = cpu or cpu_info()
+    native = cpu.bf16_flags
+    if requested == 'fp32':
+        return Precision('fp32', requested, 'fp32 as requested')
+    if requested == 'bf16':
+        if native:
+            return Precision('bf16', requested, f'bf16 as requested (the CPU has {", ".join(native)})')
+        return Precision('bf16', requested, f'bf16 as requested, but the CPU has neither {" nor ".join(BF16_CPU_FLAGS)} '
+                                            f'(torch CPU capability {cpu.capability}): bf16 is emulated there and '
+                                            'slower than fp32')
+    if native:
+        return Precision('bf16', requested, f'auto -> bf16: the CPU has {", ".join(native)}')
+    return Precision('fp32', requested, f'auto -> fp32: the CPU has neither {" nor ".join(BF16_CPU_FLAGS)} (torch CPU '
+                                        f'capability {cpu.capability}), so bf16 would be emulated and slower than fp32')
+
+
+def fold_conv_bn(block: nn.Sequential) -> nn.Sequential:
+    """A ``Conv2d -> BatchNorm2d -> activation -> Dropout`` block (eval mode) as ``Conv2d (BatchNorm folded into its
+    weight and bias) -> activation``; a new module, the block is left as it is."""
+    conv, norm, *rest = block
+    if not isinstance(conv, nn.Conv2d) or not isinstance(norm, nn.BatchNorm2d):
+        raise TypeError(f'expected Conv2d -> BatchNorm2d -> ..., got {[type(m).__name__ for m in block]}')
+    folded = torch.nn.utils.fusion.fuse_conv_bn_eval(conv.eval(), norm.eval())
+    return nn.Sequential(folded, *(copy.deepcopy(m) for m in rest if not isinstance(m, nn.Dropout)))
+
+
+class FoldedImageEncoder(nn.Module):
+    """An inference copy of VIFT's image encoder (``ImageEncoder`` / ``FeatureNet``): BatchNorm folded, in ``dtype``,
+    optionally channels_last. ``forward(pair (B, 6, H, W))`` -> visual latent (B, visual_dim) in float32."""
+
+    def __init__(self, encoder: nn.Module, dtype: torch.dtype = torch.bfloat16, channels_last: bool = True) -> None:
+        super().__init__()
+        from vift_ros.model.vift import IMAGE_LAYERS
+
+        self.dtype = dtype
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.convs = nn.Sequential(*(fold_conv_bn(getattr(encoder, name)) for name, *_ in IMAGE_LAYERS))
+        self.head = copy.deepcopy(encoder.visual_head)
+        self.to(dtype).to(memory_format=self.memory_format).eval()
+
+    def forward(self, pair: torch.Tensor) -> torch.Tensor:
+        pair = pair.to(self.dtype, memory_format=self.memory_format)
+        return self.head(self.convs(pair).flatten(1)).float()
+
+
+def bf16_image_encoder(model: nn.Module, device: torch.device) -> FoldedImageEncoder:
+    """The bf16 image encoder of a visual VIFT model (its ``feature_net``), on ``device``."""
+    return FoldedImageEncoder(model.feature_net, torch.bfloat16, channels_last=True).to(device)
+
+
+__all__ = ['BF16_CPU_FLAGS', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder', 'Precision',
+           'bf16_image_encoder', 'check_precision', 'cpu_info', 'fold_conv_bn', 'resolve_precision']
