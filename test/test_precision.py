@@ -145,3 +145,23 @@ def test_prepared_images_give_the_same_poses(gray51_root: Path) -> None:
     _, raw, _ = _run(model, 'fp32', images, seq)
     _, prepared, _ = _run(model, 'fp32', images, seq, prepared=True)
     assert np.array_equal(raw, prepared)
+
+
+def test_vift_eval_precision_is_recorded_and_costs_the_filter_nothing(kitti_root: Path, tmp_path: Path) -> None:
+    """vift_eval --precision: the filter runs in float64 whatever is asked, so its metrics are identical."""
+    from vift_ros.eval.cli import main
+    from vift_ros.eval.run import evaluate_checkpoint
+
+    runs = {precision: evaluate_checkpoint('default', kitti_root, ['04'], tmp_path / precision, baselines=False,
+                                           plots=False, progress=False, precision=precision)
+            for precision in ('fp32', 'bf16')}
+    fp32, bf16 = (runs[p].metrics for p in ('fp32', 'bf16'))
+    assert bf16['precision']['requested'] == 'bf16' and bf16['precision']['streaming'] == 'fp64'
+    assert 'float64' in bf16['precision']['reason'] and fp32['precision']['streaming'] == 'fp64'
+    assert bf16['sequences'] == fp32['sequences']
+    assert 'Precision of the streaming engine: fp64' in runs['bf16'].table
+    assert 'Precision of the streaming engine' not in runs['fp32'].table
+    assert main(['--checkpoint', 'default', '--kitti-root', str(kitti_root), '--sequences', '04', '--no-baselines',
+                 '--precision', 'bf16', '--out', str(tmp_path / 'cli')]) == 0
+    with pytest.raises(SystemExit):
+        main(['--checkpoint', 'default', '--kitti-root', str(kitti_root), '--precision', 'fp16'])

@@ -14,6 +14,7 @@ from pathlib import Path
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
 from vift_ros.eval.metrics import ALIGN_MODES, METRIC_KEYS, METRIC_UNITS, Evaluation, evaluate_detailed
 from vift_ros.eval.trajectory import FORMATS, TrajectoryError, match_frames, read_times, read_trajectory
+from vift_ros.inference.precision import PRECISIONS
 from vift_ros.io import atomic_write_bytes
 
 PROG = 'vift_eval'
@@ -23,7 +24,7 @@ FILE_ONLY = (('gt', '--gt'), ('est', '--est'), ('gt_format', '--gt-format'), ('e
              ('gt_times', '--gt-times'), ('gt_time_offset', '--gt-time-offset'), ('max_dt', '--max-dt'),
              ('align', '--align'), ('plot', '--plot'), ('title', '--title'))
 CHECKPOINT_ONLY = (('kitti_root', '--kitti-root'), ('sequences', '--sequences'), ('out', '--out'),
-                   ('no_baselines', '--no-baselines'), ('device', '--device'),
+                   ('no_baselines', '--no-baselines'), ('device', '--device'), ('precision', '--precision'),
                    ('imu_time_offset', '--imu-time-offset'))
 COLUMN_TITLES = {'t_rel': 't_rel', 'r_rel': 'r_rel', 't_rmse': 't_rmse', 'r_rmse': 'r_rmse', 'ate': 'ATE',
                  'rpe_t': 'RPE_t', 'rpe_r': 'RPE_r'}
@@ -170,6 +171,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help='trajectories, metrics.json, table.md and plots (default: out/eval)')
     model.add_argument('--no-baselines', action='store_true', help='skip the strapdown / gyro baselines')
     model.add_argument('--device', default='cpu', help='cpu or cuda (default: cpu)')
+    model.add_argument('--precision', choices=PRECISIONS, default='fp32',
+                       help="the streaming engine's precision, as the node's precision parameter: fp32, bf16 (the "
+                            "image encoder in bfloat16) or auto (bf16 where the CPU has AMX or AVX512-BF16, or on "
+                            "CUDA); the offline protocol stays fp32, the inertial filter float64 (default: fp32)")
     model.add_argument('--imu-time-offset', type=float, metavar='S', default=KITTI_MAT_IMU_TIME_OFFSET_S,
                        help='IMU time offset of the data given to the inertial filter (s; default '
                             f'{KITTI_MAT_IMU_TIME_OFFSET_S}: the KITTI .mat IMU is late against the ground truth)')
@@ -233,7 +238,7 @@ def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     try:
         report = evaluate_checkpoint(args.checkpoint, args.kitti_root, args.sequences, args.out,
                                      baselines=not args.no_baselines, device=args.device,
-                                     imu_time_offset=args.imu_time_offset)
+                                     imu_time_offset=args.imu_time_offset, precision=args.precision)
     except (CheckpointError, TrajectoryError, ValueError, OSError) as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return 1

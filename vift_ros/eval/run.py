@@ -8,6 +8,11 @@
 - ``baselines``: :mod:`vift_ros.eval.baselines` on the same sequences (they need the IMU and the ground truth); for
   the filter also the packaged VIFT inertial branch (``vift-inertial``, streaming).
 
+``precision`` ('fp32', 'bf16', 'auto'; ``vift_ros.inference.precision``) is the streaming engine's, as the node's
+``precision`` parameter: ``metrics['precision']`` records what it resolved to and why. The offline protocol and the
+baselines stay fp32, and the inertial filter runs in float64 whatever is asked, so comparing an fp32 and a bf16 run
+of the same checkpoint gives what bf16 costs the node in accuracy.
+
 Every sequence row has ``nees`` / ``nees_pose`` (the filter's covariance consistency, ``None`` for VIFT) and
 ``standstill_drift_m`` (:mod:`vift_ros.eval.metrics`).
 
@@ -37,6 +42,9 @@ from vift_ros.geometry import chain_poses
 from vift_ros.inertial.engine import run_inertial
 from vift_ros.inertial.package import InertialFilter, save_filter
 from vift_ros.inference import run_streaming, run_vift_protocol
+from vift_ros.inference.engines import filter_precision
+from vift_ros.inference.precision import check_precision
+from vift_ros.inference.streaming import model_precision
 from vift_ros.model import VIFT, default_model_path, load_model, save_checkpoint
 
 TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate', 'nees', 'nees_pose', 'standstill_drift_m')
@@ -99,6 +107,10 @@ def format_tables(metrics: dict[str, Any]) -> str:
         for s in names:
             lines.append(f'| {names_of.get(key, key)} | {s} | '
                          + ' | '.join(_cell(values[s].get(k)) for k in TABLE_KEYS) + ' |')
+    precision = metrics.get('precision')
+    if precision and precision.get('requested', 'fp32') != 'fp32':
+        lines += ['', f"Precision of the streaming engine: {precision['streaming']} ({precision['reason']}); the "
+                      f"offline protocol and the baselines: {precision['offline']}."]
     if metrics.get('imu_time_offset_s') is not None:
         lines += ['', f"IMU time offset applied to the filter: {metrics['imu_time_offset_s']:+.3f} s."]
     return '\n'.join(lines) + '\n'
@@ -122,12 +134,13 @@ def _open(root: str | os.PathLike, name: str, model: VIFT | InertialFilter) -> K
 def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.PathLike, sequences: Sequence[str],
                         out: str | os.PathLike, *, baselines: bool = True, plots: bool = True,
                         update_checkpoint: bool = False, device: str = 'cpu', progress: bool = True,
-                        imu_time_offset: float = KITTI_MAT_IMU_TIME_OFFSET_S) -> EvalReport:
+                        imu_time_offset: float = KITTI_MAT_IMU_TIME_OFFSET_S, precision: str = 'fp32') -> EvalReport:
     """Evaluate ``checkpoint`` (a path, ``'default'`` or ``'vift-inertial'``) on ``sequences`` of ``kitti_root``;
     write into ``out``. ``imu_time_offset`` (s) is the data's IMU offset given to the filter engine (VIFT models take
-    none: they learnt the data's timing). ``update_checkpoint`` stores the test metrics in the checkpoint's metadata
-    (``test``) and rewrites it.
+    none: they learnt the data's timing); ``precision`` is the streaming engine's (module docstring).
+    ``update_checkpoint`` stores the test metrics in the checkpoint's metadata (``test``) and rewrites it.
     """
+    check_precision(precision)
     model = load_model(str(checkpoint), device=device)
     if model.metadata.get('random'):
         raise ValueError('refusing to report metrics of random weights; pass a trained checkpoint')
@@ -139,6 +152,9 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         'engine': 'inertial_ekf' if is_filter else 'vift', 'window': None if is_filter else model.config.window,
         'modality': _modality(model), 'kitti_root': str(kitti_root),
         'imu_time_offset_s': float(imu_time_offset) if is_filter else None, 'offline_is_streaming': is_filter}
+    resolved = filter_precision(precision) if is_filter else model_precision(model.config, precision, device)
+    metrics['precision'] = {'requested': precision, 'streaming': resolved.name, 'reason': resolved.reason,
+                            'offline': resolved.name if is_filter else 'fp32'}
     reference = load_model(BASELINE_MODEL, device=device) if is_filter and baselines else None
     files: dict[str, Path] = {}
     for name in tqdm(list(sequences), desc='sequences', unit='seq', disable=not progress):
@@ -154,7 +170,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         else:
             images = seq if model.config.modality != 'inertial' else None
             chained = {'sequences': chain_poses(run_streaming(model, images, seq.imu, stamps=seq.times,
-                                                              device=device), start=gt[0]),
+                                                              device=device, precision=precision), start=gt[0]),
                        'offline_sequences': chain_poses(run_vift_protocol(model, images, seq.imu, device=device),
                                                         start=gt[0])}
             for key, poses in chained.items():
