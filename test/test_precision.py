@@ -165,3 +165,20 @@ def test_vift_eval_precision_is_recorded_and_costs_the_filter_nothing(kitti_root
                  '--precision', 'bf16', '--out', str(tmp_path / 'cli')]) == 0
     with pytest.raises(SystemExit):
         main(['--checkpoint', 'default', '--kitti-root', str(kitti_root), '--precision', 'fp16'])
+
+
+def test_node_precision_parameter(ros, tmp_path: Path) -> None:
+    """vift_node's precision: checked, resolved by the engine, in /diagnostics; the fallback filter stays float64."""
+    from vift_ros.model import save_checkpoint
+    from vift_ros.ros.params import NodeConfig, NodeSetupError
+
+    with pytest.raises(ValueError, match=r"parameter precision='fp16': expected fp32 \| bf16 \| auto"):
+        NodeConfig(precision='fp16').validate()
+    with pytest.raises(NodeSetupError, match='precision'):
+        ros.start_vift(model_path='default', precision='half')
+    torch.manual_seed(0)
+    checkpoint = save_checkpoint(tmp_path / 'lite.pt', VIFT(VIFTConfig.lite()).eval())
+    node = ros.start_vift(model_path=str(checkpoint), device='cpu', num_threads=1, precision='auto')
+    expected = resolve_precision('auto', 'cpu')
+    assert node.engine.precision == expected and node._diagnostics.info['precision'] == expected.name
+    assert node._fallback.precision.name == 'fp64'

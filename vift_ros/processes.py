@@ -27,6 +27,7 @@ DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vift_ros-domain-locks'
 PACKAGE = 'vift_ros'
 
 NODE_READY = 'ready: subscribed, publishing odometry'  # vift_node's last start-up log line
+FINAL_COUNTS = 'final counts: '  # vift_node's last log line, then JSON totals (published, drops, resets)
 
 
 class DomainClaim:

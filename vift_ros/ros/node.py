@@ -11,6 +11,12 @@ bridge steps and the first image after them (a new window, no pose yet) publish 
 with its covariance. ``camera_info_topic``: the camera is compared with the checkpoint's training camera
 (``vift_ros.inference.camera``); a strong difference is warned about once, both are in ``/diagnostics``.
 
+Per-frame path (what a frame costs beyond the engine's own push): the image callback converts the message without
+copying the pixels and resizes them to the model's input (``StreamingVIO.prepare_image``) on the executor thread,
+while the worker may still be inferring the previous frame; the worker writes the frame into the engine's
+preallocated encoder input, publishes the odometry and only then steps the fallback filter; ``~/path`` (up to
+``path_max_size`` poses, about 5 ms to serialise at 1024) is published only while someone subscribes to it.
+
 Covariance (row-major 6x6, REP-103 order x, y, z, roll, pitch, yaw, in ``base_frame`` axes). Engines with their own
 uncertainty (the inertial filter): its pose covariance re-expressed in ``odom`` axes, and its relative-pose
 covariance over dt^2 in ``base_frame`` axes (``conversions.pose_covariance_to_base`` / ``twist_covariance_to_base``).
@@ -23,6 +29,7 @@ frame interval of a fresh window.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import threading
 import time
@@ -47,7 +54,7 @@ from vift_ros.inference.camera import Camera, camera_mismatch, model_camera
 from vift_ros.inference.imu import NS_PER_S
 from vift_ros.inference.scheduler import Event, FrameScheduler, Step
 from vift_ros.inference.streaming import resolve_device
-from vift_ros.processes import NODE_READY
+from vift_ros.processes import FINAL_COUNTS, NODE_READY
 from vift_ros.ros.conversions import (body_twist, compressed_to_numpy, extrinsic_to_matrix, image_to_numpy,
                                       imu_to_numpy, ns_to_stamp, odometry_message, pose_covariance_to_base,
                                       pose_stamped, stamp_to_ns, transform_stamped, twist_covariance_to_base)
@@ -77,6 +84,7 @@ class VIFTNode(Node):
             torch.set_num_threads(cfg.num_threads)
         self.model, self.engine = self._load_engine(device)
         self.inertial = self.engine.modality == 'inertial'
+        self._prepare = getattr(self.engine, 'prepare_image', None) if not self.inertial else None
         self._fallback = None if self.inertial or cfg.fallback == 'none' else self._load_fallback()
         self._model_camera = model_camera(getattr(self.model, 'metadata', None))
         self._camera_warned = False
@@ -94,6 +102,7 @@ class VIFTNode(Node):
         self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.engine.modality,
                                             time.monotonic(), cfg.stale_input_timeout)
         self._diagnostics.info['fallback'] = cfg.fallback_model_path if self._fallback is not None else 'none'
+        self._diagnostics.info['precision'] = self.engine.precision.name
         if not self.inertial:
             self._diagnostics.info['model_camera'] = getattr(self._model_camera, 'describe', lambda: 'unknown')()
         self._stop = False
@@ -127,7 +136,7 @@ class VIFTNode(Node):
                 f'model_path:=random for a smoke test with random weights') from None
         try:
             engine = make_engine(model, window=self.config.window_size or None, device=device,
-                                 imu_time_offset=self.config.imu_time_offset)
+                                 imu_time_offset=self.config.imu_time_offset, precision=self.config.precision)
         except ValueError as err:
             raise NodeSetupError(f'parameter window_size={self.config.window_size} with model_path={spec!r}: '
                                  f'{err}') from None
@@ -137,6 +146,7 @@ class VIFTNode(Node):
         window = f'{engine.window} latents' if engine.window else 'none (filter)'
         self.get_logger().info(f'model {spec!r}: modality={engine.modality}, window={window}, device={device}, '
                                f'metadata={getattr(model, "metadata", {})}')
+        self.get_logger().info(f'precision {engine.precision.name}: {engine.precision.reason}')
         return model, engine
 
     def _load_fallback(self):
@@ -221,6 +231,15 @@ class VIFTNode(Node):
         self._add_image(msg.header.stamp, received, pixels, encoding)
 
     def _add_image(self, stamp, received: float, pixels: np.ndarray, encoding: str) -> None:
+        if self._prepare is not None:  # resize here, outside the lock, while the worker may be inferring
+            try:
+                pixels = self._prepare(pixels, encoding)
+            except ValueError as err:
+                with self._cond:
+                    self._scheduler.counts.drop('unsupported image')
+                self.get_logger().error(f'{self.config.image_input}: {err}; image dropped',
+                                        throttle_duration_sec=LOG_THROTTLE_S)
+                return
         with self._cond:
             self._diagnostics.received('image', received)
             self._log(self._scheduler.add_image(stamp_to_ns(stamp), pixels, encoding))
@@ -288,15 +307,22 @@ class VIFTNode(Node):
                 r_origin = self._scheduler.origin[:3, :3]
                 camera_pose = self._scheduler.chain(result.pose, result.warming_up)
                 frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
-        fallback = self._push_fallback(step)
-        if result is None and fallback is not None:  # a bridge step, or the first image after them
-            result, restarted = fallback, False
-            with self._cond:
-                camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(fallback.rel_pose, dtype=np.float64)))
-                frames = self._scheduler.frames_in_trajectory
-            r_origin = camera_pose[:3, :3] @ fallback.pose[:3, :3].T  # the fallback's start axes in the trajectory's
-        if result is None:
+            self._publish_step(step, camera_pose, result, r_origin, frames, restarted)
+            self._push_fallback(step)  # after publishing: the filter stays warm off the latency path
             return
+        fallback = self._push_fallback(step)
+        if fallback is None:
+            return
+        # a bridge step, or the first image after them: the fallback's motion
+        with self._cond:
+            camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(fallback.rel_pose, dtype=np.float64)))
+            frames = self._scheduler.frames_in_trajectory
+        r_origin = camera_pose[:3, :3] @ fallback.pose[:3, :3].T  # the fallback's start axes in the trajectory's
+        self._publish_step(step, camera_pose, fallback, r_origin, frames, False)
+
+    def _publish_step(self, step: Step, camera_pose: np.ndarray, result, r_origin: np.ndarray, frames: int,
+                      restarted: bool) -> None:
+        frame = step.frame
         self._publish(frame.stamp_ns, camera_pose, result, r_origin, step.interval_ns / NS_PER_S, frames, restarted)
         with self._cond:
             self._diagnostics.published(float(result.latency_s), time.monotonic() - frame.received)
@@ -327,9 +353,10 @@ class VIFTNode(Node):
         self._odom_pub.publish(odometry_message(stamp_ns, cfg.odom_frame, cfg.base_frame, base_pose, twist,
                                                 pose_cov, twist_cov))
         self._path.append(pose_stamped(stamp_ns, cfg.odom_frame, base_pose))
-        path = Path(poses=list(self._path))
-        path.header.stamp, path.header.frame_id = ns_to_stamp(stamp_ns), cfg.odom_frame
-        self._path_pub.publish(path)
+        if self._path_pub.get_subscription_count():  # serialising 1024 poses costs ~5 ms a frame
+            path = Path(poses=list(self._path))
+            path.header.stamp, path.header.frame_id = ns_to_stamp(stamp_ns), cfg.odom_frame
+            self._path_pub.publish(path)
         if self._tf is not None:
             self._tf.sendTransform(transform_stamped(stamp_ns, cfg.odom_frame, cfg.base_frame, base_pose))
 
@@ -347,8 +374,16 @@ class VIFTNode(Node):
             self._cond.notify_all()
         self._worker.join(timeout=30.0)
 
+    def final_counts(self) -> dict:
+        """Totals since start: odometry published, images skipped, frames bridged, drops and restarts by reason."""
+        with self._cond:
+            counts = self._scheduler.counts.copy()
+            return {'published': self._diagnostics.frames_published, 'skipped': counts.skipped,
+                    'bridged': counts.bridged, 'drops': counts.drops, 'resets': counts.resets}
+
     def destroy_node(self) -> None:
         self.stop()
+        self.get_logger().info(FINAL_COUNTS + json.dumps(self.final_counts(), sort_keys=True))
         super().destroy_node()
 
 

@@ -12,6 +12,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI
 from vift_ros.inference.imu import NS_PER_S, ImuBufferConfig
+from vift_ros.inference.precision import PRECISIONS
 from vift_ros.inference.scheduler import SchedulerConfig
 from vift_ros.ros.conversions import extrinsic_to_matrix
 
@@ -39,6 +40,10 @@ class NodeConfig:
                                         "(seeded random paper-size weights: tests and benchmarks only)")
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
     num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores)')
+    precision: str = _param('fp32', "numeric precision of a VIFT network: 'fp32', 'bf16' (the image encoder in "
+                                    "bfloat16, poses still float64; fast on CPUs with AMX or AVX512-BF16 and on CUDA, "
+                                    "emulated and slow elsewhere) or 'auto' (bf16 where the hardware has it, else fp32; "
+                                    "the choice and why are logged). The inertial filter always runs in float64")
     image_topic: str = _param('/camera/image_raw', 'sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)')
     image_transport: str = _param('raw', "'raw' (sensor_msgs/Image on image_topic) or 'compressed' "
                                          "(sensor_msgs/CompressedImage, JPEG or PNG, on image_topic/compressed)")
@@ -100,6 +105,8 @@ class NodeConfig:
             return ValueError(f'parameter {name}={getattr(self, name)!r}: expected {expected}')
         if self.device not in DEVICES:
             raise bad('device', ' | '.join(DEVICES))
+        if self.precision not in PRECISIONS:
+            raise bad('precision', ' | '.join(PRECISIONS))
         if self.fallback not in FALLBACKS:
             raise bad('fallback', ' | '.join(FALLBACKS))
         if self.image_transport not in IMAGE_TRANSPORTS:
