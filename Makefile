@@ -31,8 +31,7 @@ demo-vio: setup
 
 bench: setup
 	$(PY) bench/bench_kitti_to_bag.py
-	$(PY) bench/bench_inference.py
-	$(PY) bench/bench_node.py
+	$(VENV)/bin/vift_bench --json out/bench.json
 
 clean:
 	rm -rf $(VENV) build install log *.egg-info

@@ -32,6 +32,7 @@ setup(
             'vift_kitti_to_bag = vift_ros.bag.cli:main',
             'vift_train = vift_ros.train.cli:main',
             'vift_import_official = vift_ros.model.cli:main',
+            'vift_bench = vift_ros.bench.cli:main',
             'vift_render_kitti = vift_ros.render.cli:main',
         ],
     },

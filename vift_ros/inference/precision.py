@@ -125,9 +125,9 @@ def resolve_precision(requested: str | Precision, device: str | torch.device = '
     if requested == 'bf16':
         if native:
             return Precision('bf16', requested, f'bf16 as requested (the CPU has {", ".join(native)})')
-        return Precision('bf16', requested, f'bf16 as requested, but the CPU has neither {" nor ".join(BF16_CPU_FLAGS)} '
-                                            f'(torch CPU capability {cpu.capability}): bf16 is emulated there and '
-                                            'slower than fp32')
+        neither = ' nor '.join(BF16_CPU_FLAGS)
+        return Precision('bf16', requested, f'bf16 as requested, but the CPU has neither {neither} (torch CPU '
+                                            f'capability {cpu.capability}): bf16 is emulated there, slower than fp32')
     if native:
         return Precision('bf16', requested, f'auto -> bf16: the CPU has {", ".join(native)}')
     return Precision('fp32', requested, f'auto -> fp32: the CPU has neither {" nor ".join(BF16_CPU_FLAGS)} (torch CPU '

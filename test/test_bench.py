@@ -1,0 +1,108 @@
+"""vift_bench: FLOP counts, model resolution and skips, the report, and one tiny quick run that writes every key of
+the JSON layout (random lite model, a few real frames, the node over DDS)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from vift_ros.bench import engine as engines
+from vift_ros.bench.cli import main
+from vift_ros.bench.node import final_counts
+from vift_ros.bench.report import format_report
+from vift_ros.model import VIFTConfig
+from vift_ros.model.vift import encoder_flops
+
+ENTRY_KEYS = {'encoder_ms', 'push_ms', 'engine_fps', 'node_fps', 'node_latency_ms', 'node_rss_mb', 'flops_per_frame',
+              'encoder_vs_peak', 'node_vs_engine'}
+MACHINE_KEYS = {'cpu', 'flags', 'threads', 'torch', 'gemm_gflops'}
+
+
+def test_flops_per_frame_counts_the_encoder_and_one_pose_pass() -> None:
+    paper = VIFTConfig.paper()
+    assert round(encoder_flops(paper) / 1e9, 2) == 15.53  # the paper's 15.53 GFLOP per pair
+    pose = engines.pose_flops(paper, 11)
+    assert 0.2e9 < pose < 0.3e9  # 4 layers of 768-d attention over 11 latents
+    flops = engines.config_flops(paper)
+    assert flops['flops_per_frame'] == encoder_flops(paper) + pose and 'window of 11' in flops['flops_counted']
+    assert engines.pose_flops(VIFTConfig.paper(pose_net='mlp'), 11) < 1e8
+    assert engines.config_flops(VIFTConfig.lite())['encoder_flops'] < encoder_flops(paper) / 100
+
+
+def test_missing_packaged_model_is_skipped_with_a_message(monkeypatch, tmp_path) -> None:
+    import vift_ros.model
+
+    monkeypatch.setattr(vift_ros.model, 'default_model_path', lambda name='default': tmp_path / f'{name}.pt')
+    with pytest.raises(engines.SkipModel, match=r'no file .*vio-rendered\.pt'):
+        engines.load_bench_model('vio-rendered', tmp_path)
+    with pytest.raises(engines.SkipModel, match='no checkpoint file'):
+        engines.load_bench_model(str(tmp_path / 'nothing.pt'), tmp_path)
+
+
+def test_precision_skips_of_the_filter_and_of_models_without_images(tmp_path) -> None:
+    import torch
+
+    cpu = torch.device('cpu')
+    default = engines.load_bench_model('default', tmp_path)
+    assert default.is_filter and default.precision('fp32', cpu).name == 'fp64'
+    assert 'float64' in default.skip_reason('bf16', {}, cpu) and default.skip_reason('fp32', {}, cpu) is None
+    inertial = engines.load_bench_model('vift-inertial', tmp_path)
+    measured = {'fp32': inertial.precision('fp32', cpu)}
+    assert 'the same engine as fp32' in inertial.skip_reason('bf16', measured, cpu)
+    lite = engines.load_bench_model('random-lite', tmp_path)
+    assert Path(lite.node_model_path).is_file() and lite.visual
+    assert lite.skip_reason('bf16', measured, cpu) is None
+
+
+def test_final_counts_are_read_from_the_node_log(tmp_path) -> None:
+    log = tmp_path / 'node.log'
+    log.write_text('[INFO] [1.0] [vift_node]: ready\n[INFO] [2.0] [vift_node]: final counts: '
+                   '{"published": 9, "resets": {"queue overflow": 2}}\n')
+    assert final_counts(log) == {'published': 9, 'resets': {'queue overflow': 2}}
+    log.write_text('nothing\n')
+    assert final_counts(log) is None
+
+
+def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
+    """``vift_bench --quick --json`` on a tiny configuration: every key of the issue's layout, measured."""
+    import vift_ros.model
+
+    monkeypatch.setattr(vift_ros.model, 'default_model_path', lambda name='default': tmp_path / f'{name}.pt')
+    out = tmp_path / 'bench.json'
+    code = main(['--quick', '--models', 'random-lite', 'vio-rendered', '--precision', 'fp32', 'bf16', '--frames',
+                 '4', '--warmup-frames', '3', '--encoder-repeats', '2', '--gemm-size', '256', '--json', str(out)])
+    printed = capsys.readouterr().out
+    assert code == 0
+    doc = json.loads(out.read_text())
+    assert MACHINE_KEYS <= set(doc['machine'])
+    assert set(doc['machine']['flags']) == {'avx2', 'avx512f', 'avx512_bf16', 'amx_bf16'}
+    assert doc['machine']['gemm_gflops']['fp32'] > 0 and 'bf16' in doc['machine']['gemm_gflops']
+    assert doc['machine']['auto_precision']['reason']
+    assert 'no file' in doc['models']['vio-rendered']['skipped']
+    for precision in ('fp32', 'bf16'):
+        entry = doc['models']['random-lite'][precision]
+        assert ENTRY_KEYS <= set(entry), ENTRY_KEYS - set(entry)
+        assert set(entry['encoder_ms']) == set(entry['push_ms']) == {'median', 'p95'}
+        assert set(entry['node_latency_ms']) == {'p50', 'p95', 'max'}
+        assert set(entry['node_rss_mb']) == {'after_warmup', 'after_run'}
+        for key in ('engine_fps', 'node_fps', 'flops_per_frame', 'node_vs_engine'):
+            assert entry[key] > 0, key
+        assert entry['node_latency_ms']['p50'] > 0 and entry['node_rss_mb']['after_run'] > 0
+        assert entry['node_frames'] == 4 and entry['node_answered'] + entry['node_timeouts'] == 3  # DDS may lose one
+        assert entry['precision'] in entry['node_precision']
+        if doc['machine']['gemm_gflops'].get(entry['precision']):
+            assert entry['encoder_vs_peak'] > 0
+    assert out.with_suffix('.md').read_text() == format_report(doc)
+    assert '| random-lite | bf16 |' in printed and 'vio-rendered: no file' in printed
+
+
+def test_bench_library_imports_no_rclpy() -> None:
+    """The benchmark library is part of the ROS-free core: the node runs in child processes."""
+    import subprocess
+    import sys
+
+    code = ('import sys, vift_ros.bench.cli, vift_ros.bench.node, vift_ros.inference.precision\n'
+            'print(sorted(m for m in sys.modules if m.split(".")[0] in ("rclpy", "rosidl_runtime_py")))\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == '[]', out.stdout

@@ -1,0 +1,176 @@
+"""The models ``vift_bench`` measures, and the engine timings: one encoder pass per frame pair, one
+``StreamingVIO.push`` (or filter push) per frame, on the real frames.
+
+Model names: ``random`` (paper-size VIFT, seeded random weights), the packaged ``default`` (the inertial filter:
+float64, not a network), ``vift-inertial`` and ``vio-rendered`` (skipped with a message while its file does not
+exist), ``random-lite`` (``VIFTConfig.lite()`` with seeded random weights: the lite model's cost before its trained
+file exists, and the tiny configuration of the tests), or a checkpoint path.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vift_ros.bench.machine import in_worker_thread, synchronize
+from vift_ros.inference.engines import filter_precision, make_engine
+from vift_ros.inference.precision import Precision
+from vift_ros.inference.streaming import StreamingVIO, model_precision
+
+PACKAGED = ('default', 'vift-inertial', 'vio-rendered')
+DEFAULT_MODELS = ('random', *PACKAGED)
+RANDOM_LITE = 'random-lite'
+
+
+class SkipModel(Exception):
+    """A model (or a model and precision) that is not measured, with the reason printed and written instead."""
+
+
+@dataclass
+class BenchModel:
+    """A loaded model: ``name`` as asked, ``node_model_path`` what the node is given (a temporary checkpoint for
+    ``random-lite``), ``model`` a VIFT or an ``InertialFilter``."""
+
+    name: str
+    model: object
+    node_model_path: str
+
+    @property
+    def is_filter(self) -> bool:
+        from vift_ros.inertial.package import InertialFilter  # the inertial engine imports vift_ros.inference
+
+        return isinstance(self.model, InertialFilter)
+
+    @property
+    def visual(self) -> bool:
+        return not self.is_filter and self.model.config.uses_images
+
+    def precision(self, requested: str, device: torch.device) -> Precision:
+        if self.is_filter:
+            return filter_precision(requested)
+        return model_precision(self.model.config, requested, device)
+
+    def skip_reason(self, requested: str, measured: dict[str, Precision], device: torch.device) -> str | None:
+        """Why ``requested`` is not measured for this model: the filter has no bf16; a precision that resolves to
+        one already measured (bf16 of a model without an image encoder) is the same engine."""
+        if self.is_filter and requested != 'fp32':
+            return filter_precision(requested).reason
+        resolved = self.precision(requested, device)
+        for other, done in measured.items():
+            if done.name == resolved.name:
+                return f'{resolved.reason}: the same engine as {other}'
+        return None
+
+
+def load_bench_model(name: str, workdir: Path) -> BenchModel:
+    """Load ``name`` (module docstring); :class:`SkipModel` when a packaged file is missing."""
+    from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model, save_checkpoint
+
+    if name == RANDOM_LITE:
+        torch.manual_seed(0)
+        model = VIFT(VIFTConfig.lite()).eval()
+        model.metadata = {'source': 'random', 'random': True, 'seed': 0}
+        path = save_checkpoint(Path(workdir) / 'random_lite.pt', model)
+        return BenchModel(name, model, str(path))
+    if name in PACKAGED and not default_model_path(name).is_file():
+        raise SkipModel(f'no file {default_model_path(name)} (packaged model {name!r} not trained / installed yet)')
+    if name not in PACKAGED and name != 'random' and not Path(name).is_file():
+        raise SkipModel(f'no checkpoint file {name}')
+    return BenchModel(name, load_model(name), name if name in (*PACKAGED, 'random') else str(Path(name).resolve()))
+
+
+def pose_flops(config, window: int) -> int:
+    """FLOPs (2 x multiply-adds) of one pose-network pass over a full window of ``window`` latents: the transformer's
+    input and output layers, attention (projections, scores, weighted sum) and feed-forward per layer; or the MLP."""
+    w, d = window, config.latent_dim
+    if config.pose_net == 'mlp':
+        return 2 * w * (d * 64 + 64 * 128 + 128 * 64 + 64 * 6)
+    e, f = config.embed_dim, config.dim_feedforward
+    per_layer = 2 * w * e * 3 * e + 2 * 2 * w * w * e + 2 * w * e * e + 2 * 2 * w * e * f
+    return 2 * w * d * e + config.num_layers * per_layer + 2 * w * e * e + 2 * w * e * 6
+
+
+def model_flops(bench: BenchModel) -> dict:
+    """``flops_per_frame`` (encoder pass + pose pass over the full window) and its parts; ``None`` for the filter."""
+    if bench.is_filter:
+        return {'flops_per_frame': None, 'encoder_flops': None, 'pose_flops': None,
+                'flops_counted': 'the inertial filter: a small EKF, not a network'}
+    return config_flops(bench.model.config)
+
+
+def config_flops(config) -> dict:
+    """:func:`model_flops` of a VIFT config."""
+    from vift_ros.model.vift import encoder_flops
+
+    encoder, pose = encoder_flops(config), pose_flops(config, config.window)
+    return {'flops_per_frame': encoder + pose, 'encoder_flops': encoder, 'pose_flops': pose,
+            'flops_counted': 'encoder_flops (image + inertial encoders, one frame pair) + one pose-network pass over '
+                             f'a full window of {config.window} latents; multiply-add = 2 FLOPs'}
+
+
+def summary_ms(seconds: list[float]) -> dict:
+    """``{'median': ..., 'p95': ...}`` in ms (``None`` for no samples)."""
+    if not seconds:
+        return {'median': None, 'p95': None}
+    ms = np.asarray(seconds) * 1e3
+    return {'median': float(np.median(ms)), 'p95': float(np.percentile(ms, 95))}
+
+
+def load_frames(kitti_root: Path, sequence: str, frames: int):
+    """The real frames (image_0, mono8) and IMU of ``sequence``: (images, imu intervals, stamps)."""
+    from vift_ros.data import KittiSequence
+
+    seq = KittiSequence(kitti_root, sequence, camera='image_0', frames=(0, frames))
+    images = [seq.load_image(i) for i in range(seq.num_frames)]
+    intervals = [seq.imu_interval(i - 1) if i else None for i in range(seq.num_frames)]
+    return images, intervals, np.asarray(seq.times, dtype=np.float64)
+
+
+def time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int) -> dict:
+    """Encoder and push timings of one model at one precision on ``frames`` (:func:`load_frames`), on a worker
+    thread as the node runs its engine (on a loaded machine, the same pushes on the main thread's OpenMP team were
+    measured several times slower)."""
+    return in_worker_thread(_time_engine, bench, requested, frames, device, encoder_repeats)
+
+
+def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int) -> dict:
+    images, intervals, stamps = frames
+    engine = make_engine(bench.model, device=device, precision=requested,
+                         imu_time_offset=0.0) if bench.is_filter else StreamingVIO(bench.model, device=device,
+                                                                                   precision=requested)
+    pushes = []
+    for image, imu, stamp in zip(images, intervals, stamps):
+        synchronize(device)
+        started = time.perf_counter()
+        result = engine.push(stamp, imu=imu, image=image if not bench.is_filter else None)
+        synchronize(device)
+        if result is not None:
+            pushes.append(time.perf_counter() - started)
+    push = summary_ms(pushes[1:] if len(pushes) > 2 else pushes)  # the first pass sets up oneDNN primitives
+    encoder: list[float] = []
+    if not bench.is_filter:
+        imu = torch.from_numpy(np.asarray(intervals[1], dtype=np.float32))[None].to(device)
+        for _ in range(encoder_repeats + 1):
+            synchronize(device)
+            started = time.perf_counter()
+            engine.encoder_pass(imu)
+            synchronize(device)
+            encoder.append(time.perf_counter() - started)
+        encoder = encoder[1:]
+    return {'precision': engine.precision.name, 'precision_reason': engine.precision.reason,
+            'encoder_ms': summary_ms(encoder) if encoder else {'median': None, 'p95': None},
+            'push_ms': push, 'engine_fps': 1e3 / push['median'] if push['median'] else None,
+            'engine_frames': len(pushes)}
+
+
+def workdir(parent: str | os.PathLike | None = None) -> tempfile.TemporaryDirectory:
+    return tempfile.TemporaryDirectory(prefix='vift_bench_', dir=parent)
+
+
+__all__ = ['DEFAULT_MODELS', 'PACKAGED', 'RANDOM_LITE', 'BenchModel', 'SkipModel', 'load_bench_model', 'load_frames',
+           'config_flops', 'model_flops', 'pose_flops', 'summary_ms', 'time_engine', 'workdir']

@@ -1,0 +1,248 @@
+"""``run_bench``: every figure of ``vift_bench`` in one run, as one JSON document (layout: ``vift_ros.bench``)."""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from vift_ros.bench import engine as engines
+from vift_ros.bench import node as nodes
+from vift_ros.bench.machine import machine_info
+from vift_ros.inference.streaming import resolve_device
+
+REPO = Path(__file__).resolve().parents[2]
+REAL_ROOT = REPO / 'data' / 'kitti_gray51'
+KITTI_ROOT = REPO / 'data' / 'kitti'
+
+
+@dataclass
+class BenchOptions:
+    """What to measure. ``None`` sizes take the ``quick`` or full defaults (:meth:`resolved`)."""
+
+    models: list[str] = field(default_factory=lambda: list(engines.DEFAULT_MODELS))
+    precisions: list[str] = field(default_factory=lambda: ['fp32', 'bf16'])
+    quick: bool = False
+    device: str = 'cpu'
+    threads: int = 0
+    frames: int | None = None           # real frames of the engine and node runs (2-51)
+    warmup_frames: int | None = None    # real frames of the node's warm-up replay
+    encoder_repeats: int | None = None
+    gemm_size: int | None = None
+    node: bool = True
+    lockstep_timeout: float | None = None  # s for one frame's odometry before the replay moves on
+    variants: bool | None = None        # the table of what was tried (paper-size encoder)
+    compile: bool | None = None         # torch.compile variants (slow to compile)
+    long_frames: int | None = None      # long node run (0 = none): RSS at frame 100 and at this frame
+    realtime_s: float | None = None     # rate-1 replay of this many seconds (0 = none)
+    long_model: str = 'random'
+    long_precision: str = 'auto'
+    real_root: Path = REAL_ROOT
+    sequence: str = '06'
+    kitti_root: Path = KITTI_ROOT       # ground truth and IMU the long bag is rendered along
+    render_dir: Path | None = None      # where the long stretch is rendered (kept for the next run)
+
+    def resolved(self) -> 'BenchOptions':
+        quick = self.quick
+
+        def pick(value, quick_value, full_value):
+            return value if value is not None else (quick_value if quick else full_value)
+        return BenchOptions(
+            models=list(self.models), precisions=list(self.precisions), quick=quick, device=self.device,
+            threads=self.threads, frames=pick(self.frames, 21, 51), warmup_frames=pick(self.warmup_frames, 6, 51),
+            encoder_repeats=pick(self.encoder_repeats, 5, 30), gemm_size=pick(self.gemm_size, 2048, 4096),
+            node=self.node, lockstep_timeout=pick(self.lockstep_timeout, 10.0, 20.0),
+            variants=pick(self.variants, False, True), compile=pick(self.compile, False, True),
+            long_frames=pick(self.long_frames, 0, 1000), realtime_s=pick(self.realtime_s, 0, 60.0),
+            long_model=self.long_model, long_precision=self.long_precision, real_root=Path(self.real_root),
+            sequence=self.sequence, kitti_root=Path(self.kitti_root),
+            render_dir=self.render_dir or REPO / 'out' / 'bench' / 'render_05')
+
+
+def log(message: str) -> None:
+    print(f'[vift_bench] {message}', file=sys.stderr, flush=True)
+
+
+def ratio(numerator: float | None, denominator: float | None) -> float | None:
+    return numerator / denominator if numerator is not None and denominator else None
+
+
+def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict, node: dict | None,
+           peaks: dict) -> dict:
+    entry = {**flops, **timing}
+    encoder_ms = timing['encoder_ms']['median']
+    achieved = flops['encoder_flops'] / (encoder_ms / 1e3) / 1e9 if flops['encoder_flops'] and encoder_ms else None
+    entry['encoder_gflops'] = achieved
+    entry['encoder_vs_peak'] = ratio(achieved, peaks.get(timing['precision']))
+    node = node or {'node_fps': None, 'node_latency_ms': {'p50': None, 'p95': None, 'max': None},
+                    'node_rss_mb': {'after_warmup': None, 'after_run': None}}
+    entry.update(node)
+    entry['node_vs_engine'] = ratio(node['node_fps'], timing['engine_fps'])
+    entry['requested'] = requested
+    return entry
+
+
+def run_bench(options: BenchOptions) -> dict:
+    """Measure (module docstring of ``vift_ros.bench``); returns the JSON document."""
+    opts = options.resolved()
+    started = time.monotonic()
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    device = resolve_device(opts.device)
+    log(f'machine: GEMM peaks at {opts.gemm_size}^2 ...')
+    doc: dict = {'machine': machine_info(device, opts.gemm_size, 3 if opts.quick else 5), 'models': {},
+                 'skipped': {}, 'options': {k: (str(v) if isinstance(v, Path) else v)
+                                            for k, v in vars(opts).items()}}
+    peaks = doc['machine']['gemm_gflops']
+    log(f"machine: {doc['machine']['cpu']}, GEMM fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 "
+        + (f"{peaks['bf16']:.0f} GFLOP/s" if peaks['bf16'] else 'not measured')
+        + f"; {doc['machine']['auto_precision']['reason']}")
+    frames = engines.load_frames(opts.real_root, opts.sequence, opts.frames)
+    with engines.workdir() as tmp_name:
+        tmp = Path(tmp_name)
+        claim = env = bags = None
+        if opts.node or opts.long_frames or opts.realtime_s:
+            from vift_ros.processes import claim_domain, isolated_ros_env
+
+            claim = claim_domain()
+            env = nodes.bench_env(isolated_ros_env(claim.domain), tmp)
+        try:
+            if opts.node:
+                bags = _real_bags(opts, tmp)
+            for name in opts.models:
+                doc['models'][name] = _measure_model(name, opts, frames, device, peaks, tmp, env, bags, doc)
+            if opts.variants:
+                doc['variants'] = _variants(opts, frames, device)
+            if opts.long_frames or opts.realtime_s:
+                _long_and_realtime(opts, tmp, env, doc)
+        finally:
+            if claim is not None:
+                claim.release()
+    doc['machine']['load_average_end'] = list(os.getloadavg()) if hasattr(os, 'getloadavg') else None
+    doc['elapsed_s'] = time.monotonic() - started
+    return doc
+
+
+def _real_bags(opts: BenchOptions, tmp: Path) -> dict:
+    """The node's bags of the real frames, with images (image_0, mono8) and IMU only (inertial models): ``kind ->
+    (run bag of attempt k, warm-up bag)``; repeats are made when first needed."""
+    log(f'bags: {opts.sequence} frames 0-{opts.frames - 1} (warm-up 0-{opts.warmup_frames - 1}) ...')
+    bags = {}
+    for kind, camera in (('visual', 'image_0'), ('inertial', None)):
+        made: dict[int, Path] = {}
+
+        def run_bag(attempt: int, kind=kind, camera=camera, made=made) -> Path:
+            if attempt not in made:
+                made[attempt] = nodes.make_bag(opts.real_root, opts.sequence, tmp / f'{kind}_run_{attempt}',
+                                               (0, opts.frames), camera, shift_ns=attempt * nodes.RETRY_SHIFT_NS)
+            return made[attempt]
+        run_bag(0)
+        bags[kind] = (run_bag, nodes.make_bag(opts.real_root, opts.sequence, tmp / f'{kind}_warmup',
+                                              (0, opts.warmup_frames), camera, shift_ns=nodes.WARMUP_SHIFT_NS))
+    return bags
+
+
+def _measure_model(name: str, opts: BenchOptions, frames, device, peaks: dict, tmp: Path, env, bags, doc) -> dict:
+    try:
+        bench = engines.load_bench_model(name, tmp)
+    except engines.SkipModel as skip:
+        log(f'{name}: skipped: {skip}')
+        doc['skipped'][name] = str(skip)
+        return {'skipped': str(skip)}
+    flops = engines.model_flops(bench)
+    results, measured = {}, {}
+    for requested in opts.precisions:
+        reason = bench.skip_reason(requested, measured, device)
+        if reason is not None:
+            log(f'{name} {requested}: skipped: {reason}')
+            results[requested] = {'skipped': reason}
+            doc['skipped'][f'{name} {requested}'] = reason
+            continue
+        measured[requested] = bench.precision(requested, device)
+        log(f'{name} {requested}: engine ({measured[requested].reason}) ...')
+        timing = engines.time_engine(bench, requested, frames, device, opts.encoder_repeats)
+        node = None
+        if opts.node:
+            log(f'{name} {requested}: node, lockstep over DDS ...')
+            run_bag, warm_bag = bags['visual' if bench.visual else 'inertial']
+            node = nodes.lockstep_run(bench.node_model_path, requested, run_bag, warm_bag, env, tmp, opts.device,
+                                      opts.threads, opts.lockstep_timeout)
+        results[requested] = entry = _entry(bench, requested, timing, flops, node, peaks)
+        log(f"{name} {requested}: push {entry['push_ms']['median']:.1f} ms ({entry['engine_fps']:.1f} frames/s)"
+            + (f", node {entry['node_fps']:.2f} frames/s" if entry['node_fps'] else ''))
+    return results
+
+
+def _variants(opts: BenchOptions, frames, device) -> dict:
+    from vift_ros.bench.machine import bf16_measurable, in_worker_thread
+    from vift_ros.bench.variants import measure_variants
+    from vift_ros.inference.preprocess import preprocess_image
+    from vift_ros.model import load_model
+
+    log('variants of the paper-size image encoder ...' + (' (torch.compile: slow to compile)' if opts.compile else ''))
+    images = frames[0]
+    pair = torch.cat([preprocess_image(images[0], 'mono8'), preprocess_image(images[1], 'mono8')])[None]
+    return {'model': 'random (paper size)', 'rounds': opts.encoder_repeats,
+            'results': in_worker_thread(measure_variants, load_model('random'), pair.to(device), opts.encoder_repeats,
+                                        opts.compile, bf16=bf16_measurable(device) or 'bf16' in opts.precisions)}
+
+
+def _render_long(opts: BenchOptions, frames: int) -> tuple[Path | None, str]:
+    """A KITTI root with ``frames`` rendered frames of 05 (reused when already there), or None and why not."""
+    root = opts.render_dir
+    seq = root / 'sequences' / '05'
+    if (seq / 'image_2').is_dir() and len(list((seq / 'image_2').glob('*.png'))) >= frames:
+        return root, f'rendered KITTI 05 frames 0-{frames - 1} (vift_ros.render, seed 3; reused {root})'
+    try:
+        from vift_ros.render import render_kitti
+    except Exception as err:  # noqa: BLE001 - the renderer needs OpenGL; without it the real frames are looped
+        return None, f'vift_ros.render not importable ({type(err).__name__}: {err})'
+    log(f'rendering KITTI 05 frames 0-{frames - 1} into {root} (about 13 frames/s) ...')
+    try:
+        render_kitti(opts.kitti_root, ['05'], root, seed=3, frames=(0, frames), overwrite=True)
+    except Exception as err:  # noqa: BLE001
+        return None, f'rendering failed ({type(err).__name__}: {err})'
+    return root, f'rendered KITTI 05 frames 0-{frames - 1} (vift_ros.render, seed 3)'
+
+
+def _long_and_realtime(opts: BenchOptions, tmp: Path, env: dict, doc: dict) -> None:
+    realtime_frames = int(round(opts.realtime_s * 10)) + 1 if opts.realtime_s else 0
+    total = max(opts.long_frames + 1 if opts.long_frames else 0, realtime_frames)
+    root, source = _render_long(opts, total)
+    log(f'long runs on: {source}')
+    model_path = opts.long_model
+    if opts.long_model == engines.RANDOM_LITE:
+        model_path = engines.load_bench_model(engines.RANDOM_LITE, tmp).node_model_path
+    if opts.long_frames:
+        if root is not None:
+            first = min(100, opts.long_frames - 1)
+            marks = [(first, nodes.make_bag(root, '05', tmp / 'long_a', (0, first + 1), 'image_2')),
+                     (opts.long_frames, nodes.make_bag(root, '05', tmp / 'long_b', (first, opts.long_frames + 1),
+                                                       'image_2'))]
+        else:  # the real frames looped: one trajectory per replay
+            bag = nodes.make_bag(opts.real_root, opts.sequence, tmp / 'loop', (0, opts.frames), 'image_0')
+            loops = max(2, round(opts.long_frames / opts.frames))
+            marks = [((k + 1) * opts.frames, bag) for k in range(loops)]
+        log(f'long run: {opts.long_model} {opts.long_precision}, {opts.long_frames} frames, lockstep ...')
+        result = nodes.long_run(model_path, opts.long_precision, marks, env, tmp, opts.device, opts.threads)
+        doc['long_run'] = {'model': opts.long_model, 'precision': opts.long_precision, 'images': source
+                           if root is not None else f'the real {opts.sequence} frames looped; {source}', **result}
+        log(f"long run: RSS {result['node_rss_mb']}, growth {result['rss_growth_pct']}")
+    if opts.realtime_s:
+        if root is not None:
+            bags = [nodes.make_bag(root, '05', tmp / 'realtime', (0, realtime_frames), 'image_2')]
+        else:
+            bag = nodes.make_bag(opts.real_root, opts.sequence, tmp / 'loop_rt', (0, opts.frames), 'image_0')
+            bags = [bag] * max(1, round(realtime_frames / opts.frames))
+        log(f'real time: {opts.long_model} {opts.long_precision}, {opts.realtime_s:.0f} s at rate 1 ...')
+        result = nodes.realtime_run(model_path, opts.long_precision, bags, env, tmp, opts.device, opts.threads)
+        doc['realtime'] = {'model': opts.long_model, 'precision': opts.long_precision, 'rate': 1.0,
+                           'images': source if root is not None else f'the real {opts.sequence} frames looped; '
+                                                                     f'{source}', **result}
+        log(f"real time: odometry for {result['odometry']} of {result['frames']} frames ({result['fraction']:.0%})")
+
+
+__all__ = ['BenchOptions', 'run_bench']

@@ -1,0 +1,100 @@
+"""What was tried to bring the image encoder near the machine's limit: one frame pair through the paper-size image
+encoder (random weights; the visual latent only) in each form, timed round-robin (one call of each variant per
+round, so that a load change on a shared machine hits every variant alike), with the largest difference of its
+latent from the fp32 one relative to the latent's largest magnitude.
+
+The engine uses ``fp32 eager`` for fp32 (the model as it is) and ``bf16 weights, BN folded, channels_last`` for bf16
+(``vift_ros.inference.precision``); ``torch.compile`` (inductor, with freezing) is measured where asked, with its
+compile time.
+"""
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from vift_ros.inference.precision import FoldedImageEncoder
+
+ADOPTED = {'fp32': 'fp32 eager (the model as it is)', 'bf16': 'bf16 weights, BN folded, channels_last'}
+
+
+def _visual(module: torch.nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
+    return lambda pair: module.visual_head(module.encode_image(pair).flatten(1)).float()
+
+
+def encoder_variants(model: torch.nn.Module, compile_models: bool = False,
+                     bf16: bool = True) -> dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], torch.dtype, bool]]:
+    """``{name: (function of a (1, 6, H, W) pair, input dtype, channels_last input)}``."""
+    encoder = model.feature_net
+    channels_last = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
+    variants = {
+        ADOPTED['fp32']: (_visual(encoder), torch.float32, False),
+        'fp32 channels_last': (_visual(channels_last), torch.float32, True),
+        'fp32 BN folded, channels_last': (FoldedImageEncoder(encoder, torch.float32, True), torch.float32, True),
+    }
+    if bf16:
+        def autocast(pair: torch.Tensor, module=channels_last) -> torch.Tensor:
+            with torch.autocast('cpu', torch.bfloat16):
+                return _visual(module)(pair)
+        unfolded = copy.deepcopy(encoder).to(torch.bfloat16).to(memory_format=torch.channels_last)
+        variants.update({
+            'bf16 torch.autocast, channels_last': (autocast, torch.float32, True),
+            'bf16 weights, BN unfolded, channels_last': (_visual(unfolded), torch.bfloat16, True),
+            'bf16 weights, BN folded, NCHW': (FoldedImageEncoder(encoder, torch.bfloat16, False), torch.bfloat16,
+                                              False),
+            ADOPTED['bf16']: (FoldedImageEncoder(encoder, torch.bfloat16, True), torch.bfloat16, True),
+        })
+    if compile_models:
+        import torch._inductor.config as inductor_config
+
+        inductor_config.freezing = True
+        variants['fp32 BN folded, channels_last, torch.compile'] = (
+            torch.compile(FoldedImageEncoder(encoder, torch.float32, True)), torch.float32, True)
+        if bf16:
+            variants['bf16 weights, BN folded, channels_last, torch.compile'] = (
+                torch.compile(FoldedImageEncoder(encoder, torch.bfloat16, True)), torch.bfloat16, True)
+    return variants
+
+
+@torch.inference_mode()
+def measure_variants(model: torch.nn.Module, pair: torch.Tensor, rounds: int = 10, compile_models: bool = False,
+                     bf16: bool = True) -> dict[str, dict]:
+    """``{name: {'ms': {'median', 'p95'}, 'speedup': vs fp32 eager, 'max_rel_diff': vs fp32 eager, 'adopted': bool,
+    'setup_s': first call (compile time for torch.compile)}}`` (or ``{'error': ...}`` for a variant that fails)."""
+    from vift_ros.bench.engine import summary_ms
+
+    model = model.eval()
+    variants = encoder_variants(model, compile_models, bf16)
+    inputs, reference, results, times = {}, None, {}, {}
+    for name, (function, dtype, channels_last) in list(variants.items()):
+        memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        inputs[name] = pair.to(dtype).contiguous(memory_format=memory_format)
+        started = time.perf_counter()
+        try:
+            out = function(inputs[name])
+        except Exception as err:  # noqa: BLE001 - a runtime that does not work here is a result too
+            results[name] = {'error': f'{type(err).__name__}: {str(err)[:300]}'}
+            del variants[name]
+            continue
+        results[name] = {'setup_s': time.perf_counter() - started}
+        if reference is None:
+            reference = out
+        scale = float(reference.abs().max()) or 1.0
+        results[name]['max_rel_diff'] = float((out - reference).abs().max()) / scale
+        times[name] = []
+    for _ in range(rounds):
+        for name, (function, _, _) in variants.items():
+            started = time.perf_counter()
+            function(inputs[name])
+            times[name].append(time.perf_counter() - started)
+    base = statistics.median(times[ADOPTED['fp32']])
+    for name, samples in times.items():
+        results[name].update(ms=summary_ms(samples), speedup=base / statistics.median(samples),
+                             adopted=name in ADOPTED.values())
+    return results
+
+
+__all__ = ['ADOPTED', 'encoder_variants', 'measure_variants']
