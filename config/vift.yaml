@@ -5,7 +5,7 @@ vift_node:
   ros__parameters:
     model_path: default          # packaged model; a checkpoint path; or 'random' (tests/benchmarks only)
     device: auto                 # auto | cpu | cuda
-    num_threads: 0               # torch CPU threads, 0 = torch default
+    num_threads: 0               # torch CPU threads, 0 = torch default (1 for inertial-only VIFT networks)
     precision: fp32              # fp32 | bf16 | auto (bf16 where the CPU has AMX / AVX512-BF16, or CUDA)
     image_topic: /camera/image_raw
     image_transport: raw         # raw | compressed (CompressedImage JPEG/PNG on image_topic/compressed)

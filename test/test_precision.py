@@ -182,3 +182,14 @@ def test_node_precision_parameter(ros, tmp_path: Path) -> None:
     expected = resolve_precision('auto', 'cpu')
     assert node.engine.precision == expected and node._diagnostics.info['precision'] == expected.name
     assert node._fallback.precision.name == 'fp64'
+
+
+def test_node_runs_inertial_only_networks_on_one_thread(ros) -> None:
+    """num_threads 0 means 1 thread for an inertial-only VIFT network (its frame is too small to split)."""
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        node = ros.start_vift(model_path='vift-inertial', device='cpu')
+        assert node.engine.window is not None and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from vift_ros.bench.machine import in_worker_thread, synchronize
-from vift_ros.inference.engines import filter_precision, make_engine
+from vift_ros.inference.engines import default_threads, filter_precision, make_engine
 from vift_ros.inference.precision import Precision
 from vift_ros.inference.streaming import StreamingVIO, model_precision
 
@@ -131,18 +131,33 @@ def load_frames(kitti_root: Path, sequence: str, frames: int):
     return images, intervals, np.asarray(seq.times, dtype=np.float64)
 
 
-def time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int) -> dict:
+def time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
+                threads: int | None = None) -> dict:
     """Encoder and push timings of one model at one precision on ``frames`` (:func:`load_frames`), on a worker
     thread as the node runs its engine (on a loaded machine, the same pushes on the main thread's OpenMP team were
-    measured several times slower)."""
-    return in_worker_thread(_time_engine, bench, requested, frames, device, encoder_repeats)
+    measured several times slower), with the node's thread count: ``threads`` (its ``num_threads``) or
+    ``default_threads``."""
+    return in_worker_thread(_time_engine, bench, requested, frames, device, encoder_repeats, threads)
 
 
-def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int) -> dict:
-    images, intervals, stamps = frames
+def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
+                 threads: int | None = None) -> dict:
     engine = make_engine(bench.model, device=device, precision=requested,
                          imu_time_offset=0.0) if bench.is_filter else StreamingVIO(bench.model, device=device,
                                                                                    precision=requested)
+    wanted = threads or default_threads(engine)  # as the node
+    if wanted and wanted != torch.get_num_threads():
+        restore = torch.get_num_threads()
+        torch.set_num_threads(wanted)
+        try:
+            return _timings(bench, engine, frames, device, encoder_repeats)
+        finally:
+            torch.set_num_threads(restore)
+    return _timings(bench, engine, frames, device, encoder_repeats)
+
+
+def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_repeats: int) -> dict:
+    images, intervals, stamps = frames
     pushes = []
     for image, imu, stamp in zip(images, intervals, stamps):
         synchronize(device)

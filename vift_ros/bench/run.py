@@ -163,7 +163,8 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, peaks: dict, t
             continue
         measured[requested] = bench.precision(requested, device)
         log(f'{name} {requested}: engine ({measured[requested].reason}) ...')
-        timing = engines.time_engine(bench, requested, frames, device, opts.encoder_repeats)
+        timing = engines.time_engine(bench, requested, frames, device, opts.encoder_repeats,
+                                     opts.threads or None)
         node = None
         if opts.node:
             log(f'{name} {requested}: node, lockstep over DDS ...')

@@ -31,6 +31,13 @@ def filter_precision(requested: str) -> Precision:
     return Precision(FILTER_PRECISION, requested, f'the inertial filter is not a network: it runs in float64{note}')
 
 
+def default_threads(engine) -> int | None:
+    """torch threads for ``engine`` when the user set none: 1 for an inertial-only VIFT network (about 20 MFLOP a
+    frame: split over threads it only adds OpenMP barriers, which a loaded machine turns into 100x: measured 1.5 ms a
+    frame on 1 thread, 200 ms on 2), else ``None`` (torch's default). The filter is numpy and uses none."""
+    return 1 if isinstance(engine, StreamingVIO) and not engine.visual else None
+
+
 def make_engine(model, window: int | None = None, device: str | torch.device = 'cpu', imu_time_offset: float = 0.0,
                 precision: str = 'fp32'):
     """``StreamingVIO(model, window, device, precision)`` for a VIFT model, ``InertialOdometry`` for an
@@ -49,4 +56,4 @@ def make_engine(model, window: int | None = None, device: str | torch.device = '
     return StreamingVIO(model, window, device, precision)
 
 
-__all__ = ['FILTER_PRECISION', 'filter_precision', 'make_engine']
+__all__ = ['FILTER_PRECISION', 'default_threads', 'filter_precision', 'make_engine']

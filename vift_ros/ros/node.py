@@ -51,6 +51,7 @@ from std_srvs.srv import Trigger
 
 from vift_ros.geometry import camera_to_base, invert_se3, pose6_to_matrix, quaternion_to_matrix
 from vift_ros.inference.camera import Camera, camera_mismatch, model_camera
+from vift_ros.inference.engines import default_threads
 from vift_ros.inference.imu import NS_PER_S
 from vift_ros.inference.scheduler import Event, FrameScheduler, Step
 from vift_ros.inference.streaming import resolve_device
@@ -84,6 +85,8 @@ class VIFTNode(Node):
             torch.set_num_threads(cfg.num_threads)
         self.model, self.engine = self._load_engine(device)
         self.inertial = self.engine.modality == 'inertial'
+        if not cfg.num_threads and default_threads(self.engine):  # 1 for an inertial-only VIFT network
+            torch.set_num_threads(default_threads(self.engine))
         self._prepare = getattr(self.engine, 'prepare_image', None) if not self.inertial else None
         self._fallback = None if self.inertial or cfg.fallback == 'none' else self._load_fallback()
         self._model_camera = model_camera(getattr(self.model, 'metadata', None))

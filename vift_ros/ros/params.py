@@ -39,7 +39,8 @@ class NodeConfig:
     model_path: str = _param('default', "checkpoint: 'default' (the packaged model), a file path, or 'random' "
                                         "(seeded random paper-size weights: tests and benchmarks only)")
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
-    num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores)')
+    num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores), 1 for '
+                                 'inertial-only VIFT networks (too small a frame to split)')
     precision: str = _param('fp32', "numeric precision of a VIFT network: 'fp32', 'bf16' (the image encoder in "
                                     "bfloat16, poses still float64; fast on CPUs with AMX or AVX512-BF16 and on CUDA, "
                                     "emulated and slow elsewhere) or 'auto' (bf16 where the hardware has it, else "
