@@ -278,3 +278,26 @@ def test_cli_lite_and_visual_only_options(capsys):
     with pytest.raises(SystemExit):
         train_main(['--mode', 'latent', '--encoder', 'random', '--no-imu'])
     assert 'use_imu=False (the visual-only model) needs mode end2end' in capsys.readouterr().err
+
+
+def test_head_init_scatters_the_first_outputs_like_the_poses(gray51_root):
+    """Without head_init the first outputs spread by ~0.3 rad per frame; with it by about the data's own spread."""
+    from vift_ros.geometry import matrix_to_pose6, relative_poses
+    from vift_ros.train.loop import data_init
+    config = TrainConfig(mode='end2end', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                         train_sequences=('06',), test_sequences=(), img_h=64, img_w=208, encoder_width=0.25,
+                         data_init=True, head_init=True)
+    data = build_data(config)
+    gt = matrix_to_pose6(relative_poses(data.train.sequences[0].poses))
+    latents = torch.randn(8, 10, 768)
+    spread = {}
+    for head in (False, True):
+        torch.manual_seed(0)
+        model = build_model(config).eval()
+        stats = data_init(model, data.train.sequences, head=head)
+        with torch.no_grad():
+            spread[head] = model.poses(latents).std(dim=(0, 1)).numpy()
+    assert np.all(spread[False][:3] > 0.05) and np.all(spread[True][:3] < 0.05)
+    np.testing.assert_allclose(stats['pose_std'], gt.std(axis=0), rtol=1e-6)
+    with pytest.raises(ValueError, match='head_init .* needs data_init'):
+        TrainConfig(mode='inertial', head_init=True)

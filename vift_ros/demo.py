@@ -57,7 +57,10 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
           f'on ROS_DOMAIN_ID={domain}', flush=True)
     node = start_logged([console_script('vift_node'), '--ros-args', '-p', f'model_path:={model}',
                          '-p', 'device:=cpu', '-p', f'imu_time_offset:={imu_time_offset}',
-                         '-p', 'image_qos:=reliable'], out / 'node.log', env)
+                         '-p', 'image_qos:=reliable',
+                         # lockstep: an IMU message lost at start-up is re-sent by reliable DDS after its heartbeat
+                         # period (about 3 s), and its frame must wait for it rather than be dropped
+                         '-p', 'max_imu_wait:=10.0'], out / 'node.log', env)
     record = start_logged([console_script('vift_record'), '--topic', '/odom', '--out', str(traj),
                            '--count', str(frames - 1), '--idle-timeout', '1800'], out / 'record.log', env)
     try:

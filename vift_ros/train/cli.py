@@ -82,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--data-init', action=argparse.BooleanOptionalAction, default=None,
                    help='standardise the IMU in the first conv\'s initial weights and start the output at the mean '
                         'pose (default: on for inertial, off otherwise)')
+    p.add_argument('--head-init', action='store_true',
+                   help='with data init: scale the last layer\'s rows by the spread of each pose component, so the '
+                        'first outputs scatter around the mean pose as the data do')
     p.add_argument('--select', choices=SELECT, default=d.select, help='model selection on the validation split')
     p.add_argument('--seed', type=int, default=d.seed)
     p.add_argument('--device', default=d.device, help='cpu or cuda (default: %(default)s)')
@@ -103,7 +106,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         warmup_epochs=args.warmup_epochs, loss=args.loss, angle_weight=args.angle_weight, pose_net=args.pose_net,
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
         dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
-        encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, dropout=args.dropout, data_init=data_init, encoder=args.encoder, select=args.select, seed=args.seed,
+        encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, dropout=args.dropout,
+        data_init=data_init, head_init=args.head_init, encoder=args.encoder, select=args.select, seed=args.seed,
         device=args.device, threads=args.threads)
 
 

@@ -56,6 +56,7 @@ class TrainConfig:
     augment: bool = False               # end2end: photometric jitter (gain, bias per channel) per window
     dropout: float = 0.0
     data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
+    head_init: bool = False             # with data_init: last layer rows scaled by the pose components' std
     encoder: str | None = None          # latent / end2end: Visual-Selective-VIO encoder file, a vift_ros
                                         # checkpoint (vift_import_official), or 'random'
     select: str = 'val_loss'
@@ -84,6 +85,8 @@ class TrainConfig:
                              f'(got mode {self.mode!r}, batch {self.batch_size})')
         if not self.use_imu and self.mode != 'end2end':
             raise ValueError(f'use_imu=False (the visual-only model) needs mode end2end, got {self.mode!r}')
+        if self.head_init and not self.data_init:
+            raise ValueError('head_init scales the output layer data_init sets up: it needs data_init')
         if self.augment and self.mode != 'end2end':
             raise ValueError(f'augment applies to mode end2end (images are trained on), got {self.mode!r}')
         if not self.train_sequences:

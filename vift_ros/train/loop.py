@@ -85,7 +85,8 @@ def build_model(config: TrainConfig) -> VIFT:
     return model
 
 
-def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True) -> dict[str, list[float]]:
+def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True,
+              head: bool = False) -> dict[str, list[float]]:
     """Standardise the raw IMU inside the first convolution's initial weights, and start the output at the mean pose.
 
     ``conv(x)`` with weights ``W / std`` and bias ``b - sum(W mean / std)`` equals the initial ``conv`` applied to
@@ -93,11 +94,14 @@ def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True
     10 m/s^2). The last layer's bias starts at the mean relative pose of the training data. Only the initial weights
     change; the network is the same and still takes raw IMU. ``encoder=False`` (latent mode: the encoder is frozen and
     its latents already cached) or a model without an inertial encoder (visual only) leaves the convolution alone and
-    only sets the output bias.
+    only sets the output bias. ``head`` (``head_init``) also scales each row of the last layer's weights by the spread
+    (std) of its pose component, so that the first outputs scatter around the mean pose as the data do instead of by
+    about 0.3 rad and m whatever the component (rotations per frame are about 0.01 rad).
     """
     imu = np.concatenate([s.imu for s in sequences])
     mean, std = imu.mean(axis=0), imu.std(axis=0)
-    gt_mean = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences]).mean(axis=0)
+    gt = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences])
+    gt_mean, gt_std = gt.mean(axis=0), gt.std(axis=0)
     with torch.no_grad():
         if encoder and model.config.uses_imu:
             conv = model.feature_net.inertial_encoder.encoder_conv[0]
@@ -105,7 +109,10 @@ def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True
             conv.bias -= (conv.weight * torch.as_tensor(mean, dtype=conv.weight.dtype)[None, :, None]).sum(dim=(1, 2))
         last = [m for m in model.pose_net.modules() if isinstance(m, nn.Linear)][-1]
         last.bias.copy_(torch.as_tensor(gt_mean, dtype=torch.float32))
-    return {'imu_mean': mean.tolist(), 'imu_std': std.tolist(), 'pose_mean': gt_mean.tolist()}
+        if head:
+            last.weight *= torch.as_tensor(gt_std, dtype=torch.float32)[:, None]
+    stats = {'imu_mean': mean.tolist(), 'imu_std': std.tolist(), 'pose_mean': gt_mean.tolist()}
+    return {**stats, 'pose_std': gt_std.tolist()} if head else stats
 
 
 def trainable(model: VIFT, mode: str) -> list[nn.Parameter]:
@@ -296,7 +303,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
     random.seed(config.seed)
     model = build_model(config)
     data = build_data(config, latent_model=model if config.mode == 'latent' else None, device=device)
-    init_stats = data_init(model, data.train.sequences, encoder=config.mode != 'latent') if config.data_init else {}
+    init_stats = data_init(model, data.train.sequences, encoder=config.mode != 'latent',
+                           head=config.head_init) if config.data_init else {}
     model.to(device)
     params = trainable(model, config.mode)
     optimizer = torch.optim.AdamW(params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
