@@ -7,6 +7,7 @@ message; else OK ``warming up`` (window filling) or ``tracking``.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,13 +16,15 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from vift_ros.inference.scheduler import Counts, FrameScheduler
 
 
+LATENCY_FRAMES = 100  # the latency figures of /diagnostics are over the last 100 published frames
+
+
 @dataclass
 class Period:
     """What the node received and published since the last diagnostics message."""
 
     inputs: dict[str, int] = field(default_factory=dict)  # 'image' / 'imu' -> messages
     odom: int = 0
-    latency_s: list[tuple[float, float]] = field(default_factory=list)  # (inference, receipt to publish)
 
 
 def _since(now: dict[str, int], before: dict[str, int]) -> dict[str, int]:
@@ -46,6 +49,9 @@ class NodeDiagnostics:
         self._period_start = now
         self._reported = Counts()  # scheduler totals at the last message
         self.frames_published = 0
+        # (inference, receipt to publish) of the last LATENCY_FRAMES frames, across periods: a period in which no frame
+        # was published still reports the latency of the latest ones
+        self._latency_s: deque[tuple[float, float]] = deque(maxlen=LATENCY_FRAMES)
 
     def received(self, kind: str, now: float) -> None:
         """One message on input ``kind`` ('image' or 'imu')."""
@@ -55,7 +61,7 @@ class NodeDiagnostics:
     def published(self, inference_s: float, receipt_to_publish_s: float) -> None:
         self.frames_published += 1
         self._period.odom += 1
-        self._period.latency_s.append((inference_s, receipt_to_publish_s))
+        self._latency_s.append((inference_s, receipt_to_publish_s))
 
     def report(self, now: float, scheduler: FrameScheduler) -> DiagnosticArray:
         """The status of the period that ends now (the header stamp is left to the caller)."""
@@ -80,8 +86,8 @@ class NodeDiagnostics:
             'imu_rejected_non_finite': str(scheduler.imu.counters.rejected_non_finite),
             'imu_rejected_out_of_order': str(scheduler.imu.counters.rejected_out_of_order),
         }
-        if period.latency_s:
-            lat = np.asarray(period.latency_s)
+        if self._latency_s:
+            lat = np.asarray(self._latency_s)
             values.update({'inference_latency_ms_mean': f'{1e3 * lat[:, 0].mean():.1f}',
                            'inference_latency_ms_max': f'{1e3 * lat[:, 0].max():.1f}',
                            'receipt_to_publish_ms_mean': f'{1e3 * lat[:, 1].mean():.1f}'})
