@@ -149,3 +149,26 @@ def stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
             proc.kill()
             proc.wait()
     return proc.returncode
+
+
+# Every replay is a new DDS participant. When the node's reader matches one of its reliable writers after the writer
+# has matched the reader (a loaded machine), the first samples reach the node only when the writer repairs them at its
+# next heartbeat: Fast DDS's default period is 3 s, and a measured replay then starts with seconds of stall (or lost
+# frames). The bench's and the demo's processes get a 0.1 s heartbeat instead (a Fast DDS XML profile); nothing else
+# changes.
+FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <publisher profile_name="vift_bench_publisher" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </publisher>
+</profiles>
+"""
+
+
+def fast_heartbeat_env(env: dict, tmp: Path) -> dict:
+    """``env`` (an ``isolated_ros_env``) with the 0.1 s heartbeat Fast DDS profile (:data:`FASTDDS_PROFILE`)."""
+    profile = Path(tmp) / 'fastdds_bench.xml'
+    profile.write_text(FASTDDS_PROFILE)
+    return {**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile), 'FASTDDS_DEFAULT_PROFILES_FILE': str(profile)}

@@ -30,7 +30,8 @@ from tqdm import tqdm
 from vift_ros.bag import raw_oxts, topics
 from vift_ros.bag.compressed import CompressedImageError, encode_image
 from vift_ros.bag.topics import FrameNames, TopicNames
-from vift_ros.data.kitti import CAMERAS, KittiDataError, KittiSequence, imu_row_times, read_times
+from vift_ros.data.kitti import (CAMERAS, KittiDataError, KittiSequence, imu_row_times, parse_frame_range,
+                                 read_times)
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_quaternion
 
 DEFAULT_START_TIME_NS = 1_317_380_000 * 10**9
@@ -169,13 +170,10 @@ def convert_kitti(kitti_root: str | Path, sequence: str | int, out: str | Path,
 
 def parse_frames(text: str) -> tuple[int | None, int | None]:
     """`START:STOP` (either may be empty, Python slice semantics) -> `(start, stop)`."""
-    start, sep, stop = text.partition(':')
     try:
-        if not sep:
-            raise ValueError
-        return (int(start) if start.strip() else None, int(stop) if stop.strip() else None)
-    except ValueError:
-        raise ConversionError(f'--frames must be START:STOP (e.g. 0:100, 100:, :50), got {text!r}') from None
+        return parse_frame_range(text)
+    except ValueError as err:
+        raise ConversionError(str(err)) from None
 
 
 def _check_options(options: ConversionOptions, out: Path) -> tuple[StoragePlugin, str]:

@@ -33,26 +33,6 @@ RUN_RETRIES = 2
 RETRY_SHIFT_NS = -1000 * 10**9  # each repeat plays this much earlier than the one before
 
 
-# Every replay is a new DDS participant. When the node's reader matches one of its reliable writers after the writer
-# has matched the reader (a loaded machine), the first samples reach the node only when the writer repairs them at its
-# next heartbeat: Fast DDS's default period is 3 s, and a measured replay then starts with seconds of stall (or lost
-# frames). The bench's processes get a 0.1 s heartbeat instead (a Fast DDS XML profile); nothing else changes.
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <publisher profile_name="vift_bench_publisher" is_default_profile="true">
-    <times>
-      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
-    </times>
-  </publisher>
-</profiles>
-"""
-
-
-def bench_env(env: dict, tmp: Path) -> dict:
-    """``env`` (an ``isolated_ros_env``) with the bench's Fast DDS profile (:data:`FASTDDS_PROFILE`)."""
-    profile = Path(tmp) / 'fastdds_bench.xml'
-    profile.write_text(FASTDDS_PROFILE)
-    return {**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile), 'FASTDDS_DEFAULT_PROFILES_FILE': str(profile)}
 
 
 def rss_mb(pid: int) -> float | None:
@@ -230,5 +210,5 @@ def final_counts(log: Path) -> dict | None:
     return None
 
 
-__all__ = ['FASTDDS_PROFILE', 'RETRY_SHIFT_NS', 'WARMUP_SHIFT_NS', 'Node', 'bench_env', 'final_counts',
+__all__ = ['RETRY_SHIFT_NS', 'WARMUP_SHIFT_NS', 'Node', 'final_counts',
            'latency_summary', 'lockstep_run', 'long_run', 'make_bag', 'realtime_run', 'replay', 'rss_mb']

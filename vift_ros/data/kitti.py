@@ -196,6 +196,18 @@ def png_header(path: Path, check_crc: bool = False) -> tuple[int, int, int, int]
     return width, height, depth, colour
 
 
+def parse_frame_range(text: str) -> tuple[int | None, int | None]:
+    """``START:STOP`` of a command line (either may be empty, Python slice semantics) -> ``(start, stop)``;
+    ValueError naming the expected form otherwise."""
+    start, sep, stop = text.partition(':')
+    try:
+        if not sep:
+            raise ValueError
+        return (int(start) if start.strip() else None, int(stop) if stop.strip() else None)
+    except ValueError:
+        raise ValueError(f'--frames must be START:STOP (e.g. 0:100, 100:, :50), got {text!r}') from None
+
+
 def _parse_frames(frames: slice | tuple[int, int] | None, count: int) -> range:
     if frames is None:
         return range(count)

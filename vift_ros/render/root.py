@@ -24,7 +24,8 @@ import numpy as np
 import scipy.io
 from tqdm import tqdm
 
-from vift_ros.data.kitti import IMU_KEY, IMU_ROWS_PER_FRAME, KittiDataError, KittiSequence, read_calib
+from vift_ros.data.kitti import (IMU_KEY, IMU_ROWS_PER_FRAME, KittiDataError, KittiSequence, parse_frame_range,
+                                 read_calib)
 from vift_ros.render.gl import Renderer, create_context
 from vift_ros.render.world import generate_world
 
@@ -69,13 +70,10 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def parse_frames(text: str) -> tuple[int | None, int | None]:
     """``START:STOP`` (either may be empty) -> (start, stop); checked against the sequence by :func:`select`."""
-    start, sep, stop = text.partition(':')
     try:
-        if not sep:
-            raise ValueError
-        return (int(start) if start.strip() else None, int(stop) if stop.strip() else None)
-    except ValueError:
-        raise RenderError(f'--frames must be START:STOP (e.g. 0:100, 100:, :50), got {text!r}') from None
+        return parse_frame_range(text)
+    except ValueError as err:
+        raise RenderError(str(err)) from None
 
 
 def select(frames: tuple[int | None, int | None] | None, count: int, sequence: str) -> range:
