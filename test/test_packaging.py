@@ -70,8 +70,10 @@ def _installed_site(install: Path) -> Path:
 def test_colcon_install_tree_has_the_ament_layout(colcon_install) -> None:
     prefix = colcon_install / 'vift_ros'
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'vift_ros').is_file()
-    for name in ('package.xml', 'launch/vift.launch.py', 'config/vift.yaml'):
+    for name in ('package.xml', 'launch/vift.launch.py', 'config/vift.yaml', 'config/fastdds.xml'):
         assert (prefix / 'share' / 'vift_ros' / name).is_file(), name
+    # the demo's and the bench's DDS profile, beside the code that points Fast DDS at it
+    assert (_installed_site(colcon_install) / 'vift_ros' / 'fastdds.xml').is_file()
     for exe in ('vift_node', 'vift_replay', 'vift_record', 'vift_eval', 'vift_kitti_to_bag', 'vift_render_kitti'):
         path = prefix / 'lib' / 'vift_ros' / exe
         assert path.is_file() and os.access(path, os.X_OK), path

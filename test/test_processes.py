@@ -5,10 +5,12 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from xml.etree import ElementTree
 
 import pytest
 
-from vift_ros.processes import DOMAINS, claim_domain, console_script
+from vift_ros.processes import (DOMAINS, FASTDDS_PROFILE, claim_domain, console_script, dds_profile_env,
+                                isolated_ros_env)
 
 FAST_DDS_PORT_BASE, FAST_DDS_DOMAIN_GAIN, LINUX_EPHEMERAL_PORTS_FROM = 7400, 250, 32768
 
@@ -91,3 +93,32 @@ def test_console_script_next_to_the_interpreter_then_path_then_ament_prefix(tmp_
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path / 'elsewhere'))
     with pytest.raises(FileNotFoundError, match='no vift_ros on AMENT_PREFIX_PATH'):
         console_script('no_such_tool')
+
+
+def test_the_fast_dds_profile_holds_camera_images_in_shared_memory() -> None:
+    """A KITTI colour image (1241x376 rgb8) must fit a shared-memory segment twice over, else best-effort images go
+    out as UDP fragments and are lost whole when one fragment is."""
+    root = ElementTree.parse(FASTDDS_PROFILE).getroot()
+    ns = {'p': root.tag.partition('}')[0].lstrip('{')}
+    segments = [int(e.text) for e in root.iterfind('.//p:transport_descriptor/p:segment_size', ns)]
+    assert segments and min(segments) >= 2 * 1241 * 376 * 3
+    used = {e.text for e in root.iterfind('.//p:participant/p:rtps/p:userTransports/p:transport_id', ns)}
+    declared = {e.text for e in root.iterfind('.//p:transport_descriptor/p:transport_id', ns)}
+    assert used == declared and root.find('.//p:participant/p:rtps/p:useBuiltinTransports', ns).text == 'false'
+
+
+def test_fast_dds_loads_the_profile_without_complaint(ros_domain: int) -> None:
+    """Fast DDS ignores a profile it cannot parse with only an error line: a participant started with it must print
+    none, and must still talk to itself (shared memory and UDP both set up)."""
+    env = dds_profile_env(isolated_ros_env(ros_domain))
+    script = ('import rclpy, std_msgs.msg as m\n'
+              'rclpy.init(); n = rclpy.create_node("probe"); got = []\n'
+              'n.create_subscription(m.String, "t", got.append, 10); p = n.create_publisher(m.String, "t", 10)\n'
+              'import time; end = time.monotonic() + 60\n'
+              'while not got and time.monotonic() < end:\n'
+              '    p.publish(m.String(data="x")); rclpy.spin_once(n, timeout_sec=0.2)\n'
+              'print("received", len(got) > 0)\n')
+    proc = subprocess.run([sys.executable, '-c', script], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert 'received True' in proc.stdout
+    assert 'Error' not in proc.stderr and 'XMLPARSER' not in proc.stderr, proc.stderr

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
-from vift_ros.processes import (NODE_READY, claim_domain, console_script, fast_heartbeat_env, isolated_ros_env,
+from vift_ros.processes import (NODE_READY, claim_domain, console_script, dds_profile_env, isolated_ros_env,
                                 start_logged, stop, wait_for_log)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,7 +44,7 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
         with claim_domain() as claim:
             return run_demo(sequence, kitti_root, out, model, claim.domain, camera, imu_time_offset)
     out.mkdir(parents=True, exist_ok=True)
-    env = fast_heartbeat_env(isolated_ros_env(domain), out)  # a 0.1 s DDS heartbeat: lost fragments come back at once
+    env = dds_profile_env(isolated_ros_env(domain))  # images over shared memory, a 0.1 s DDS heartbeat
     frames = sum(1 for line in (kitti_root / 'sequences' / sequence / 'times.txt').read_text().splitlines()
                  if line.strip())
     bag, traj = out / f'kitti_{sequence}_bag', out / f'{sequence}_node.txt'

@@ -151,24 +151,13 @@ def stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
     return proc.returncode
 
 
-# Every replay is a new DDS participant. When the node's reader matches one of its reliable writers after the writer
-# has matched the reader (a loaded machine), the first samples reach the node only when the writer repairs them at its
-# next heartbeat: Fast DDS's default period is 3 s, and a measured replay then starts with seconds of stall (or lost
-# frames). The bench's and the demo's processes get a 0.1 s heartbeat instead (a Fast DDS XML profile); nothing else
-# changes.
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <publisher profile_name="vift_bench_publisher" is_default_profile="true">
-    <times>
-      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
-    </times>
-  </publisher>
-</profiles>
-"""
+FASTDDS_PROFILE = Path(__file__).with_name('fastdds.xml')  # also installed as share/vift_ros/config/fastdds.xml
 
 
-def fast_heartbeat_env(env: dict, tmp: Path) -> dict:
-    """``env`` (an ``isolated_ros_env``) with the 0.1 s heartbeat Fast DDS profile (:data:`FASTDDS_PROFILE`)."""
-    profile = Path(tmp) / 'fastdds_bench.xml'
-    profile.write_text(FASTDDS_PROFILE)
-    return {**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile), 'FASTDDS_DEFAULT_PROFILES_FILE': str(profile)}
+def dds_profile_env(env: Mapping[str, str]) -> dict[str, str]:
+    """``env`` (an ``isolated_ros_env``) with the package's Fast DDS profile (:data:`FASTDDS_PROFILE`): shared memory
+    large enough for camera images, so best-effort images are not lost in UDP fragments, and a 0.1 s writer heartbeat,
+    so a reliable sample lost right after discovery is repaired at once (the default 3 s stalls a lockstep replay).
+    The demo and the bench run with it; the tests keep Fast DDS's defaults."""
+    return {**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(FASTDDS_PROFILE),
+            'FASTDDS_DEFAULT_PROFILES_FILE': str(FASTDDS_PROFILE)}

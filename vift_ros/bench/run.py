@@ -105,10 +105,10 @@ def run_bench(options: BenchOptions) -> dict:
         tmp = Path(tmp_name)
         claim = env = bags = None
         if opts.node or opts.long_frames or opts.realtime_s:
-            from vift_ros.processes import claim_domain, fast_heartbeat_env, isolated_ros_env
+            from vift_ros.processes import claim_domain, dds_profile_env, isolated_ros_env
 
             claim = claim_domain()
-            env = fast_heartbeat_env(isolated_ros_env(claim.domain), tmp)
+            env = dds_profile_env(isolated_ros_env(claim.domain))
         try:
             if opts.node:
                 bags = _real_bags(opts, tmp)
