@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, invert_se3
-from vift_ros.ros.conversions import body_twist, pose_covariance_to_base, twist_covariance_to_base
+from vift_ros.geometry import body_twist, pose_covariance_to_base, twist_covariance_to_base
 
 EPS = 1e-6
 

@@ -28,8 +28,8 @@ from vift_ros.geometry import T_BASE_CAMERA_KITTI, base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
 from vift_ros.inference.engines import make_engine
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_checkpoint
-from vift_ros.ros.conversions import (ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix,
-                                      pose_covariance_to_base, stamp_to_ns, twist_covariance_to_base)
+from vift_ros.geometry import pose_covariance_to_base, twist_covariance_to_base
+from vift_ros.ros.conversions import ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
 from vift_ros.processes import NODE_READY
 from vift_ros.ros.node import NodeConfig, parameter_table
 

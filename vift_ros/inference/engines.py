@@ -16,6 +16,9 @@ a network and always runs in float64 (``fp64``), whatever was asked.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from typing import Any
+
 import torch
 
 from vift_ros.inference.precision import Precision, check_precision
@@ -56,4 +59,66 @@ def make_engine(model, window: int | None = None, device: str | torch.device = '
     return StreamingVIO(model, window, device, precision)
 
 
-__all__ = ['FILTER_PRECISION', 'default_threads', 'filter_precision', 'make_engine']
+class EngineSetupError(ValueError):
+    """A model or fallback that cannot be loaded or run as asked; the message names the parameter and a fix."""
+
+
+@dataclass
+class LoadedEngines:
+    """What :func:`load_engines` built, and what it has to say about it (``notes`` to log, ``warnings``)."""
+
+    model: Any
+    engine: Any
+    fallback: Any | None
+    notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', imu_time_offset: float = 0.0,
+                 precision: str = 'fp32', fallback_model_path: str | None = None) -> LoadedEngines:
+    """The node's engines: ``make_engine`` of ``load_model(model_path)`` (``window_size`` 0: the model's window) and,
+    for a model that sees images, the inertial engine of ``fallback_model_path`` that bridges camera drop-outs
+    (None: no fallback). The fallback gets the IMU already shifted by ``imu_time_offset``, so it applies none.
+    :class:`EngineSetupError` names the parameter that is wrong and how to fix it."""
+    from vift_ros.model import load_model
+
+    try:
+        model = load_model(model_path, device=device)
+    except Exception as err:  # noqa: BLE001 - any loader failure is fatal, with the loader's own message
+        raise EngineSetupError(f'cannot load model_path={model_path!r}: {err}. Set model_path:=/path/to/checkpoint.pt, '
+                               f'or model_path:=random for a smoke test with random weights') from None
+    try:
+        engine = make_engine(model, window=window_size or None, device=device, imu_time_offset=imu_time_offset,
+                             precision=precision)
+    except ValueError as err:
+        raise EngineSetupError(f'parameter window_size={window_size} with model_path={model_path!r}: {err}') from None
+    loaded = LoadedEngines(model, engine, None)
+    if model_path == 'random':
+        loaded.warnings.append('model_path=random: RANDOM WEIGHTS (seeded, paper size). The odometry is meaningless; '
+                               'use this only for tests and benchmarks.')
+    window = f'{engine.window} latents' if engine.window else 'none (filter)'
+    loaded.notes += [f'model {model_path!r}: modality={engine.modality}, window={window}, device={device}, '
+                     f'metadata={getattr(model, "metadata", {})}',
+                     f'precision {engine.precision.name}: {engine.precision.reason}']
+    if engine.modality != 'inertial' and fallback_model_path is not None:
+        loaded.fallback = _load_fallback(fallback_model_path)
+        loaded.notes.append(f'fallback: camera drop-outs are bridged by {fallback_model_path!r}')
+    return loaded
+
+
+def _load_fallback(spec: str):
+    from vift_ros.model import load_model
+
+    try:
+        engine = make_engine(load_model(spec), imu_time_offset=0.0)
+    except Exception as err:  # noqa: BLE001 - as for model_path
+        raise EngineSetupError(f'cannot load fallback_model_path={spec!r}: {err}. Set fallback_model_path:=default '
+                               f'(the packaged inertial filter), or fallback:=none') from None
+    if engine.modality != 'inertial':
+        raise EngineSetupError(f'fallback_model_path={spec!r} is a {engine.modality} model; the fallback needs an '
+                               f'inertial one (default: the packaged inertial filter)')
+    return engine
+
+
+__all__ = ['FILTER_PRECISION', 'EngineSetupError', 'LoadedEngines', 'default_threads', 'filter_precision',
+           'load_engines', 'make_engine']

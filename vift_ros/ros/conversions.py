@@ -8,7 +8,6 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CompressedImage, Image, Imu
 
 from vift_ros.bag.compressed import decode_image
@@ -121,24 +120,6 @@ def extrinsic_to_matrix(values) -> np.ndarray:
     return out
 
 
-def body_twist(relative: np.ndarray, dt_s: float) -> np.ndarray:
-    """Constant body-frame twist ``[vx, vy, vz, wx, wy, wz]`` that moves the frame by ``relative`` in ``dt_s``.
-
-    The SE(3) logarithm divided by the interval: for constant body velocities the twist is the same in the frame at
-    the start and at the end of the interval, so it is valid in the child frame at the newest stamp.
-    """
-    rotvec = Rotation.from_matrix(relative[:3, :3]).as_rotvec()
-    theta = float(np.linalg.norm(rotvec))
-    skew = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]])
-    if theta < 1e-6:
-        v_inv = np.eye(3) - 0.5 * skew + skew @ skew / 12.0
-    else:
-        half = 0.5 * theta
-        v_inv = (np.eye(3) - 0.5 * skew
-                 + (1.0 - half * np.cos(half) / np.sin(half)) / theta ** 2 * (skew @ skew))
-    return np.concatenate([v_inv @ relative[:3, 3], rotvec]) / dt_s
-
-
 def odometry_message(stamp_ns: int, odom_frame: str, base_frame: str, t_odom_base: np.ndarray,
                      twist: np.ndarray, pose_covariance: np.ndarray, twist_covariance: np.ndarray) -> Odometry:
     """nav_msgs/Odometry: pose in ``odom_frame``, twist in ``base_frame``, 6x6 row-major covariances."""
@@ -180,38 +161,3 @@ def transform_stamped(stamp_ns: int, parent: str, child: str, transform: np.ndar
     r = msg.transform.rotation
     r.x, r.y, r.z, r.w = (float(v) for v in q)
     return msg
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def pose_covariance_to_base(pose_cov: np.ndarray, t_base_camera: np.ndarray, t_odom_base: np.ndarray,
-                            r_origin: np.ndarray | None = None) -> np.ndarray:
-    """REP-103 pose covariance (x, y, z, roll, pitch, yaw; ``odom`` axes) of an engine's camera ``pose_cov``.
-
-    ``pose_cov`` (6, 6): ``[rotation vector (left perturbation), position]`` of the camera pose in the axes of the
-    camera frame the engine started at; that frame is rotated by ``r_origin`` in the first camera frame of the
-    trajectory (identity unless the window restarted). ``t_odom_base`` is the published pose: an extrinsic with a
-    translation turns rotation error into position error of ``base_frame``. First order.
-    """
-    r_bc = t_base_camera[:3, :3] @ (np.eye(3) if r_origin is None else r_origin)
-    jac = np.zeros((6, 6))
-    jac[:3, 3:] = r_bc
-    jac[:3, :3] = _skew(t_odom_base[:3, :3] @ t_base_camera[:3, 3]) @ r_bc
-    jac[3:, :3] = r_bc
-    return jac @ np.asarray(pose_cov, dtype=np.float64) @ jac.T
-
-
-def twist_covariance_to_base(rel_cov: np.ndarray, t_base_camera: np.ndarray, dt_s: float) -> np.ndarray:
-    """REP-103 twist covariance (vx, vy, vz, wx, wy, wz; ``base_frame`` axes) of an engine's ``rel_cov``.
-
-    ``rel_cov`` (6, 6): ``[rotation vector, translation]`` of the relative camera pose over ``dt_s`` in camera axes;
-    the twist is that motion over ``dt_s`` moved to the base frame by the adjoint of ``t_base_camera``. First order.
-    """
-    r_bc = t_base_camera[:3, :3]
-    jac = np.zeros((6, 6))
-    jac[:3, 3:] = r_bc
-    jac[:3, :3] = _skew(t_base_camera[:3, 3]) @ r_bc
-    jac[3:, :3] = r_bc
-    return jac @ np.asarray(rel_cov, dtype=np.float64) @ jac.T / dt_s ** 2

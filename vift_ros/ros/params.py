@@ -1,6 +1,7 @@
 """vift_node's ROS parameters: the schema (name, default, description), validation, declaration, ``--help`` text."""
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
@@ -9,6 +10,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
 
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI
 from vift_ros.inference.imu import NS_PER_S, ImuBufferConfig
@@ -233,6 +235,19 @@ def declare_parameters(node: Node) -> NodeConfig:
     except ValueError as err:
         raise NodeSetupError(str(err)) from None
     return config
+
+
+def parse_command_line(prog: str, argv: list[str]) -> None:
+    """``vift_node --help`` (the parameters, topics and service) and argparse's errors for unknown options; rcl
+    checks the ``--ros-args`` here (a params file it cannot read is an error)."""
+    parser = argparse.ArgumentParser(
+        prog=prog, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=help_epilog(),
+        description='VIFT visual-inertial odometry node: sensor_msgs/Image + sensor_msgs/Imu -> nav_msgs/Odometry.')
+    try:
+        own_args = remove_ros_args([prog, *argv])[1:]
+    except RuntimeError as err:  # RCLInvalidROSArgsError
+        parser.error(f'invalid --ros-args: {err}')
+    parser.parse_args(own_args)
 
 
 def help_epilog() -> str:

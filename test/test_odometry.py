@@ -1,0 +1,129 @@
+"""OdometryPipeline and in_base_frame: the node's per-frame policy without DDS, on the real frames and IMU of KITTI 06.
+
+A lite VIFT with random weights answers the frames; the packaged inertial filter runs beside it and bridges a camera
+drop-out. The scheduler's clock is never consulted: every step is handed out on IMU progress.
+"""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from vift_ros.data import KittiSequence
+from vift_ros.data.kitti import imu_row_times
+from vift_ros.geometry import (EXTRINSIC_BASE_CAMERA_KITTI, pose6_to_matrix, pose_covariance_to_base,
+                               twist_covariance_to_base)
+from vift_ros.inference.engines import make_engine
+from vift_ros.inference.odometry import (RESTART_VARIANCE, CovariancePriors, FrameOdometry, OdometryPipeline,
+                                         in_base_frame)
+from vift_ros.inference.scheduler import FrameScheduler, SchedulerConfig, Step
+from vift_ros.model import VIFT, VIFTConfig, load_model
+from vift_ros.ros.conversions import extrinsic_to_matrix
+
+NS = 1_000_000_000
+T0_NS = 1_317_384_000 * NS
+IMAGES = 5  # frames 0-4 with images, then the IMU alone to frame 10: a camera drop-out
+T_BC = extrinsic_to_matrix(EXTRINSIC_BASE_CAMERA_KITTI)
+PRIORS = CovariancePriors(np.array([1e-3] * 3 + [1e-5] * 3), np.array([4e-2] * 3 + [1e-3] * 3), 100.0)
+
+
+@pytest.fixture(scope='module')
+def kitti06(gray51_root):
+    seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 11))
+    stamps = T0_NS + np.round(np.asarray(seq.times) * NS).astype(np.int64)
+    return seq, stamps, imu_row_times(stamps)
+
+
+@pytest.fixture(scope='module')
+def lite_model() -> VIFT:
+    return VIFT(VIFTConfig.lite()).eval()
+
+
+def run_pipeline(kitti06, torch_model: VIFT) -> tuple[list[Step], list[FrameOdometry | None], OdometryPipeline]:
+    """Frames 0-4 with images, the IMU of frames 0-10; every step through one pipeline, in the node's order."""
+    seq, stamps, imu_stamps = kitti06
+    lock = threading.Condition()
+    scheduler = FrameScheduler(SchedulerConfig(max_queue=100, bridge=True))
+    pipeline = OdometryPipeline(make_engine(torch_model), scheduler, lock, make_engine(load_model('default')))
+    steps, outputs = [], []
+    rows = iter(zip(imu_stamps, seq.imu))
+
+    def feed_imu(until_ns: int) -> None:
+        for stamp, row in rows:
+            scheduler.add_imu(int(stamp), row[:3], row[3:])
+            if stamp >= until_ns:
+                return
+
+    for k, stamp in enumerate(stamps):
+        feed_imu(stamp + NS // 20)  # the IMU runs half an interval ahead of the camera, as on a real rig
+        if k < IMAGES:
+            scheduler.add_image(int(stamp), seq.load_image(k), 'mono8')
+        while isinstance(step := scheduler.next(), Step):
+            steps.append(step)
+            outputs.append(pipeline.infer(step))
+            pipeline.finish(step)
+    return steps, outputs, pipeline
+
+
+def test_model_steps_are_chained_and_a_drop_out_is_bridged_by_the_fallback(kitti06, lite_model) -> None:
+    seq, _, _ = kitti06
+    steps, outputs, _ = run_pipeline(kitti06, lite_model)
+    bridged = [s.bridged for s in steps]
+    assert bridged[:IMAGES] == [False] * IMAGES and any(bridged[IMAGES:]) and all(bridged[IMAGES:])
+    assert outputs[0] is None  # the first frame only starts the window
+    assert [o.stamp_ns for o in outputs[1:]] == [s.frame.stamp_ns for s in steps[1:]]
+    assert [o.bridged for o in outputs[1:]] == bridged[1:]
+
+    # The model's part: its own engine, fed the same frames, gives the same poses (the window starts at identity).
+    engine = make_engine(lite_model)
+    for k, (step, out) in enumerate(zip(steps[:IMAGES], outputs[:IMAGES])):
+        result = engine.push(step.frame.stamp_ns / NS, imu=step.imu, image=seq.load_image(k), encoding='mono8')
+        if out is not None:
+            np.testing.assert_allclose(out.camera_pose, result.pose, atol=1e-9)
+            assert out.frames == k and out.result.pose_cov is None
+
+    # The bridge: the filter was stepped once per step on the scheduler's rows, and its motion is chained on.
+    fallback = make_engine(load_model('default'))
+    last = outputs[IMAGES - 1].camera_pose
+    for step, out in zip(steps, outputs):
+        if step.fallback_imu is None:
+            fallback.reset()
+        result = fallback.push(step.frame.stamp_ns / NS, imu=step.fallback_imu)
+        if step.bridged:
+            last = last @ pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64))
+            np.testing.assert_allclose(out.camera_pose, last, atol=1e-9)
+            np.testing.assert_allclose(out.result.rel_cov, result.rel_cov)
+    assert np.linalg.norm(last[:3, 3] - outputs[IMAGES - 1].camera_pose[:3, 3]) > 1.0  # the car kept moving
+
+
+def test_in_base_frame_restart_engine_and_prior_covariances(kitti06, lite_model) -> None:
+    _, outputs, _ = run_pipeline(kitti06, lite_model)
+    model_out, bridge_out = outputs[2], outputs[IMAGES + 1]
+    base_pose, twist, pose_cov, twist_cov = in_base_frame(model_out, T_BC, PRIORS)
+    np.testing.assert_allclose(base_pose, T_BC @ model_out.camera_pose @ np.linalg.inv(T_BC), atol=1e-12)
+    np.testing.assert_allclose(pose_cov, np.diag(PRIORS.pose_diagonal * model_out.frames * PRIORS.warmup_scale))
+    np.testing.assert_allclose(twist_cov, np.diag(PRIORS.twist_diagonal * PRIORS.warmup_scale))  # warming up
+    assert model_out.result.warming_up and twist.shape == (6,)
+
+    base_pose, _, pose_cov, twist_cov = in_base_frame(bridge_out, T_BC, PRIORS)  # the filter's own uncertainty
+    np.testing.assert_allclose(pose_cov, pose_covariance_to_base(bridge_out.result.pose_cov, T_BC, base_pose,
+                                                                 bridge_out.r_origin))
+    np.testing.assert_allclose(twist_cov, twist_covariance_to_base(bridge_out.result.rel_cov, T_BC, bridge_out.dt_s))
+
+    restarted = FrameOdometry(**{**vars(bridge_out), 'restarted': True})
+    _, _, pose_cov, twist_cov = in_base_frame(restarted, T_BC, PRIORS)
+    np.testing.assert_array_equal(pose_cov, np.eye(6) * RESTART_VARIANCE)
+    np.testing.assert_array_equal(twist_cov, np.eye(6) * RESTART_VARIANCE)
+
+
+def test_twist_of_a_known_motion_is_in_base_axes() -> None:
+    """1 m along the camera's optical axis (z) in 0.1 s is 10 m/s forward (base x) with the KITTI extrinsic."""
+
+    class Result:
+        rel_pose, pose_cov, rel_cov, warming_up = np.array([0, 0, 0, 0, 0, 1.0]), None, None, False
+
+    out = FrameOdometry(0, pose6_to_matrix(Result.rel_pose), Result(), np.eye(3), 0.1, 3, False, False)
+    base_pose, twist, _, _ = in_base_frame(out, T_BC, PRIORS)
+    np.testing.assert_allclose(twist, [10.0, 0, 0, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(base_pose[:3, 3], [1.0, 0, 0], atol=1e-9)

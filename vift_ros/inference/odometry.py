@@ -1,0 +1,135 @@
+"""The node's per-frame policy, without ROS: which engine answers a scheduler :class:`Step`, and where its pose goes.
+
+:class:`OdometryPipeline` runs the model's engine on each step and, beside it, the inertial engine that bridges
+camera drop-outs (``fallback``, optional). It chains each result onto the trajectory through the
+:class:`FrameScheduler`, under the caller's lock (the scheduler is shared with the input callbacks). A step yields at
+most one :class:`FrameOdometry`: the model's result or, on a bridge step and on the first image after one (a new
+window, no pose yet), the fallback's motion chained onto the last pose. The fallback is stepped after the model's
+odometry is handed out (:meth:`OdometryPipeline.finish`), so it stays off the latency path.
+
+:func:`in_base_frame` turns a :class:`FrameOdometry` into what ``nav_msgs/Odometry`` carries (REP-103, ``base_frame``):
+the pose, the body twist and both covariances (row-major 6x6, x y z roll pitch yaw). Engines with their own
+uncertainty (the inertial filter): its pose covariance in ``odom`` axes and its relative-pose covariance over dt^2.
+VIFT gives none, so the documented priors (:class:`CovariancePriors`). The first output after a window or trajectory
+restart carries ``RESTART_VARIANCE`` on both diagonals: it rests on one frame interval of a fresh window.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from vift_ros.geometry import (body_twist, camera_to_base, invert_se3, pose6_to_matrix, pose_covariance_to_base,
+                               twist_covariance_to_base)
+from vift_ros.inference.imu import NS_PER_S
+from vift_ros.inference.scheduler import FrameScheduler, Step
+
+
+RESTART_VARIANCE = 1e6  # diagonal of both covariances of the first odometry after a window or trajectory restart
+
+
+@dataclass(frozen=True, eq=False)
+class CovariancePriors:
+    """VIFT's published uncertainty: pose ``pose_diagonal * frames`` since the trajectory started (a random walk),
+    twist ``twist_diagonal``; both times ``warmup_scale`` while the window is still filling."""
+
+    pose_diagonal: np.ndarray
+    twist_diagonal: np.ndarray
+    warmup_scale: float
+
+
+@dataclass(frozen=True, eq=False)
+class FrameOdometry:
+    """One output: ``camera_pose`` (4, 4) in the trajectory's first camera frame at ``stamp_ns``; ``result`` the
+    engine's step result (``rel_pose``, ``pose_cov``, ``rel_cov``, ``warming_up``, ``latency_s``); ``r_origin``
+    (3, 3) the engine's start axes in the trajectory's; ``frames`` in the trajectory so far; ``restarted``: the first
+    output after a window or trajectory restart; ``bridged``: the fallback's motion."""
+
+    stamp_ns: int
+    camera_pose: np.ndarray
+    result: Any
+    r_origin: np.ndarray
+    dt_s: float
+    frames: int
+    restarted: bool
+    bridged: bool
+
+
+class OdometryPipeline:
+    """``infer(step)`` -> :class:`FrameOdometry` or None, then ``finish(step)``, for each step the scheduler hands
+    out."""
+
+    def __init__(self, engine, scheduler: FrameScheduler, lock: threading.Condition | threading.Lock,
+                 fallback=None) -> None:
+        self.engine, self.fallback = engine, fallback
+        self._scheduler, self._lock = scheduler, lock
+        self._fallback_stepped = False
+
+    def infer(self, step: Step) -> FrameOdometry | None:
+        """The model's odometry of ``step``; on a bridge step, or where the model gives none after bridging, the
+        fallback's."""
+        frame, result = step.frame, None
+        self._fallback_stepped = False
+        if not step.bridged:
+            if step.imu is None:  # a new window
+                self.engine.reset()
+            result = self.engine.push(frame.stamp_ns / NS_PER_S, imu=step.imu, image=frame.pixels,
+                                      encoding=frame.encoding or None)
+        if result is not None:
+            with self._lock:
+                r_origin = self._scheduler.origin[:3, :3]
+                camera_pose = self._scheduler.chain(result.pose, result.warming_up)
+                frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
+            return self._odometry(step, camera_pose, result, r_origin, frames, restarted, bridged=False)
+        fallback = self._step_fallback(step)
+        if fallback is None:
+            return None
+        with self._lock:
+            camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(fallback.rel_pose, dtype=np.float64)))
+            frames = self._scheduler.frames_in_trajectory
+        r_origin = camera_pose[:3, :3] @ fallback.pose[:3, :3].T  # the fallback's start axes in the trajectory's
+        return self._odometry(step, camera_pose, fallback, r_origin, frames, restarted=False, bridged=True)
+
+    def finish(self, step: Step) -> None:
+        """Step the fallback on ``step`` where :meth:`infer` has not (after the model's odometry is out)."""
+        if not self._fallback_stepped:
+            self._step_fallback(step)
+
+    def _step_fallback(self, step: Step):
+        """The inertial engine beside the model (restarted where the scheduler has no rows for it)."""
+        self._fallback_stepped = True
+        if self.fallback is None:
+            return None
+        if step.fallback_imu is None:
+            self.fallback.reset()
+        return self.fallback.push(step.frame.stamp_ns / NS_PER_S, imu=step.fallback_imu)
+
+    @staticmethod
+    def _odometry(step: Step, camera_pose: np.ndarray, result, r_origin: np.ndarray, frames: int, restarted: bool,
+                  bridged: bool) -> FrameOdometry:
+        return FrameOdometry(step.frame.stamp_ns, camera_pose, result, r_origin, step.interval_ns / NS_PER_S,
+                             frames, restarted, bridged)
+
+
+def in_base_frame(odometry: FrameOdometry, t_base_camera: np.ndarray,
+                  priors: CovariancePriors) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(t_odom_base (4, 4), twist (6,), pose_cov (6, 6), twist_cov (6, 6))`` of ``odometry`` in REP-103 axes of the
+    base frame, ``t_base_camera`` its camera's extrinsic."""
+    result, dt_s, t_bc = odometry.result, odometry.dt_s, t_base_camera
+    base_pose = camera_to_base(odometry.camera_pose[None], t_bc)[0]
+    twist = body_twist(t_bc @ pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64)) @ invert_se3(t_bc), dt_s)
+    if odometry.restarted:  # no fusion filter may take it for confident
+        pose_cov = twist_cov = np.eye(6) * RESTART_VARIANCE
+    elif result.pose_cov is not None:  # the engine's own uncertainty
+        pose_cov = pose_covariance_to_base(result.pose_cov, t_bc, base_pose, odometry.r_origin)
+        twist_cov = twist_covariance_to_base(result.rel_cov, t_bc, dt_s)
+    else:
+        scale = priors.warmup_scale if result.warming_up else 1.0
+        pose_cov = np.diag(np.asarray(priors.pose_diagonal, dtype=np.float64) * odometry.frames * scale)
+        twist_cov = np.diag(np.asarray(priors.twist_diagonal, dtype=np.float64) * scale)
+    return base_pose, twist, pose_cov, twist_cov
+
+
+__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline', 'in_base_frame']
