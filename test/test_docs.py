@@ -23,7 +23,7 @@ PAGES = [README, *sorted((REPO / 'docs').glob('*.md'))]
 README_LIMIT = 10 * 1024
 
 # Commands of other software the pages show (install steps, ROS tools): not ours to check.
-EXTERNAL = {'sudo', 'apt', 'rosdep', 'mkdir', 'cd', 'git', 'source', 'touch', 'pip', 'evo_traj'}
+EXTERNAL = {'sudo', 'apt', 'rosdep', 'mkdir', 'cd', 'git', 'source', 'touch', 'pip', 'evo_traj', 'export'}
 EXTERNAL_PREFIXES = (('python3', '-m', 'venv'), ('python', '-m', 'colcon'), ('ros2', 'bag'))
 
 
