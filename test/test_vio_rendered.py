@@ -36,8 +36,10 @@ def test_packaged_vio_is_the_lite_model_trained_on_rendered_images() -> None:
     assert (model.config.encoder_width, model.config.img_h, model.config.img_w) == \
         (lite.encoder_width, lite.img_h, lite.img_w)
     config = model.metadata['train_config']
-    assert config['mode'] == 'end2end' and not set(config['train_sequences']) & {'05', '07', '10'}
+    assert not set(config['train_sequences']) & {'05', '07', '10'}
     assert 'rendered' in model.metadata['trained_on']
+    # the paper's two stages: end2end from random weights, then the pose transformer on the frozen encoder's latents
+    assert config['mode'] == 'latent' and 'end2end' in model.metadata['first_stage']
 
 
 def test_render_bag_node_record_eval_equals_the_offline_engine(rendered, tmp_path, ros_domain) -> None:

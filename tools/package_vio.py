@@ -19,10 +19,12 @@ def main() -> int:
     parser.add_argument('--out', type=Path, default=Path('vift_ros/models/vio_rendered.pt'))
     parser.add_argument('--seed', type=int, required=True, help='world seed of the rendered training images')
     parser.add_argument('--storage', default='int8', choices=('fp32', 'fp16', 'int8'))
+    parser.add_argument('--first-stage', metavar='TEXT',
+                        help='for a latent run: the end2end run whose frozen encoder it used, in words (metadata)')
     args = parser.parse_args()
+    extra = {'render_seed': args.seed, **({'first_stage': args.first_stage} if args.first_stage else {})}
     try:
-        path = package_run(args.run, args.out, TRAINED_ON.format(seed=args.seed), args.storage,
-                           {'render_seed': args.seed})
+        path = package_run(args.run, args.out, TRAINED_ON.format(seed=args.seed), args.storage, extra)
     except (FileNotFoundError, ValueError) as exc:
         parser.error(str(exc))
     print(f'wrote {path} ({path.stat().st_size / 2 ** 20:.1f} MiB)')
