@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import functools
+import re
 import sys
 import textwrap
 from pathlib import Path
@@ -272,7 +273,7 @@ def test_malformed_checkpoints_are_named(tmp_path):
     good = torch.load(save_checkpoint(tmp_path / 'good.pt', model), weights_only=True)
     cases = {
         'no_marker': ({'state_dict': good['state_dict']}, "not a vift_ros checkpoint .*use load_official"),
-        'future': ({**good, 'version': 99}, 'format version 99; this vift_ros reads versions 1..2'),
+        'future': ({**good, 'version': 99}, 'format version 99; this vift_ros reads versions 1..3'),
         'no_config': ({k: v for k, v in good.items() if k != 'config'}, "'config' is missing or not a dict"),
         'bad_config': ({**good, 'config': {**good['config'], 'nhead': 0}}, "invalid 'config'.*nhead"),
         'missing_key': ({**good, 'state_dict': {k: v for k, v in good['state_dict'].items()
@@ -341,27 +342,58 @@ def test_inertial_config_takes_only_the_inertial_encoder_from_the_vsvio_file(sha
     assert not any('conv1' in key for key in model.state_dict())
 
 
-@pytest.mark.parametrize('storage', ['fp16', 'int8'])
-def test_compact_storage_restores_fp32_weights(tmp_path, storage):
+@pytest.mark.parametrize('storage, size_ratio', [('fp16', 0.55), ('int8', 0.3), ('int4', 0.16)])
+def test_compact_storage_restores_fp32_weights(tmp_path, storage, size_ratio):
     model = VIFT(VIFTConfig.lite(window=4)).eval()
     full = save_checkpoint(tmp_path / 'full.pt', model)
     small = save_checkpoint(tmp_path / f'{storage}.pt', model, storage=storage)
     loaded = load_checkpoint(small)
-    assert small.stat().st_size < full.stat().st_size * (0.55 if storage == 'fp16' else 0.3)
+    assert small.stat().st_size < full.stat().st_size * size_ratio
     assert loaded.metadata['storage'] == storage
+    raw = torch.load(small, weights_only=True)
+    assert raw['version'] == {'fp16': 1, 'int8': 2, 'int4': 3}[storage]
     for key, value in model.state_dict().items():
         got = loaded.state_dict()[key]
-        assert got.dtype == value.dtype
-        if value.is_floating_point():  # fp16: 2^-11 relative; int8: half a step of the row's max-abs / 127
-            tol = value.abs().max() / 254 + 1e-7 if storage == 'int8' else value.abs().max() * 2 ** -10 + 1e-7
-            assert (got - value).abs().max() <= tol, key
+        assert got.dtype == value.dtype and got.shape == value.shape
+        if not value.is_floating_point():
+            continue
+        # fp16: 2^-11 relative; int8: half a step of the row's max-abs / 127; int4: half a step of max-abs / 7 (a
+        # group's max-abs is at most the tensor's; its fp16 scale adds 2^-11 relative)
+        tol = {'fp16': value.abs().max() * 2 ** -10, 'int8': value.abs().max() / 254,
+               'int4': value.abs().max() / 14 * (1 + 2 ** -8)}[storage] + 1e-7
+        assert (got - value).abs().max() <= tol, key
+        if key in raw.get('int4', {}):  # each group's largest weight is restored to fp16 precision
+            assert raw['state_dict'][key].dtype == torch.uint8
 
 
-def test_int8_scales_that_do_not_fit_are_refused(tmp_path):
-    path = save_checkpoint(tmp_path / 'q.pt', VIFT(VIFTConfig.lite(window=4)), storage='int8')
+def test_int4_quantises_convolutions_in_groups(tmp_path):
+    model = VIFT(VIFTConfig.lite(window=4)).eval()
+    raw = torch.load(save_checkpoint(tmp_path / 'q.pt', model, storage='int4'), weights_only=True)
+    state = model.state_dict()
+    quantised = raw['int4']
+    assert any(state[key].ndim == 4 for key in quantised) and any(state[key].ndim == 2 for key in quantised)
+    assert all(state[key].numel() >= 65536 for key in quantised)
+    small = [key for key, value in state.items() if value.is_floating_point() and key not in quantised]
+    assert small and all(raw['state_dict'][key].dtype == torch.float16 for key in small)
+    key = next(key for key in quantised if state[key].ndim == 4)
+    rows = state[key].reshape(state[key].shape[0], -1)
+    assert tuple(quantised[key]['scales'].shape) == (rows.shape[0], -(-rows.shape[1] // quantised[key]['group']))
+    group_max = rows[:, :quantised[key]['group']].abs().amax(dim=1)  # first group of each row: its scale * 7
+    torch.testing.assert_close(quantised[key]['scales'][:, 0].float() * 7, group_max, rtol=2 ** -10, atol=2 ** -12)
+
+
+@pytest.mark.parametrize('storage', ['int8', 'int4'])
+def test_quantisation_tables_that_do_not_fit_are_refused(tmp_path, storage):
+    path = save_checkpoint(tmp_path / 'q.pt', VIFT(VIFTConfig.lite(window=4)), storage=storage)
     raw = torch.load(path, weights_only=True)
-    key = next(iter(raw['scales']))
-    raw['scales'][key] = raw['scales'][key][:-1]
+    table = raw['scales' if storage == 'int8' else 'int4']
+    key = next(iter(table))
+    if storage == 'int8':
+        table[key] = table[key][:-1]
+        message = f'the int8 weight {key} and its scales do not fit'
+    else:
+        table[key]['scales'] = table[key]['scales'][:, :-1]
+        message = f'the int4 weight {key}, its shape and its scales do not fit'
     torch.save(raw, tmp_path / 'bad.pt')
-    with pytest.raises(CheckpointError, match=f'the int8 weight {key} and its scales do not fit'):
+    with pytest.raises(CheckpointError, match=re.escape(message)):
         load_checkpoint(tmp_path / 'bad.pt')

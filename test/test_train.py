@@ -17,7 +17,7 @@ import torch
 from vift_ros.data import KittiSequence, read_imu_mat
 from vift_ros.eval.cli import main as eval_main
 from vift_ros.inference import preprocess_image, run_streaming
-from vift_ros.model import VIFT, VIFTConfig, load_checkpoint
+from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
 from vift_ros.train import TrainConfig, build_model, streaming_poses, train
 from vift_ros.train.cli import main as train_main
 from vift_ros.train.data import build_data, cache_latents
@@ -301,3 +301,33 @@ def test_head_init_scatters_the_first_outputs_like_the_poses(gray51_root):
     np.testing.assert_allclose(stats['pose_std'], gt.std(axis=0), rtol=1e-6)
     with pytest.raises(ValueError, match='head_init .* needs data_init'):
         TrainConfig(mode='inertial', head_init=True)
+
+
+def test_qat_int4_validates_the_model_that_int4_storage_restores(tmp_path, gray51_root):
+    """A latent run started (--init) from a trained run and trained through the int4 rounding (--qat int4) with
+    lr 0 keeps its weights; its validation is that of its checkpoint stored as int4 and loaded again (scored by a
+    third run started from that file), not that of the float weights."""
+    base = dict(mode='latent', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                train_sequences=('06',), test_sequences=(), window=5, batch_size=16, epochs=1, img_h=64, img_w=128,
+                threads=2)
+    plain = train(TrainConfig(out=str(tmp_path / 'plain'), lr=1e-4, **base), progress=False)
+    qat = train(TrainConfig(out=str(tmp_path / 'qat'), lr=0.0, init=str(tmp_path / 'plain' / 'best.pt'), qat='int4',
+                            **base), progress=False)
+    masters = load_checkpoint(tmp_path / 'qat' / 'best.pt')
+    for key, value in plain.model.state_dict().items():
+        if key.startswith('pose_net.'):  # lr 0: the trained weights are kept, as floats
+            assert torch.equal(masters.state_dict()[key], value), key
+    stored = save_checkpoint(tmp_path / 'int4.pt', masters, storage='int4')
+    scored = train(TrainConfig(out=str(tmp_path / 'scored'), lr=0.0, init=str(stored), **base), progress=False)
+    qat_val, plain_val = qat.history[0]['val_loss'], plain.history[0]['val_loss']
+    assert scored.history[0]['val_loss'] == pytest.approx(qat_val, rel=1e-5)
+    assert abs(qat_val - plain_val) > 1e-4 * abs(plain_val)  # the rounding shows in the validation
+
+
+def test_init_and_qat_are_checked():
+    with pytest.raises(ValueError, match="qat must be one of"):
+        TrainConfig(mode='latent', encoder='random', qat='int3')
+    with pytest.raises(ValueError, match='qat trains the pose network on frozen encoders: it needs mode latent'):
+        TrainConfig(mode='inertial', qat='int4')
+    with pytest.raises(ValueError, match='init starts from trained weights, data_init from new ones'):
+        TrainConfig(mode='inertial', init='run/best.pt', data_init=True)

@@ -29,7 +29,7 @@ def rendered(kitti_root, tmp_path_factory):
 
 def test_packaged_vio_is_the_lite_model_trained_on_rendered_images() -> None:
     path = default_model_path('vio-rendered')
-    assert path.stat().st_size <= 20 * 2 ** 20
+    assert path.stat().st_size < 8 * 2 ** 20  # the issue allows 20 MB; the repository keeps files under 8 MiB
     model = load_model('vio-rendered')
     lite = VIFTConfig.lite()
     assert model.config.modality == 'visual_inertial'
@@ -40,6 +40,8 @@ def test_packaged_vio_is_the_lite_model_trained_on_rendered_images() -> None:
     assert 'rendered' in model.metadata['trained_on']
     # the paper's two stages: end2end from random weights, then the pose transformer on the frozen encoder's latents
     assert config['mode'] == 'latent' and 'end2end' in model.metadata['first_stage']
+    # stored int4 after training through that rounding
+    assert model.metadata['storage'] == 'int4' and config['qat'] == 'int4' and config['init']
 
 
 def test_render_bag_node_record_eval_equals_the_offline_engine(rendered, tmp_path, ros_domain) -> None:

@@ -1,11 +1,12 @@
 #!/usr/bin/env python3
-"""Package a vift_train run as vift_ros/models/vio_rendered.pt (int8 storage, what it was trained on)."""
+"""Package a vift_train run as vift_ros/models/vio_rendered.pt (compact storage, what it was trained on)."""
 import argparse
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from vift_ros.model.checkpoint import STORAGES  # noqa: E402
 from vift_ros.train.package import package_run  # noqa: E402
 
 TRAINED_ON = ('KITTI odometry 00 01 02 04 06 08 09 (last 10 % of each held out for validation): camera-2 images '
@@ -18,7 +19,7 @@ def main() -> int:
     parser.add_argument('run', type=Path, help='vift_train --out folder')
     parser.add_argument('--out', type=Path, default=Path('vift_ros/models/vio_rendered.pt'))
     parser.add_argument('--seed', type=int, required=True, help='world seed of the rendered training images')
-    parser.add_argument('--storage', default='int8', choices=('fp32', 'fp16', 'int8'))
+    parser.add_argument('--storage', default='int4', choices=STORAGES)
     parser.add_argument('--first-stage', metavar='TEXT',
                         help='for a latent run: the end2end run whose frozen encoder it used, in words (metadata)')
     args = parser.parse_args()

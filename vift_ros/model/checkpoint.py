@@ -22,8 +22,8 @@ from vift_ros.io import atomic_write
 from vift_ros.model.vift import VIFT, VIFTConfig, build_pose_net
 
 FORMAT = 'vift_ros.checkpoint'
-VERSION = 2  # 2 adds 'scales' (int8 storage); files without quantized weights are written as version 1
-STORAGES = ('fp32', 'fp16', 'int8')
+VERSION = 3  # 2 adds 'scales' (int8 storage), 3 'int4'; each file is written with the lowest version it needs
+STORAGES = ('fp32', 'fp16', 'int8', 'int4')
 ENCODER_PREFIX = 'Feature_net.'
 POSE_PREFIX = 'net.'
 MAX_LISTED = 20
@@ -219,30 +219,82 @@ def _plain(value: Any, where: str) -> Any:
                     'bools, None, tensors, lists and dicts')
 
 
-def _stored(state: Mapping[str, torch.Tensor], storage: str) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """The state dict as stored: floats as fp16 (``fp16``, ``int8``); with ``int8`` every 2-d weight of more than
-    65536 entries is int8 with one fp32 scale per output row (symmetric, max-abs), returned in ``scales``."""
+QUANTISED_MIN = 65536  # int8 / int4 storage quantises only weights of at least this many entries
+INT4_GROUP = 64  # int4: one fp16 scale per this many consecutive weights of a row
+
+
+def _int8(value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A 2-d weight as int8 with one fp32 scale per output row (symmetric, max-abs)."""
+    scale = value.abs().amax(dim=1).clamp_min(1e-12) / 127.0
+    return torch.round(value / scale[:, None]).to(torch.int8), scale.float()
+
+
+def _int4(value: torch.Tensor) -> tuple[torch.Tensor, dict[str, Any]]:
+    """A weight of any shape as rows (dim 0) of 4-bit codes, two to a byte (low nibble first), with one fp16 scale
+    per ``INT4_GROUP`` weights of a row (symmetric, max-abs / 7, codes -7..7 stored as 1..15; rows padded)."""
+    rows = value.float().reshape(value.shape[0], -1)
+    groups = -(-rows.shape[1] // INT4_GROUP)
+    grouped = torch.nn.functional.pad(rows, (0, groups * INT4_GROUP - rows.shape[1])).reshape(len(rows), groups, -1)
+    scale = (grouped.abs().amax(dim=2) / 7.0).clamp_min(2.0 ** -14).half()  # fp16 normals only
+    codes = (torch.round(grouped / scale.float()[..., None]).clamp(-7, 7) + 8).to(torch.uint8).reshape(len(rows), -1)
+    packed = codes[:, 0::2] | (codes[:, 1::2] << 4)
+    return packed, {'shape': list(value.shape), 'group': INT4_GROUP, 'scales': scale}
+
+
+def storage_roundtrip(value: torch.Tensor, storage: str) -> torch.Tensor:
+    """``value`` as ``storage`` stores and loading restores it (float32, same shape and device): what
+    quantisation-aware training (``vift_ros.train.qat``) trains through."""
+    state, quantised = _stored({'value': value.detach()}, storage)
+    scales, int4 = (quantised, {}) if storage == 'int8' else ({}, quantised)
+    return _restored(state, scales, int4, f'{storage} round trip')['value'].float().to(value.device)
+
+
+def _stored(state: Mapping[str, torch.Tensor], storage: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The state dict as stored: floats as fp16 (``fp16``, ``int8``, ``int4``) except the weights of at least
+    ``QUANTISED_MIN`` entries, which ``int8`` stores as int8 with per-row scales (2-d weights only) and ``int4`` as
+    4-bit codes with per-group scales (any shape, convolutions included). Returns (state, quantisation): the scales
+    of each int8 weight (``'scales'`` of the file) or the shape, group and scales of each int4 one (``'int4'``)."""
     if storage not in STORAGES:
         raise ValueError(f'storage must be one of {STORAGES}, got {storage!r}')
-    stored, scales = {}, {}
+    stored, quantised = {}, {}
     for key, value in state.items():
         value = value.detach().cpu()
         if storage != 'fp32' and value.is_floating_point():
-            if storage == 'int8' and value.ndim == 2 and value.numel() > 65536:
-                scale = value.abs().amax(dim=1).clamp_min(1e-12) / 127.0
-                stored[key] = torch.round(value / scale[:, None]).to(torch.int8)
-                scales[key] = scale.float()
+            if storage == 'int8' and value.ndim == 2 and value.numel() >= QUANTISED_MIN:
+                stored[key], quantised[key] = _int8(value)
+                continue
+            if storage == 'int4' and value.ndim >= 2 and value.numel() >= QUANTISED_MIN:
+                stored[key], quantised[key] = _int4(value)
                 continue
             value = value.half()
         stored[key] = value
-    return stored, scales
+    return stored, quantised
 
 
-def _restored(state: Mapping[str, Any], scales: Mapping[str, Any], path: str | os.PathLike) -> dict[str, Any]:
-    """Undo :func:`_stored`'s int8 quantisation (the other dtypes are cast when the weights are loaded)."""
-    unknown = sorted(set(scales) - set(state))
-    if unknown:
-        raise CheckpointError(f"{path}: 'scales' names weights the state dict lacks: {unknown[:MAX_LISTED]}")
+def _unpacked_int4(packed: Any, entry: Any, key: str, path: str | os.PathLike) -> torch.Tensor:
+    """Undo :func:`_int4`; a CheckpointError naming ``key`` when its codes, shape and scales do not fit."""
+    try:
+        shape, group, scale = [int(n) for n in entry['shape']], int(entry['group']), entry['scales']
+        rows, cols = shape[0], int(np.prod(shape[1:]))
+        groups = -(-cols // group)
+        fits = (torch.is_tensor(packed) and packed.dtype == torch.uint8 and torch.is_tensor(scale)
+                and tuple(scale.shape) == (rows, groups) and tuple(packed.shape) == (rows, groups * group // 2)
+                and group % 2 == 0)
+    except (KeyError, TypeError, ValueError, IndexError):
+        fits = False
+    if not fits:
+        raise CheckpointError(f'{path}: the int4 weight {key}, its shape and its scales do not fit each other')
+    codes = torch.stack((packed & 15, packed >> 4), dim=2).reshape(rows, groups, group).float() - 8.0
+    return (codes * scale.float()[..., None]).reshape(rows, -1)[:, :cols].reshape(shape)
+
+
+def _restored(state: Mapping[str, Any], scales: Mapping[str, Any], int4: Mapping[str, Any],
+              path: str | os.PathLike) -> dict[str, Any]:
+    """Undo :func:`_stored`'s int8 and int4 quantisation (the other dtypes are cast when the weights are loaded)."""
+    for name, table in (('scales', scales), ('int4', int4)):
+        unknown = sorted(set(table) - set(state))
+        if unknown:
+            raise CheckpointError(f"{path}: '{name}' names weights the state dict lacks: {unknown[:MAX_LISTED]}")
     restored = dict(state)
     for key, scale in scales.items():
         weight = state[key]
@@ -250,6 +302,8 @@ def _restored(state: Mapping[str, Any], scales: Mapping[str, Any], path: str | o
                 and scale.shape == (weight.shape[0],)):
             raise CheckpointError(f'{path}: the int8 weight {key} and its scales do not fit each other')
         restored[key] = weight.float() * scale.float()[:, None]
+    for key, entry in int4.items():
+        restored[key] = _unpacked_int4(state[key], entry, key, path)
     return restored
 
 
@@ -258,20 +312,21 @@ def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str,
     """Write ``model`` (config, weights, ``model.metadata`` updated by ``metadata``) to one file, atomically.
 
     ``storage`` ``fp16`` halves the file, ``int8`` stores the large matrices (the pose transformer) as int8 with
-    per-row scales and the rest as fp16 (about a quarter); loading restores fp32 weights either way."""
+    per-row scales and the rest as fp16 (about a quarter), ``int4`` every large weight (convolutions too) in 4 bits
+    with per-group scales (about an eighth); loading restores fp32 weights in every case."""
     path = Path(path)
-    state, scales = _stored(model.state_dict(), storage)
+    state, quantised = _stored(model.state_dict(), storage)
     compact = {'storage': storage} if storage != 'fp32' else {}
     payload = {
         'format': FORMAT,
-        'version': VERSION if scales else 1,
+        'version': {'int8': 2, 'int4': 3}.get(storage, 1) if quantised else 1,
         'engine': 'vift',
         'config': model.config.to_dict(),
         'state_dict': state,
         'metadata': _plain({**model.metadata, **(metadata or {}), **compact}, 'metadata'),
     }
-    if scales:
-        payload['scales'] = scales
+    if quantised:
+        payload['int4' if storage == 'int4' else 'scales'] = quantised
     with atomic_write(path) as stream:
         torch.save(payload, stream)
     return path
@@ -301,11 +356,12 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu')
         config = VIFTConfig.from_dict(dict(raw['config']))
     except (TypeError, ValueError) as error:
         raise CheckpointError(f"{path}: invalid 'config': {error}") from error
-    scales = raw.get('scales', {})
-    if not isinstance(scales, Mapping):
-        raise CheckpointError(f"{path}: 'scales' is not a dict (got {type(scales).__name__})")
+    scales, int4 = raw.get('scales', {}), raw.get('int4', {})
+    for key, table in (('scales', scales), ('int4', int4)):
+        if not isinstance(table, Mapping):
+            raise CheckpointError(f"{path}: '{key}' is not a dict (got {type(table).__name__})")
     model = _unmaterialised(config)
-    _check_and_load(model, _restored(raw['state_dict'], scales, path), '', f'checkpoint {path}')
+    _check_and_load(model, _restored(raw['state_dict'], scales, int4, path), '', f'checkpoint {path}')
     model.metadata = {**raw['metadata'], 'checkpoint': str(path)}
     return model.to(device).eval()
 

@@ -9,7 +9,8 @@ import time
 from collections.abc import Sequence
 
 from vift_ros.model.losses import LOSSES
-from vift_ros.train.config import MODES, POSE_NETS, SCHEDULERS, SELECT, TEST_SEQUENCES, TRAIN_SEQUENCES, TrainConfig
+from vift_ros.train.config import (MODES, POSE_NETS, QAT_FORMATS, SCHEDULERS, SELECT, TEST_SEQUENCES, TRAIN_SEQUENCES,
+                                   TrainConfig)
 
 PROG = 'vift_train'
 # Defaults that differ from the paper's latent recipe when --mode inertial is chosen (see docs/training.md).
@@ -86,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='with data init: scale the last layer\'s rows by the spread of each pose component, so the '
                         'first outputs scatter around the mean pose as the data do')
     p.add_argument('--select', choices=SELECT, default=d.select, help='model selection on the validation split')
+    p.add_argument('--init', metavar='CHECKPOINT', help='start from the weights of this vift_ros checkpoint (same '
+                   'dimensions): fine-tuning, e.g. with --qat')
+    p.add_argument('--qat', choices=[f for f in QAT_FORMATS if f], help='latent: quantisation-aware training, train and '
+                   'validate through the rounding of this storage (package the run with the same --storage)')
     p.add_argument('--seed', type=int, default=d.seed)
     p.add_argument('--device', default=d.device, help='cpu or cuda (default: %(default)s)')
     p.add_argument('--threads', type=int, default=d.threads, help='torch CPU threads (0: torch default)')
@@ -94,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    data_init = args.data_init if args.data_init is not None else (args.mode == 'inertial')
+    data_init = args.data_init if args.data_init is not None else (args.mode == 'inertial' and not args.init)
     if args.lite:
         args.encoder_width, args.img_h, args.img_w = LITE['encoder_width'], LITE['img_h'], LITE['img_w']
     return TrainConfig(
@@ -107,8 +112,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
         dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
         encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, dropout=args.dropout,
-        data_init=data_init, head_init=args.head_init, encoder=args.encoder, select=args.select, seed=args.seed,
-        device=args.device, threads=args.threads)
+        data_init=data_init, head_init=args.head_init, encoder=args.encoder, select=args.select, init=args.init,
+        qat=args.qat, seed=args.seed, device=args.device, threads=args.threads)
 
 
 def _ignored(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:

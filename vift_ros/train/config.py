@@ -9,6 +9,7 @@ MODES = ('latent', 'inertial', 'end2end')
 SCHEDULERS = ('restarts', 'cosine', 'constant')
 POSE_NETS = ('transformer', 'mlp')
 SELECT = ('val_loss', 'val_t_rel')
+QAT_FORMATS = (None, 'fp16', 'int8', 'int4')  # storages to train through (None: none)
 TRAIN_SEQUENCES = ('00', '01', '02', '04', '06', '08', '09')
 TEST_SEQUENCES = ('05', '07', '10')
 
@@ -60,6 +61,9 @@ class TrainConfig:
     encoder: str | None = None          # latent / end2end: Visual-Selective-VIO encoder file, a vift_ros
                                         # checkpoint (vift_import_official), or 'random'
     select: str = 'val_loss'
+    init: str | None = None             # a vift_ros checkpoint of the same dimensions whose weights the run starts
+                                        # from (fine-tuning)
+    qat: str | None = None              # latent mode: train through this storage's rounding (vift_ros.train.qat)
     seed: int = 42
     device: str = 'cpu'
     threads: int = 0                    # torch intra-op threads (0: leave torch's default)
@@ -96,6 +100,12 @@ class TrainConfig:
             raise ValueError(f'sequences {overlap} are both training and test sequences')
         if self.mode in ('latent', 'end2end') and self.encoder is None:
             raise ValueError(f"mode {self.mode!r} needs an encoder: a Visual-Selective-VIO file or 'random'")
+        if self.qat not in QAT_FORMATS:
+            raise ValueError(f'TrainConfig.qat must be one of {QAT_FORMATS}, got {self.qat!r}')
+        if self.qat and self.mode != 'latent':
+            raise ValueError(f'qat trains the pose network on frozen encoders: it needs mode latent, got {self.mode!r}')
+        if self.init and self.data_init:
+            raise ValueError('init starts from trained weights, data_init from new ones: choose one')
         if self.pose_net == 'mlp' and self.mode != 'latent':
             raise ValueError("the MLP baseline (pose_net='mlp') is a latent-mode ablation")
 

@@ -31,11 +31,12 @@ from vift_ros.eval.metrics import evaluate
 from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
 from vift_ros.inference.streaming import rolling_poses
 from vift_ros.io import atomic_write
-from vift_ros.model import VIFT, VIFTConfig, load_model, save_checkpoint
+from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_checkpoint
 from vift_ros.model.losses import build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
 from vift_ros.train.data import TrainData, build_data, jitter
+from vift_ros.train.qat import quantised, round_in_place
 
 STATE_FILE = 'state.pt'
 
@@ -83,6 +84,15 @@ def build_model(config: TrainConfig) -> VIFT:
     else:  # a Visual-Selective-VIO encoder file or a vift_ros checkpoint (vift_import_official)
         model = load_encoder(config.encoder, vconf)
     return model
+
+
+def start_from(model: VIFT, path: str) -> None:
+    """Load every weight of the vift_ros checkpoint ``path`` (``TrainConfig.init``) into ``model`` (same dims)."""
+    start = load_checkpoint(path)
+    if not isinstance(start, VIFT) or start.config != model.config:
+        got = start.config if isinstance(start, VIFT) else type(start).__name__
+        raise ValueError(f'init {path}: its model ({got}) is not the one configured ({model.config})')
+    model.load_state_dict(start.state_dict())
 
 
 def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True,
@@ -302,6 +312,10 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
     np.random.seed(config.seed)
     random.seed(config.seed)
     model = build_model(config)
+    if config.init:
+        start_from(model, config.init)
+    if config.qat:  # latent mode: the frozen encoder as it will be stored caches the latents; buffers do not train
+        round_in_place([*model.feature_net.parameters(), *model.buffers()], config.qat)
     data = build_data(config, latent_model=model if config.mode == 'latent' else None, device=device)
     init_stats = data_init(model, data.train.sequences, encoder=config.mode != 'latent',
                            head=config.head_init) if config.data_init else {}
@@ -352,9 +366,10 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
             if config.augment:
                 batch['images'] = jitter(batch['images'], augment)
             batch = to_device(batch, device)
-            loss = loss_fn(wrapped(batch), batch['gt'], batch['weight'] if balanced else None)
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            with quantised(params, config.qat):
+                loss = loss_fn(wrapped(batch), batch['gt'], batch['weight'] if balanced else None)
+                loss.backward()
             optimizer.step()
             total += loss.item() * len(shard) * config.chunk
             seen += len(shard) * config.chunk
@@ -365,7 +380,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
         if rank == 0:
             row = {'epoch': epoch, 'train_loss': total / max(seen, 1), 'lr': lr, 'seconds': time.time() - tic,
                    'windows': seen * world}
-            row.update(validate(model, plain, data, loss_fn, config, device))
+            with quantised(params, config.qat):
+                row.update(validate(model, plain, data, loss_fn, config, device))
             history.append(row)
             score = row[config.select]
             if math.isfinite(score) and score < best['score']:

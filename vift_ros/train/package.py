@@ -8,7 +8,7 @@ from typing import Any
 from vift_ros.model import load_checkpoint, save_checkpoint
 
 
-def package_run(run: str | os.PathLike, out: str | os.PathLike, trained_on: str, storage: str = 'int8',
+def package_run(run: str | os.PathLike, out: str | os.PathLike, trained_on: str, storage: str = 'int4',
                 extra: dict[str, Any] | None = None) -> Path:
     """Write ``run/best.pt`` (the validation-selected epoch) to ``out`` in ``storage`` with ``trained_on`` (plain
     words: which images, which IMU, which sequences) and ``extra`` in its metadata; returns ``out``."""
