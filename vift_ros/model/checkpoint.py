@@ -242,11 +242,11 @@ def _int4(value: torch.Tensor) -> tuple[torch.Tensor, dict[str, Any]]:
 
 
 def storage_roundtrip(value: torch.Tensor, storage: str) -> torch.Tensor:
-    """``value`` as ``storage`` stores and loading restores it (float32, same shape and device): what
-    quantisation-aware training (``vift_ros.train.qat``) trains through."""
+    """``value`` as ``storage`` stores and loading restores it (float32, same shape, on its own device): what
+    quantisation-aware training (``vift_ros.train.qat``) trains through, at every step."""
     state, quantised = _stored({'value': value.detach()}, storage)
     scales, int4 = (quantised, {}) if storage == 'int8' else ({}, quantised)
-    return _restored(state, scales, int4, f'{storage} round trip')['value'].float().to(value.device)
+    return _restored(state, scales, int4, f'{storage} round trip')['value'].float()
 
 
 def _stored(state: Mapping[str, torch.Tensor], storage: str) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -258,7 +258,6 @@ def _stored(state: Mapping[str, torch.Tensor], storage: str) -> tuple[dict[str, 
         raise ValueError(f'storage must be one of {STORAGES}, got {storage!r}')
     stored, quantised = {}, {}
     for key, value in state.items():
-        value = value.detach().cpu()
         if storage != 'fp32' and value.is_floating_point():
             if storage == 'int8' and value.ndim == 2 and value.numel() >= QUANTISED_MIN:
                 stored[key], quantised[key] = _int8(value)
@@ -315,7 +314,7 @@ def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str,
     per-row scales and the rest as fp16 (about a quarter), ``int4`` every large weight (convolutions too) in 4 bits
     with per-group scales (about an eighth); loading restores fp32 weights in every case."""
     path = Path(path)
-    state, quantised = _stored(model.state_dict(), storage)
+    state, quantised = _stored({key: value.detach().cpu() for key, value in model.state_dict().items()}, storage)
     compact = {'storage': storage} if storage != 'fp32' else {}
     payload = {
         'format': FORMAT,
