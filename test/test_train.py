@@ -276,8 +276,8 @@ def test_cli_lite_and_visual_only_options(capsys):
         train_main(['--mode', 'end2end', '--encoder', 'random', '--lite', '--img-h', '32'])
     assert '--lite sets the encoder width and image size: drop --img-h' in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        train_main(['--mode', 'latent', '--encoder', 'random', '--no-imu'])
-    assert 'use_imu=False (the visual-only model) needs mode end2end' in capsys.readouterr().err
+        train_main(['--mode', 'inertial', '--no-imu'])
+    assert 'use_imu=False (the visual-only model) needs an image mode' in capsys.readouterr().err
 
 
 def test_head_init_scatters_the_first_outputs_like_the_poses(gray51_root):
@@ -331,3 +331,60 @@ def test_init_and_qat_are_checked():
         TrainConfig(mode='inertial', qat='int4')
     with pytest.raises(ValueError, match='init starts from trained weights, data_init from new ones'):
         TrainConfig(mode='inertial', init='run/best.pt', data_init=True)
+
+
+def test_pairs_mode_pretrains_the_encoders_that_the_latent_stage_takes(tmp_path, gray51_root):
+    """Mode pairs trains the encoders and a linear pair head (kept in the run state, not the checkpoint) on single
+    frame pairs; the loss falls, the validation chains the head's pair poses, and a latent run with the checkpoint
+    as --encoder starts from exactly those encoders."""
+    from vift_ros.train.loop import STATE_FILE, WindowModel, dataset_batch
+    from vift_ros.train.pairs import PairHead, pair_poses
+    base = dict(encoder='random', kitti_root=str(gray51_root), camera='image_0', train_sequences=('06',),
+                test_sequences=(), img_h=64, img_w=208, encoder_width=0.25, threads=2)
+    result = train(TrainConfig(mode='pairs', out=str(tmp_path / 'pairs'), window=1, batch_size=8, epochs=4, lr=1e-3,
+                               weight_decay=1e-4, scheduler='constant', data_init=True, augment=True, **base),
+                   progress=False)
+    losses = [row['train_loss'] for row in result.history]
+    assert losses[-1] < losses[0]
+    pretrained = load_checkpoint(tmp_path / 'pairs' / 'last.pt')
+    assert pretrained.metadata['mode'] == 'pairs' and pretrained.metadata['random_pose_net']
+    assert not any(key.startswith('head.') for key in pretrained.state_dict())
+    state = torch.load(tmp_path / 'pairs' / STATE_FILE, weights_only=False)
+    data = build_data(TrainConfig(mode='pairs', window=1, **base))
+    head = PairHead.for_sequences(pretrained.latent_dim, data.train.sequences)
+    head.load_state_dict(state['head'])
+    wrapped = WindowModel(pretrained, 'pairs', head).eval()
+    seq = data.val_sequences[0]
+    images = data.images.clip(seq.name, seq.first_frame, seq.first_frame + seq.num_frames)
+    batch = dataset_batch(data.val, np.arange(len(data.val)), 'pairs')
+    with torch.no_grad():
+        # windows drop the last pair of a sequence, as upstream's
+        np.testing.assert_allclose(pair_poses(pretrained, head, seq.imu, images, pairs=2)[:len(data.val)],
+                                   wrapped(batch)[:, 0].double().numpy(), atol=1e-5)
+    base['encoder'] = str(tmp_path / 'pairs' / 'last.pt')
+    latent = build_model(TrainConfig(mode='latent', window=5, **base))
+    for key, value in pretrained.feature_net.state_dict().items():
+        assert torch.equal(latent.feature_net.state_dict()[key], value), key
+
+
+def test_pairs_mode_is_checked(capsys):
+    with pytest.raises(ValueError, match='mode pairs trains on single frame pairs: window must be 1, got 10'):
+        TrainConfig(mode='pairs', encoder='random', window=10)
+    with pytest.raises(ValueError, match='chunk 2 needs mode inertial or end2end'):
+        TrainConfig(mode='pairs', encoder='random', window=1, chunk=2, batch_size=4)
+    assert TrainConfig(mode='pairs', encoder='random', window=1, use_imu=False).modality == 'visual'
+    with pytest.raises(SystemExit):
+        train_main(['--mode', 'pairs', '--lite'])
+    assert 'needs an encoder' in capsys.readouterr().err
+
+
+def test_visual_only_pairs_then_latent_stage(tmp_path, gray51_root, short_root):
+    """The visual-only ablation of the two stages: pairs without the IMU, then the latent stage on its encoder."""
+    base = dict(kitti_root=str(gray51_root), camera='image_0', train_sequences=('06',), test_sequences=(), img_h=64,
+                img_w=208, encoder_width=0.25, use_imu=False, threads=2, **TINY)
+    train(TrainConfig(mode='pairs', encoder='random', out=str(tmp_path / 'pairs'), window=1, batch_size=8, epochs=1,
+                      **base), progress=False)
+    result = train(TrainConfig(mode='latent', encoder=str(tmp_path / 'pairs' / 'last.pt'), out=str(tmp_path / 'pose'),
+                               window=3, batch_size=8, epochs=1, **base), progress=False)
+    assert result.model.config.modality == 'visual' and np.isfinite(result.history[0]['val_loss'])
+    assert_vift_eval_scores(Path(result.out) / 'best.pt', short_root, '06', tmp_path / 'eval')

@@ -8,7 +8,7 @@ from vift_ros.train.cli import main
 
 @pytest.mark.parametrize('extra, message', [
     (['--mode', 'inertial', '--encoder', 'vf_512_if_256_3e-05.model'],
-     '--encoder applies to the image modes (latent, end2end); --mode inertial uses no images'),
+     '--encoder applies to the image modes (latent, end2end, pairs); --mode inertial uses no images'),
     (['--mode', 'inertial', '--camera', 'image_0', '--img-h', '128', '--img-w', '256'],
      '--camera, --img-h, --img-w apply to the image modes'),
     (['--mode', 'inertial', '--scheduler', 'cosine', '--restart-epochs', '10'],

@@ -28,18 +28,22 @@ def build_parser() -> argparse.ArgumentParser:
         description='Train VIFT on KITTI. latent: the paper (frozen Visual-Selective-VIO encoders, latents cached '
                     'once, pose transformer trained on them); inertial: the inertial encoder + causal transformer '
                     'trained end to end on IMU windows (no images needed); end2end: all encoders trainable (images '
-                    'needed). Validation is the last --val-fraction of every training sequence; the test sequences '
-                    'are evaluated once, after training, with the best validation checkpoint.',
+                    'needed); pairs: the encoders pretrained on single frame pairs through a linear head, for a '
+                    'latent stage to take as --encoder (images needed). Validation is the last --val-fraction of '
+                    'every training sequence; the test sequences are evaluated once, after training, with the best '
+                    'validation checkpoint.',
         epilog='Examples:\n'
                '  vift_train --mode latent --encoder vf_512_if_256_3e-05.model --kitti-root data/kitti_full\n'
                '  vift_train --mode inertial --kitti-root data/kitti --out runs/inertial --window 32 --epochs 30\n'
                '  vift_train --mode end2end --encoder random --lite --kitti-root rendered --chunk 8 --batch-size 64\n'
+               '  vift_train --mode pairs --encoder random --lite --kitti-root rendered --out runs/pairs --lr 1e-3\n'
+               '  vift_train --mode latent --encoder runs/pairs/best.pt --lite --kitti-root rendered --window 11\n'
                '  torchrun --nproc_per_node 2 -m vift_ros.train.cli --mode inertial ... (DDP; gloo on CPU)\n'
                'Resume an interrupted run with the same arguments plus --resume.',
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--mode', choices=MODES, default=d.mode, help='what to train (default: %(default)s)')
     p.add_argument('--kitti-root', default=d.kitti_root, help='KITTI layout: poses/, imus/, sequences/XX/times.txt '
-                   '(+ images for latent/end2end) (default: %(default)s)')
+                   '(+ images for latent/end2end/pairs) (default: %(default)s)')
     p.add_argument('--out', default=d.out, help='run directory (default: %(default)s)')
     p.add_argument('--resume', action='store_true', help='continue the run in --out from its last epoch')
     p.add_argument('--train-sequences', nargs='+', default=list(TRAIN_SEQUENCES), metavar='XX')
@@ -47,11 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help='evaluated once after training (none: skip)')
     p.add_argument('--val-fraction', type=float, default=d.val_fraction,
                    help='tail of every training sequence held out for validation (default: %(default)s)')
-    p.add_argument('--camera', default=d.camera, help='image folder for latent/end2end (default: %(default)s)')
-    p.add_argument('--encoder', help="latent/end2end: Visual-Selective-VIO encoder file, a vift_ros checkpoint "
+    p.add_argument('--camera', default=d.camera, help='image folder for latent/end2end/pairs (default: %(default)s)')
+    p.add_argument('--encoder', help="latent/end2end/pairs: Visual-Selective-VIO encoder file, a vift_ros checkpoint "
                    "(its encoder, e.g. from vift_import_official), or 'random'")
-    p.add_argument('--window', type=int, default=d.window, help='latents per window (default: %(default)s = 11 '
-                   'images; the paper ablation uses 64)')
+    p.add_argument('--window', type=int, help=f'latents per window (default: {d.window} = 11 images, 1 in mode '
+                   'pairs; the paper ablation uses 64)')
     p.add_argument('--epoch-fraction', type=float, default=d.epoch_fraction,
                    help='share of the training windows drawn each epoch (default: %(default)s)')
     p.add_argument('--chunk', type=int, default=d.chunk,
@@ -77,8 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--lite', action='store_true', help='the lite image encoder (VIFTConfig.lite): '
                    + ', '.join(f'--{k.replace("_", "-")} {v}' for k, v in LITE.items()))
     p.add_argument('--imu', action=argparse.BooleanOptionalAction, default=d.use_imu,
-                   help='end2end: --no-imu trains the visual-only ablation (no inertial encoder)')
-    p.add_argument('--augment', action='store_true', help='end2end: photometric jitter per window')
+                   help='--no-imu: the visual-only ablation (no inertial encoder; in latent mode on a visual-only '
+                        '--encoder)')
+    p.add_argument('--augment', action='store_true', help='end2end, pairs: photometric jitter per window')
     p.add_argument('--dropout', type=float, default=d.dropout)
     p.add_argument('--data-init', action=argparse.BooleanOptionalAction, default=None,
                    help='standardise the IMU in the first conv\'s initial weights and start the output at the mean '
@@ -100,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     data_init = args.data_init if args.data_init is not None else (args.mode == 'inertial' and not args.init)
+    if args.window is None:
+        args.window = 1 if args.mode == 'pairs' else TrainConfig.window
     if args.lite:
         args.encoder_width, args.img_h, args.img_w = LITE['encoder_width'], LITE['img_h'], LITE['img_w']
     return TrainConfig(
@@ -121,7 +128,8 @@ def _ignored(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str |
     changed = [flag for dest, flag in IMAGE_ONLY if getattr(args, dest) != parser.get_default(dest)]
     if args.mode == 'inertial' and changed:
         verb = 'applies' if len(changed) == 1 else 'apply'
-        return f'{", ".join(changed)} {verb} to the image modes (latent, end2end); --mode inertial uses no images'
+        return (f'{", ".join(changed)} {verb} to the image modes (latent, end2end, pairs); --mode inertial uses no '
+                'images')
     sized = [flag for dest, flag in IMAGE_ONLY[2:5] if getattr(args, dest) != parser.get_default(dest)]
     if args.lite and sized:
         return f'--lite sets the encoder width and image size: drop {", ".join(sized)}'
@@ -157,6 +165,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         report = evaluate_checkpoint(result.out / 'best.pt', config.kitti_root, config.test_sequences,
                                      result.out / 'test', baselines=True, update_checkpoint=True)
         print(report.table)
+    elif config.mode == 'pairs':
+        print(f'{PROG}: the encoders of {result.out / "best.pt"} are pretrained (its pose network is untrained): '
+              f'train the pose transformer on them with --mode latent --encoder {result.out / "best.pt"}')
     elif config.test_sequences and config.mode != 'inertial':
         print(f'{PROG}: test: run vift_eval --checkpoint {result.out / "best.pt"} --kitti-root ROOT --sequences '
               f'{" ".join(config.test_sequences)} on a root with the test images')

@@ -5,7 +5,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-MODES = ('latent', 'inertial', 'end2end')
+MODES = ('latent', 'inertial', 'end2end', 'pairs')
 SCHEDULERS = ('restarts', 'cosine', 'constant')
 POSE_NETS = ('transformer', 'mlp')
 SELECT = ('val_loss', 'val_t_rel')
@@ -54,7 +54,7 @@ class TrainConfig:
     img_w: int = 512
     encoder_width: float = 1.0          # image encoder channel multiplier (VIFTConfig.lite: 0.25 at 64 x 208)
     use_imu: bool = True                # False: the visual-only ablation (no inertial encoder)
-    augment: bool = False               # end2end: photometric jitter (gain, bias per channel) per window
+    augment: bool = False               # end2end, pairs: photometric jitter (gain, bias per channel) per window
     dropout: float = 0.0
     data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
     head_init: bool = False             # with data_init: last layer rows scaled by the pose components' std
@@ -84,21 +84,24 @@ class TrainConfig:
             raise ValueError(f'TrainConfig.epoch_fraction must be in (0, 1], got {self.epoch_fraction}')
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f'TrainConfig.val_fraction must be in (0, 1), got {self.val_fraction}')
-        if self.chunk > 1 and (self.mode == 'latent' or self.batch_size % self.chunk):
+        if self.chunk > 1 and (self.mode in ('latent', 'pairs') or self.batch_size % self.chunk):
             raise ValueError(f'chunk {self.chunk} needs mode inertial or end2end and a batch size divisible by it '
                              f'(got mode {self.mode!r}, batch {self.batch_size})')
-        if not self.use_imu and self.mode != 'end2end':
-            raise ValueError(f'use_imu=False (the visual-only model) needs mode end2end, got {self.mode!r}')
+        if not self.use_imu and self.mode == 'inertial':
+            raise ValueError('use_imu=False (the visual-only model) needs an image mode (latent, end2end, pairs), '
+                             "got 'inertial'")
+        if self.mode == 'pairs' and self.window != 1:
+            raise ValueError(f'mode pairs trains on single frame pairs: window must be 1, got {self.window}')
         if self.head_init and not self.data_init:
             raise ValueError('head_init scales the output layer data_init sets up: it needs data_init')
-        if self.augment and self.mode != 'end2end':
-            raise ValueError(f'augment applies to mode end2end (images are trained on), got {self.mode!r}')
+        if self.augment and self.mode not in ('end2end', 'pairs'):
+            raise ValueError(f'augment applies to modes end2end and pairs (images are trained on), got {self.mode!r}')
         if not self.train_sequences:
             raise ValueError('TrainConfig.train_sequences is empty')
         overlap = sorted(set(self.train_sequences) & set(self.test_sequences))
         if overlap:
             raise ValueError(f'sequences {overlap} are both training and test sequences')
-        if self.mode in ('latent', 'end2end') and self.encoder is None:
+        if self.mode in ('latent', 'end2end', 'pairs') and self.encoder is None:
             raise ValueError(f"mode {self.mode!r} needs an encoder: a Visual-Selective-VIO file or 'random'")
         if self.qat not in QAT_FORMATS:
             raise ValueError(f'TrainConfig.qat must be one of {QAT_FORMATS}, got {self.qat!r}')

@@ -122,7 +122,7 @@ def build_data(config: TrainConfig, latent_model: VIFT | None = None,
     if config.mode == 'latent':
         load = image_loader(readers, (config.img_h, config.img_w))
         latent_cache = _cache_by_part(latent_model, heads, tails, load, device)
-    elif config.mode == 'end2end':
+    elif config.mode in ('end2end', 'pairs'):
         loader = image_loader(readers, (config.img_h, config.img_w))
     train = WindowDataset(_keyed(heads), config.window, balance_weights=balancing_weights,
                           image_loader=_by_key(loader), latent_cache=latent_cache)

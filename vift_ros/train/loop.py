@@ -36,23 +36,27 @@ from vift_ros.model.losses import build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
 from vift_ros.train.data import TrainData, build_data, jitter
+from vift_ros.train.pairs import PairHead, PairLoss, pair_poses
 from vift_ros.train.qat import quantised, round_in_place
 
 STATE_FILE = 'state.pt'
 
 
 class WindowModel(nn.Module):
-    """One training step's forward: a batch of windows -> (B, S, 6). Wraps VIFT so that DDP sees one forward."""
+    """One training step's forward: a batch of windows -> (B, S, 6). Wraps VIFT (and in pairs mode the pair head)
+    so that DDP sees one forward."""
 
-    def __init__(self, model: VIFT, mode: str) -> None:
+    def __init__(self, model: VIFT, mode: str, head: PairHead | None = None) -> None:
         super().__init__()
-        self.model, self.mode = model, mode
+        self.model, self.mode, self.head = model, mode, head
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         if self.mode == 'latent':
             latents = batch['latents']
         else:  # images (B, S+1, 3, H, W) in end2end mode, IMU (B, 10S+1, 6)
             latents = self.model.encode_sequence(batch.get('images'), batch['imu'])
+        if self.head is not None:  # pairs: one latent per window, straight to its pose
+            return self.head(latents)
         if 'chunk' in batch:  # runs of consecutive windows: each latent was encoded once, now cut the windows
             latents = unfold_windows(latents, self.model.config.window)
         return self.model.poses(latents)
@@ -125,12 +129,17 @@ def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True
     return {**stats, 'pose_std': gt_std.tolist()} if head else stats
 
 
-def trainable(model: VIFT, mode: str) -> list[nn.Parameter]:
-    """Parameters the optimiser updates: the pose network in latent mode (frozen encoders), everything else."""
-    if mode == 'latent':
-        for p in model.feature_net.parameters():
+def trainable(model: VIFT, mode: str, head: PairHead | None = None) -> list[nn.Parameter]:
+    """Parameters the optimiser updates: the pose network in latent mode (frozen encoders), the encoders and the
+    pair head in pairs mode (the pose network unused), everything otherwise."""
+    frozen = {'latent': model.feature_net, 'pairs': model.pose_net}.get(mode)
+    if frozen is not None:
+        for p in frozen.parameters():
             p.requires_grad_(False)
+    if mode == 'latent':
         return list(model.pose_net.parameters())
+    if mode == 'pairs':
+        return [*model.feature_net.parameters(), *head.parameters()]
     return list(model.parameters())
 
 
@@ -176,7 +185,7 @@ def dataset_batch(dataset: WindowDataset, indices: np.ndarray, mode: str, chunk:
         batch['chunk'] = torch.tensor(chunk)
         return batch
     batch = dataset.batch(indices)
-    if mode == 'end2end':
+    if mode in ('end2end', 'pairs'):
         batch['images'] = torch.stack([dataset[int(i)]['images'] for i in indices])
     return batch
 
@@ -219,12 +228,13 @@ def validate(model: VIFT, wrapped: WindowModel, data: TrainData, loss_fn: nn.Mod
             total += float(loss_fn(wrapped(batch), batch['gt'])) * len(indices)
             count += len(indices)
     result = {'val_loss': total / count}
-    if config.mode in ('inertial', 'end2end'):
+    if config.mode in ('inertial', 'end2end', 'pairs'):
         t_rel, r_rel, speed = [], [], []
         for seq in data.val_sequences:
             images = None if data.images is None else data.images.clip(seq.name, seq.first_frame,
                                                                          seq.first_frame + seq.num_frames)
-            est = streaming_poses(model, seq.imu, images=images)
+            est = (pair_poses(model, wrapped.head, seq.imu, images) if config.mode == 'pairs'
+                   else streaming_poses(model, seq.imu, images=images))
             gt_rel = matrix_to_pose6(relative_poses(seq.poses))
             speed.append(abs(np.linalg.norm(est[:, 3:], axis=1).sum() / np.linalg.norm(gt_rel[:, 3:], axis=1).sum()
                              - 1.0))
@@ -319,11 +329,14 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
     data = build_data(config, latent_model=model if config.mode == 'latent' else None, device=device)
     init_stats = data_init(model, data.train.sequences, encoder=config.mode != 'latent',
                            head=config.head_init) if config.data_init else {}
+    head = PairHead.for_sequences(model.latent_dim, data.train.sequences) if config.mode == 'pairs' else None
     model.to(device)
-    params = trainable(model, config.mode)
+    if head is not None:
+        head.to(device)
+    params = trainable(model, config.mode, head)
     optimizer = torch.optim.AdamW(params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
     scheduler = make_scheduler(optimizer, config)
-    loss_fn = build_loss(config.loss, config.angle_weight)
+    loss_fn = PairLoss(head) if head is not None else build_loss(config.loss, config.angle_weight)
     balanced = config.loss.startswith('data_')
 
     start_epoch, history, best = 0, [], {'epoch': -1, 'score': float('inf')}
@@ -337,12 +350,14 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
         if changed:
             raise ValueError(f'--resume: the configuration differs from the saved run in {changed}')
         model.load_state_dict(state['model'])
+        if head is not None:
+            head.load_state_dict(state['head'])
         optimizer.load_state_dict(state['optimizer'])
         scheduler.load_state_dict(state['scheduler'])
         start_epoch, history, best, init_stats = state['epoch'] + 1, state['history'], state['best'], state['init']
         _set_rng_state(state['rng'])
 
-    wrapped: nn.Module = WindowModel(model, config.mode)
+    wrapped: nn.Module = WindowModel(model, config.mode, head)
     if world > 1:
         wrapped = nn.parallel.DistributedDataParallel(wrapped, device_ids=[rank] if device.type == 'cuda' else None)
     plain = wrapped.module if world > 1 else wrapped
@@ -392,6 +407,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
             save_checkpoint(out / 'last.pt', model, meta)
             with atomic_write(state_path) as stream:
                 torch.save({'config': config.to_dict(), 'epoch': epoch, 'model': model.state_dict(),
+                            'head': None if head is None else head.state_dict(),
                             'optimizer': optimizer.state_dict(), 'scheduler': scheduler.state_dict(),
                             'history': history, 'best': best, 'init': init_stats, 'rng': _rng_state()}, stream)
             write_history(out, history)
@@ -410,7 +426,7 @@ def _metadata(config: TrainConfig, data: TrainData, history: list[dict[str, floa
     """Checkpoint metadata; ``random``/``random_pose_net`` False: the trained weights are not the seeded start
     (a frozen ``--encoder random`` stays visible in ``train_config``)."""
     return {'source': 'vift_train', 'mode': config.mode, 'train_config': config.to_dict(), 'data': data.described,
-            'random': False, 'random_pose_net': False,
+            'random': False, 'random_pose_net': config.mode == 'pairs',
             'epochs_trained': len(history), 'best_epoch': best['epoch'], 'selected_by': config.select,
             'val': {k: v for k, v in best.items() if k.startswith('val_')},
             'last_val': {k: v for k, v in history[-1].items() if k.startswith('val_')}, 'data_init': init_stats}
