@@ -388,3 +388,20 @@ def test_visual_only_pairs_then_latent_stage(tmp_path, gray51_root, short_root):
                                window=3, batch_size=8, epochs=1, **base), progress=False)
     assert result.model.config.modality == 'visual' and np.isfinite(result.history[0]['val_loss'])
     assert_vift_eval_scores(Path(result.out) / 'best.pt', short_root, '06', tmp_path / 'eval')
+
+
+def test_latent_validation_streams_the_cached_latents_as_the_node_streams_images(gray51_root):
+    """Latent mode's validation trajectory (rolling windows over the cached latents of a tail) equals
+    run_streaming of the same model on the tail's real frames, so val_t_rel can select latent runs too."""
+    from vift_ros.train.loop import WindowModel, val_trajectory
+    config = TrainConfig(mode='latent', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                         train_sequences=('06',), test_sequences=(), window=3, val_fraction=0.3, img_h=64, img_w=208,
+                         encoder_width=0.25, **TINY)
+    model = build_model(config).eval()
+    data = build_data(config, latent_model=model)
+    seq = data.val_sequences[0]
+    reader = KittiSequence(gray51_root, '06', camera='image_0', frames=(seq.first_frame,
+                                                                          seq.first_frame + seq.num_frames))
+    frames = [reader.load_image(i) for i in range(reader.num_frames)]
+    np.testing.assert_allclose(val_trajectory(model, WindowModel(model, 'latent'), data, seq, 'latent'),
+                               run_streaming(model, frames, reader.imu), atol=1e-5)

@@ -35,7 +35,7 @@ from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_c
 from vift_ros.model.losses import build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
-from vift_ros.train.data import TrainData, build_data, jitter
+from vift_ros.train.data import TrainData, build_data, jitter, part_key
 from vift_ros.train.pairs import PairHead, PairLoss, pair_poses
 from vift_ros.train.qat import quantised, round_in_place
 
@@ -217,8 +217,8 @@ def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chu
 
 def validate(model: VIFT, wrapped: WindowModel, data: TrainData, loss_fn: nn.Module, config: TrainConfig,
              device: torch.device) -> dict[str, float]:
-    """Unweighted validation loss over the validation windows, and (inertial mode) streaming trajectory metrics of
-    the validation tails: their mean t_rel / r_rel over the tails long enough for 100 m segments."""
+    """Unweighted validation loss over the validation windows, and streaming trajectory metrics of the validation
+    tails (:func:`val_trajectory`): their mean t_rel / r_rel over the tails long enough for 100 m segments."""
     model.eval()
     total, count = 0.0, 0
     with torch.no_grad():
@@ -228,25 +228,39 @@ def validate(model: VIFT, wrapped: WindowModel, data: TrainData, loss_fn: nn.Mod
             total += float(loss_fn(wrapped(batch), batch['gt'])) * len(indices)
             count += len(indices)
     result = {'val_loss': total / count}
-    if config.mode in ('inertial', 'end2end', 'pairs'):
-        t_rel, r_rel, speed = [], [], []
-        for seq in data.val_sequences:
-            images = None if data.images is None else data.images.clip(seq.name, seq.first_frame,
-                                                                         seq.first_frame + seq.num_frames)
-            est = (pair_poses(model, wrapped.head, seq.imu, images) if config.mode == 'pairs'
-                   else streaming_poses(model, seq.imu, images=images))
-            gt_rel = matrix_to_pose6(relative_poses(seq.poses))
-            speed.append(abs(np.linalg.norm(est[:, 3:], axis=1).sum() / np.linalg.norm(gt_rel[:, 3:], axis=1).sum()
-                             - 1.0))
-            metrics = evaluate(seq.poses, chain_poses(est, start=seq.poses[0]))
-            if math.isfinite(metrics['t_rel']):
-                t_rel.append(metrics['t_rel'])
-                r_rel.append(metrics['r_rel'])
-        result.update(val_t_rel=float(np.mean(t_rel)) if t_rel else float('nan'),
-                      val_r_rel=float(np.mean(r_rel)) if r_rel else float('nan'),
-                      val_distance_err=float(np.mean(speed)))
+    t_rel, r_rel, speed = [], [], []
+    for seq in data.val_sequences:
+        est = val_trajectory(model, wrapped, data, seq, config.mode)
+        gt_rel = matrix_to_pose6(relative_poses(seq.poses))
+        speed.append(abs(np.linalg.norm(est[:, 3:], axis=1).sum() / np.linalg.norm(gt_rel[:, 3:], axis=1).sum() - 1.0))
+        metrics = evaluate(seq.poses, chain_poses(est, start=seq.poses[0]))
+        if math.isfinite(metrics['t_rel']):
+            t_rel.append(metrics['t_rel'])
+            r_rel.append(metrics['r_rel'])
+    result.update(val_t_rel=float(np.mean(t_rel)) if t_rel else float('nan'),
+                  val_r_rel=float(np.mean(r_rel)) if r_rel else float('nan'),
+                  val_distance_err=float(np.mean(speed)))
     model.train()
     return result
+
+
+def val_trajectory(model: VIFT, wrapped: WindowModel, data: TrainData, seq: SequenceArrays, mode: str) -> np.ndarray:
+    """Relative poses (N-1, 6) of a validation tail as the node would stream them (in pairs mode: the pair head's
+    pose of every pair). Latent mode streams the latents cached for the tail, which are those the frozen encoder
+    gives the node."""
+    if mode == 'latent':
+        latents = data.val.latent_cache[part_key(seq)].to(next(model.parameters()).device)
+        was_training = model.training
+        model.eval()
+        with torch.no_grad():
+            poses = rolling_poses(model, latents, model.config.window)
+        model.train(was_training)
+        return poses.double().cpu().numpy()
+    images = None if data.images is None else data.images.clip(seq.name, seq.first_frame,
+                                                                 seq.first_frame + seq.num_frames)
+    if mode == 'pairs':
+        return pair_poses(model, wrapped.head, seq.imu, images)
+    return streaming_poses(model, seq.imu, images=images)
 
 
 def _distributed() -> tuple[int, int]:
