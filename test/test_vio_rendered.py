@@ -38,10 +38,12 @@ def test_packaged_vio_is_the_lite_model_trained_on_rendered_images() -> None:
     config = model.metadata['train_config']
     assert not set(config['train_sequences']) & {'05', '07', '10'}
     assert 'rendered' in model.metadata['trained_on']
-    # the paper's two stages: end2end from random weights, then the pose transformer on the frozen encoder's latents
-    assert config['mode'] == 'latent' and 'end2end' in model.metadata['first_stage']
+    # two stages: the encoders on frame pairs from random weights, then the paper's stage (the pose transformer on
+    # the frozen encoders' latents), selected on the validation tails
+    assert config['mode'] == 'latent' and model.metadata['first_stage'].startswith('pairs')
+    assert config['select'] == 'val_t_rel' and model.metadata['val']['val_t_rel'] < 10
     # stored int4 after training through that rounding
-    assert model.metadata['storage'] == 'int4' and config['qat'] == 'int4' and config['init']
+    assert model.metadata['storage'] == 'int4' and config['qat'] == 'int4'
 
 
 def test_render_bag_node_record_eval_equals_the_offline_engine(rendered, tmp_path, ros_domain) -> None:
