@@ -11,6 +11,8 @@ from vift_ros.train.cli import main
      '--encoder applies to the image modes (latent, end2end, pairs); --mode inertial uses no images'),
     (['--mode', 'inertial', '--camera', 'image_0', '--img-h', '128', '--img-w', '256'],
      '--camera, --img-h, --img-w apply to the image modes'),
+    (['--mode', 'pairs', '--encoder', 'random', '--loss', 'l1', '--head-init'],
+     '--loss, --head-init: mode pairs trains the encoders through its own head and loss'),
     (['--mode', 'inertial', '--scheduler', 'cosine', '--restart-epochs', '10'],
      '--restart-epochs applies to --scheduler restarts only (got --scheduler cosine)'),
 ])

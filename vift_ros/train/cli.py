@@ -133,6 +133,12 @@ def _ignored(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str |
     sized = [flag for dest, flag in IMAGE_ONLY[2:5] if getattr(args, dest) != parser.get_default(dest)]
     if args.lite and sized:
         return f'--lite sets the encoder width and image size: drop {", ".join(sized)}'
+    pose_only = [flag for dest, flag in (('loss', '--loss'), ('angle_weight', '--angle-weight'),
+                                         ('pose_net', '--pose-net'), ('head_init', '--head-init'))
+                 if getattr(args, dest) != parser.get_default(dest)]
+    if args.mode == 'pairs' and pose_only:
+        return (f'{", ".join(pose_only)}: mode pairs trains the encoders through its own head and loss '
+                '(vift_ros.train.pairs), not the pose network')
     if args.scheduler != 'restarts' and args.restart_epochs != parser.get_default('restart_epochs'):
         return f'--restart-epochs applies to --scheduler restarts only (got --scheduler {args.scheduler})'
     return None
