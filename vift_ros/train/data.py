@@ -81,6 +81,22 @@ def jitter(images: torch.Tensor, generator: torch.Generator, gain: float = 0.25,
     return ((images + 0.5) * scale - 0.5 + shift).clamp_(-0.5, 0.5)
 
 
+@torch.no_grad()
+def sequence_latents(model: VIFT, imu: np.ndarray, images: torch.Tensor | None = None,
+                     pairs: int = 64) -> torch.Tensor:
+    """Latents (N-1, latent_dim) of every frame pair of a sequence, encoded ``pairs`` at a time on the model's device
+    in its current train/eval mode; ``imu`` has ``imu_len - 1`` rows per frame interval, ``images`` (N, 3, H, W)
+    preprocessed (for models that use them)."""
+    device = next(model.parameters()).device
+    rows = torch.as_tensor(np.asarray(imu, dtype=np.float32), device=device)
+    per_interval = model.config.imu_len - 1
+    steps = (rows.shape[0] - 1) // per_interval
+    return torch.cat([
+        model.encode_sequence(None if images is None else images[None, start:stop + 1].to(device),
+                              rows[None, per_interval * start:per_interval * stop + 1])[0]
+        for start, stop in ((s, min(s + pairs, steps)) for s in range(0, steps, pairs))])
+
+
 @torch.inference_mode()
 def cache_latents(model: VIFT, sequences: list[SequenceArrays], load: Callable[[str, int], torch.Tensor],
                   device: torch.device, batch: int = 16) -> dict[str, torch.Tensor]:

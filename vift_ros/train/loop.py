@@ -35,7 +35,7 @@ from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_c
 from vift_ros.model.losses import build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
-from vift_ros.train.data import TrainData, build_data, jitter, part_key
+from vift_ros.train.data import TrainData, build_data, jitter, part_key, sequence_latents
 from vift_ros.train.pairs import PairHead, PairLoss, pair_poses
 from vift_ros.train.qat import quantised, round_in_place
 
@@ -202,14 +202,7 @@ def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chu
     """
     was_training = model.training
     model.eval()
-    device = next(model.parameters()).device
-    rows = torch.as_tensor(np.asarray(imu, dtype=np.float32), device=device)
-    per_interval = model.config.imu_len - 1
-    steps = (rows.shape[0] - 1) // per_interval
-    latents = torch.cat([
-        model.encode_sequence(None if images is None else images[None, start:stop + 1].to(device),
-                              rows[None, per_interval * start:per_interval * stop + 1])[0]
-        for start, stop in ((s, min(s + pairs, steps)) for s in range(0, steps, pairs))])
+    latents = sequence_latents(model, imu, images, pairs)
     poses = rolling_poses(model, latents, int(window or model.config.window), chunk=chunk)
     model.train(was_training)
     return poses.double().cpu().numpy()

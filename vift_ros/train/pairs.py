@@ -18,6 +18,7 @@ from torch import nn
 from vift_ros.data.windows import SequenceArrays
 from vift_ros.geometry import matrix_to_pose6, relative_poses
 from vift_ros.model import VIFT
+from vift_ros.train.data import sequence_latents
 
 
 class PairHead(nn.Module):
@@ -58,14 +59,6 @@ def pair_poses(model: VIFT, head: PairHead, imu: np.ndarray, images: torch.Tenso
     preprocessed, ``imu`` with ``imu_len - 1`` rows per interval), ``pairs`` at a time, in eval mode."""
     was_training = model.training
     model.eval()
-    device = next(model.parameters()).device
-    rows = torch.as_tensor(np.asarray(imu, dtype=np.float32), device=device)
-    per_interval = model.config.imu_len - 1
-    steps = (rows.shape[0] - 1) // per_interval
-    out = []
-    for start in range(0, steps, pairs):
-        stop = min(start + pairs, steps)
-        clip = None if images is None else images[None, start:stop + 1].to(device)
-        out.append(head(model.encode_sequence(clip, rows[None, per_interval * start:per_interval * stop + 1])[0]))
+    poses = head(sequence_latents(model, imu, images, pairs))
     model.train(was_training)
-    return torch.cat(out).double().cpu().numpy()
+    return poses.double().cpu().numpy()
