@@ -11,6 +11,7 @@ from tqdm import tqdm
 
 from vift_ros.data import KittiSequence
 from vift_ros.data.windows import SequenceArrays, WindowDataset, split_tail
+from vift_ros.geometry import matrix_to_pose6, relative_poses
 from vift_ros.inference.preprocess import resize_image, to_model_input
 from vift_ros.model import VIFT
 from vift_ros.model.losses import balancing_weights
@@ -79,6 +80,12 @@ def jitter(images: torch.Tensor, generator: torch.Generator, gain: float = 0.25,
     scale = 1.0 + gain * (2 * torch.rand(shape, generator=generator) - 1)
     shift = bias * (2 * torch.rand(shape, generator=generator) - 1)
     return ((images + 0.5) * scale - 0.5 + shift).clamp_(-0.5, 0.5)
+
+
+def pose_statistics(sequences: list[SequenceArrays]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (6,) of the relative poses [rx, ry, rz, tx, ty, tz] of every frame pair of ``sequences``."""
+    gt = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences])
+    return gt.mean(axis=0), gt.std(axis=0)
 
 
 @torch.no_grad()

@@ -35,7 +35,7 @@ from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_c
 from vift_ros.model.losses import build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
-from vift_ros.train.data import TrainData, build_data, jitter, part_key, sequence_latents
+from vift_ros.train.data import TrainData, build_data, jitter, part_key, pose_statistics, sequence_latents
 from vift_ros.train.pairs import PairHead, PairLoss, pair_poses
 from vift_ros.train.qat import quantised, round_in_place
 
@@ -114,8 +114,7 @@ def data_init(model: VIFT, sequences: list[SequenceArrays], encoder: bool = True
     """
     imu = np.concatenate([s.imu for s in sequences])
     mean, std = imu.mean(axis=0), imu.std(axis=0)
-    gt = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences])
-    gt_mean, gt_std = gt.mean(axis=0), gt.std(axis=0)
+    gt_mean, gt_std = pose_statistics(sequences)
     with torch.no_grad():
         if encoder and model.config.uses_imu:
             conv = model.feature_net.inertial_encoder.encoder_conv[0]

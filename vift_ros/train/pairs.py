@@ -16,9 +16,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from vift_ros.data.windows import SequenceArrays
-from vift_ros.geometry import matrix_to_pose6, relative_poses
 from vift_ros.model import VIFT
-from vift_ros.train.data import sequence_latents
+from vift_ros.train.data import pose_statistics, sequence_latents
 
 
 class PairHead(nn.Module):
@@ -33,8 +32,8 @@ class PairHead(nn.Module):
     @classmethod
     def for_sequences(cls, latent_dim: int, sequences: list[SequenceArrays]) -> 'PairHead':
         """A head whose output starts at the mean relative pose of ``sequences``, scaled by its spread."""
-        gt = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences])
-        return cls(latent_dim, gt.mean(axis=0), np.maximum(gt.std(axis=0), 1e-6))
+        mean, std = pose_statistics(sequences)
+        return cls(latent_dim, mean, np.maximum(std, 1e-6))
 
     def forward(self, latents: torch.Tensor) -> torch.Tensor:
         return self.linear(latents) * self.std + self.mean
