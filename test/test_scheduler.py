@@ -168,6 +168,20 @@ def test_backwards_image_jump_restarts_the_trajectory_at_identity() -> None:
     np.testing.assert_allclose(s.chain(pose, warming_up=True), pose)  # from identity, not from the old pose
 
 
+def test_backwards_jump_keeps_the_new_timelines_imu_that_came_first() -> None:
+    """A looping bag whose IMU of the new timeline is in before its first image (callbacks take a burst of IMU at
+    once): that IMU is kept, so the new trajectory loses no frame."""
+    s = make(max_frame_gap_ns=300 * MS)
+    assert len(run(s, [0, 100, 200, 300, 400])) == 5
+    [event] = feed_imu(s, imu_grid(0, 100))  # the new timeline's IMU, then its images
+    assert event.reason == 'IMU time jumped back'
+    [jump] = frame_at(s, 0)
+    assert jump.reason == 'image time jumped back' and len(s.imu) == 11
+    frame_at(s, 100)
+    again = steps(s)
+    assert stamps_ms(again) == [0, 100] and again[1].imu is not None and again[1].imu.shape[0] == 11
+
+
 def test_small_backwards_step_is_an_out_of_order_drop_not_a_jump() -> None:
     s = make(max_frame_gap_ns=300 * MS)
     frame_at(s, 500)

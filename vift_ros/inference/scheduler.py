@@ -145,6 +145,7 @@ class FrameScheduler:
         self._clock = clock
         self._pending: deque[Frame] = deque()
         self._last_image_ns: int | None = None
+        self._imu_jumped = False  # the IMU jumped back since the last image: its buffer is the new timeline's
         self._window_reset: str | None = None  # reason, applied before the next frame
         self._trajectory_reset: str | None = None
         self._sample_index = 0  # IMU sample periods counted since the step count started (inertial only)
@@ -184,6 +185,7 @@ class FrameScheduler:
         last = self.imu.last_stamp
         if last is not None and last - stamp_ns > self.config.max_frame_gap_ns:
             self.imu.clear()
+            self._imu_jumped = True
             detail = f'IMU time jumped back {(last - stamp_ns) / NS_PER_S:.3f} s'
             if self.inertial:  # the IMU is the frame clock
                 events.append(self._restart_inputs('IMU time jumped back', detail))
@@ -210,11 +212,12 @@ class FrameScheduler:
                 return [Event(reason, f'image {stamp_ns} ns dropped: {reason} (last image {last} ns)')]
             events.append(self._restart_inputs('image time jumped back',
                                                f'image time jumped back {(last - stamp_ns) / NS_PER_S:.3f} s'))
-            self.imu.discard_after(stamp_ns)  # IMU of the old timeline; the new one may be in already
+            if not self._imu_jumped:  # IMU after the new stamp is the old timeline's (the new one is not in yet)
+                self.imu.discard_after(stamp_ns)
         elif last is not None and stamp_ns - last < self.config.min_frame_interval_ns:
             self.counts.skipped += 1  # rate limiting by request, not a problem
             return []
-        self._last_image_ns = stamp_ns
+        self._last_image_ns, self._imu_jumped = stamp_ns, False
         if self.imu.last_stamp is not None:
             self._leads.append(max(0, self.imu.last_stamp - stamp_ns))
         return events + self._enqueue(Frame(stamp_ns, pixels, encoding, self._clock()))
