@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from test_rpmg import rpmg_gradient_numpy
 from vift_ros.geometry import euler_to_matrix, euler_to_matrix_torch
 from vift_ros.model.losses import (AngleWeightedPoseLoss, DataWeightedPoseLoss, DataWeightedRPMGPoseLoss, LOSSES,
-                                   RPMGPoseLoss, balancing_weights, build_loss, lds_kernel, window_rotation_angle)
+                                   RPMGPoseLoss, SpeedWeighted, balancing_weights, build_loss, lds_kernel, window_rotation_angle)
 
 
 @pytest.fixture
@@ -89,6 +89,23 @@ def test_build_loss_uses_the_paper_angle_weights():
         build_loss('mse')
     with pytest.raises(ValueError, match="base loss must be one of"):
         AngleWeightedPoseLoss(10, 'huber')
+
+
+def test_speed_weighted_divides_each_frames_translation_error_by_its_speed(batch):
+    poses, gts, _ = batch
+    gts = gts.clone()
+    gts[0, 0, 3:] = torch.tensor([0.0, 0.0, 0.01])  # a stop: the floor applies
+    gts[0, 1, 3:] = torch.tensor([0.0, 0.6, 0.8])   # 1 m
+    gts[0, 2, 3:] = torch.tensor([0.0, 0.0, 2.0])   # 2 m: half the weight
+    d = (poses - gts).numpy()
+    speed = np.maximum(np.linalg.norm(gts[..., 3:].numpy(), axis=-1), 0.1)
+    expected = np.mean([10 * abs(d[b, s, k]) + abs(d[b, s, 3 + k]) / speed[b, s]
+                        for b in range(4) for s in range(10) for k in range(3)])
+    loss = SpeedWeighted(AngleWeightedPoseLoss(10, 'l1'), floor=0.1)
+    assert loss(poses, gts).item() == pytest.approx(expected, rel=1e-12)
+    assert SpeedWeighted(RPMGPoseLoss(), floor=0.1)(gts, gts).item() == pytest.approx(0.0, abs=1e-6)
+    with pytest.raises(ValueError, match='floor must be > 0'):
+        SpeedWeighted(RPMGPoseLoss(), floor=0.0)
 
 
 def read_kitti_poses(path) -> np.ndarray:

@@ -303,6 +303,17 @@ def test_head_init_scatters_the_first_outputs_like_the_poses(gray51_root):
         TrainConfig(mode='inertial', head_init=True)
 
 
+def test_speed_weighted_training_learns_and_is_recorded(tmp_path, kitti_root):
+    """--speed-weight wraps the run's loss (training and validation) and is kept in the checkpoint's config."""
+    result = train(inertial_config(tmp_path, kitti_root, 'speed', loss='l1', speed_weight=0.1, epochs=3),
+                   progress=False)
+    losses = [row['train_loss'] for row in result.history]
+    assert losses[-1] < 0.7 * losses[0]
+    assert load_checkpoint(Path(result.out) / 'best.pt').metadata['train_config']['speed_weight'] == 0.1
+    with pytest.raises(ValueError, match='speed_weight .* must be > 0'):
+        TrainConfig(mode='inertial', speed_weight=0.0)
+
+
 def test_qat_int4_validates_the_model_that_int4_storage_restores(tmp_path, gray51_root):
     """A latent run started (--init) from a trained run and trained through the int4 rounding (--qat int4) with
     lr 0 keeps its weights; its validation is that of its checkpoint stored as int4 and loaded again (scored by a

@@ -86,6 +86,27 @@ class DataWeightedRPMGPoseLoss(RPMGPoseLoss):
         return (_normalised(weights, poses.shape[0]) * per_pose.sum(1)).mean()
 
 
+class SpeedWeighted(nn.Module):
+    """``loss`` with every frame's translation (prediction and ground truth alike) divided by
+    ``max(|t_gt|, floor)`` (m per frame), so its translation error is relative to the distance the frame moves.
+
+    That is a frame's weight in the KITTI segment metric: its segments are fixed lengths of road, so a frame at a
+    tenth of the speed lies in ten times as many of them. Not in the paper; ``vift_train --speed-weight FLOOR``.
+    With L1 the error of a frame is exactly scaled by that weight; the rotation terms are unchanged.
+    """
+
+    def __init__(self, loss: nn.Module, floor: float) -> None:
+        super().__init__()
+        if not floor > 0.0:
+            raise ValueError(f'speed-weight floor must be > 0 m per frame, got {floor}')
+        self.loss, self.floor = loss, float(floor)
+
+    def forward(self, poses: torch.Tensor, gts: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+        scale = 1.0 / gts[..., 3:].norm(dim=-1, keepdim=True).clamp_min(self.floor)
+        return self.loss(torch.cat([poses[..., :3], poses[..., 3:] * scale], dim=-1),
+                         torch.cat([gts[..., :3], gts[..., 3:] * scale], dim=-1), weights)
+
+
 # The paper's loss configurations: name -> (class, keyword arguments).
 LOSSES = {
     'l1': (AngleWeightedPoseLoss, {'angle_weight': 10.0, 'base': 'l1'}),

@@ -73,6 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='rpmg: L1 + RPMG (paper); data_rpmg: with data balancing; l1 (Euler L1, weight 10); '
                         'l2 (weight 100); data_l1 (default: %(default)s)')
     p.add_argument('--angle-weight', type=float, help="rotation weight (default: the loss's paper weight)")
+    p.add_argument('--speed-weight', type=float, metavar='FLOOR',
+                   help="divide each frame's translation error by max(|t_gt|, FLOOR m per frame): the frame's weight "
+                        'in the KITTI t_rel metric, so slow frames and stops count as much as there (not in the '
+                        'paper; default: off)')
     p.add_argument('--pose-net', choices=POSE_NETS, default=d.pose_net, help='mlp: the paper\'s MLP baseline')
     for name in ('embed_dim', 'num_layers', 'nhead', 'dim_feedforward', 'inertial_dim', 'img_h', 'img_w'):
         p.add_argument('--' + name.replace('_', '-'), type=int, default=getattr(d, name))
@@ -115,7 +119,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         window=args.window, epoch_fraction=args.epoch_fraction, chunk=args.chunk, epochs=args.epochs,
         batch_size=args.batch_size,
         lr=args.lr, weight_decay=args.weight_decay, scheduler=args.scheduler, restart_epochs=args.restart_epochs,
-        warmup_epochs=args.warmup_epochs, loss=args.loss, angle_weight=args.angle_weight, pose_net=args.pose_net,
+        warmup_epochs=args.warmup_epochs, loss=args.loss, angle_weight=args.angle_weight,
+        speed_weight=args.speed_weight, pose_net=args.pose_net,
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
         dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
         encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, dropout=args.dropout,

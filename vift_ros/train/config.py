@@ -44,6 +44,7 @@ class TrainConfig:
     warmup_epochs: int = 0
     loss: str = 'rpmg'                  # vift_ros.model.losses.LOSSES: l1, l2, data_l1, rpmg, data_rpmg
     angle_weight: float | None = None   # None: the paper's weight of that loss (10, 100, 10, 40, 40)
+    speed_weight: float | None = None   # translation error / max(|t_gt|, this m per frame) (losses.SpeedWeighted)
     pose_net: str = 'transformer'
     embed_dim: int = 768
     num_layers: int = 4
@@ -107,6 +108,8 @@ class TrainConfig:
             raise ValueError(f'TrainConfig.qat must be one of {QAT_FORMATS}, got {self.qat!r}')
         if self.qat and self.mode != 'latent':
             raise ValueError(f'qat trains the pose network on frozen encoders: it needs mode latent, got {self.mode!r}')
+        if self.speed_weight is not None and not self.speed_weight > 0.0:
+            raise ValueError(f'TrainConfig.speed_weight (m per frame) must be > 0, got {self.speed_weight}')
         if self.init and self.data_init:
             raise ValueError('init starts from trained weights, data_init from new ones: choose one')
         if self.pose_net == 'mlp' and self.mode != 'latent':

@@ -32,7 +32,7 @@ from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
 from vift_ros.inference.streaming import rolling_poses
 from vift_ros.io import atomic_write
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_checkpoint
-from vift_ros.model.losses import build_loss
+from vift_ros.model.losses import SpeedWeighted, build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
 from vift_ros.train.data import TrainData, build_data, jitter, part_key, pose_statistics, sequence_latents
@@ -343,6 +343,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
     optimizer = torch.optim.AdamW(params, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
     scheduler = make_scheduler(optimizer, config)
     loss_fn = PairLoss(head) if head is not None else build_loss(config.loss, config.angle_weight)
+    if config.speed_weight is not None:
+        loss_fn = SpeedWeighted(loss_fn, config.speed_weight)
     balanced = config.loss.startswith('data_')
 
     start_epoch, history, best = 0, [], {'epoch': -1, 'score': float('inf')}
