@@ -389,6 +389,37 @@ def test_pairs_mode_is_checked(capsys):
     assert 'needs an encoder' in capsys.readouterr().err
 
 
+def test_drop_imu_zeroes_the_inertial_half_of_training_latents(tmp_path, gray51_root):
+    """Modality dropout: a batch's ``imu_keep`` mask zeroes the inertial half of the latents it marks (the pose
+    network then sees only the visual half there); the mask drops at the asked rate; a pairs run trains with it."""
+    from vift_ros.train.data import imu_keep
+    from vift_ros.train.loop import WindowModel
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.paper(window=4, img_h=64, img_w=128, **TINY)).eval()
+    latents = torch.randn(3, 4, model.latent_dim)
+    visual_only = torch.cat([latents[..., :model.config.visual_dim],
+                             torch.zeros_like(latents[..., model.config.visual_dim:])], dim=-1)
+    wrapped = WindowModel(model, 'latent')
+    with torch.no_grad():
+        kept = wrapped({'latents': latents, 'imu_keep': torch.ones(3, 4, 1)})
+        dropped = wrapped({'latents': latents, 'imu_keep': torch.zeros(3, 4, 1)})
+        torch.testing.assert_close(kept, model.poses(latents))
+        torch.testing.assert_close(dropped, model.poses(visual_only))
+    assert not torch.allclose(kept, dropped)
+    mask = imu_keep((1000, 10), 0.3, torch.Generator().manual_seed(0))
+    assert mask.shape == (1000, 10, 1) and set(mask.unique().tolist()) == {0.0, 1.0}
+    assert abs(float(mask.mean()) - 0.7) < 0.02
+    result = train(TrainConfig(mode='pairs', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                               train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'drop'), window=1,
+                               batch_size=8, epochs=1, img_h=64, img_w=208, encoder_width=0.25, drop_imu=0.5,
+                               threads=2), progress=False)
+    assert np.isfinite(result.history[0]['train_loss'])
+    for bad, message in (({'drop_imu': 1.0}, r'drop_imu must be in \[0, 1\)'),
+                         ({'drop_imu': 0.5, 'use_imu': False}, 'drop_imu zeroes the inertial half')):
+        with pytest.raises(ValueError, match=message):
+            TrainConfig(mode='latent', encoder='random', **bad)
+
+
 def test_visual_only_pairs_then_latent_stage(tmp_path, gray51_root, short_root):
     """The visual-only ablation of the two stages: pairs without the IMU, then the latent stage on its encoder."""
     base = dict(kitti_root=str(gray51_root), camera='image_0', train_sequences=('06',), test_sequences=(), img_h=64,

@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='--no-imu: the visual-only ablation (no inertial encoder; in latent mode on a visual-only '
                         '--encoder)')
     p.add_argument('--augment', action='store_true', help='end2end, pairs: photometric jitter per window')
+    p.add_argument('--drop-imu', type=float, default=d.drop_imu, metavar='P',
+                   help='modality dropout: zero the inertial half of each training latent with probability P, so '
+                        'the images must carry the motion alone (not in the paper; default: %(default)s)')
     p.add_argument('--dropout', type=float, default=d.dropout)
     p.add_argument('--data-init', action=argparse.BooleanOptionalAction, default=None,
                    help='standardise the IMU in the first conv\'s initial weights and start the output at the mean '
@@ -123,7 +126,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         speed_weight=args.speed_weight, pose_net=args.pose_net,
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
         dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
-        encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, dropout=args.dropout,
+        encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, drop_imu=args.drop_imu, dropout=args.dropout,
         data_init=data_init, head_init=args.head_init, encoder=args.encoder, select=args.select, init=args.init,
         qat=args.qat, seed=args.seed, device=args.device, threads=args.threads)
 

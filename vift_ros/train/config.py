@@ -56,6 +56,8 @@ class TrainConfig:
     encoder_width: float = 1.0          # image encoder channel multiplier (VIFTConfig.lite: 0.25 at 64 x 208)
     use_imu: bool = True                # False: the visual-only ablation (no inertial encoder)
     augment: bool = False               # end2end, pairs: photometric jitter (gain, bias per channel) per window
+    drop_imu: float = 0.0               # image modes with IMU: each training latent's inertial half is zeroed with
+                                        # this probability (modality dropout; not in the paper)
     dropout: float = 0.0
     data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
     head_init: bool = False             # with data_init: last layer rows scaled by the pose components' std
@@ -95,6 +97,11 @@ class TrainConfig:
             raise ValueError(f'mode pairs trains on single frame pairs: window must be 1, got {self.window}')
         if self.head_init and not self.data_init:
             raise ValueError('head_init scales the output layer data_init sets up: it needs data_init')
+        if not 0.0 <= self.drop_imu < 1.0:
+            raise ValueError(f'TrainConfig.drop_imu must be in [0, 1), got {self.drop_imu}')
+        if self.drop_imu and (self.mode == 'inertial' or not self.use_imu):
+            raise ValueError('drop_imu zeroes the inertial half of visual-inertial latents: it needs an image mode '
+                             f'with the IMU (got mode {self.mode!r}, use_imu {self.use_imu})')
         if self.augment and self.mode not in ('end2end', 'pairs'):
             raise ValueError(f'augment applies to modes end2end and pairs (images are trained on), got {self.mode!r}')
         if not self.train_sequences:

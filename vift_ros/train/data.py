@@ -82,6 +82,11 @@ def jitter(images: torch.Tensor, generator: torch.Generator, gain: float = 0.25,
     return ((images + 0.5) * scale - 0.5 + shift).clamp_(-0.5, 0.5)
 
 
+def imu_keep(shape: tuple[int, int], drop: float, generator: torch.Generator) -> torch.Tensor:
+    """Modality dropout mask (B, S, 1) for windows of ``shape`` (B, S): 0 with probability ``drop``, else 1."""
+    return (torch.rand(*shape, 1, generator=generator) >= drop).float()
+
+
 def pose_statistics(sequences: list[SequenceArrays]) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (6,) of the relative poses [rx, ry, rz, tx, ty, tz] of every frame pair of ``sequences``."""
     gt = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences])

@@ -35,7 +35,7 @@ from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_c
 from vift_ros.model.losses import SpeedWeighted, build_loss
 from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
-from vift_ros.train.data import TrainData, build_data, jitter, part_key, pose_statistics, sequence_latents
+from vift_ros.train.data import TrainData, build_data, imu_keep, jitter, part_key, pose_statistics, sequence_latents
 from vift_ros.train.pairs import PairHead, PairLoss, pair_poses
 from vift_ros.train.qat import quantised, round_in_place
 
@@ -55,10 +55,13 @@ class WindowModel(nn.Module):
             latents = batch['latents']
         else:  # images (B, S+1, 3, H, W) in end2end mode, IMU (B, 10S+1, 6)
             latents = self.model.encode_sequence(batch.get('images'), batch['imu'])
-        if self.head is not None:  # pairs: one latent per window, straight to its pose
-            return self.head(latents)
         if 'chunk' in batch:  # runs of consecutive windows: each latent was encoded once, now cut the windows
             latents = unfold_windows(latents, self.model.config.window)
+        if 'imu_keep' in batch:  # modality dropout (training only): (B, S, 1) of 0 / 1 on the inertial half
+            split = self.model.config.visual_dim
+            latents = torch.cat([latents[..., :split], latents[..., split:] * batch['imu_keep']], dim=-1)
+        if self.head is not None:  # pairs: one latent per window, straight to its pose
+            return self.head(latents)
         return self.model.poses(latents)
 
 
@@ -388,6 +391,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, stop
             batch = dataset_batch(data.train, shard, config.mode, config.chunk)
             if config.augment:
                 batch['images'] = jitter(batch['images'], augment)
+            if config.drop_imu:
+                batch['imu_keep'] = imu_keep(batch['gt'].shape[:2], config.drop_imu, augment)
             batch = to_device(batch, device)
             optimizer.zero_grad(set_to_none=True)
             with quantised(params, config.qat):
