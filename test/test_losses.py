@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 from test_rpmg import rpmg_gradient_numpy
 from vift_ros.geometry import euler_to_matrix, euler_to_matrix_torch
 from vift_ros.model.losses import (AngleWeightedPoseLoss, DataWeightedPoseLoss, DataWeightedRPMGPoseLoss, LOSSES,
-                                   RPMGPoseLoss, SpeedWeighted, balancing_weights, build_loss, lds_kernel, window_rotation_angle)
+                                   RPMGPoseLoss, SpeedWeighted, balancing_weights, build_loss, lds_kernel,
+                                   window_rotation_angle)
 
 
 @pytest.fixture

@@ -126,7 +126,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         speed_weight=args.speed_weight, pose_net=args.pose_net,
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
         dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
-        encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, drop_imu=args.drop_imu, dropout=args.dropout,
+        encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, drop_imu=args.drop_imu,
+        dropout=args.dropout,
         data_init=data_init, head_init=args.head_init, encoder=args.encoder, select=args.select, init=args.init,
         qat=args.qat, seed=args.seed, device=args.device, threads=args.threads)
 
