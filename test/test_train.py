@@ -447,3 +447,47 @@ def test_latent_validation_streams_the_cached_latents_as_the_node_streams_images
     frames = [reader.load_image(i) for i in range(reader.num_frames)]
     np.testing.assert_allclose(val_trajectory(model, WindowModel(model, 'latent'), data, seq, 'latent'),
                                run_streaming(model, frames, reader.imu), atol=1e-5)
+
+
+def test_standstills_repeat_frames_at_rest_in_the_training_data(tmp_path, gray51_root):
+    """Synthetic stops: each repeated frame shows its original image, its relative pose is the identity, the
+    inserted share is as asked; the training split gets them, the validation tails do not; a visual-only pairs run
+    trains on them, and the IMU modes refuse them."""
+    from vift_ros.data.windows import SequenceArrays
+    from vift_ros.geometry import relative_poses
+    from vift_ros.train.data import with_standstills
+    n = 400
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 2, 3] = 0.8 * np.arange(n)
+    seq = SequenceArrays('00@0', np.random.default_rng(0).normal(size=(10 * (n - 1) + 1, 6)), poses,
+                         0.1 * np.arange(n), first_frame=0)
+    stopped, shown = with_standstills(seq, 0.1, np.random.default_rng(1))
+    assert stopped.num_frames == len(shown) and abs(stopped.num_frames - n / 0.9) <= 1
+    np.testing.assert_array_equal(np.unique(shown), np.arange(n))  # every frame is still there, in order
+    assert np.all(np.diff(shown) >= 0)
+    step = relative_poses(stopped.poses)[:, 2, 3]
+    np.testing.assert_array_equal(step == 0, np.diff(shown) == 0)  # at rest exactly where a frame repeats
+    np.testing.assert_allclose(stopped.poses, poses[shown])
+    assert np.all(np.diff(stopped.times) > 0)
+    config = TrainConfig(mode='pairs', encoder='random', kitti_root=str(gray51_root), camera='image_0',
+                         train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'stops'), window=1,
+                         batch_size=8, epochs=1, img_h=64, img_w=208, encoder_width=0.25, use_imu=False,
+                         standstills=0.2, threads=2)
+    data = build_data(config)
+    head = data.train.sequences[0]
+    assert data.described['standstill_frames'] == head.num_frames - (data.described['train']['06'][1]
+                                                                     - data.described['train']['06'][0]) > 0
+
+    def at_rest(windows) -> np.ndarray:
+        return np.all(np.abs(windows.batch(np.arange(len(windows)))['gt'][:, 0].numpy()) < 1e-6, axis=1)
+    rest = np.nonzero(at_rest(data.train))[0]
+    assert len(rest) == data.described['standstill_frames']
+    images = data.train[int(rest[0])]['images']
+    torch.testing.assert_close(images[0], images[1])  # the same picture twice
+    assert not np.any(at_rest(data.val))
+    result = train(config, progress=False)
+    assert np.isfinite(result.history[0]['train_loss'])
+    with pytest.raises(ValueError, match='standstills repeat frames'):
+        TrainConfig(mode='pairs', encoder='random', window=1, standstills=0.1)
+    with pytest.raises(ValueError, match=r'standstills must be in \[0, 1\)'):
+        TrainConfig(mode='pairs', encoder='random', window=1, use_imu=False, standstills=1.0)

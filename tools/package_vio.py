@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Package a vift_train run as vift_ros/models/vio_rendered.pt (compact storage, what it was trained on)."""
+"""Package a vift_train run as vift_ros/models/vio_rendered.pt (compact storage, what it was trained on), or with
+--speed-noise a visual-only run as the speed sensor of the inertial filter: vift_ros/models/vio_ekf_rendered.pt."""
 import argparse
 import sys
 from pathlib import Path
@@ -7,7 +8,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vift_ros.model.checkpoint import STORAGES  # noqa: E402
-from vift_ros.train.package import package_run  # noqa: E402
+from vift_ros.inertial.fused import SpeedNoise  # noqa: E402
+from vift_ros.train.package import package_fused, package_run  # noqa: E402
 
 TRAINED_ON = ('KITTI odometry 00 01 02 04 06 08 09 (last 10 % of each held out for validation): camera-2 images '
               'rendered by vift_render_kitti (world seed {seed}) along the real ground-truth camera paths, with the '
@@ -17,15 +19,31 @@ TRAINED_ON = ('KITTI odometry 00 01 02 04 06 08 09 (last 10 % of each held out f
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument('run', type=Path, help='vift_train --out folder')
-    parser.add_argument('--out', type=Path, default=Path('vift_ros/models/vio_rendered.pt'))
+    parser.add_argument('--out', type=Path, help='default: vift_ros/models/vio_rendered.pt, with --speed-noise '
+                        'vift_ros/models/vio_ekf_rendered.pt')
     parser.add_argument('--seed', type=int, required=True, help='world seed of the rendered training images')
     parser.add_argument('--storage', default='int4', choices=STORAGES)
     parser.add_argument('--first-stage', metavar='TEXT',
                         help='for a latent run: the end2end run whose frozen encoder it used, in words (metadata)')
+    parser.add_argument('--speed-noise', nargs=3, type=float, metavar=('BASE', 'PER_SPEED', 'STOP_BELOW'),
+                        help='package the fused VIO: the run (visual-only) measures the speed of the packaged '
+                             'inertial filter with std BASE m/s + PER_SPEED x speed, a stop below STOP_BELOW m/s')
+    parser.add_argument('--scale', nargs=2, type=float, default=(0.0, 0.0), metavar=('SIGMA', 'WALK'),
+                        help="with --speed-noise: the network's scale as a filter state, initial std SIGMA and "
+                             'random walk WALK per sqrt(s) (default: 0 0, the speed taken as metric)')
+    parser.add_argument('--tuned-on', metavar='TEXT', help='with --speed-noise: where the noise was chosen (metadata)')
     args = parser.parse_args()
     extra = {'render_seed': args.seed, **({'first_stage': args.first_stage} if args.first_stage else {})}
+    fused = args.speed_noise is not None
+    out = args.out or Path('vift_ros/models') / ('vio_ekf_rendered.pt' if fused else 'vio_rendered.pt')
     try:
-        path = package_run(args.run, args.out, TRAINED_ON.format(seed=args.seed), args.storage, extra)
+        if fused:
+            tuned = {'noise_tuned_on': args.tuned_on} if args.tuned_on else {}
+            noise = SpeedNoise(*args.speed_noise, *args.scale)
+            path = package_fused(args.run, out, TRAINED_ON.format(seed=args.seed), noise, args.storage,
+                                 {**extra, **tuned})
+        else:
+            path = package_run(args.run, out, TRAINED_ON.format(seed=args.seed), args.storage, extra)
     except (FileNotFoundError, ValueError) as exc:
         parser.error(str(exc))
     print(f'wrote {path} ({path.stat().st_size / 2 ** 20:.1f} MiB)')

@@ -90,7 +90,9 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
 
 def run_demo_vio(out: Path = REPO / 'out' / 'demo_vio', frames: tuple[int, int] = (0, 600), seed: int = DEMO_SEED,
                  model: str = 'vio-rendered') -> Path:
-    """Render frames ``frames`` of 05 (world ``seed``) into ``out/kitti``, then :func:`run_demo` with images."""
+    """Render frames ``frames`` of 05 (world ``seed``) into ``out/kitti``, then :func:`run_demo` with images. The IMU
+    time offset: 0 for a VIFT network (it learnt the ``.mat`` timing), the KITTI ``.mat`` offset for the filters."""
+    from vift_ros.model import VIFT, load_model
     from vift_ros.render import render_kitti
 
     tic = time.monotonic()
@@ -98,7 +100,8 @@ def run_demo_vio(out: Path = REPO / 'out' / 'demo_vio', frames: tuple[int, int] 
           flush=True)
     render_kitti(REPO / 'data' / 'kitti', ['05'], out / 'kitti', seed=seed, frames=frames, overwrite=True)
     print(f'rendered in {time.monotonic() - tic:.0f} s', flush=True)
-    return run_demo('05', out / 'kitti', out, model, camera='image_2', imu_time_offset=0.0)
+    offset = 0.0 if isinstance(load_model(model), VIFT) else KITTI_MAT_IMU_TIME_OFFSET_S
+    return run_demo('05', out / 'kitti', out, model, camera='image_2', imu_time_offset=offset)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

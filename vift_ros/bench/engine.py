@@ -3,7 +3,8 @@
 
 Model names: ``random`` (paper-size VIFT, seeded random weights), the packaged ``default`` (the inertial filter:
 float64, not a network), ``vift-inertial`` and ``vio-rendered`` (skipped with a message while its file does not
-exist), ``random-lite`` (``VIFTConfig.lite()`` with seeded random weights: the lite model's cost before its trained
+exist), ``vio-ekf-rendered`` (the inertial filter with the visual-only network's speed, timed as that network and the
+fused push), ``random-lite`` (``VIFTConfig.lite()`` with seeded random weights: the lite model's cost before its trained
 file exists, and the tiny configuration of the tests), or a checkpoint path.
 """
 from __future__ import annotations
@@ -22,7 +23,7 @@ from vift_ros.inference.engines import default_threads, filter_precision, make_e
 from vift_ros.inference.precision import Precision
 from vift_ros.inference.streaming import StreamingVIO, model_precision
 
-PACKAGED = ('default', 'vift-inertial', 'vio-rendered')
+PACKAGED = ('default', 'vift-inertial', 'vio-rendered', 'vio-ekf-rendered')
 DEFAULT_MODELS = ('random', *PACKAGED)
 RANDOM_LITE = 'random-lite'
 
@@ -47,13 +48,24 @@ class BenchModel:
         return isinstance(self.model, InertialFilter)
 
     @property
+    def fused(self) -> bool:
+        from vift_ros.inertial.fused import VisualInertialFilter
+
+        return isinstance(self.model, VisualInertialFilter)
+
+    @property
+    def network(self):
+        """The VIFT network that is timed (the fused filter's visual one), ``None`` for the inertial filter."""
+        return None if self.is_filter else self.model.visual if self.fused else self.model
+
+    @property
     def visual(self) -> bool:
-        return not self.is_filter and self.model.config.uses_images
+        return not self.is_filter and self.network.config.uses_images
 
     def precision(self, requested: str, device: torch.device) -> Precision:
         if self.is_filter:
             return filter_precision(requested)
-        return model_precision(self.model.config, requested, device)
+        return model_precision(self.network.config, requested, device)
 
     def skip_reason(self, requested: str, measured: dict[str, Precision], device: torch.device) -> str | None:
         """Why ``requested`` is not measured for this model: the filter has no bf16; a precision that resolves to
@@ -100,7 +112,7 @@ def model_flops(bench: BenchModel) -> dict:
     if bench.is_filter:
         return {'flops_per_frame': None, 'encoder_flops': None, 'pose_flops': None,
                 'flops_counted': 'the inertial filter: a small EKF, not a network'}
-    return config_flops(bench.model.config)
+    return config_flops(bench.network.config)
 
 
 def config_flops(config) -> dict:
@@ -142,9 +154,8 @@ def time_engine(bench: BenchModel, requested: str, frames, device: torch.device,
 
 def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
                  threads: int | None = None) -> dict:
-    engine = make_engine(bench.model, device=device, precision=requested,
-                         imu_time_offset=0.0) if bench.is_filter else StreamingVIO(bench.model, device=device,
-                                                                                   precision=requested)
+    engine = make_engine(bench.model, device=device, precision=requested, imu_time_offset=0.0) \
+        if bench.is_filter or bench.fused else StreamingVIO(bench.model, device=device, precision=requested)
     wanted = threads or default_threads(engine)  # as the node
     if wanted and wanted != torch.get_num_threads():
         restore = torch.get_num_threads()
@@ -162,7 +173,7 @@ def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_re
     for image, imu, stamp in zip(images, intervals, stamps):
         synchronize(device)
         started = time.perf_counter()
-        result = engine.push(stamp, imu=imu, image=image if not bench.is_filter else None)
+        result = engine.push(stamp, imu=imu, image=image if bench.visual else None)
         synchronize(device)
         if result is not None:
             pushes.append(time.perf_counter() - started)
@@ -173,7 +184,7 @@ def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_re
         for _ in range(encoder_repeats + 1):
             synchronize(device)
             started = time.perf_counter()
-            engine.encoder_pass(imu)
+            (engine.visual if bench.fused else engine).encoder_pass(imu)
             synchronize(device)
             encoder.append(time.perf_counter() - started)
         encoder = encoder[1:]

@@ -40,12 +40,14 @@ from vift_ros.eval.plot import plot_trajectories
 from vift_ros.eval.trajectory import write_kitti
 from vift_ros.geometry import chain_poses
 from vift_ros.inertial.engine import run_inertial
+from vift_ros.inertial.fused import VisualInertialFilter, run_fused, save_fused
 from vift_ros.inertial.package import InertialFilter, save_filter
 from vift_ros.inference import run_streaming, run_vift_protocol
 from vift_ros.inference.engines import filter_precision
 from vift_ros.inference.precision import check_precision
 from vift_ros.inference.streaming import model_precision
 from vift_ros.model import VIFT, default_model_path, load_model, save_checkpoint
+from vift_ros.model.checkpoint import PACKAGED
 
 TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate', 'nees', 'nees_pose', 'standstill_drift_m')
 HEADERS = {'t_rel': 't_rel (%)', 'r_rel': 'r_rel (°/100 m)', 't_rmse': 't_rmse (m)', 'r_rmse': 'r_rmse (°)',
@@ -58,8 +60,10 @@ METHOD_NAMES = {'sequences': 'model, streaming (StreamingVIO = node)',
                 'strapdown': 'baseline: strapdown (GT init, gravity known)',
                 'gyro_oracle_speed': 'baseline: gyro integral rotation + GT speed (oracle; r_rel = the gyro integral)',
                 BASELINE_MODEL: 'baseline: VIFT inertial branch (vift-inertial, streaming)'}
-FILTER_NAMES = {'sequences': 'model, streaming (InertialOdometry = node)',
-                'offline_sequences': 'model, offline (= streaming: the filter has one protocol)'}
+FILTER_NAMES = {'inertial_ekf': {'sequences': 'model, streaming (InertialOdometry = node)',
+                                 'offline_sequences': 'model, offline (= streaming: the filter has one protocol)'},
+                'visual_ekf': {'sequences': 'model, streaming (FusedOdometry = node)',
+                               'offline_sequences': 'model, offline (= streaming: the filter has one protocol)'}}
 
 
 @dataclass
@@ -92,7 +96,7 @@ def _cell(value: float | None) -> str:
 
 def format_tables(metrics: dict[str, Any]) -> str:
     """Markdown: the paper's Table 1 layout (t_rel / r_rel per sequence), then all metrics per sequence."""
-    names_of = {**METHOD_NAMES, **(FILTER_NAMES if metrics.get('engine') == 'inertial_ekf' else {})}
+    names_of = {**METHOD_NAMES, **(FILTER_NAMES.get(metrics.get('engine')) or {})}
     rows = [('sequences', metrics['sequences']), ('offline_sequences', metrics['offline_sequences'])]
     rows += [(name, values) for name, values in metrics.get('baselines', {}).items()]
     names = list(metrics['sequences'])
@@ -116,8 +120,8 @@ def format_tables(metrics: dict[str, Any]) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def _modality(model: VIFT | InertialFilter) -> str:
-    return model.modality if isinstance(model, InertialFilter) else model.config.modality
+def _modality(model: VIFT | InertialFilter | VisualInertialFilter) -> str:
+    return model.config.modality if isinstance(model, VIFT) else model.modality
 
 
 def _open(root: str | os.PathLike, name: str, model: VIFT | InertialFilter) -> KittiSequence:
@@ -144,15 +148,18 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
     model = load_model(str(checkpoint), device=device)
     if model.metadata.get('random'):
         raise ValueError('refusing to report metrics of random weights; pass a trained checkpoint')
-    is_filter = isinstance(model, InertialFilter)
+    fused = isinstance(model, VisualInertialFilter)
+    is_filter = fused or isinstance(model, InertialFilter)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     metrics: dict[str, Any] = {
         'sequences': {}, 'offline_sequences': {}, 'baselines': {}, 'checkpoint': str(checkpoint),
-        'engine': 'inertial_ekf' if is_filter else 'vift', 'window': None if is_filter else model.config.window,
+        'engine': 'visual_ekf' if fused else 'inertial_ekf' if is_filter else 'vift',
+        'window': model.visual.config.window if fused else None if is_filter else model.config.window,
         'modality': _modality(model), 'kitti_root': str(kitti_root),
         'imu_time_offset_s': float(imu_time_offset) if is_filter else None, 'offline_is_streaming': is_filter}
-    resolved = filter_precision(precision) if is_filter else model_precision(model.config, precision, device)
+    resolved = (model_precision(model.visual.config, precision, device) if fused else filter_precision(precision)
+                if is_filter else model_precision(model.config, precision, device))
     metrics['precision'] = {'requested': precision, 'streaming': resolved.name, 'reason': resolved.reason,
                             'offline': resolved.name if is_filter else 'fp32'}
     reference = load_model(BASELINE_MODEL, device=device) if is_filter and baselines else None
@@ -161,8 +168,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         seq = _open(kitti_root, name, model)
         gt = seq.poses
         if is_filter:
-            engine = model.engine(imu_time_offset)
-            run = run_inertial(seq.imu, seq.times, engine.config, engine.cues)
+            if fused:
+                run = run_fused(model.engine(imu_time_offset, device, precision), seq.load_image, seq.imu, seq.times)
+            else:
+                engine = model.engine(imu_time_offset)
+                run = run_inertial(seq.imu, seq.times, engine.config, engine.cues)
             streamed = chain_poses(run['rel'], start=gt[0])
             metrics['sequences'][name] = metrics['offline_sequences'][name] = _score(gt, streamed, run['rel_cov'],
                                                                                      run['pos_cov'])
@@ -202,8 +212,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         model.metadata['test'] = {k: metrics[k] for k in ('sequences', 'offline_sequences', 'baselines', 'engine',
                                                           'imu_time_offset_s')}
         model.metadata.pop('checkpoint', None)
-        path = default_model_path(str(checkpoint)) if str(checkpoint) in ('default', BASELINE_MODEL) else checkpoint
-        if is_filter:
+        path = default_model_path(str(checkpoint)) if str(checkpoint) in PACKAGED else checkpoint
+        if fused:
+            save_fused(path, model.filter, model.visual, model.noise, model.metadata,
+                       model.visual.metadata.get('storage', 'fp32'))
+        elif is_filter:
             save_filter(path, model.config, model.variant, model.cues, model.metadata, model.cue_scales)
         else:
             save_checkpoint(path, model.cpu())

@@ -6,7 +6,9 @@ IMU by a small unknown rotation ``C = R_car_imu`` (the IMU-car misalignment, est
 
 Nominal state: attitude ``R = R_w_imu``, velocity ``v`` (world), position ``p`` (world), gyro bias ``bg``,
 accelerometer bias ``ba``, misalignment ``C``, lever arm ``l`` (IMU axes: from the IMU to the point of the car whose
-velocity obeys the constraints, the rear axle). Error state (21): ``[dtheta, dv, dp, dbg, dba, dphi, dl]`` with
+velocity obeys the constraints, the rear axle), the scale ``s`` of an external speed sensor (a visual network's
+metric scale: it measures ``s`` times the speed; 1 and fixed unless ``visual_scale_sigma`` > 0). Error state (22):
+``[dtheta, dv, dp, dbg, dba, dphi, dl, ds]`` with
 ``R_true = Exp(dtheta) R`` (world-side attitude error), ``C_true = Exp(dphi) C``, the rest additive. Six more
 error components clone ``[dtheta, dp]`` at the last frame (stochastic cloning) so the covariance of the relative
 pose between two frames comes out exactly (:meth:`InertialEKF.relative_covariance`).
@@ -18,7 +20,8 @@ Measurements:
 - non-holonomic constraint (NHC): the car-frame velocity ``C (R^T v + w x l)`` has zero lateral (y) and vertical (z)
   components, with standard deviations ``nhc_lat`` / ``nhc_up`` (fixed, or per frame from a learned model);
 - zero-velocity update (ZUPT) while stopped: ``v = 0`` and ``w - bg = 0`` (the gyro then measures its bias);
-- forward speed (optional, learned): ``(C R^T v)_x = s`` with standard deviation ``sigma_s``.
+- forward speed (optional, learned): ``(C R^T v)_x = s`` with standard deviation ``sigma_s``; from a sensor with
+  its own scale (``scaled``): ``s (C R^T v + w x l)_x``, where the accelerometer makes that scale observable.
 """
 from __future__ import annotations
 
@@ -26,11 +29,11 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-N_STATE = 21
+N_STATE = 22
 N_CLONE = 6
 N_AUG = N_STATE + N_CLONE
-TH, VE, PO, BG, BA, MI, LA, CT, CP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15),
-                                      slice(15, 18), slice(18, 21), slice(21, 24), slice(24, 27))
+TH, VE, PO, BG, BA, MI, LA, SC, CT, CP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15),
+                                          slice(15, 18), slice(18, 21), slice(21, 22), slice(22, 25), slice(25, 28))
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -104,6 +107,8 @@ class EKFConfig:
     cov_scale_rot: float = 1.0  # output calibration: relative rotation covariance x this
     cov_scale_trans: float = 1.0  # relative translation covariance x this
     cov_scale_pos: float = 1.0  # absolute position covariance x this
+    visual_scale_sigma: float = 0.0  # initial std of the speed sensor's scale (0: the scale stays 1)
+    visual_scale_walk: float = 0.0  # its random walk (1/sqrt(s))
     extras: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -130,6 +135,7 @@ class InertialEKF:
         self.ba = np.zeros(3)
         self.C = np.eye(3)
         self.lever = np.zeros(3)
+        self.scale = 1.0  # of the external speed sensor
         self.omega = np.zeros(3)  # latest bias-corrected angular rate (for the lever arm)
         self.P = np.zeros((N_AUG, N_AUG))
         self.g = np.array([0.0, 0.0, -self.config.gravity])
@@ -155,13 +161,14 @@ class InertialEKF:
         self.R = np.array(rot, dtype=np.float64)
         self.v = self.R @ np.array([speed, 0.0, 0.0])
         self.p = np.zeros(3)
-        self.bg, self.ba, self.C, self.lever = np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3)
+        self.bg, self.ba, self.C, self.lever, self.scale = np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), 1.0
         sig = np.zeros(N_STATE)
         sig[0:2] = c.init_roll_pitch if roll_pitch_sigma is None else roll_pitch_sigma  # yaw: the world frame is defined by the start, no uncertainty
         fwd = c.init_speed if speed_sigma is None else speed_sigma
         vel_cov = self.R @ np.diag([fwd ** 2, c.init_vel_other ** 2, c.init_vel_other ** 2]) @ self.R.T
         sig[BG], sig[BA], sig[MI] = c.init_gyro_bias, c.init_accel_bias, c.init_misalignment
         sig[LA] = c.init_lever_arm
+        sig[SC] = c.visual_scale_sigma
         self.P = np.zeros((N_AUG, N_AUG))
         self.P[:N_STATE, :N_STATE] = np.diag(sig ** 2)
         self.P[VE, VE] = vel_cov
@@ -198,6 +205,7 @@ class InertialEKF:
         P[idx + 3, idx + 3] += q[1]
         P[idx + 9, idx + 9] += q[2]
         P[idx + 12, idx + 12] += q[3]
+        P[SC, SC] += c.visual_scale_walk ** 2 * dt
         self.P = P
 
     # ----------------------------------------------------------------------------------------------- updates
@@ -227,6 +235,7 @@ class InertialEKF:
         self.ba = self.ba + dx[BA]
         self.C = orthonormalise(so3_exp(dx[MI]) @ self.C)
         self.lever = self.lever + dx[LA]
+        self.scale = float(self.scale + dx[SC][0])
         self._clone_R = orthonormalise(so3_exp(dx[CT]) @ self._clone_R)
         self._clone_p = self._clone_p + dx[CP]
 
@@ -251,9 +260,15 @@ class InertialEKF:
         _, H = self.car_velocity_jacobian()
         return float(H[0] @ self.P @ H[0])
 
-    def update_speed(self, speed: float, sigma: float) -> float:
+    def update_speed(self, speed: float, sigma: float, scaled: bool = False) -> float:
+        """The forward car speed measured as ``speed`` (m/s, std ``sigma``); ``scaled``: by a sensor whose scale
+        is the state ``s`` (it measures ``s`` times the speed)."""
         vc, H = self.car_velocity_jacobian()
-        return self._update(np.array([speed - vc[0]]), H[:1], np.array([sigma ** 2]))
+        if not scaled:
+            return self._update(np.array([speed - vc[0]]), H[:1], np.array([sigma ** 2]))
+        h = self.scale * H[:1]
+        h[0, SC] = vc[0]
+        return self._update(np.array([speed - self.scale * vc[0]]), h, np.array([sigma ** 2]))
 
     def update_zero_velocity(self, gyro: np.ndarray | None = None) -> float:
         """``v = 0`` (world); with ``gyro`` (3,) the rate also measures the gyro bias (``w - bg = 0``)."""
@@ -302,7 +317,8 @@ class InertialEKF:
 
     def state_dict(self) -> dict:
         return {'R': self.R.copy(), 'v': self.v.copy(), 'p': self.p.copy(), 'bg': self.bg.copy(),
-                'ba': self.ba.copy(), 'C': self.C.copy(), 'lever': self.lever.copy(), 'P': self.P.copy()}
+                'ba': self.ba.copy(), 'C': self.C.copy(), 'lever': self.lever.copy(), 'scale': self.scale,
+                'P': self.P.copy()}
 
 
 __all__ = ['EKFConfig', 'InertialEKF', 'N_AUG', 'N_STATE', 'orthonormalise', 'skew', 'so3_exp', 'so3_log']

@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -46,6 +46,7 @@ class Cues:
     speed_sigma: float | None = None
     p_stop: float | None = None
     speed_update: bool = True  # False: the speed only initialises the filter
+    speed_scaled: bool = False  # True: a sensor with its own scale measured it (the filter estimates the scale)
 
 
 @dataclass(frozen=True)
@@ -171,9 +172,11 @@ class InertialOdometry:
                      roll_pitch_sigma=math.hypot(c.init_roll_pitch, min(tilt, 0.5)))
 
     # ------------------------------------------------------------------------------------------------ push
-    def push(self, stamp: float, imu=None, image=None, encoding: str | None = None) -> InertialStepResult | None:
+    def push(self, stamp: float, imu=None, image=None, encoding: str | None = None,
+             cues: Cues | None = None) -> InertialStepResult | None:
         """Add one frame; ``None`` for the first frame after construction/reset (its ``imu`` is ignored).
-        ``image`` / ``encoding`` are accepted for the engine protocol and ignored."""
+        ``image`` / ``encoding`` are accepted for the engine protocol and ignored. ``cues``: measurements from
+        outside (e.g. a visual speed) that replace what the learned cues give for this interval."""
         started = time.perf_counter()
         stamp = check_stamp(stamp, self._last_stamp)
         if self._last_stamp is None:
@@ -188,9 +191,11 @@ class InertialOdometry:
         self._rows.append(rows[:-1] if len(self._rows) else rows[:-1])
         dt = (stamp - t0) / (ROWS_PER_INTERVAL - 1)
 
-        cues = Cues()
+        given, cues = cues, Cues()
         if self.cues is not None:
             cues = self.cues.predict(np.concatenate([*self._rows, rows[-1:]]), dt)
+        if given is not None:
+            cues = _merged(cues, given)
         self.last_cues = cues
 
         if not self._initialised:
@@ -218,7 +223,7 @@ class InertialOdometry:
                 e.update_speed(cues.speed, cues.speed_sigma)
         if (cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped
                 and (not c.speed_gate or e.speed_variance() > cues.speed_sigma ** 2)):
-            e.update_speed(cues.speed, cues.speed_sigma)
+            e.update_speed(cues.speed, cues.speed_sigma, cues.speed_scaled)
             self._record(stamp, rows[-1, 3:], rows[-1, :3])
 
         if self._prev_T is None:  # the first frame's pose, now that its IMU time is covered
@@ -245,6 +250,16 @@ class InertialOdometry:
                                   rel_cov=rel_cov, position_cov=pose_cov[3:, 3:].copy(), pose_cov=pose_cov,
                                   speed=speed, stopped=bool(stopped),
                                   latency_s=time.perf_counter() - started)
+
+
+def _merged(learned: Cues, given: Cues) -> Cues:
+    """``learned`` with every field ``given`` sets (not ``None``) replaced; a given speed brings its own
+    ``speed_update``."""
+    values = {f: getattr(given, f) for f in ('sigma_lat', 'sigma_up', 'speed', 'speed_sigma', 'p_stop')
+              if getattr(given, f) is not None}
+    if given.speed is not None:
+        values['speed_update'], values['speed_scaled'] = given.speed_update, given.speed_scaled
+    return replace(learned, **values)
 
 
 def _pose_covariance(A: np.ndarray, P: np.ndarray, c: EKFConfig) -> np.ndarray:

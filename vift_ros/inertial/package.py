@@ -49,20 +49,26 @@ class InertialFilter:
 
 def save_filter(path: str | os.PathLike, config: EKFConfig, variant: str, cues: Mapping | None,
                 metadata: Mapping[str, Any], cue_scales: Mapping | None = None) -> Path:
-    """Write a filter checkpoint atomically (checked: the variant must exist and get the cues it needs)."""
+    """Write a filter checkpoint atomically (checked as :func:`filter_payload`)."""
+    payload = filter_payload(config, variant, cues, metadata, cue_scales)
+    path = Path(path)
+    with atomic_write(path) as stream:
+        torch.save(payload, stream)
+    return path
+
+
+def filter_payload(config: EKFConfig, variant: str, cues: Mapping | None, metadata: Mapping[str, Any],
+                   cue_scales: Mapping | None = None) -> dict[str, Any]:
+    """The checkpoint dict of a filter (checked: the variant must exist and get the cues it needs)."""
     from vift_ros.inertial.learn import VARIANTS, make_cues
 
     if variant not in VARIANTS:
         raise ValueError(f'unknown variant {variant!r}; one of {", ".join(VARIANTS)}')
     make_cues(variant, None if cues is None else dict(cues), None, dict(cue_scales or {}))  # raises if unusable
-    payload = {'format': FORMAT, 'version': VERSION, 'engine': ENGINE,
-               'ekf_config': _plain(config.to_dict(), 'ekf_config'), 'variant': variant,
-               'cues': _plain(None if cues is None else dict(cues), 'cues'),
-               'cue_scales': _plain(dict(cue_scales or {}), 'cue_scales'), 'metadata': _plain(dict(metadata), 'metadata')}
-    path = Path(path)
-    with atomic_write(path) as stream:
-        torch.save(payload, stream)
-    return path
+    return {'format': FORMAT, 'version': VERSION, 'engine': ENGINE,
+            'ekf_config': _plain(config.to_dict(), 'ekf_config'), 'variant': variant,
+            'cues': _plain(None if cues is None else dict(cues), 'cues'),
+            'cue_scales': _plain(dict(cue_scales or {}), 'cue_scales'), 'metadata': _plain(dict(metadata), 'metadata')}
 
 
 def filter_from_payload(raw: Mapping, path: str | os.PathLike) -> InertialFilter:
@@ -83,4 +89,4 @@ def filter_from_payload(raw: Mapping, path: str | os.PathLike) -> InertialFilter
     return model
 
 
-__all__ = ['ENGINE', 'InertialFilter', 'filter_from_payload', 'save_filter']
+__all__ = ['ENGINE', 'InertialFilter', 'filter_from_payload', 'filter_payload', 'save_filter']

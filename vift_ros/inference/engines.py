@@ -44,11 +44,18 @@ def default_threads(engine) -> int | None:
 def make_engine(model, window: int | None = None, device: str | torch.device = 'cpu', imu_time_offset: float = 0.0,
                 precision: str = 'fp32'):
     """``StreamingVIO(model, window, device, precision)`` for a VIFT model, ``InertialOdometry`` for an
-    ``InertialFilter`` (which runs on the CPU in float64 and has no window: ``window`` must then be ``None``).
-    ``imu_time_offset`` reaches only the filter (see the module docstring); for a VIFT model it must be applied to
+    ``InertialFilter`` (which runs on the CPU in float64 and has no window: ``window`` must then be ``None``),
+    ``FusedOdometry`` for a ``VisualInertialFilter`` (the filter with a visual network's speed; ``window`` None).
+    ``imu_time_offset`` reaches only the filters (see the module docstring); for a VIFT model it must be applied to
     the IMU stamps by the caller. ValueError for a bad ``precision``."""
-    from vift_ros.inertial.package import InertialFilter  # the inertial engine imports this package
+    from vift_ros.inertial.fused import VisualInertialFilter  # the inertial engines import this package
+    from vift_ros.inertial.package import InertialFilter
 
+    if isinstance(model, VisualInertialFilter):
+        if window is not None:
+            raise ValueError(f'window={window}: the visual speed network of the fused filter keeps its own window; '
+                             'leave it unset')
+        return model.engine(imu_time_offset, device, precision)
     if isinstance(model, InertialFilter):
         if window is not None:
             raise ValueError(f'window={window}: the inertial filter has no window of latents; leave it unset')

@@ -35,7 +35,7 @@ class CheckpointError(Exception):
 
 
 PACKAGED = {'default': 'default.pt', 'vift-inertial': 'vift_inertial.pt',  # load_model names -> vift_ros/models/
-            'vio-rendered': 'vio_rendered.pt'}
+            'vio-rendered': 'vio_rendered.pt', 'vio-ekf-rendered': 'vio_ekf_rendered.pt'}
 
 
 def default_model_path(name: str = 'default') -> Path:
@@ -314,6 +314,14 @@ def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str,
     per-row scales and the rest as fp16 (about a quarter), ``int4`` every large weight (convolutions too) in 4 bits
     with per-group scales (about an eighth); loading restores fp32 weights in every case."""
     path = Path(path)
+    payload = vift_payload(model, metadata, storage)
+    with atomic_write(path) as stream:
+        torch.save(payload, stream)
+    return path
+
+
+def vift_payload(model: VIFT, metadata: Mapping[str, Any] | None = None, storage: str = 'fp32') -> dict[str, Any]:
+    """The checkpoint dict :func:`save_checkpoint` writes."""
     state, quantised = _stored({key: value.detach().cpu() for key, value in model.state_dict().items()}, storage)
     compact = {'storage': storage} if storage != 'fp32' else {}
     payload = {
@@ -326,14 +334,13 @@ def save_checkpoint(path: str | os.PathLike, model: VIFT, metadata: Mapping[str,
     }
     if quantised:
         payload['int4' if storage == 'int4' else 'scales'] = quantised
-    with atomic_write(path) as stream:
-        torch.save(payload, stream)
-    return path
+    return payload
 
 
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu'):
     """A model saved by ``save_checkpoint`` (``engine`` 'vift', the default for files without the key), in eval mode
-    on ``device``, or an ``InertialFilter`` (``engine`` 'inertial_ekf', ``vift_ros.inertial.package``; CPU only)."""
+    on ``device``, an ``InertialFilter`` (``engine`` 'inertial_ekf', ``vift_ros.inertial.package``; CPU only) or a
+    ``VisualInertialFilter`` (``engine`` 'visual_ekf', ``vift_ros.inertial.fused``)."""
     raw = _read(path, 'checkpoint', allow_pickle=False)
     if not isinstance(raw, Mapping) or raw.get('format') != FORMAT:
         raise CheckpointError(f"{path} is not a vift_ros checkpoint (no 'format': {FORMAT!r} marker); for "
@@ -346,8 +353,18 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu')
         from vift_ros.inertial.package import filter_from_payload  # the filter imports this module
 
         return filter_from_payload(raw, path)
+    if engine == 'visual_ekf':
+        from vift_ros.inertial.fused import fused_from_payload  # as the filter
+
+        return fused_from_payload(raw, path, device)
     if engine != 'vift':
-        raise CheckpointError(f"{path}: unknown engine {engine!r}; this vift_ros reads 'vift' and 'inertial_ekf'")
+        raise CheckpointError(f"{path}: unknown engine {engine!r}; this vift_ros reads 'vift', 'inertial_ekf' and "
+                              "'visual_ekf'")
+    return vift_from_payload(raw, path, device)
+
+
+def vift_from_payload(raw: Mapping[str, Any], path: str | os.PathLike, device: str | torch.device = 'cpu') -> VIFT:
+    """The VIFT model of a checkpoint dict (:func:`vift_payload`), in eval mode on ``device``."""
     for key, kind in (('config', Mapping), ('state_dict', Mapping), ('metadata', Mapping)):
         if not isinstance(raw.get(key), kind):
             raise CheckpointError(f"{path}: '{key}' is missing or not a dict (got {type(raw.get(key)).__name__})")

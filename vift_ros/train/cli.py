@@ -91,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--drop-imu', type=float, default=d.drop_imu, metavar='P',
                    help='modality dropout: zero the inertial half of each training latent with probability P, so '
                         'the images must carry the motion alone (not in the paper; default: %(default)s)')
+    p.add_argument('--standstills', type=float, default=d.standstills, metavar='F',
+                   help='visual-only: insert synthetic stops (a training frame repeated 1-20 times, ground truth '
+                        'at rest) making up fraction F of the training frames; KITTI barely stands still (not in '
+                        'the paper; default: %(default)s)')
     p.add_argument('--dropout', type=float, default=d.dropout)
     p.add_argument('--data-init', action=argparse.BooleanOptionalAction, default=None,
                    help='standardise the IMU in the first conv\'s initial weights and start the output at the mean '
@@ -127,6 +131,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         embed_dim=args.embed_dim, num_layers=args.num_layers, nhead=args.nhead,
         dim_feedforward=args.dim_feedforward, inertial_dim=args.inertial_dim, img_h=args.img_h, img_w=args.img_w,
         encoder_width=args.encoder_width, use_imu=args.imu, augment=args.augment, drop_imu=args.drop_imu,
+        standstills=args.standstills,
         dropout=args.dropout,
         data_init=data_init, head_init=args.head_init, encoder=args.encoder, select=args.select, init=args.init,
         qat=args.qat, seed=args.seed, device=args.device, threads=args.threads)

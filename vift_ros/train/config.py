@@ -58,6 +58,8 @@ class TrainConfig:
     augment: bool = False               # end2end, pairs: photometric jitter (gain, bias per channel) per window
     drop_imu: float = 0.0               # image modes with IMU: each training latent's inertial half is zeroed with
                                         # this probability (modality dropout; not in the paper)
+    standstills: float = 0.0            # visual-only image modes: this fraction of extra training frames are
+                                        # synthetic stops (a frame repeated 1-20 times; not in the paper)
     dropout: float = 0.0
     data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
     head_init: bool = False             # with data_init: last layer rows scaled by the pose components' std
@@ -102,6 +104,12 @@ class TrainConfig:
         if self.drop_imu and (self.mode == 'inertial' or not self.use_imu):
             raise ValueError('drop_imu zeroes the inertial half of visual-inertial latents: it needs an image mode '
                              f'with the IMU (got mode {self.mode!r}, use_imu {self.use_imu})')
+        if not 0.0 <= self.standstills < 1.0:
+            raise ValueError(f'TrainConfig.standstills must be in [0, 1), got {self.standstills}')
+        if self.standstills and (self.mode == 'inertial' or self.use_imu):
+            raise ValueError('standstills repeat frames, and the IMU of a stop cannot be made from a moving car\'s: '
+                             f'they need the visual-only model (use_imu False; got mode {self.mode!r}, '
+                             f'use_imu {self.use_imu})')
         if self.augment and self.mode not in ('end2end', 'pairs'):
             raise ValueError(f'augment applies to modes end2end and pairs (images are trained on), got {self.mode!r}')
         if not self.train_sequences:

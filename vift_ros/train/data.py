@@ -10,7 +10,7 @@ import torch
 from tqdm import tqdm
 
 from vift_ros.data import KittiSequence
-from vift_ros.data.windows import SequenceArrays, WindowDataset, split_tail
+from vift_ros.data.windows import SAMPLES_PER_FRAME, SequenceArrays, WindowDataset, split_tail
 from vift_ros.geometry import matrix_to_pose6, relative_poses
 from vift_ros.inference.preprocess import resize_image, to_model_input
 from vift_ros.model import VIFT
@@ -87,6 +87,31 @@ def imu_keep(shape: tuple[int, int], drop: float, generator: torch.Generator) ->
     return (torch.rand(*shape, 1, generator=generator) >= drop).float()
 
 
+MAX_STOP = 20  # frames of one synthetic standstill
+
+
+def with_standstills(seq: SequenceArrays, fraction: float, rng: np.random.Generator,
+                     max_stop: int = MAX_STOP) -> tuple[SequenceArrays, np.ndarray]:
+    """``seq`` with synthetic stops: frames repeated 1..``max_stop`` times at random places, so that inserted
+    frames make up about ``fraction`` of the result; a repeat has its frame's pose (the relative pose is the
+    identity) and IMU rows that repeat the frame's row (finite, for the visual-only model, which ignores them).
+    Returns the sequence (same name and ``first_frame``) and, per frame, the original frame index it shows."""
+    n = seq.num_frames
+    inserted = int(round(fraction * n / (1.0 - fraction)))
+    repeats = np.zeros(n, dtype=np.int64)
+    while inserted > 0:
+        length = min(int(rng.integers(1, max_stop + 1)), inserted)
+        repeats[int(rng.integers(0, n))] += length
+        inserted -= length
+    index = np.repeat(np.arange(n), repeats + 1)
+    rows = np.concatenate([seq.imu[SAMPLES_PER_FRAME * a:SAMPLES_PER_FRAME * a + SAMPLES_PER_FRAME]
+                           if b > a else np.repeat(seq.imu[SAMPLES_PER_FRAME * a][None], SAMPLES_PER_FRAME, axis=0)
+                           for a, b in zip(index[:-1], index[1:])] + [seq.imu[-1:]])
+    step = float(np.median(np.diff(seq.times)))
+    times = seq.times[0] + step * np.arange(len(index))
+    return SequenceArrays(seq.name, rows, seq.poses[index], times, seq.first_frame), seq.first_frame + index
+
+
 def pose_statistics(sequences: list[SequenceArrays]) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (6,) of the relative poses [rx, ry, rz, tx, ty, tz] of every frame pair of ``sequences``."""
     gt = np.concatenate([matrix_to_pose6(relative_poses(s.poses)) for s in sequences])
@@ -146,22 +171,30 @@ def build_data(config: TrainConfig, latent_model: VIFT | None = None,
     """
     sequences, readers = open_sequences(config)
     heads, tails = zip(*(split_tail(seq, config.val_fraction, config.window) for seq in sequences))
-    latent_cache = loader = None
-    if config.mode == 'latent':
-        load = image_loader(readers, (config.img_h, config.img_w))
-        latent_cache = _cache_by_part(latent_model, heads, tails, load, device)
-    elif config.mode in ('end2end', 'pairs'):
-        loader = image_loader(readers, (config.img_h, config.img_w))
-    train = WindowDataset(_keyed(heads), config.window, balance_weights=balancing_weights,
-                          image_loader=_by_key(loader), latent_cache=latent_cache)
-    val = WindowDataset(_keyed(tails), config.window, balance_weights=balancing_weights,
-                        image_loader=_by_key(loader), latent_cache=latent_cache)
     described = {
         'kitti_root': str(config.kitti_root),
         'train': {s.name: [s.first_frame, s.first_frame + s.num_frames] for s in heads},
         'val': {s.name: [s.first_frame, s.first_frame + s.num_frames] for s in tails},
-        'train_windows': len(train), 'val_windows': len(val),
     }
+    shown: dict[str, np.ndarray] = {}  # part key -> the original frame each of its frames shows (standstills)
+    if config.standstills:
+        rng = np.random.default_rng(config.seed)
+        stopped = [with_standstills(h, config.standstills, rng) for h in heads]
+        heads = tuple(h for h, _ in stopped)
+        shown = {part_key(h): frames for h, frames in stopped}
+        described['standstill_frames'] = int(sum(h.num_frames for h in heads)
+                                              - sum(e - b for b, e in described['train'].values()))
+    latent_cache = loader = None
+    if config.mode == 'latent':
+        load = image_loader(readers, (config.img_h, config.img_w))
+        latent_cache = cache_latents(latent_model, _keyed(list(heads) + list(tails)), _by_key(load, shown), device)
+    elif config.mode in ('end2end', 'pairs'):
+        loader = image_loader(readers, (config.img_h, config.img_w))
+    train = WindowDataset(_keyed(heads), config.window, balance_weights=balancing_weights,
+                          image_loader=_by_key(loader, shown), latent_cache=latent_cache)
+    val = WindowDataset(_keyed(tails), config.window, balance_weights=balancing_weights,
+                        image_loader=_by_key(loader), latent_cache=latent_cache)
+    described.update(train_windows=len(train), val_windows=len(val))
     return TrainData(train, val, list(tails), described, images=loader)
 
 
@@ -174,12 +207,17 @@ def _keyed(parts) -> list[SequenceArrays]:
     return [SequenceArrays(part_key(p), p.imu, p.poses, p.times, p.first_frame) for p in parts]
 
 
-def _by_key(loader: Callable[[str, int], torch.Tensor] | None) -> Callable[[str, int], torch.Tensor] | None:
+def _by_key(loader: Callable[[str, int], torch.Tensor] | None, shown: dict[str, np.ndarray] | None = None
+            ) -> Callable[[str, int], torch.Tensor] | None:
+    """``(part key, frame) -> image`` of the part's sequence; a part in ``shown`` maps its frames (counted from
+    its ``first_frame``) to the original frames they repeat."""
     if loader is None:
         return None
-    return lambda key, frame: loader(key.split('@')[0], frame)
+    shown = shown or {}
+    starts = {key: int(frames[0]) for key, frames in shown.items()}
 
-
-def _cache_by_part(model: VIFT, heads, tails, load, device) -> dict[str, torch.Tensor]:
-    parts = _keyed(list(heads) + list(tails))
-    return cache_latents(model, parts, lambda key, frame: load(key.split('@')[0], frame), device)
+    def load(key: str, frame: int) -> torch.Tensor:
+        if key in shown:
+            frame = int(shown[key][frame - starts[key]])
+        return loader(key.split('@')[0], frame)
+    return load

@@ -5,13 +5,11 @@ import os
 from pathlib import Path
 from typing import Any
 
-from vift_ros.model import load_checkpoint, save_checkpoint
+from vift_ros.inertial.fused import SpeedNoise, save_fused
+from vift_ros.model import load_checkpoint, load_model, save_checkpoint
 
 
-def package_run(run: str | os.PathLike, out: str | os.PathLike, trained_on: str, storage: str = 'int4',
-                extra: dict[str, Any] | None = None) -> Path:
-    """Write ``run/best.pt`` (the validation-selected epoch) to ``out`` in ``storage`` with ``trained_on`` (plain
-    words: which images, which IMU, which sequences) and ``extra`` in its metadata; returns ``out``."""
+def _best(run: str | os.PathLike):
     best = Path(run) / 'best.pt'
     if not best.is_file():
         raise FileNotFoundError(f'{run} holds no best.pt: not a finished vift_train run')
@@ -19,4 +17,31 @@ def package_run(run: str | os.PathLike, out: str | os.PathLike, trained_on: str,
     if model.metadata.get('source') != 'vift_train':
         raise ValueError(f'{best} is not a vift_train checkpoint (source {model.metadata.get("source")!r})')
     model.metadata.pop('checkpoint', None)
+    return model
+
+
+def package_run(run: str | os.PathLike, out: str | os.PathLike, trained_on: str, storage: str = 'int4',
+                extra: dict[str, Any] | None = None) -> Path:
+    """Write ``run/best.pt`` (the validation-selected epoch) to ``out`` in ``storage`` with ``trained_on`` (plain
+    words: which images, which IMU, which sequences) and ``extra`` in its metadata; returns ``out``."""
+    model = _best(run)
     return save_checkpoint(out, model, {'trained_on': trained_on, 'run': str(run), **(extra or {})}, storage=storage)
+
+
+def package_fused(run: str | os.PathLike, out: str | os.PathLike, trained_on: str, noise: SpeedNoise,
+                  storage: str = 'int4', extra: dict[str, Any] | None = None, inertial: str = 'default') -> Path:
+    """The fused VIO (:mod:`vift_ros.inertial.fused`): the visual-only network of ``run/best.pt`` measuring the speed
+    of the inertial filter ``inertial`` (a ``load_model`` name or path) with ``noise``; written to ``out``."""
+    from vift_ros.inertial.package import InertialFilter
+
+    visual = _best(run)
+    if visual.config.modality != 'visual':
+        raise ValueError(f'{run}: the speed network must be visual-only (vift_train --no-imu), got '
+                         f'{visual.config.modality!r}')
+    model = load_model(inertial)
+    if not isinstance(model, InertialFilter):
+        raise ValueError(f'{inertial!r} is not an inertial filter checkpoint')
+    model.metadata.pop('checkpoint', None)
+    metadata = {'trained_on': trained_on, 'run': str(run), 'inertial': inertial,
+                'train_config': visual.metadata.get('train_config', {}), **(extra or {})}
+    return save_fused(out, model, visual, noise, metadata, storage)

@@ -1,0 +1,219 @@
+"""The fused VIO (``vift_ros.inertial.fused``): the inertial filter with the speed a visual-only network reads from
+the images, as an engine, a checkpoint, in ``vift_eval`` and through the node."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vift_ros.data import KittiSequence
+from vift_ros.demo import run_demo
+from vift_ros.eval.run import evaluate_checkpoint
+from vift_ros.eval.trajectory import read_trajectory
+from vift_ros.geometry import chain_poses
+from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, VisualInertialFilter, run_fused, save_fused, visual_cues
+from vift_ros.inference import StreamingVIO
+from vift_ros.inference.engines import make_engine
+from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model
+from vift_ros.render import render_kitti
+
+TINY = dict(embed_dim=16, num_layers=1, nhead=2, dim_feedforward=32, inertial_dim=16, window=4)
+FRAMES = 12
+
+
+def network(modality: str = 'visual') -> VIFT:
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite(modality=modality, **TINY)).eval()
+    model.metadata = {'train_config': {'camera': 'image_2'}}
+    return model
+
+
+def inputs(seed: int = 0) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """Stamps, random images and the IMU of a car at rest on a level road (gravity and a little noise)."""
+    rng = np.random.default_rng(seed)
+    imu = np.zeros((10 * (FRAMES - 1) + 1, 6))
+    imu[:, 2] = 9.81
+    imu += rng.normal(scale=1e-3, size=imu.shape)
+    images = [rng.integers(0, 256, size=(96, 320, 3), dtype=np.uint8) for _ in range(FRAMES)]
+    return 0.1 * np.arange(FRAMES), images, imu
+
+
+def fused(noise: SpeedNoise = SpeedNoise()) -> VisualInertialFilter:
+    return VisualInertialFilter(load_model('default'), network(), noise, {'source': 'test'})
+
+
+def test_the_filter_follows_the_visual_speed_measured_every_frame() -> None:
+    """With a tight speed noise the filter's forward speed is the network's translation over the interval's
+    duration, frame after frame (no gate holds the updates back); with a loose one the IMU (at rest) wins."""
+    stamps, images, imu = inputs()
+    tight, loose = fused(SpeedNoise(1e-3, 0.0)).engine(0.0), fused(SpeedNoise(50.0, 0.0)).engine(0.0)
+    assert tight.push(stamps[0], image=images[0]) is None and loose.push(stamps[0], image=images[0]) is None
+    follows, ignores, visual = [], [], []
+    for k in range(1, FRAMES):
+        rows = imu[10 * (k - 1):10 * k + 1]
+        out = tight.push(stamps[k], rows, image=images[k])
+        follows.append(out.speed)
+        ignores.append(loose.push(stamps[k], rows, image=images[k]).speed)
+        visual.append(tight.last_speed)
+        assert out.rel_cov.shape == (6, 6) and np.all(np.isfinite(out.pose))
+    # random weights: some motion that the IMU (at rest) does not see, changing from frame to frame; the tight
+    # filter follows it (within the linearisation of a jump), the loose one much less
+    assert min(visual) > 0.05 and max(visual) > 1.2 * visual[0]
+    np.testing.assert_allclose(follows, visual, rtol=0.05)
+    gap_tight, gap_loose = (float(np.mean(np.abs(np.subtract(speeds, visual)))) for speeds in (follows, ignores))
+    assert gap_loose > 5 * gap_tight
+
+
+def test_visual_cues_carry_the_noise_model_and_the_stop_flag() -> None:
+    cues = visual_cues(2.0, SpeedNoise(0.5, 0.1, 0.3))
+    assert (cues.speed, cues.speed_sigma, cues.speed_update, cues.p_stop) == (2.0, 0.5 + 0.2, True, 0.0)
+    assert visual_cues(0.1, SpeedNoise(0.5, 0.1, 0.3)).p_stop == 1.0
+    assert visual_cues(0.1, SpeedNoise(0.5, 0.1, 0.0)).p_stop is None
+    with pytest.raises(ValueError, match='base > 0'):
+        SpeedNoise(0.0, 0.1)
+
+
+def test_checkpoint_round_trip_and_engine_protocol(tmp_path) -> None:
+    model = fused(SpeedNoise(0.7, 0.05, 0.2))
+    path = save_fused(tmp_path / 'fused.pt', model.filter, model.visual, model.noise, {'trained_on': 'test'})
+    loaded = load_model(str(path))
+    assert isinstance(loaded, VisualInertialFilter) and loaded.noise == model.noise
+    assert loaded.metadata['trained_on'] == 'test' and loaded.metadata['train_config'] == {'camera': 'image_2'}
+    engine = make_engine(loaded, imu_time_offset=0.0)
+    assert isinstance(engine, FusedOdometry) and engine.applies_time_offset
+    assert (engine.modality, engine.imu_len, engine.window, engine.precision.name) == ('visual_inertial', 11, 4,
+                                                                                       'fp32')
+    stamps, images, imu = inputs(1)
+    runs = [run_fused(m.engine(0.0), lambda k: images[k], imu, stamps) for m in (model, loaded)]
+    np.testing.assert_allclose(runs[0]['rel'], runs[1]['rel'], atol=1e-9)
+    np.testing.assert_allclose(runs[0]['visual_speed'], runs[1]['visual_speed'], atol=1e-9)
+    with pytest.raises(ValueError, match='keeps its own window'):
+        make_engine(loaded, window=5)
+
+
+def test_bad_inputs_are_refused_and_change_nothing() -> None:
+    stamps, images, imu = inputs()
+    engine = fused().engine(0.0)
+    engine.push(stamps[0], image=images[0])
+    with pytest.raises(ValueError, match='imu'):
+        engine.push(stamps[1], None, image=images[1])
+    with pytest.raises(ValueError, match='stamps must increase'):
+        engine.push(stamps[0], imu[:11], image=images[1])
+    with pytest.raises(ValueError, match='image'):
+        engine.push(stamps[1], imu[:11], image=None)
+    reference = fused().engine(0.0)
+    reference.push(stamps[0], image=images[0])
+    np.testing.assert_allclose(engine.push(stamps[1], imu[:11], image=images[1]).rel_pose,
+                               reference.push(stamps[1], imu[:11], image=images[1]).rel_pose, atol=1e-12)
+    with pytest.raises(ValueError, match='visual-only'):
+        FusedOdometry(load_model('default').engine(), StreamingVIO(network('visual_inertial')), SpeedNoise())
+    with pytest.raises(ValueError, match='visual-only'):
+        save_fused('/nonexistent/x.pt', load_model('default'), network('visual_inertial'), SpeedNoise(), {})
+
+
+@pytest.fixture(scope='module')
+def rendered(kitti_root, tmp_path_factory):
+    root = tmp_path_factory.mktemp('rendered') / 'kitti'
+    render_kitti(kitti_root, ['05'], root, seed=12, frames=(1000, 1013), progress=False)
+    return root
+
+
+@pytest.fixture(scope='module')
+def checkpoint(tmp_path_factory):
+    model = fused()
+    return save_fused(tmp_path_factory.mktemp('fused') / 'fused.pt', model.filter, model.visual, model.noise, {})
+
+
+def test_vift_eval_scores_the_fused_filter_with_its_covariances(rendered, checkpoint, tmp_path) -> None:
+    report = evaluate_checkpoint(checkpoint, rendered, ['05'], tmp_path, baselines=False, plots=False,
+                                 progress=False, imu_time_offset=0.0)
+    row = report.metrics['sequences']['05']
+    assert report.metrics['engine'] == 'visual_ekf' and report.metrics['imu_time_offset_s'] == 0.0
+    assert row['nees'] is not None and row['ate'] is not None
+    assert 'FusedOdometry = node' in report.table
+
+
+def test_node_runs_the_fused_filter_as_the_offline_engine(rendered, checkpoint, tmp_path, ros_domain) -> None:
+    run_demo('05', rendered, tmp_path / 'demo', str(checkpoint), domain=ros_domain, camera='image_2',
+             imu_time_offset=0.0)
+    summary = json.loads((tmp_path / 'demo' / 'replay.json').read_text())
+    seq = KittiSequence(rendered, '05')
+    count = seq.num_frames
+    assert (summary['frames'], summary['lockstep_timeouts']) == (count, 0)
+    torch.set_num_threads(1)
+    run = run_fused(load_model(str(checkpoint)).engine(0.0), seq.load_image, seq.imu, seq.times)
+    recorded = read_trajectory(tmp_path / 'demo' / '05_node.txt')
+    np.testing.assert_allclose(recorded.poses, chain_poses(run['rel']), atol=1e-4)
+
+
+def test_packaged_fused_vio_is_the_filter_with_the_visual_only_network_of_rendered_images() -> None:
+    path = default_model_path('vio-ekf-rendered')
+    assert path.stat().st_size < 8 * 2 ** 20
+    model = load_model('vio-ekf-rendered')
+    assert isinstance(model, VisualInertialFilter)
+    lite, network, config = VIFTConfig.lite(), model.visual.config, model.visual.metadata['train_config']
+    assert network.modality == 'visual' and not config['use_imu']
+    assert (network.encoder_width, network.img_h, network.img_w) == (lite.encoder_width, lite.img_h, lite.img_w)
+    assert not set(config['train_sequences']) & {'05', '07', '10'} and config['select'] == 'val_t_rel'
+    assert 'rendered' in model.metadata['trained_on'] and 'validation' in model.metadata['noise_tuned_on']
+    assert model.filter.variant == load_model('default').variant and model.visual.metadata['storage'] == 'int4'
+
+
+def test_packaged_fused_vio_through_the_node_equals_the_offline_engine(rendered, tmp_path, ros_domain) -> None:
+    run_demo('05', rendered, tmp_path / 'demo', 'vio-ekf-rendered', domain=ros_domain, camera='image_2',
+             imu_time_offset=0.0)
+    seq = KittiSequence(rendered, '05')
+    torch.set_num_threads(1)
+    run = run_fused(load_model('vio-ekf-rendered').engine(0.0), seq.load_image, seq.imu, seq.times)
+    recorded = read_trajectory(tmp_path / 'demo' / '05_node.txt')
+    np.testing.assert_allclose(recorded.poses, chain_poses(run['rel']), atol=1e-4)
+
+
+def test_the_accelerometer_corrects_the_scale_of_a_biased_speed_sensor() -> None:
+    """A car speeding up and slowing down on a level road, its speed measured 10 % long every frame: with the
+    scale as a filter state the accelerometer pins it (the filter's speed is the true one), without it the filter
+    believes the sensor."""
+    from vift_ros.inertial.engine import Cues, InertialOdometry
+
+    t = np.arange(0, 90.001, 0.01)
+    speed = 10.0 + 4.0 * np.sin(0.25 * t)
+    imu = np.zeros((len(t), 6))
+    imu[:, 0], imu[:, 2] = np.gradient(speed, t), 9.81
+    stamps = t[::10]
+    noise = np.random.default_rng(0).normal(scale=0.3, size=len(stamps))
+    ends = {}
+    for sigma in (0.0, 0.1):
+        config = dataclasses.replace(load_model('default').config, speed_gate=False, visual_scale_sigma=sigma,
+                                     visual_scale_walk=0.002 if sigma else 0.0)
+        engine = InertialOdometry(config)
+        engine.push(stamps[0])
+        for k in range(1, len(stamps)):
+            measured = 1.1 * speed[10 * k] + noise[k]
+            out = engine.push(stamps[k], imu[10 * (k - 1):10 * k + 1],
+                              cues=Cues(speed=measured, speed_sigma=1.0, speed_scaled=sigma > 0))
+        ends[sigma] = (engine.ekf.scale, out.speed, speed[-1])
+    scale, estimated, true = ends[0.1]
+    assert abs(scale - 1.1) < 0.02 and abs(estimated - true) < 0.03 * true
+    scale, estimated, true = ends[0.0]
+    assert scale == 1.0 and abs(estimated - 1.1 * true) < 0.03 * true
+
+
+def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rendered) -> None:
+    """``fused_study`` runs the network once and replays its steps: the same scores as the fused engine running the
+    network live; one row per grid setting, the scale walk only with a scale."""
+    from vift_ros.eval.metrics import evaluate
+    from vift_ros.inertial.fused_study import noise_grid, study, visual_steps
+
+    seq = KittiSequence(rendered, '05')
+    noise = SpeedNoise(0.5, 0.1, 0.0, 0.1, 0.01)
+    model = fused(noise)
+    rows = study(model.filter, [(seq, visual_steps(model.visual, seq))], [noise], 0.0)
+    live = run_fused(model.engine(0.0), seq.load_image, seq.imu, seq.times)
+    expected = evaluate(seq.poses, chain_poses(live['rel'], start=seq.poses[0]))
+    assert rows[0]['sequences']['05']['ate'] == pytest.approx(expected['ate'], rel=1e-9) and expected['ate'] > 0
+    assert rows[0]['scale_sigma'] == 0.1 and set(rows[0]) >= {'base', 'per_speed', 'stop_below', 't_rel', 'r_rel'}
+    grid = noise_grid([1, 2], [0.1], [0], [0, 0.1], [0, 0.02])
+    assert len(grid) == 2 * 3 and all(n.scale_walk == 0 for n in grid if n.scale_sigma == 0)

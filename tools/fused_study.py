@@ -1,0 +1,65 @@
+#!/usr/bin/env python3
+"""Choose the speed noise of the fused VIO on validation data: the visual network runs once per sequence, then every
+setting of the grid replays its steps through the fused filter; prints t_rel / r_rel per setting, best first.
+
+    tools/fused_study.py --visual runs/vis_stop_pq/best.pt --data R7/s7_tails_08:08 R7/s7_tails_00:00 \
+        --base 0.3 1 2 --per-speed 0 0.05 0.1 --stop-below 0 1 --json out/fused_study.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tqdm import tqdm  # noqa: E402
+
+from vift_ros.data import KittiSequence  # noqa: E402
+from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S  # noqa: E402
+from vift_ros.inertial import fused_study  # noqa: E402
+from vift_ros.inertial.fused import VisualInertialFilter  # noqa: E402
+from vift_ros.model import load_model  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--visual', required=True, help='visual-only vift_train checkpoint (the speed network), or a '
+                        'fused VIO checkpoint (its network)')
+    parser.add_argument('--inertial', default='default', help='inertial filter (default: the packaged one)')
+    parser.add_argument('--data', nargs='+', required=True, metavar='ROOT:SEQ', help='KITTI root and sequence')
+    parser.add_argument('--base', nargs='+', type=float, default=[1.0], help='speed std at rest (m/s)')
+    parser.add_argument('--per-speed', nargs='+', type=float, default=[0.1], help='speed std per m/s')
+    parser.add_argument('--stop-below', nargs='+', type=float, default=[0.0], help='visual stop threshold (m/s)')
+    parser.add_argument('--scale-sigma', nargs='+', type=float, default=[0.0],
+                        help="initial std of the network's scale as a filter state (0: taken as metric)")
+    parser.add_argument('--scale-walk', nargs='+', type=float, default=[0.0], help='its random walk (1/sqrt(s))')
+    parser.add_argument('--imu-time-offset', type=float, default=KITTI_MAT_IMU_TIME_OFFSET_S)
+    parser.add_argument('--json', type=Path, help='write every row here')
+    args = parser.parse_args(argv)
+    visual, inertial = load_model(args.visual), load_model(args.inertial)
+    if isinstance(visual, VisualInertialFilter):  # a packaged fused VIO: its network, as stored
+        visual = visual.visual
+    sequences = []
+    for item in tqdm(args.data, desc='visual network', unit='seq'):
+        root, _, name = item.rpartition(':')
+        if not root or not name:
+            parser.error(f'--data {item!r}: expected ROOT:SEQ')
+        seq = KittiSequence(root, name, camera=visual.metadata.get('train_config', {}).get('camera', 'image_2'))
+        sequences.append((seq, fused_study.visual_steps(visual, seq)))
+    grid = fused_study.noise_grid(args.base, args.per_speed, args.stop_below, args.scale_sigma, args.scale_walk)
+    rows = fused_study.study(inertial, sequences, grid, args.imu_time_offset)
+    rows.sort(key=lambda row: row['t_rel'])
+    for row in rows:
+        cells = ' '.join(f"{name} {v['t_rel']:.2f}/{v['r_rel']:.2f}" for name, v in row['sequences'].items())
+        print(f"base {row['base']:g} per_speed {row['per_speed']:g} stop_below {row['stop_below']:g} scale_sigma "
+              f"{row['scale_sigma']:g} scale_walk {row['scale_walk']:g}: mean t_rel {row['t_rel']:.2f} r_rel "
+              f"{row['r_rel']:.2f} | {cells}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + '\n')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""Choosing the speed noise of the fused VIO (:mod:`vift_ros.inertial.fused`) on validation data.
+
+The visual network runs once per sequence (:func:`visual_steps`); every noise setting then replays its relative
+poses through the real :class:`FusedOdometry` (:class:`ReplayedVisual` stands in for the network), so a grid costs
+one filter run per setting. Scores: t_rel / r_rel against the ground truth.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from vift_ros.data import KittiSequence
+from vift_ros.eval.metrics import evaluate
+from vift_ros.geometry import chain_poses
+from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, run_fused
+from vift_ros.inertial.package import InertialFilter
+from vift_ros.inference import run_streaming
+from vift_ros.inference.precision import Precision
+
+
+@dataclass(frozen=True)
+class _Step:
+    rel_pose: np.ndarray
+
+
+class ReplayedVisual:
+    """The visual engine's protocol (``push``, ``reset``, ``modality`` 'visual') over precomputed relative poses
+    ``rel`` (N-1, 6): push ``k`` returns step ``k - 1`` (``None`` for the first frame)."""
+
+    modality = 'visual'
+    window = None
+    precision = Precision('fp32', 'fp32', 'replayed poses')
+
+    def __init__(self, rel: np.ndarray) -> None:
+        self.rel = np.asarray(rel, dtype=np.float64)
+        self.reset()
+
+    def reset(self) -> None:
+        self._k = 0
+
+    def prepare_image(self, image, encoding=None):
+        return image
+
+    def push(self, stamp: float, imu=None, image=None, encoding=None) -> _Step | None:
+        k, self._k = self._k, self._k + 1
+        return None if k == 0 else _Step(self.rel[k - 1])
+
+
+def visual_steps(model, seq: KittiSequence) -> np.ndarray:
+    """Relative poses (N-1, 6) of the visual network ``model`` streamed over the images of ``seq``."""
+    return run_streaming(model, seq, seq.imu, seq.times)
+
+
+def score(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, noise: SpeedNoise,
+          imu_time_offset: float) -> dict[str, float]:
+    """t_rel / r_rel (and the ATE, m) of the fused filter on ``seq`` with the network's steps ``rel`` and
+    ``noise``."""
+    engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise)
+    run = run_fused(engine, lambda k: None, seq.imu, seq.times)
+    metrics = evaluate(seq.poses, chain_poses(run['rel'], start=seq.poses[0]))
+    return {key: float(metrics[key]) for key in ('t_rel', 'r_rel', 'ate')}
+
+
+def noise_grid(bases: Iterable[float], per_speeds: Iterable[float], stops: Iterable[float],
+               scale_sigmas: Iterable[float] = (0.0,), scale_walks: Iterable[float] = (0.0,)) -> list[SpeedNoise]:
+    """Every combination (a scale walk only with a scale sigma)."""
+    return [SpeedNoise(*values) for values in itertools.product(bases, per_speeds, stops, scale_sigmas, scale_walks)
+            if values[3] > 0 or values[4] == 0]
+
+
+def study(inertial: InertialFilter, sequences: Sequence[tuple[KittiSequence, np.ndarray]],
+          noises: Sequence[SpeedNoise], imu_time_offset: float) -> list[dict]:
+    """One row per noise: its settings, each sequence's t_rel / r_rel and their means."""
+    rows = []
+    for noise in noises:
+        scores = {seq.sequence: score(inertial, seq, rel, noise, imu_time_offset) for seq, rel in sequences}
+        mean = {key: float(np.mean([v[key] for v in scores.values()])) for key in ('t_rel', 'r_rel')}
+        rows.append({**dataclasses.asdict(noise), 'sequences': scores, **mean})
+    return rows
+
+
+__all__ = ['ReplayedVisual', 'noise_grid', 'score', 'study', 'visual_steps']
