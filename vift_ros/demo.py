@@ -7,8 +7,9 @@ KITTI 05 (IMU + ground truth; the repository has no images for it) -> ``vift_kit
 processes on the machine.
 
 ``make demo-vio`` (``--vio``): first renders a minute of 05 (``vift_render_kitti``, a world seed the model never saw
-in training), then runs the same pipeline with images and ``model_path:=vio-rendered``. VIFT models learnt the
-``.mat`` IMU timing as it is, so that node gets ``imu_time_offset:=0``.
+in training), then runs the same pipeline with images and ``model_path:=vio-ekf-rendered`` (the fused VIO: a
+filter, so it gets the ``.mat`` offset as ``make demo``); ``--model vio-rendered`` runs the VIFT network, which learnt
+the ``.mat`` IMU timing as it is and gets ``imu_time_offset:=0``.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from vift_ros.processes import (NODE_READY, claim_domain, console_script, dds_pr
                                 start_logged, stop, wait_for_log)
 
 REPO = Path(__file__).resolve().parents[1]
-DEMO_SEED = 7  # a world the packaged vio-rendered model was not trained on (training seed: see its model card)
+DEMO_SEED = 7  # a world the packaged VIO models were not trained on (training seed: see their model cards)
 
 
 def _run(args: list[str], env: dict[str, str], log: Path, timeout: float) -> None:
@@ -89,7 +90,7 @@ def run_demo(sequence: str = '05', kitti_root: Path = REPO / 'data' / 'kitti', o
 
 
 def run_demo_vio(out: Path = REPO / 'out' / 'demo_vio', frames: tuple[int, int] = (0, 600), seed: int = DEMO_SEED,
-                 model: str = 'vio-rendered') -> Path:
+                 model: str = 'vio-ekf-rendered') -> Path:
     """Render frames ``frames`` of 05 (world ``seed``) into ``out/kitti``, then :func:`run_demo` with images. The IMU
     time offset: 0 for a VIFT network (it learnt the ``.mat`` timing), the KITTI ``.mat`` offset for the filters."""
     from vift_ros.model import VIFT, load_model
@@ -110,7 +111,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--sequence', default='05', help='KITTI sequence (default: %(default)s)')
     parser.add_argument('--kitti-root', type=Path, default=REPO / 'data' / 'kitti')
     parser.add_argument('--out', type=Path, default=REPO / 'out' / 'demo', help='work folder (default: out/demo)')
-    parser.add_argument('--model', help="node model_path (default: the packaged model; with --vio: vio-rendered)")
+    parser.add_argument('--model', help='node model_path (default: the packaged model; with --vio: vio-ekf-rendered)')
     parser.add_argument('--vio', action='store_true', help='render a minute of 05 and run the VIO model on it')
     args = parser.parse_args(argv)
     if args.vio and (args.sequence != '05' or args.kitti_root != REPO / 'data' / 'kitti'):
@@ -118,7 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.vio:
             run_demo_vio(args.out if args.out != REPO / 'out' / 'demo' else REPO / 'out' / 'demo_vio',
-                         model=args.model or 'vio-rendered')
+                         model=args.model or 'vio-ekf-rendered')
         else:
             run_demo(args.sequence, args.kitti_root, args.out, args.model or 'default')
     except (RuntimeError, ValueError, FileNotFoundError, subprocess.TimeoutExpired) as exc:
