@@ -141,7 +141,8 @@ class InertialOdometry:
         T[:3, 3] = pos
         return T
 
-    def _check_rows(self, imu) -> np.ndarray:
+    def check_rows(self, imu) -> np.ndarray:
+        """``imu`` as a float64 (11, 6) array; ValueError for another shape or a non-finite value."""
         rows = np.asarray(imu, dtype=np.float64)
         if rows.shape != (ROWS_PER_INTERVAL, 6):
             raise ValueError(f'imu must have shape ({ROWS_PER_INTERVAL}, 6) [ax, ay, az, wx, wy, wz], got {rows.shape}')
@@ -185,7 +186,7 @@ class InertialOdometry:
             return None
         if imu is None:
             raise ValueError('imu (11, 6) of the interval since the previous frame is required')
-        rows = self._check_rows(imu)
+        rows = self.check_rows(imu)
         c, e = self.config, self.ekf
         t0 = self._last_stamp
         self._rows.append(rows[:-1] if len(self._rows) else rows[:-1])

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from vift_ros.inertial.engine import Cues, InertialOdometry, InertialStepResult
 from vift_ros.inertial.package import InertialFilter, filter_from_payload, filter_payload
-from vift_ros.inference.streaming import StreamingVIO
+from vift_ros.inference.streaming import StreamingVIO, check_stamp
 from vift_ros.io import atomic_write
 from vift_ros.model.checkpoint import FORMAT, CheckpointError, _plain, vift_from_payload, vift_payload
 
@@ -94,17 +94,16 @@ class FusedOdometry:
         first frame after construction / reset. Nothing changes when a ``ValueError`` is raised."""
         started = time.perf_counter()
         previous = self.inertial.last_stamp
-        if previous is not None:
-            imu = self.inertial._check_rows(imu) if imu is not None else None
+        stamp = check_stamp(stamp, previous)
+        if previous is not None:  # checked before the network moves on, so that a refused frame changes nothing
             if imu is None:
                 raise ValueError('imu (11, 6) of the interval since the previous frame is required')
-            if float(stamp) <= previous:
-                raise ValueError(f'stamps must increase: got {stamp} after {previous}')
+            imu = self.inertial.check_rows(imu)
         seen = self.visual.push(stamp, imu=imu, image=image, encoding=encoding)
         if seen is None:
             self.inertial.push(stamp)
             return None
-        speed = float(np.linalg.norm(seen.rel_pose[3:])) / (float(stamp) - previous)
+        speed = float(np.linalg.norm(seen.rel_pose[3:])) / (stamp - previous)
         self.last_speed = speed
         result = self.inertial.push(stamp, imu, cues=visual_cues(speed, self.noise))
         return dataclasses.replace(result, latency_s=time.perf_counter() - started)

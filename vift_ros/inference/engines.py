@@ -1,6 +1,7 @@
-"""make_engine: the streaming engine of a loaded model (``load_model``), VIFT's or the inertial filter's.
+"""make_engine: the streaming engine of a loaded model (``load_model``): VIFT's, the inertial filter's or the fused
+VIO's (the filter with a visual network's speed).
 
-Both engines follow one protocol: ``push(stamp, imu=None, image=None, encoding=None) -> result | None`` (``None`` for
+The engines follow one protocol: ``push(stamp, imu=None, image=None, encoding=None) -> result | None`` (``None`` for
 the first frame after construction / ``reset()``), ``reset()``, ``modality`` ('visual_inertial' | 'inertial' | 'visual'),
 ``imu_len`` (11 rows per interval) and ``window`` (latents; ``None`` for the filter). Results carry ``stamp``,
 ``rel_pose`` (6,), ``pose`` (4, 4) in the first camera frame's axes, ``warming_up``, ``latency_s``, ``rel_cov`` and
