@@ -38,8 +38,9 @@ def _param(default: Any, description: str) -> Any:
 class NodeConfig:
     """Every ROS parameter of vift_node (name, default, description); declared and logged at start-up."""
 
-    model_path: str = _param('default', "checkpoint: 'default' (the packaged model), a file path, or 'random' "
-                                        "(seeded random paper-size weights: tests and benchmarks only)")
+    model_path: str = _param('default', "checkpoint: 'default' (the packaged inertial filter), another packaged "
+                                        "model ('vio-ekf-rendered', 'vio-rendered', 'vift-inertial'), a file path, or "
+                                        "'random' (seeded random paper-size weights: tests and benchmarks only)")
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
     num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores), 1 for '
                                  'inertial-only VIFT networks (too small a frame to split)')
