@@ -21,7 +21,7 @@ import torch
 from vift_ros.bench.machine import in_worker_thread, synchronize
 from vift_ros.inference.engines import default_threads, filter_precision, make_engine
 from vift_ros.inference.precision import Precision
-from vift_ros.inference.streaming import StreamingVIO, model_precision
+from vift_ros.inference.streaming import model_precision
 
 PACKAGED = ('default', 'vift-inertial', 'vio-rendered', 'vio-ekf-rendered')
 DEFAULT_MODELS = ('random', *PACKAGED)
@@ -154,8 +154,7 @@ def time_engine(bench: BenchModel, requested: str, frames, device: torch.device,
 
 def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
                  threads: int | None = None) -> dict:
-    engine = make_engine(bench.model, device=device, precision=requested, imu_time_offset=0.0) \
-        if bench.is_filter or bench.fused else StreamingVIO(bench.model, device=device, precision=requested)
+    engine = make_engine(bench.model, device=device, precision=requested, imu_time_offset=0.0)
     wanted = threads or default_threads(engine)  # as the node
     if wanted and wanted != torch.get_num_threads():
         restore = torch.get_num_threads()

@@ -150,16 +150,16 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         raise ValueError('refusing to report metrics of random weights; pass a trained checkpoint')
     fused = isinstance(model, VisualInertialFilter)
     is_filter = fused or isinstance(model, InertialFilter)
+    network = model.visual if fused else None if is_filter else model  # the VIFT network it runs, if any
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     metrics: dict[str, Any] = {
         'sequences': {}, 'offline_sequences': {}, 'baselines': {}, 'checkpoint': str(checkpoint),
         'engine': 'visual_ekf' if fused else 'inertial_ekf' if is_filter else 'vift',
-        'window': model.visual.config.window if fused else None if is_filter else model.config.window,
+        'window': None if network is None else network.config.window,
         'modality': _modality(model), 'kitti_root': str(kitti_root),
         'imu_time_offset_s': float(imu_time_offset) if is_filter else None, 'offline_is_streaming': is_filter}
-    resolved = (model_precision(model.visual.config, precision, device) if fused else filter_precision(precision)
-                if is_filter else model_precision(model.config, precision, device))
+    resolved = filter_precision(precision) if network is None else model_precision(network.config, precision, device)
     metrics['precision'] = {'requested': precision, 'streaming': resolved.name, 'reason': resolved.reason,
                             'offline': resolved.name if is_filter else 'fp32'}
     reference = load_model(BASELINE_MODEL, device=device) if is_filter and baselines else None
