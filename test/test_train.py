@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ from vift_ros.eval.cli import main as eval_main
 from vift_ros.inference import preprocess_image, run_streaming
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
 from vift_ros.train import TrainConfig, build_model, streaming_poses, train
+from vift_ros.train.cli import build_parser, config_from_args
 from vift_ros.train.cli import main as train_main
 from vift_ros.train.data import build_data, cache_latents
 
@@ -491,3 +493,33 @@ def test_standstills_repeat_frames_at_rest_in_the_training_data(tmp_path, gray51
         TrainConfig(mode='pairs', encoder='random', window=1, standstills=0.1)
     with pytest.raises(ValueError, match=r'standstills must be in \[0, 1\)'):
         TrainConfig(mode='pairs', encoder='random', window=1, use_imu=False, standstills=1.0)
+
+
+def test_more_roots_add_each_worlds_sequences_under_their_own_names(tmp_path, gray51_root, short_root):
+    """``more_roots``: the training set holds every root's sequences, each named by its root and read from it
+    (images included), each with its own validation tail; the option survives the config round trip and the CLI."""
+    from PIL import Image
+    world = tmp_path / 'world'  # short_root with every picture inverted: another "world" along the same path
+    shutil.copytree(short_root, world, symlinks=False)
+    for path in sorted((world / 'sequences' / '06' / 'image_0').glob('*.png')):
+        pixels = np.asarray(Image.open(path))
+        path.unlink()
+        Image.fromarray(255 - pixels).save(path)
+    config = TrainConfig(mode='pairs', encoder='random', kitti_root=str(gray51_root), more_roots=(str(world),),
+                         camera='image_0', train_sequences=('06',), test_sequences=(), out=str(tmp_path / 'run'),
+                         window=1, batch_size=8, epochs=1, img_h=64, img_w=208, encoder_width=0.25, use_imu=False,
+                         threads=2)
+    data = build_data(config)
+    assert data.described['more_roots'] == [str(world)]
+    assert sorted(data.described['train']) == sorted(data.described['val']) == ['06', '06-w1']
+    assert data.described['val']['06-w1'][1] == 12 and data.described['val']['06'][1] == 51
+    frame = 3
+    for name, root in (('06', gray51_root), ('06-w1', world)):
+        expected = preprocess_image(np.asarray(Image.open(root / 'sequences' / '06' / 'image_0' / f'{frame:06d}.png')),
+                                    'mono8', (64, 208))
+        torch.testing.assert_close(data.images(name, frame), expected)
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    result = train(config, progress=False)
+    assert np.isfinite(result.history[0]['train_loss'])
+    args = build_parser().parse_args(['--mode', 'pairs', '--encoder', 'random', '--more-roots', 'a', 'b'])
+    assert config_from_args(args).more_roots == ('a', 'b')

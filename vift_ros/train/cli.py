@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--mode', choices=MODES, default=d.mode, help='what to train (default: %(default)s)')
     p.add_argument('--kitti-root', default=d.kitti_root, help='KITTI layout: poses/, imus/, sequences/XX/times.txt '
                    '(+ images for latent/end2end/pairs) (default: %(default)s)')
+    p.add_argument('--more-roots', nargs='+', default=[], metavar='ROOT',
+                   help="more KITTI roots (e.g. other rendered worlds) whose --train-sequences are added, each "
+                   "sequence XX of the k-th named 'XX-wk' (not in the paper)")
     p.add_argument('--out', default=d.out, help='run directory (default: %(default)s)')
     p.add_argument('--resume', action='store_true', help='continue the run in --out from its last epoch')
     p.add_argument('--train-sequences', nargs='+', default=list(TRAIN_SEQUENCES), metavar='XX')
@@ -121,7 +124,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     if args.lite:
         args.encoder_width, args.img_h, args.img_w = LITE['encoder_width'], LITE['img_h'], LITE['img_w']
     return TrainConfig(
-        mode=args.mode, kitti_root=args.kitti_root, out=args.out, train_sequences=tuple(args.train_sequences),
+        mode=args.mode, kitti_root=args.kitti_root, more_roots=tuple(args.more_roots), out=args.out,
+        train_sequences=tuple(args.train_sequences),
         val_fraction=args.val_fraction, test_sequences=tuple(args.test_sequences), camera=args.camera,
         window=args.window, epoch_fraction=args.epoch_fraction, chunk=args.chunk, epochs=args.epochs,
         batch_size=args.batch_size,

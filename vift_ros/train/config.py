@@ -25,6 +25,8 @@ class TrainConfig:
 
     mode: str = 'latent'
     kitti_root: str = 'data/kitti'
+    more_roots: tuple[str, ...] = ()    # more KITTI roots (e.g. other rendered worlds) whose train_sequences are
+                                        # added; root k's sequence XX is named 'XX-wk' (not in the paper)
     out: str = 'runs/vift'
     train_sequences: tuple[str, ...] = TRAIN_SEQUENCES
     val_fraction: float = 0.1          # the last fraction of every training sequence is held out for validation
@@ -75,6 +77,7 @@ class TrainConfig:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.more_roots = tuple(str(r) for r in self.more_roots)
         self.train_sequences = tuple(str(s) for s in self.train_sequences)
         self.test_sequences = tuple(str(s) for s in self.test_sequences)
         self.betas = tuple(float(b) for b in self.betas)
@@ -138,6 +141,7 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         values = dataclasses.asdict(self)
+        values['more_roots'] = list(self.more_roots)
         values['train_sequences'] = list(self.train_sequences)
         values['test_sequences'] = list(self.test_sequences)
         values['betas'] = list(self.betas)

@@ -1,6 +1,7 @@
 """Training data of ``vift_train``: sequences, the validation split, latent caching and image loading."""
 from __future__ import annotations
 
+import dataclasses
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
@@ -30,14 +31,22 @@ class TrainData:
 
 
 def open_sequences(config: TrainConfig) -> tuple[list[SequenceArrays], dict[str, KittiSequence]]:
-    """The training sequences as arrays, plus their readers (for images)."""
+    """The training sequences as arrays, plus their readers (for images), keyed by :func:`sequence_name`."""
     camera = None if config.mode == 'inertial' else config.camera
-    readers = {name: KittiSequence(config.kitti_root, name, camera=camera) for name in config.train_sequences}
+    roots = (config.kitti_root, *config.more_roots)
+    readers = {sequence_name(name, k): KittiSequence(root, name, camera=camera)
+               for k, root in enumerate(roots) for name in config.train_sequences}
     for name, reader in readers.items():
         if camera is not None and not reader.image_paths:
-            raise ValueError(f'mode {config.mode!r} needs images, but sequence {name} in {config.kitti_root} has no '
-                             f'{camera} folder')
-    return [SequenceArrays.from_kitti(r) for r in readers.values()], readers
+            raise ValueError(f'mode {config.mode!r} needs images, but sequence {reader.sequence} in {reader.root} '
+                             f'has no {camera} folder')
+    return [dataclasses.replace(SequenceArrays.from_kitti(r), name=name) for name, r in readers.items()], readers
+
+
+def sequence_name(sequence: str, root_index: int) -> str:
+    """The training name of ``sequence`` of root ``root_index`` (0: ``--kitti-root``, k: the k-th of
+    ``--more-roots``): ``'00'``, ``'00-w1'``."""
+    return sequence if root_index == 0 else f'{sequence}-w{root_index}'
 
 
 class ImageCache:
@@ -173,6 +182,7 @@ def build_data(config: TrainConfig, latent_model: VIFT | None = None,
     heads, tails = zip(*(split_tail(seq, config.val_fraction, config.window) for seq in sequences))
     described = {
         'kitti_root': str(config.kitti_root),
+        **({'more_roots': [str(r) for r in config.more_roots]} if config.more_roots else {}),
         'train': {s.name: [s.first_frame, s.first_frame + s.num_frames] for s in heads},
         'val': {s.name: [s.first_frame, s.first_frame + s.num_frames] for s in tails},
     }
