@@ -12,7 +12,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Imu
+from sensor_msgs.msg import Image, Imu
 
 from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, console_script, start_process, stop_process,
                          wait_for_log)
@@ -53,8 +53,10 @@ def _run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
     return subprocess.run([console_script(args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout)
 
 
-def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> None:
-    """Separate processes over DDS; the ROS layer adds no numeric change to StreamingVIO."""
+@pytest.mark.parametrize('depth', [1, 2])
+def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path, depth) -> None:
+    """Separate processes over DDS; the ROS layer adds no numeric change to StreamingVIO, with one frame in flight
+    or two (the node receives the next frame while it infers)."""
     odom = ros.subscribe(Odometry, '/odom')
     # Reliable images: lockstep must not lose a frame to a best-effort subscription still settling at start-up;
     # a long max_imu_wait: nor to a loaded machine stalling the node between an image and its IMU (ros_harness).
@@ -70,8 +72,8 @@ def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> 
         while ros.node.count_subscribers('/odom') < 2:  # the harness and vift_record
             assert time.monotonic() < deadline and record.poll() is None, 'vift_record did not subscribe'
             time.sleep(0.05)
-        replay = _run('vift_replay', str(bag06), '--lockstep', '--quiet', '--summary-json', str(tmp_path / 's.json'),
-                      '--wait-for-subscribers', '60', timeout=300)
+        replay = _run('vift_replay', str(bag06), '--lockstep', '--lockstep-depth', str(depth), '--quiet',
+                      '--summary-json', str(tmp_path / 's.json'), '--wait-for-subscribers', '60', timeout=300)
         assert replay.returncode == 0, replay.stdout + replay.stderr
         assert record.wait(DEADLINE_S) == 0, (tmp_path / 'record.log').read_text()
     finally:
@@ -97,6 +99,33 @@ def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path) -> 
     # Odometry itself is the camera trajectory in REP-103 base axes (a pure rotation of the axes here).
     published = np.stack([odometry_to_matrix(m)[1] for m in msgs])
     np.testing.assert_allclose(published, camera_to_base(expected[1:]), atol=1e-5)
+
+
+def test_lockstep_depth_keeps_that_many_frames_in_flight(ros, bag06_short, tmp_path) -> None:
+    """A responder that answers each frame only once the next one has arrived: in lockstep depth 2 every frame but
+    the last is answered (the replay publishes the next frame before it waits); in depth 1 none is (it waits first)."""
+    image_topic = next(t for t, info in topic_infos(bag06_short).items() if info.msgtype == 'sensor_msgs/msg/Image')
+    publisher = ros.node.create_publisher(Odometry, '/odom', 100)
+    stamps: list[int] = []
+
+    def answer_the_previous(image: Image) -> None:
+        stamps.append(stamp_to_ns(image.header.stamp))
+        if len(stamps) >= 3:  # the first frame has no odometry; the k-th is answered when frame k + 1 arrives
+            publisher.publish(odometry_message(stamps[-2], 'odom', 'base_link', np.eye(4), np.zeros(6),
+                                               np.eye(6), np.eye(6)))
+    ros.node.create_subscription(Image, image_topic, answer_the_previous, 100)
+    frames = len(read_bag(bag06_short, load_images=False).image_stamps)
+    for depth, timeout, answered in ((2, 10.0, frames - 2), (1, 1.0, 0)):
+        stamps.clear()
+        out = tmp_path / f'depth{depth}.json'
+        done = _run('vift_replay', str(bag06_short), '--lockstep', '--lockstep-depth', str(depth), '--lockstep-timeout',
+                    str(timeout), '--quiet', '--wait-topics', image_topic, '--wait-for-subscribers', str(DEADLINE_S),
+                    '--summary-json', str(out), timeout=300)
+        summary = json.loads(out.read_text())
+        assert done.returncode == 1, done.stdout + done.stderr  # the last frame is never answered
+        assert (summary['frames'], summary['frames_answered']) == (frames, answered), summary
+        assert summary['lockstep_timeouts'] == frames - 1 - answered
+    assert 'must be at least 1' in _run('vift_replay', str(bag06_short), '--lockstep', '--lockstep-depth', '0').stderr
 
 
 def test_rate_replay_with_clock_drives_a_sim_time_inertial_node(ros, bag06_short, inertial_ckpt) -> None:

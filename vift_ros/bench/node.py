@@ -99,10 +99,12 @@ class Node:
 
 
 def replay(bag: Path, env: dict, summary: Path, lockstep: bool = True, timeout: float = 1800.0,
-           lockstep_timeout: float = LOCKSTEP_TIMEOUT_S) -> dict:
-    """``vift_replay`` of ``bag`` (lockstep, or at rate 1); its summary JSON (also when frames went unanswered, which
-    the caller reads from ``lockstep_timeouts``). RuntimeError with its output when it wrote none."""
-    pace = ['--lockstep', '--lockstep-timeout', str(lockstep_timeout)] if lockstep else ['--rate', '1']
+           lockstep_timeout: float = LOCKSTEP_TIMEOUT_S, depth: int = 1) -> dict:
+    """``vift_replay`` of ``bag`` (lockstep with ``depth`` frames in flight, or at rate 1); its summary JSON (also
+    when frames went unanswered, which the caller reads from ``lockstep_timeouts``). RuntimeError with its output
+    when it wrote none."""
+    pace = (['--lockstep', '--lockstep-timeout', str(lockstep_timeout), '--lockstep-depth', str(depth)] if lockstep
+            else ['--rate', '1'])
     summary.unlink(missing_ok=True)
     done = subprocess.run([console_script('vift_replay'), str(bag), *pace, '--quiet', '--wait-for-subscribers', '120',
                            '--summary-json', str(summary)], env=env, capture_output=True, text=True, timeout=timeout)
@@ -121,16 +123,17 @@ def latency_summary(latencies_s: list[float]) -> dict:
 
 def lockstep_run(model_path: str, precision: str, run_bag: Callable[[int], Path], warmup_bag: Path, env: dict,
                  tmp: Path, device: str = 'cpu', threads: int = 0,
-                 lockstep_timeout: float = LOCKSTEP_TIMEOUT_S) -> dict:
+                 lockstep_timeout: float = LOCKSTEP_TIMEOUT_S, depth: int = 1) -> dict:
     """Node throughput, latency and RSS for one model and precision (module docstring). ``run_bag(k)`` is the
     measured bag of attempt k (k > 0: a repeat, ``RETRY_SHIFT_NS`` earlier again, so that it too jumps back)."""
     name = re.sub(r'\W+', '_', f'{Path(model_path).stem}_{precision}')
     with Node(model_path, precision, env, tmp / f'node_{name}.log', device, threads) as node:
-        replay(warmup_bag, env, tmp / f'warmup_{name}.json', lockstep_timeout=lockstep_timeout)
+        replay(warmup_bag, env, tmp / f'warmup_{name}.json', lockstep_timeout=lockstep_timeout, depth=depth)
         rss_warm = node.rss_mb
         lost = []
         for attempt in range(1 + RUN_RETRIES):
-            run = replay(run_bag(attempt), env, tmp / f'run_{name}.json', lockstep_timeout=lockstep_timeout)
+            run = replay(run_bag(attempt), env, tmp / f'run_{name}.json', lockstep_timeout=lockstep_timeout,
+                         depth=depth)
             if not run['lockstep_timeouts']:
                 break
             lost.append(run['lockstep_timeouts'])  # the next replay jumps back again: a new trajectory
@@ -139,19 +142,19 @@ def lockstep_run(model_path: str, precision: str, run_bag: Callable[[int], Path]
     return {'node_fps': fps, 'node_latency_ms': latency_summary(run['latencies_s']),
             'node_rss_mb': {'after_warmup': rss_warm, 'after_run': rss_run},
             'node_frames': run['frames'], 'node_answered': run['frames_answered'],
-            'node_timeouts': run['lockstep_timeouts'], 'node_replays_repeated': lost,
+            'node_timeouts': run['lockstep_timeouts'], 'node_replays_repeated': lost, 'node_lockstep_depth': depth,
             'node_precision': node.precision_line}
 
 
 def long_run(model_path: str, precision: str, bags: list[tuple[int, Path]], env: dict, tmp: Path,
-             device: str = 'cpu', threads: int = 0) -> dict:
+             device: str = 'cpu', threads: int = 0, depth: int = 1) -> dict:
     """Lockstep replays of ``bags`` one after the other into one node; ``(frames so far, bag)`` each. RSS after each
     bag, its growth from the first mark at or after frame ``BASE_FRAME`` to the last, throughput of the whole."""
     rss, frames, answered, play_s, latencies = {}, 0, 0, 0.0, []
     with Node(model_path, precision, env, tmp / 'node_long.log', device, threads) as node:
         timeouts = 0
         for k, (mark, bag) in enumerate(bags):
-            run = replay(bag, env, tmp / f'long_{k}.json')
+            run = replay(bag, env, tmp / f'long_{k}.json', depth=depth)
             timeouts += run['lockstep_timeouts']
             rss[f'frame_{mark}'] = node.rss_mb
             frames, answered, play_s = frames + run['frames'], answered + run['frames_answered'], play_s + run['play_s']

@@ -72,9 +72,11 @@ def format_report(doc: dict) -> str:
     lines += models_table(doc['models'])
     counted = next((e['flops_counted'] for p in doc['models'].values() if 'skipped' not in p for e in p.values()
                     if 'skipped' not in e and e.get('flops_per_frame')), None)
+    depth = doc['options'].get('lockstep_depth', 1)
+    flight = 'each frame waits for the odometry of the one before' if depth == 1 else f'{depth} frames in flight'
     lines += ['', 'encoder vs peak: the encoder\'s achieved GFLOP/s (its FLOPs over its median time) over the GEMM '
-                  'peak of the same precision; node vs engine: node frames/s (lockstep over DDS) over 1 / median push.'
-                  + (f' FLOPs per frame: {counted}.' if counted else '')]
+                  f'peak of the same precision; node vs engine: node frames/s (lockstep over DDS, {flight}) over '
+                  '1 / median push.' + (f' FLOPs per frame: {counted}.' if counted else '')]
     if doc.get('variants'):
         lines += ['', *variants_table(doc['variants'])]
     long_run = doc.get('long_run')

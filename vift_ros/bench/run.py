@@ -34,6 +34,7 @@ class BenchOptions:
     gemm_size: int | None = None
     node: bool = True
     lockstep_timeout: float | None = None  # s for one frame's odometry before the replay moves on
+    lockstep_depth: int = 1             # frames in flight in the lockstep runs (vift_replay --lockstep-depth)
     variants: bool | None = None        # the table of what was tried (paper-size encoder)
     compile: bool | None = None         # torch.compile variants (slow to compile)
     long_frames: int | None = None      # long node run (0 = none): RSS at frame 100 and at this frame
@@ -55,6 +56,7 @@ class BenchOptions:
             threads=self.threads, frames=pick(self.frames, 21, 51), warmup_frames=pick(self.warmup_frames, 6, 51),
             encoder_repeats=pick(self.encoder_repeats, 5, 30), gemm_size=pick(self.gemm_size, 2048, 4096),
             node=self.node, lockstep_timeout=pick(self.lockstep_timeout, 10.0, 20.0),
+            lockstep_depth=self.lockstep_depth,
             variants=pick(self.variants, False, True), compile=pick(self.compile, False, True),
             long_frames=pick(self.long_frames, 0, 1000), realtime_s=pick(self.realtime_s, 0, 60.0),
             long_model=self.long_model, long_precision=self.long_precision, real_root=Path(self.real_root),
@@ -170,7 +172,7 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, peaks: dict, t
             log(f'{name} {requested}: node, lockstep over DDS ...')
             run_bag, warm_bag = bags['visual' if bench.visual else 'inertial']
             node = nodes.lockstep_run(bench.node_model_path, requested, run_bag, warm_bag, env, tmp, opts.device,
-                                      opts.threads, opts.lockstep_timeout)
+                                      opts.threads, opts.lockstep_timeout, opts.lockstep_depth)
         results[requested] = entry = _entry(bench, requested, timing, flops, node, peaks)
         log(f"{name} {requested}: push {entry['push_ms']['median']:.1f} ms ({entry['engine_fps']:.1f} frames/s)"
             + (f", node {entry['node_fps']:.2f} frames/s" if entry['node_fps'] else ''))
@@ -228,7 +230,8 @@ def _long_and_realtime(opts: BenchOptions, tmp: Path, env: dict, doc: dict) -> N
             loops = max(2, round(opts.long_frames / opts.frames))
             marks = [((k + 1) * opts.frames, bag) for k in range(loops)]
         log(f'long run: {opts.long_model} {opts.long_precision}, {opts.long_frames} frames, lockstep ...')
-        result = nodes.long_run(model_path, opts.long_precision, marks, env, tmp, opts.device, opts.threads)
+        result = nodes.long_run(model_path, opts.long_precision, marks, env, tmp, opts.device, opts.threads,
+                                opts.lockstep_depth)
         doc['long_run'] = {'model': opts.long_model, 'precision': opts.long_precision, 'images': source
                            if root is not None else f'the real {opts.sequence} frames looped; {source}', **result}
         log(f"long run: RSS {result['node_rss_mb']}, growth {result['rss_growth_pct']}")

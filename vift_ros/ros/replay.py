@@ -10,6 +10,8 @@ offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
   then the frame, then the replay waits until ``--odom-topic`` carries an Odometry with the frame's header stamp
   (bounded by ``--lockstep-timeout``). The first frame produces no odometry and is not waited for. An inertial-only
   node steps on the IMU, so the same rule holds: IMU up to each frame stamp, then wait for that stamp on /odom.
+  ``--lockstep-depth N`` keeps up to N frames in flight (the replay waits only when N are unanswered): with 2 the
+  node receives the next frame and its IMU while it infers the current one, as it would from a camera.
 
 Any message type installed for rclpy is played (e.g. ``sensor_msgs/CompressedImage``). Before the first message it
 waits (bounded by ``--wait-for-subscribers``) until the topics in ``--wait-topics`` (default: the Image,
@@ -25,6 +27,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -73,6 +76,7 @@ class ReplayOptions:
     odom_topic: str = '/odom'
     lockstep_topic: str | None = None
     lockstep_timeout: float = 30.0
+    lockstep_depth: int = 1
     progress: bool = True
 
 
@@ -286,9 +290,10 @@ class BagReplayer:
 
     def _run_lockstep(self, messages: Iterable[BagMessage], bar: tqdm) -> None:
         held: BagMessage | None = None  # a frame waiting for the messages stamped up to it
+        in_flight: deque[tuple[int, float]] = deque()  # (stamp, publish time) of frames whose odometry is due
         for msg in messages:
             if held is not None and msg.timestamp_ns > held.timestamp_ns:
-                self._publish_frame(held)
+                self._publish_frame(held, in_flight)
                 bar.update()
                 held = None
             if msg.topic == self.frame_topic:
@@ -297,16 +302,23 @@ class BagReplayer:
             self._publish(msg)
             bar.update()
         if held is not None:
-            self._publish_frame(held)
+            self._publish_frame(held, in_flight)
             bar.update()
+        while in_flight:
+            self._await_odometry(*in_flight.popleft())
 
-    def _publish_frame(self, frame: BagMessage) -> None:
+    def _publish_frame(self, frame: BagMessage, in_flight: deque[tuple[int, float]]) -> None:
+        """Publish ``frame``; then wait for odometry until fewer than ``lockstep_depth`` frames are unanswered
+        (the first frame produces none)."""
         stamp = header_stamp_ns(frame.rawdata)
         self._publish(frame)
-        published = time.monotonic()
         self.summary.frames += 1
-        if self.summary.frames == 1:
-            return
+        if self.summary.frames > 1:
+            in_flight.append((stamp, time.monotonic()))
+        while len(in_flight) >= self.options.lockstep_depth:
+            self._await_odometry(*in_flight.popleft())
+
+    def _await_odometry(self, stamp: int, published: float) -> None:
         answered = self.odom.wait(stamp, self.options.lockstep_timeout)
         if answered is None:
             self.summary.lockstep_timeouts += 1
@@ -341,13 +353,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help='frame topic of lockstep (default: the Image, else CompressedImage, else Odometry topic)')
     parser.add_argument('--lockstep-timeout', type=float, default=30.0, metavar='S',
                         help='longest wait for one frame\'s odometry (default 30)')
+    parser.add_argument('--lockstep-depth', type=int, default=1, metavar='N',
+                        help='frames in flight: the next frame is published while fewer than N await their odometry '
+                             '(default 1: wait for each; 2: the node receives a frame while it infers the one before, '
+                             'as from a camera)')
     parser.add_argument('--summary-json', type=Path, metavar='PATH', help='also write the summary as JSON')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     return parser
 
 
 LOCKSTEP_ONLY = (('odom_topic', '--odom-topic'), ('lockstep_topic', '--lockstep-topic'),
-                 ('lockstep_timeout', '--lockstep-timeout'))
+                 ('lockstep_timeout', '--lockstep-timeout'), ('lockstep_depth', '--lockstep-depth'))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -358,13 +374,15 @@ def main(argv: list[str] | None = None) -> int:
     if lockstep_only and not args.lockstep:
         verb = 'applies' if len(lockstep_only) == 1 else 'apply'
         parser.error(f'{", ".join(lockstep_only)} {verb} to --lockstep only')
+    if args.lockstep_depth < 1:
+        parser.error(f'--lockstep-depth must be at least 1, got {args.lockstep_depth}')
     if args.wait_topics and args.wait_for_subscribers <= 0:
         parser.error('--wait-topics needs a positive --wait-for-subscribers (0 does not wait)')
     options = ReplayOptions(
         bag=args.bag, rate=args.rate, lockstep=args.lockstep, clock=args.clock, topics=args.topics, start=args.start,
         duration=args.duration, wait_for_subscribers=args.wait_for_subscribers, wait_topics=args.wait_topics,
         odom_topic=args.odom_topic, lockstep_topic=args.lockstep_topic, lockstep_timeout=args.lockstep_timeout,
-        progress=not args.quiet)
+        lockstep_depth=args.lockstep_depth, progress=not args.quiet)
     rclpy.init(args=['vift_replay'])
     node = Node('vift_replay')
     executor = SingleThreadedExecutor()
