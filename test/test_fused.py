@@ -15,6 +15,7 @@ from vift_ros.eval.run import evaluate_checkpoint
 from vift_ros.eval.trajectory import read_trajectory
 from vift_ros.geometry import chain_poses
 from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, VisualInertialFilter, run_fused, save_fused, visual_cues
+from vift_ros.inertial.standstill import Disparity, grey_half
 from vift_ros.inference import StreamingVIO
 from vift_ros.inference.engines import make_engine
 from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model
@@ -114,6 +115,57 @@ def test_bad_inputs_are_refused_and_change_nothing() -> None:
         save_fused('/nonexistent/x.pt', load_model('default'), network('visual_inertial'), SpeedNoise(), {})
 
 
+def test_disparity_is_the_motion_of_tracked_corners(gray51_root) -> None:
+    """On real KITTI frames: zero for the same frame twice, the shift (halved: the grey frame is half size) for a
+    shifted crop, the car's motion between consecutive frames; no verdict without a previous frame or on a blank
+    one; grey_half refuses what it cannot convert."""
+    seq = KittiSequence(gray51_root, '06', camera='image_0')
+    first, second = seq.load_image(0), seq.load_image(1)
+    detector = Disparity()
+    assert detector.push(grey_half(first, 'mono8')) is None
+    assert detector.push(grey_half(first, 'mono8')) < 0.05
+    assert detector.push(grey_half(second, 'mono8')) > 1.0  # 06 starts at about 8 m/s
+    crop = first[:, :-8]
+    detector.reset()
+    detector.push(grey_half(crop, 'mono8'))
+    assert detector.push(grey_half(np.ascontiguousarray(first[:, 8:]), 'mono8')) == pytest.approx(4.0, abs=0.2)
+    detector.push(None)
+    assert detector.push(grey_half(first, 'mono8')) is None  # the frame before is missing
+    assert detector.push(np.zeros_like(grey_half(first, 'mono8'))) is None  # nothing to track
+    rgb = np.stack([first] * 3, axis=-1)
+    np.testing.assert_array_equal(grey_half(rgb, 'rgb8'), grey_half(first, 'mono8'))
+    with pytest.raises(ValueError, match='encoding'):
+        grey_half(rgb, 'yuv422')
+    with pytest.raises(ValueError, match='shape'):
+        grey_half(np.zeros((2, 3, 4, 5), np.uint8))
+
+
+def test_a_standstill_in_the_images_stops_the_filter_whatever_the_network_reads(gray51_root) -> None:
+    """The same real frame again and again, the IMU at rest: the network (random weights) reads motion that a
+    tight speed noise makes the filter follow; with the standstill detector the filter stands (speed ~0, stopped
+    flag) and the network's reading is ignored. Prepared frames (as the node passes them) give the same poses."""
+    stamps, _, imu = inputs()
+    frame = KittiSequence(gray51_root, '06', camera='image_0').load_image(0)
+    speeds = {}
+    for still in (0.0, 0.5):
+        engine = fused(SpeedNoise(1e-3, 0.0, still_below=still)).engine(0.0)
+        prepared = fused(SpeedNoise(1e-3, 0.0, still_below=still)).engine(0.0)
+        engine.push(stamps[0], image=frame)
+        prepared.push(stamps[0], image=prepared.prepare_image(frame))
+        for k in range(1, FRAMES):
+            rows = imu[10 * (k - 1):10 * k + 1]
+            out = engine.push(stamps[k], rows, image=frame)
+            again = prepared.push(stamps[k], rows, image=prepared.prepare_image(frame, 'mono8'))
+            np.testing.assert_array_equal(out.pose, again.pose)
+        speeds[still] = (abs(out.speed), out.stopped, engine.last_speed, engine.last_disparity)
+    moving, standing = speeds[0.0], speeds[0.5]
+    assert moving[0] > 0.05 and not moving[1] and moving[3] is None
+    assert standing[0] < 0.01 and standing[1] and standing[2] > 0.05 and standing[3] < 0.05
+    assert visual_cues(3.0, SpeedNoise(still_below=0.5), 0.2).speed == 0.0
+    assert visual_cues(3.0, SpeedNoise(still_below=0.5), 0.8).speed == 3.0
+    assert visual_cues(3.0, SpeedNoise(still_below=0.5), None).speed == 3.0
+
+
 @pytest.fixture(scope='module')
 def rendered(kitti_root, tmp_path_factory):
     root = tmp_path_factory.mktemp('rendered') / 'kitti'
@@ -123,7 +175,7 @@ def rendered(kitti_root, tmp_path_factory):
 
 @pytest.fixture(scope='module')
 def checkpoint(tmp_path_factory):
-    model = fused()
+    model = fused(SpeedNoise(still_below=0.5))  # the detector too: the node passes it prepared frames
     return save_fused(tmp_path_factory.mktemp('fused') / 'fused.pt', model.filter, model.visual, model.noise, {})
 
 
@@ -205,15 +257,17 @@ def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rende
     """``fused_study`` runs the network once and replays its steps: the same scores as the fused engine running the
     network live; one row per grid setting, the scale walk only with a scale."""
     from vift_ros.eval.metrics import evaluate
-    from vift_ros.inertial.fused_study import noise_grid, study, visual_steps
+    from vift_ros.inertial.fused_study import disparities, noise_grid, study, visual_steps
 
     seq = KittiSequence(rendered, '05')
-    noise = SpeedNoise(0.5, 0.1, 0.0, 0.1, 0.01)
+    noise = SpeedNoise(0.5, 0.1, 0.0, 0.1, 0.01, still_below=0.5)
     model = fused(noise)
-    rows = study(model.filter, [(seq, visual_steps(model.visual, seq))], [noise], 0.0)
+    rows = study(model.filter, [(seq, visual_steps(model.visual, seq), disparities(seq))], [noise], 0.0)
     live = run_fused(model.engine(0.0), seq.load_image, seq.imu, seq.times)
     expected = evaluate(seq.poses, chain_poses(live['rel'], start=seq.poses[0]))
     assert rows[0]['sequences']['05']['ate'] == pytest.approx(expected['ate'], rel=1e-9) and expected['ate'] > 0
     assert rows[0]['scale_sigma'] == 0.1 and set(rows[0]) >= {'base', 'per_speed', 'stop_below', 't_rel', 'r_rel'}
-    grid = noise_grid([1, 2], [0.1], [0], [0, 0.1], [0, 0.02])
-    assert len(grid) == 2 * 3 and all(n.scale_walk == 0 for n in grid if n.scale_sigma == 0)
+    grid = noise_grid([1, 2], [0.1], [0], [0, 0.1], [0, 0.02], [0, 0.5])
+    assert len(grid) == 2 * 3 * 2 and all(n.scale_walk == 0 for n in grid if n.scale_sigma == 0)
+    with pytest.raises(ValueError, match='disparities'):
+        study(model.filter, [(seq, visual_steps(model.visual, seq), None)], [noise], 0.0)

@@ -35,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--scale-sigma', nargs='+', type=float, default=[0.0],
                         help="initial std of the network's scale as a filter state (0: taken as metric)")
     parser.add_argument('--scale-walk', nargs='+', type=float, default=[0.0], help='its random walk (1/sqrt(s))')
+    parser.add_argument('--still-below', nargs='+', type=float, default=[0.0],
+                        help='standstill where tracked corners move less than this (pixels at half size; 0: off)')
     parser.add_argument('--imu-time-offset', type=float, default=KITTI_MAT_IMU_TIME_OFFSET_S)
     parser.add_argument('--json', type=Path, help='write every row here')
     args = parser.parse_args(argv)
@@ -47,14 +49,17 @@ def main(argv: list[str] | None = None) -> int:
         if not root or not name:
             parser.error(f'--data {item!r}: expected ROOT:SEQ')
         seq = KittiSequence(root, name, camera=visual.metadata.get('train_config', {}).get('camera', 'image_2'))
-        sequences.append((seq, fused_study.visual_steps(visual, seq)))
-    grid = fused_study.noise_grid(args.base, args.per_speed, args.stop_below, args.scale_sigma, args.scale_walk)
+        disparity = fused_study.disparities(seq) if max(args.still_below) > 0 else None
+        sequences.append((seq, fused_study.visual_steps(visual, seq), disparity))
+    grid = fused_study.noise_grid(args.base, args.per_speed, args.stop_below, args.scale_sigma, args.scale_walk,
+                                  args.still_below)
     rows = fused_study.study(inertial, sequences, grid, args.imu_time_offset)
     rows.sort(key=lambda row: row['t_rel'])
     for row in rows:
         cells = ' '.join(f"{name} {v['t_rel']:.2f}/{v['r_rel']:.2f}" for name, v in row['sequences'].items())
         print(f"base {row['base']:g} per_speed {row['per_speed']:g} stop_below {row['stop_below']:g} scale_sigma "
-              f"{row['scale_sigma']:g} scale_walk {row['scale_walk']:g}: mean t_rel {row['t_rel']:.2f} r_rel "
+              f"{row['scale_sigma']:g} scale_walk {row['scale_walk']:g} still_below {row['still_below']:g}: "
+              f"mean t_rel {row['t_rel']:.2f} r_rel "
               f"{row['r_rel']:.2f} | {cells}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + '\n')

@@ -12,8 +12,8 @@ from vift_ros.inertial.fused import SpeedNoise  # noqa: E402
 from vift_ros.train.package import package_fused, package_run  # noqa: E402
 
 TRAINED_ON = ('KITTI odometry 00 01 02 04 06 08 09 (last 10 % of each held out for validation): camera-2 images '
-              'rendered by vift_render_kitti (world seed {seed}) along the real ground-truth camera paths, with the '
-              'real KITTI IMU (imus/XX.mat). Synthetic pixels: it will not work on a real camera.')
+              'rendered by vift_render_kitti (world seed{plural} {seed}) along the real ground-truth camera paths, '
+              'with the real KITTI IMU (imus/XX.mat). Synthetic pixels: it will not work on a real camera.')
 
 
 def main() -> int:
@@ -21,7 +21,8 @@ def main() -> int:
     parser.add_argument('run', type=Path, help='vift_train --out folder')
     parser.add_argument('--out', type=Path, help='default: vift_ros/models/vio_rendered.pt, with --speed-noise '
                         'vift_ros/models/vio_ekf_rendered.pt')
-    parser.add_argument('--seed', type=int, required=True, help='world seed of the rendered training images')
+    parser.add_argument('--seed', type=int, nargs='+', required=True,
+                        help='world seed(s) of the rendered training images')
     parser.add_argument('--storage', default='int4', choices=STORAGES)
     parser.add_argument('--first-stage', metavar='TEXT',
                         help='for a latent run: the end2end run whose frozen encoder it used, in words (metadata)')
@@ -31,19 +32,24 @@ def main() -> int:
     parser.add_argument('--scale', nargs=2, type=float, default=(0.0, 0.0), metavar=('SIGMA', 'WALK'),
                         help="with --speed-noise: the network's scale as a filter state, initial std SIGMA and "
                              'random walk WALK per sqrt(s) (default: 0 0, the speed taken as metric)')
+    parser.add_argument('--still-below', type=float, default=0.0, metavar='PX',
+                        help='with --speed-noise: a standstill where the corners tracked between frames move less '
+                             'than PX pixels at half size (default 0: off)')
     parser.add_argument('--tuned-on', metavar='TEXT', help='with --speed-noise: where the noise was chosen (metadata)')
     args = parser.parse_args()
-    extra = {'render_seed': args.seed, **({'first_stage': args.first_stage} if args.first_stage else {})}
+    trained_on = TRAINED_ON.format(seed=' and '.join(str(seed) for seed in args.seed),
+                                   plural='s' if len(args.seed) > 1 else '')
+    extra = {'render_seed': args.seed[0] if len(args.seed) == 1 else args.seed,
+             **({'first_stage': args.first_stage} if args.first_stage else {})}
     fused = args.speed_noise is not None
     out = args.out or Path('vift_ros/models') / ('vio_ekf_rendered.pt' if fused else 'vio_rendered.pt')
     try:
         if fused:
             tuned = {'noise_tuned_on': args.tuned_on} if args.tuned_on else {}
-            noise = SpeedNoise(*args.speed_noise, *args.scale)
-            path = package_fused(args.run, out, TRAINED_ON.format(seed=args.seed), noise, args.storage,
-                                 {**extra, **tuned})
+            noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below)
+            path = package_fused(args.run, out, trained_on, noise, args.storage, {**extra, **tuned})
         else:
-            path = package_run(args.run, out, TRAINED_ON.format(seed=args.seed), args.storage, extra)
+            path = package_run(args.run, out, trained_on, args.storage, extra)
     except (FileNotFoundError, ValueError) as exc:
         parser.error(str(exc))
     print(f'wrote {path} ({path.stat().st_size / 2 ** 20:.1f} MiB)')

@@ -5,8 +5,9 @@ the car's constraints; what an IMU cannot observe is how fast the car goes. A vi
 (:class:`vift_ros.inference.StreamingVIO` on the images alone) gives each frame interval's relative pose; its
 translation over the interval's duration is one more measurement of the forward speed, with the standard deviation
 ``base + per_speed * speed`` (:class:`SpeedNoise`), and a visual speed below ``stop_below`` marks a stop (a
-zero-velocity update while the filter's own speed is low). Rotation comes from the gyro only: the network's
-rotation is not used.
+zero-velocity update while the filter's own speed is low); where the corners tracked between two frames barely
+move (:mod:`vift_ros.inertial.standstill`, ``still_below``) the car stands, whatever the network reads. Rotation
+comes from the gyro only: the network's rotation is not used.
 
 :class:`VisualInertialFilter` is the loaded checkpoint (``engine`` ``'visual_ekf'``: the filter's payload, the
 network's payload and the speed noise in one file, :func:`save_fused`); :class:`FusedOdometry` is its streaming
@@ -27,6 +28,8 @@ from tqdm import tqdm
 
 from vift_ros.inertial.engine import Cues, InertialOdometry, InertialStepResult
 from vift_ros.inertial.package import InertialFilter, filter_from_payload, filter_payload
+from vift_ros.inertial.standstill import Disparity, grey_half
+from vift_ros.inference.preprocess import infer_encoding
 from vift_ros.inference.streaming import StreamingVIO, check_stamp
 from vift_ros.io import atomic_write
 from vift_ros.model.checkpoint import FORMAT, CheckpointError, _plain, vift_from_payload, vift_payload
@@ -39,25 +42,44 @@ class SpeedNoise:
     """The visual speed measurement: standard deviation ``base`` (m/s) ``+ per_speed`` times the speed; a visual
     speed below ``stop_below`` (m/s; 0 disables) is a stop. ``scale_sigma`` > 0: the network's metric scale is a
     filter state (initial std ``scale_sigma``, random walk ``scale_walk`` per sqrt(s)) that the accelerometer
-    corrects; 0: the network's speed is taken as metric."""
+    corrects; 0: the network's speed is taken as metric. ``still_below`` > 0: where the corners tracked from the
+    previous frame moved less than this (median, pixels of the half-size grey frame; :mod:`standstill`) the car
+    stands: the speed measured is 0 (std ``STILL_SIGMA``) and the filter makes zero-velocity updates."""
 
     base: float = 1.0
     per_speed: float = 0.1
     stop_below: float = 0.0
     scale_sigma: float = 0.0
     scale_walk: float = 0.0
+    still_below: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (self.base > 0 and min(self.per_speed, self.stop_below, self.scale_sigma, self.scale_walk) >= 0):
+        if not (self.base > 0 and min(self.per_speed, self.stop_below, self.scale_sigma, self.scale_walk,
+                                      self.still_below) >= 0):
             raise ValueError(f'speed noise needs base > 0 and the rest >= 0; got {self}')
 
 
-def visual_cues(speed: float, noise: SpeedNoise) -> Cues:
-    """What the filter gets from a visual speed (m/s): the measurement with its standard deviation, and a stop
-    flag where ``noise.stop_below`` is set."""
+STILL_SIGMA = 0.1  # m/s: the speed measured where the images stand still
+
+
+def visual_cues(speed: float, noise: SpeedNoise, disparity: float | None = None) -> Cues:
+    """What the filter gets from a visual speed (m/s) and the frame's disparity (pixels, ``None``: unknown): the
+    measurement with its standard deviation and a stop flag where ``noise.stop_below`` is set; a standstill (zero
+    speed, a stop) where ``noise.still_below`` is set and the disparity is below it."""
+    if noise.still_below > 0 and disparity is not None and disparity < noise.still_below:
+        return Cues(speed=0.0, speed_sigma=STILL_SIGMA, speed_update=True, p_stop=1.0)
     return Cues(speed=speed, speed_sigma=noise.base + noise.per_speed * speed, speed_update=True,
                 p_stop=float(speed < noise.stop_below) if noise.stop_below > 0 else None,
                 speed_scaled=noise.scale_sigma > 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class FusedImage:
+    """A frame prepared by :meth:`FusedOdometry.prepare_image`: the network's input and the half-size grey frame of
+    the standstill detector (``None`` when it is off)."""
+
+    visual: Any
+    grey: np.ndarray | None
 
 
 class FusedOdometry:
@@ -68,22 +90,37 @@ class FusedOdometry:
     modality = 'visual_inertial'
     applies_time_offset = True  # the filter applies it; the visual network does not use the IMU
 
-    def __init__(self, inertial: InertialOdometry, visual: StreamingVIO, noise: SpeedNoise) -> None:
+    def __init__(self, inertial: InertialOdometry, visual: StreamingVIO, noise: SpeedNoise,
+                 disparity: Disparity | None = None) -> None:
         if visual.modality != 'visual':
             raise ValueError(f'the speed network must be visual-only, got modality {visual.modality!r}')
         inertial.config = dataclasses.replace(inertial.config, speed_gate=False, visual_scale_sigma=noise.scale_sigma,
                                               visual_scale_walk=noise.scale_walk)
         inertial.reset()
         self.inertial, self.visual, self.noise = inertial, visual, noise
+        self.disparity = disparity if disparity is not None else (Disparity() if noise.still_below > 0 else None)
         self.imu_len, self.window = inertial.imu_len, visual.window
         self.precision = visual.precision
-        self.prepare_image = visual.prepare_image
         self.last_speed: float | None = None
+        self.last_disparity: float | None = None
 
     def reset(self) -> None:
         self.inertial.reset()
         self.visual.reset()
-        self.last_speed = None
+        if self.disparity is not None:
+            self.disparity.reset()
+        self.last_speed = self.last_disparity = None
+
+    def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> FusedImage:
+        """The network's prepared frame and, with the standstill detector, the grey frame; touches no engine state
+        (the node calls it while :meth:`push` runs). ValueError for a bad image or encoding."""
+        prepared = self.visual.prepare_image(image, encoding)
+        return FusedImage(prepared, self._grey(image, encoding))
+
+    def _grey(self, image, encoding: str | None) -> np.ndarray | None:
+        if self.disparity is None or not isinstance(image, np.ndarray):
+            return None
+        return grey_half(image, encoding or infer_encoding(image))
 
     @property
     def last_stamp(self) -> float | None:
@@ -99,13 +136,18 @@ class FusedOdometry:
             if imu is None:
                 raise ValueError('imu (11, 6) of the interval since the previous frame is required')
             imu = self.inertial.check_rows(imu)
+        if isinstance(image, FusedImage):
+            image, grey = image.visual, image.grey
+        else:
+            grey = self._grey(image, encoding)
         seen = self.visual.push(stamp, imu=imu, image=image, encoding=encoding)
+        disparity = self.disparity.push(grey) if self.disparity is not None else None
         if seen is None:
             self.inertial.push(stamp)
             return None
         speed = float(np.linalg.norm(seen.rel_pose[3:])) / (stamp - previous)
-        self.last_speed = speed
-        result = self.inertial.push(stamp, imu, cues=visual_cues(speed, self.noise))
+        self.last_speed, self.last_disparity = speed, disparity
+        result = self.inertial.push(stamp, imu, cues=visual_cues(speed, self.noise, disparity))
         return dataclasses.replace(result, latency_s=time.perf_counter() - started)
 
 
@@ -130,17 +172,21 @@ def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: n
               progress: bool = False) -> dict[str, np.ndarray]:
     """The engine over a whole sequence, one push per frame: ``images(k)`` the raw frame ``k``, ``imu``
     (10(N-1)+1, 6), ``stamps`` (N,). Returns ``rel`` (N-1, 6), ``rel_cov`` (N-1, 6, 6), ``pos_cov`` (N-1, 3, 3),
-    ``speed`` (N-1,) the filter's and ``visual_speed`` (N-1,) the network's (m/s)."""
+    ``speed`` (N-1,) the filter's, ``visual_speed`` (N-1,) the network's (m/s) and ``disparity`` (N-1,) the
+    standstill detector's (pixels; NaN where off or unknown)."""
     n = len(stamps)
     rel, rel_cov, pos_cov = np.zeros((n - 1, 6)), np.zeros((n - 1, 6, 6)), np.zeros((n - 1, 3, 3))
-    speed, visual_speed = np.zeros(n - 1), np.zeros(n - 1)
+    speed, visual_speed, disparity = np.zeros(n - 1), np.zeros(n - 1), np.full(n - 1, np.nan)
     engine.reset()
     engine.push(stamps[0], image=images(0))
     for k in tqdm(range(1, n), desc='frames', unit='frame', leave=False, disable=not progress):
         out = engine.push(stamps[k], imu[10 * (k - 1):10 * k + 1], image=images(k))
         rel[k - 1], rel_cov[k - 1], pos_cov[k - 1] = out.rel_pose, out.rel_cov, out.position_cov
         speed[k - 1], visual_speed[k - 1] = out.speed, engine.last_speed
-    return {'rel': rel, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'visual_speed': visual_speed}
+        if engine.last_disparity is not None:
+            disparity[k - 1] = engine.last_disparity
+    return {'rel': rel, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'visual_speed': visual_speed,
+            'disparity': disparity}
 
 
 def save_fused(path: str | os.PathLike, inertial: InertialFilter, visual: torch.nn.Module, noise: SpeedNoise,
@@ -178,5 +224,5 @@ def fused_from_payload(raw: Mapping, path: str | os.PathLike, device: str | torc
     return VisualInertialFilter(inertial, visual, noise, metadata)
 
 
-__all__ = ['ENGINE', 'FusedOdometry', 'SpeedNoise', 'VisualInertialFilter', 'fused_from_payload', 'run_fused',
-           'save_fused', 'visual_cues']
+__all__ = ['ENGINE', 'STILL_SIGMA', 'FusedImage', 'FusedOdometry', 'SpeedNoise', 'VisualInertialFilter',
+           'fused_from_payload', 'run_fused', 'save_fused', 'visual_cues']

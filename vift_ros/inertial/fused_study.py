@@ -1,8 +1,9 @@
 """Choosing the speed noise of the fused VIO (:mod:`vift_ros.inertial.fused`) on validation data.
 
 The visual network runs once per sequence (:func:`visual_steps`); every noise setting then replays its relative
-poses through the real :class:`FusedOdometry` (:class:`ReplayedVisual` stands in for the network), so a grid costs
-one filter run per setting. Scores: t_rel / r_rel against the ground truth.
+poses through the real :class:`FusedOdometry` (:class:`ReplayedVisual` stands in for the network, and
+:class:`ReplayedDisparity` for the standstill detector), so a grid costs one filter run per setting. Scores:
+t_rel / r_rel against the ground truth.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from vift_ros.eval.metrics import evaluate
 from vift_ros.geometry import chain_poses
 from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, run_fused
 from vift_ros.inertial.package import InertialFilter
+from vift_ros.inertial.standstill import Disparity, grey_half
 from vift_ros.inference import run_streaming
 from vift_ros.inference.precision import Precision
 
@@ -50,37 +52,70 @@ class ReplayedVisual:
         return None if k == 0 else _Step(self.rel[k - 1])
 
 
+class ReplayedDisparity:
+    """The standstill detector's protocol over precomputed disparities (N,) (NaN: no verdict)."""
+
+    def __init__(self, values: np.ndarray) -> None:
+        self.values = np.asarray(values, dtype=np.float64)
+        self.reset()
+
+    def reset(self) -> None:
+        self._k = 0
+
+    def push(self, grey) -> float | None:
+        k, self._k = self._k, self._k + 1
+        return None if np.isnan(self.values[k]) else float(self.values[k])
+
+
 def visual_steps(model, seq: KittiSequence) -> np.ndarray:
     """Relative poses (N-1, 6) of the visual network ``model`` streamed over the images of ``seq``."""
     return run_streaming(model, seq, seq.imu, seq.times)
 
 
+def disparities(seq: KittiSequence) -> np.ndarray:
+    """The standstill detector's disparity (N,) over the images of ``seq`` (NaN for frame 0 and no verdict)."""
+    detector, out = Disparity(), np.full(seq.num_frames, np.nan)
+    for k in range(seq.num_frames):
+        image = seq.load_image(k)
+        value = detector.push(grey_half(image, 'mono8' if image.ndim == 2 else 'rgb8'))
+        if value is not None:
+            out[k] = value
+    return out
+
+
 def score(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, noise: SpeedNoise,
-          imu_time_offset: float) -> dict[str, float]:
-    """t_rel / r_rel (and the ATE, m) of the fused filter on ``seq`` with the network's steps ``rel`` and
-    ``noise``."""
-    engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise)
+          imu_time_offset: float, disparity: np.ndarray | None = None) -> dict[str, float]:
+    """t_rel / r_rel (and the ATE, m) of the fused filter on ``seq`` with the network's steps ``rel``, the
+    detector's ``disparity`` (:func:`disparities`; needed where ``noise.still_below`` is set) and ``noise``."""
+    if noise.still_below > 0 and disparity is None:
+        raise ValueError(f'{noise}: the standstill detector needs the disparities of {seq.sequence}')
+    engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise,
+                           ReplayedDisparity(disparity) if noise.still_below > 0 else None)
     run = run_fused(engine, lambda k: None, seq.imu, seq.times)
     metrics = evaluate(seq.poses, chain_poses(run['rel'], start=seq.poses[0]))
     return {key: float(metrics[key]) for key in ('t_rel', 'r_rel', 'ate')}
 
 
 def noise_grid(bases: Iterable[float], per_speeds: Iterable[float], stops: Iterable[float],
-               scale_sigmas: Iterable[float] = (0.0,), scale_walks: Iterable[float] = (0.0,)) -> list[SpeedNoise]:
+               scale_sigmas: Iterable[float] = (0.0,), scale_walks: Iterable[float] = (0.0,),
+               stills: Iterable[float] = (0.0,)) -> list[SpeedNoise]:
     """Every combination (a scale walk only with a scale sigma)."""
-    return [SpeedNoise(*values) for values in itertools.product(bases, per_speeds, stops, scale_sigmas, scale_walks)
+    return [SpeedNoise(*values) for values in itertools.product(bases, per_speeds, stops, scale_sigmas, scale_walks,
+                                                                stills)
             if values[3] > 0 or values[4] == 0]
 
 
-def study(inertial: InertialFilter, sequences: Sequence[tuple[KittiSequence, np.ndarray]],
+def study(inertial: InertialFilter, sequences: Sequence[tuple[KittiSequence, np.ndarray, np.ndarray | None]],
           noises: Sequence[SpeedNoise], imu_time_offset: float) -> list[dict]:
-    """One row per noise: its settings, each sequence's t_rel / r_rel and their means."""
+    """One row per noise: its settings, each sequence's t_rel / r_rel and their means; ``sequences`` holds
+    (sequence, network steps, disparities or None)."""
     rows = []
     for noise in noises:
-        scores = {seq.sequence: score(inertial, seq, rel, noise, imu_time_offset) for seq, rel in sequences}
+        scores = {seq.sequence: score(inertial, seq, rel, noise, imu_time_offset, disparity)
+                  for seq, rel, disparity in sequences}
         mean = {key: float(np.mean([v[key] for v in scores.values()])) for key in ('t_rel', 'r_rel')}
         rows.append({**dataclasses.asdict(noise), 'sequences': scores, **mean})
     return rows
 
 
-__all__ = ['ReplayedVisual', 'noise_grid', 'score', 'study', 'visual_steps']
+__all__ = ['ReplayedDisparity', 'ReplayedVisual', 'disparities', 'noise_grid', 'score', 'study', 'visual_steps']
