@@ -257,7 +257,7 @@ def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rende
     """``fused_study`` runs the network once and replays its steps: the same scores as the fused engine running the
     network live; one row per grid setting, the scale walk only with a scale."""
     from vift_ros.eval.metrics import evaluate
-    from vift_ros.inertial.fused_study import disparities, noise_grid, study, visual_steps
+    from vift_ros.inertial.fused_study import disparities, disparity_table, noise_grid, study, visual_steps
 
     seq = KittiSequence(rendered, '05')
     noise = SpeedNoise(0.5, 0.1, 0.0, 0.1, 0.01, still_below=0.5)
@@ -271,3 +271,7 @@ def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rende
     assert len(grid) == 2 * 3 * 2 and all(n.scale_walk == 0 for n in grid if n.scale_sigma == 0)
     with pytest.raises(ValueError, match='disparities'):
         study(model.filter, [(seq, visual_steps(model.visual, seq), None)], [noise], 0.0)
+    disparity = disparities(seq)
+    table = disparity_table([(seq, disparity)])
+    assert sum(row['frames'] for row in table) == np.count_nonzero(~np.isnan(disparity[1:])) > 0
+    assert all(np.all(np.diff(row['percentiles']) >= 0) and row['speed'][0] >= 5 for row in table)  # 05: driving

@@ -3,7 +3,8 @@
 setting of the grid replays its steps through the fused filter; prints t_rel / r_rel per setting, best first.
 
     tools/fused_study.py --visual runs/vis_stop_pq/best.pt --data R7/s7_tails_08:08 R7/s7_tails_00:00 \
-        --base 0.3 1 2 --per-speed 0 0.05 0.1 --stop-below 0 1 --json out/fused_study.json
+        --base 0.3 1 2 --per-speed 0 0.05 0.1 --stop-below 0 1 --still-below 0 0.5 --json out/fused_study.json
+    tools/fused_study.py --disparity-table --data R1:00 R1:08    # to choose --still-below
 """
 from __future__ import annotations
 
@@ -23,9 +24,26 @@ from vift_ros.inertial.fused import VisualInertialFilter  # noqa: E402
 from vift_ros.model import load_model  # noqa: E402
 
 
+def open_sequence(parser: argparse.ArgumentParser, item: str, camera: str) -> KittiSequence:
+    root, _, name = item.rpartition(':')
+    if not root or not name:
+        parser.error(f'--data {item!r}: expected ROOT:SEQ')
+    return KittiSequence(root, name, camera=camera)
+
+
+def print_disparity_table(parser: argparse.ArgumentParser, data: list[str]) -> int:
+    sequences = [(seq, fused_study.disparities(seq)) for seq in
+                 tqdm([open_sequence(parser, item, 'image_2') for item in data], desc='disparity', unit='seq')]
+    print('| true speed (m/s) | frames | disparity (px): min / p10 / median / p90 / max |\n|---|---|---|')
+    for row in fused_study.disparity_table(sequences):
+        low, high = row['speed']
+        print(f"| {low:g}-{high:g} | {row['frames']} | {' / '.join(f'{v:.2f}' for v in row['percentiles'])} |")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--visual', required=True, help='visual-only vift_train checkpoint (the speed network), or a '
+    parser.add_argument('--visual', help='visual-only vift_train checkpoint (the speed network), or a '
                         'fused VIO checkpoint (its network)')
     parser.add_argument('--inertial', default='default', help='inertial filter (default: the packaged one)')
     parser.add_argument('--data', nargs='+', required=True, metavar='ROOT:SEQ', help='KITTI root and sequence')
@@ -37,18 +55,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--scale-walk', nargs='+', type=float, default=[0.0], help='its random walk (1/sqrt(s))')
     parser.add_argument('--still-below', nargs='+', type=float, default=[0.0],
                         help='standstill where tracked corners move less than this (pixels at half size; 0: off)')
+    parser.add_argument('--disparity-table', action='store_true',
+                        help="only print how the standstill detector's disparity follows the true speed on --data "
+                             '(to choose --still-below) and exit')
     parser.add_argument('--imu-time-offset', type=float, default=KITTI_MAT_IMU_TIME_OFFSET_S)
     parser.add_argument('--json', type=Path, help='write every row here')
     args = parser.parse_args(argv)
+    if args.disparity_table:
+        return print_disparity_table(parser, args.data)
+    if not args.visual:
+        parser.error('--visual is required (but for --disparity-table)')
     visual, inertial = load_model(args.visual), load_model(args.inertial)
     if isinstance(visual, VisualInertialFilter):  # a packaged fused VIO: its network, as stored
         visual = visual.visual
     sequences = []
     for item in tqdm(args.data, desc='visual network', unit='seq'):
-        root, _, name = item.rpartition(':')
-        if not root or not name:
-            parser.error(f'--data {item!r}: expected ROOT:SEQ')
-        seq = KittiSequence(root, name, camera=visual.metadata.get('train_config', {}).get('camera', 'image_2'))
+        seq = open_sequence(parser, item, visual.metadata.get('train_config', {}).get('camera', 'image_2'))
         disparity = fused_study.disparities(seq) if max(args.still_below) > 0 else None
         sequences.append((seq, fused_study.visual_steps(visual, seq), disparity))
     grid = fused_study.noise_grid(args.base, args.per_speed, args.stop_below, args.scale_sigma, args.scale_walk,

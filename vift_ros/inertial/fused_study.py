@@ -83,6 +83,27 @@ def disparities(seq: KittiSequence) -> np.ndarray:
     return out
 
 
+SPEED_BINS = (0.0, 0.1, 0.3, 0.6, 1.0, 2.0, 5.0, np.inf)  # m/s
+
+
+def disparity_table(sequences: Sequence[tuple[KittiSequence, np.ndarray]]) -> list[dict]:
+    """How the disparity (:func:`disparities`) follows the true speed (its ground truth over each frame interval):
+    per speed bin (m/s) the frames with a verdict and the disparity's 0/10/50/90/100th percentiles (pixels)."""
+    speeds, values = [], []
+    for seq, disparity in sequences:
+        poses = np.asarray(seq.poses)
+        speeds.append(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) / np.diff(np.asarray(seq.times)))
+        values.append(np.asarray(disparity)[1:])
+    speed, value = np.concatenate(speeds), np.concatenate(values)
+    rows = []
+    for low, high in zip(SPEED_BINS[:-1], SPEED_BINS[1:]):
+        inside = (speed >= low) & (speed < high) & ~np.isnan(value)
+        if inside.any():
+            rows.append({'speed': [low, high], 'frames': int(inside.sum()),
+                         'percentiles': np.percentile(value[inside], [0, 10, 50, 90, 100]).tolist()})
+    return rows
+
+
 def score(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, noise: SpeedNoise,
           imu_time_offset: float, disparity: np.ndarray | None = None) -> dict[str, float]:
     """t_rel / r_rel (and the ATE, m) of the fused filter on ``seq`` with the network's steps ``rel``, the
@@ -118,4 +139,4 @@ def study(inertial: InertialFilter, sequences: Sequence[tuple[KittiSequence, np.
     return rows
 
 
-__all__ = ['ReplayedDisparity', 'ReplayedVisual', 'disparities', 'noise_grid', 'score', 'study', 'visual_steps']
+__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedVisual', 'disparities', 'disparity_table', 'noise_grid', 'score', 'study', 'visual_steps']
