@@ -139,4 +139,5 @@ def study(inertial: InertialFilter, sequences: Sequence[tuple[KittiSequence, np.
     return rows
 
 
-__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedVisual', 'disparities', 'disparity_table', 'noise_grid', 'score', 'study', 'visual_steps']
+__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedVisual', 'disparities', 'disparity_table', 'noise_grid',
+           'score', 'study', 'visual_steps']
