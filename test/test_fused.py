@@ -142,8 +142,8 @@ def test_disparity_is_the_motion_of_tracked_corners(gray51_root) -> None:
 
 def test_a_standstill_in_the_images_stops_the_filter_whatever_the_network_reads(gray51_root) -> None:
     """The same real frame again and again, the IMU at rest: the network (random weights) reads motion that a
-    tight speed noise makes the filter follow; with the standstill detector the filter stands (speed ~0, stopped
-    flag) and the network's reading is ignored. Prepared frames (as the node passes them) give the same poses."""
+    tight speed noise makes the filter follow; with the standstill detector the filter stands (speed ~0) and the
+    network's reading is ignored. Prepared frames (as the node passes them) give the same poses."""
     stamps, _, imu = inputs()
     frame = KittiSequence(gray51_root, '06', camera='image_0').load_image(0)
     speeds = {}
@@ -157,10 +157,10 @@ def test_a_standstill_in_the_images_stops_the_filter_whatever_the_network_reads(
             out = engine.push(stamps[k], rows, image=frame)
             again = prepared.push(stamps[k], rows, image=prepared.prepare_image(frame, 'mono8'))
             np.testing.assert_array_equal(out.pose, again.pose)
-        speeds[still] = (abs(out.speed), out.stopped, engine.last_speed, engine.last_disparity)
+        speeds[still] = (abs(out.speed), engine.last_speed, engine.last_disparity)
     moving, standing = speeds[0.0], speeds[0.5]
-    assert moving[0] > 0.05 and not moving[1] and moving[3] is None
-    assert standing[0] < 0.01 and standing[1] and standing[2] > 0.05 and standing[3] < 0.05
+    assert moving[0] > 0.05 and moving[2] is None
+    assert standing[0] < 0.01 and standing[1] > 0.05 and standing[2] < 0.05
     assert visual_cues(3.0, SpeedNoise(still_below=0.5), 0.2).speed == 0.0
     assert visual_cues(3.0, SpeedNoise(still_below=0.5), 0.8).speed == 3.0
     assert visual_cues(3.0, SpeedNoise(still_below=0.5), None).speed == 3.0
@@ -212,6 +212,7 @@ def test_packaged_fused_vio_is_the_filter_with_the_visual_only_network_of_render
     assert not set(config['train_sequences']) & {'05', '07', '10'} and config['select'] == 'val_t_rel'
     assert 'rendered' in model.metadata['trained_on'] and 'validation' in model.metadata['noise_tuned_on']
     assert model.filter.variant == load_model('default').variant and model.visual.metadata['storage'] == 'int4'
+    assert model.noise.still_below > 0 and len(config['more_roots']) == 1  # the standstill detector; two worlds
 
 
 def test_packaged_fused_vio_through_the_node_equals_the_offline_engine(rendered, tmp_path, ros_domain) -> None:

@@ -44,7 +44,8 @@ class SpeedNoise:
     filter state (initial std ``scale_sigma``, random walk ``scale_walk`` per sqrt(s)) that the accelerometer
     corrects; 0: the network's speed is taken as metric. ``still_below`` > 0: where the corners tracked from the
     previous frame moved less than this (median, pixels of the half-size grey frame; :mod:`standstill`) the car
-    stands: the speed measured is 0 (std ``STILL_SIGMA``) and the filter makes zero-velocity updates."""
+    stands: the speed measured is 0 (std ``STILL_SIGMA``), whatever the network reads. (A zero-velocity update,
+    which also zeroes the turn rate, cost rotation accuracy on the validation world.)"""
 
     base: float = 1.0
     per_speed: float = 0.1
@@ -64,10 +65,10 @@ STILL_SIGMA = 0.1  # m/s: the speed measured where the images stand still
 
 def visual_cues(speed: float, noise: SpeedNoise, disparity: float | None = None) -> Cues:
     """What the filter gets from a visual speed (m/s) and the frame's disparity (pixels, ``None``: unknown): the
-    measurement with its standard deviation and a stop flag where ``noise.stop_below`` is set; a standstill (zero
-    speed, a stop) where ``noise.still_below`` is set and the disparity is below it."""
+    measurement with its standard deviation and a stop flag where ``noise.stop_below`` is set; a standstill (the
+    speed measured 0) where ``noise.still_below`` is set and the disparity is below it."""
     if noise.still_below > 0 and disparity is not None and disparity < noise.still_below:
-        return Cues(speed=0.0, speed_sigma=STILL_SIGMA, speed_update=True, p_stop=1.0)
+        return Cues(speed=0.0, speed_sigma=STILL_SIGMA, speed_update=True)
     return Cues(speed=speed, speed_sigma=noise.base + noise.per_speed * speed, speed_update=True,
                 p_stop=float(speed < noise.stop_below) if noise.stop_below > 0 else None,
                 speed_scaled=noise.scale_sigma > 0)
