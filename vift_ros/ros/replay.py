@@ -176,6 +176,8 @@ class BagReplayer:
         self.options = options
         if options.rate <= 0:
             raise ReplayError(f'--rate must be positive, got {options.rate}')
+        if options.lockstep_depth < 1:
+            raise ReplayError(f'--lockstep-depth must be at least 1, got {options.lockstep_depth}')
         try:
             infos = topic_infos(options.bag)
         except BagReadError as err:
@@ -374,8 +376,6 @@ def main(argv: list[str] | None = None) -> int:
     if lockstep_only and not args.lockstep:
         verb = 'applies' if len(lockstep_only) == 1 else 'apply'
         parser.error(f'{", ".join(lockstep_only)} {verb} to --lockstep only')
-    if args.lockstep_depth < 1:
-        parser.error(f'--lockstep-depth must be at least 1, got {args.lockstep_depth}')
     if args.wait_topics and args.wait_for_subscribers <= 0:
         parser.error('--wait-topics needs a positive --wait-for-subscribers (0 does not wait)')
     options = ReplayOptions(
