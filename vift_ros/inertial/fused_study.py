@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vift_ros.data import KittiSequence
-from vift_ros.eval.metrics import evaluate
+from vift_ros.eval.metrics import evaluate, trajectory_distances
 from vift_ros.geometry import chain_poses
 from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, run_fused
 from vift_ros.inertial.package import InertialFilter
@@ -91,8 +91,7 @@ def disparity_table(sequences: Sequence[tuple[KittiSequence, np.ndarray]]) -> li
     per speed bin (m/s) the frames with a verdict and the disparity's 0/10/50/90/100th percentiles (pixels)."""
     speeds, values = [], []
     for seq, disparity in sequences:
-        poses = np.asarray(seq.poses)
-        speeds.append(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) / np.diff(np.asarray(seq.times)))
+        speeds.append(np.diff(trajectory_distances(seq.poses)) / np.diff(np.asarray(seq.times)))
         values.append(np.asarray(disparity)[1:])
     speed, value = np.concatenate(speeds), np.concatenate(values)
     rows = []
