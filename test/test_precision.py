@@ -16,8 +16,9 @@ import torch
 
 from vift_ros.data import KittiSequence
 from vift_ros.inference import StreamingVIO, make_engine
-from vift_ros.inference.precision import (BF16_CPU_FLAGS, PRECISIONS, CpuInfo, FoldedImageEncoder, check_precision,
-                                          cpu_info, resolve_precision)
+from vift_ros.inference.onednn import PrepackedEncoder, prepack_supported
+from vift_ros.inference.precision import (BF16_CPU_FLAGS, PRECISIONS, CpuInfo, FoldedImageEncoder, bf16_image_encoder,
+                                          check_precision, cpu_info, resolve_precision)
 from vift_ros.model import VIFT, VIFTConfig, load_model
 
 LATENT_RTOL = 2e-2
@@ -96,10 +97,33 @@ def test_folded_encoder_equals_the_model_in_fp32() -> None:
     features = model.feature_net
     with torch.inference_mode():
         reference = features.visual_head(features.encode_image(pair).flatten(1))
-        for channels_last in (False, True):
-            folded = FoldedImageEncoder(features, torch.float32, channels_last)(pair)
+        forms = [FoldedImageEncoder(features, torch.float32, channels_last) for channels_last in (False, True)]
+        forms.append(FoldedImageEncoder(features, torch.float32, True).prepack(64, 208))  # oneDNN, weights packed
+        assert forms[-1].prepacked is not None and forms[0].prepack(64, 208).prepacked is None  # NCHW: not packed
+        for form in forms:
+            folded = form(pair)
             assert folded.dtype == torch.float32
             torch.testing.assert_close(folded, reference, rtol=1e-4, atol=1e-5 * float(reference.abs().max()))
+
+
+@pytest.mark.skipif(not prepack_supported(torch.bfloat16, torch.device('cpu')),
+                    reason='oneDNN does not compute bf16 on this CPU: the engine runs the unpacked form')
+def test_the_bf16_engine_runs_prepacked_onednn_and_equals_the_unpacked_form() -> None:
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite()).eval()
+    engine = StreamingVIO(model, precision='bf16')
+    assert engine._image_encoder.prepacked is not None
+    unpacked = bf16_image_encoder(model, torch.device('cpu'), prepack=False)
+    assert unpacked.prepacked is None
+    pair = torch.rand(1, 6, 64, 208) - 0.5
+    with torch.inference_mode():
+        packed, plain = engine._image_encoder(pair), unpacked(pair)
+    assert packed.dtype == torch.float32
+    # the same bf16 weights: only the order of the additions differs (bf16 rounding of the activations)
+    assert float((packed - plain).abs().max()) <= 1e-2 * float(plain.abs().max())
+    with pytest.raises(TypeError, match='Conv2d -> LeakyReLU'):
+        PrepackedEncoder(torch.nn.Sequential(torch.nn.Sequential(torch.nn.Conv2d(6, 8, 3), torch.nn.ReLU())),
+                         unpacked.head, 64, 208)
 
 
 def _run(model: VIFT, precision: str, images, seq: KittiSequence, prepared: bool = False):

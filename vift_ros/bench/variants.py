@@ -3,9 +3,10 @@ encoder (random weights; the visual latent only) in each form, timed round-robin
 round, so that a load change on a shared machine hits every variant alike), with the largest difference of its
 latent from the fp32 one relative to the latent's largest magnitude.
 
-The engine uses ``fp32 eager`` for fp32 (the model as it is) and ``bf16 weights, BN folded, channels_last`` for bf16
-(``vift_ros.inference.precision``); ``torch.compile`` (inductor, with freezing) is measured where asked, with its
-compile time.
+The engine uses ``fp32 eager`` for fp32 (the model as it is) and ``bf16 weights, BN folded, channels_last, oneDNN
+prepacked`` for bf16 (``vift_ros.inference.precision``; without the prepacked primitives, where oneDNN does not compute
+bf16, the same unpacked); the prepacked forms are measured where they run, ``torch.compile`` (inductor, with freezing)
+where asked, with its compile time.
 """
 from __future__ import annotations
 
@@ -16,9 +17,18 @@ from collections.abc import Callable
 
 import torch
 
+from vift_ros.inference.onednn import prepack_supported
 from vift_ros.inference.precision import FoldedImageEncoder
 
-ADOPTED = {'fp32': 'fp32 eager (the model as it is)', 'bf16': 'bf16 weights, BN folded, channels_last'}
+FP32_EAGER = 'fp32 eager (the model as it is)'
+BF16_FOLDED = 'bf16 weights, BN folded, channels_last'
+PREPACKED = ', oneDNN prepacked'
+
+
+def adopted(device: torch.device = torch.device('cpu')) -> dict[str, str]:
+    """``{precision: the form the engine runs here}``."""
+    packed = prepack_supported(torch.bfloat16, device)
+    return {'fp32': FP32_EAGER, 'bf16': BF16_FOLDED + (PREPACKED if packed else '')}
 
 
 def _visual(module: torch.nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -28,13 +38,17 @@ def _visual(module: torch.nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
 def encoder_variants(model: torch.nn.Module, compile_models: bool = False,
                      bf16: bool = True) -> dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], torch.dtype, bool]]:
     """``{name: (function of a (1, 6, H, W) pair, input dtype, channels_last input)}``."""
-    encoder = model.feature_net
+    encoder, height, width = model.feature_net, model.config.img_h, model.config.img_w
+    device = next(encoder.parameters()).device
     channels_last = copy.deepcopy(encoder).to(memory_format=torch.channels_last)
     variants = {
-        ADOPTED['fp32']: (_visual(encoder), torch.float32, False),
+        FP32_EAGER: (_visual(encoder), torch.float32, False),
         'fp32 channels_last': (_visual(channels_last), torch.float32, True),
         'fp32 BN folded, channels_last': (FoldedImageEncoder(encoder, torch.float32, True), torch.float32, True),
     }
+    if prepack_supported(torch.float32, device):
+        variants['fp32 BN folded, channels_last' + PREPACKED] = (
+            FoldedImageEncoder(encoder, torch.float32, True).prepack(height, width), torch.float32, True)
     if bf16:
         def autocast(pair: torch.Tensor, module=channels_last) -> torch.Tensor:
             with torch.autocast('cpu', torch.bfloat16):
@@ -45,8 +59,11 @@ def encoder_variants(model: torch.nn.Module, compile_models: bool = False,
             'bf16 weights, BN unfolded, channels_last': (_visual(unfolded), torch.bfloat16, True),
             'bf16 weights, BN folded, NCHW': (FoldedImageEncoder(encoder, torch.bfloat16, False), torch.bfloat16,
                                               False),
-            ADOPTED['bf16']: (FoldedImageEncoder(encoder, torch.bfloat16, True), torch.bfloat16, True),
+            BF16_FOLDED: (FoldedImageEncoder(encoder, torch.bfloat16, True), torch.bfloat16, True),
         })
+        if prepack_supported(torch.bfloat16, device):
+            variants[BF16_FOLDED + PREPACKED] = (
+                FoldedImageEncoder(encoder, torch.bfloat16, True).prepack(height, width), torch.bfloat16, True)
     if compile_models:
         import torch._inductor.config as inductor_config
 
@@ -90,11 +107,11 @@ def measure_variants(model: torch.nn.Module, pair: torch.Tensor, rounds: int = 1
             started = time.perf_counter()
             function(inputs[name])
             times[name].append(time.perf_counter() - started)
-    base = statistics.median(times[ADOPTED['fp32']])
+    base, used = statistics.median(times[FP32_EAGER]), adopted(pair.device).values()
     for name, samples in times.items():
         results[name].update(ms=summary_ms(samples), speedup=base / statistics.median(samples),
-                             adopted=name in ADOPTED.values())
+                             adopted=name in used)
     return results
 
 
-__all__ = ['ADOPTED', 'encoder_variants', 'measure_variants']
+__all__ = ['BF16_FOLDED', 'FP32_EAGER', 'PREPACKED', 'adopted', 'encoder_variants', 'measure_variants']

@@ -7,8 +7,9 @@ flags ``amx_bf16`` / ``avx512_bf16``), or a CUDA device that supports it; anywhe
 bf16 applies to the image encoder only, which holds nearly all the FLOPs (15.5 GFLOP per pair at paper size against
 about 0.25 GFLOP for the pose transformer over a window). :class:`Bf16ImageEncoder` is an inference copy of it:
 every BatchNorm folded into its convolution (eval mode: exact up to rounding), weights and activations in bfloat16,
-channels_last (NHWC) memory format, so that oneDNN runs every convolution on AMX / AVX512-BF16 without re-laying out
-the weights or the activations. Its latent is returned in float32. The inertial encoder (the IMU needs float32's
+channels_last (NHWC) memory format, and where oneDNN computes bf16 its weights prepacked once into oneDNN's blocked
+format, each convolution fused with its LeakyReLU (``vift_ros.inference.onednn``), so that every convolution runs on
+AMX / AVX512-BF16 without re-laying out the weights or the activations. Its latent is returned in float32. The inertial encoder (the IMU needs float32's
 mantissa: gravity is 9.81 m/s^2 against changes of mm/s^2) and the pose transformer stay float32, and poses are
 float64 as with fp32. What was measured to pick this form (autocast, unfolded BatchNorm, torch.compile, ...):
 ``vift_bench`` (``vift_ros.bench.variants``) and the README.
@@ -25,6 +26,8 @@ from pathlib import Path
 
 import torch
 from torch import nn
+
+from vift_ros.inference.onednn import PrepackedEncoder, prepack_supported
 
 PRECISIONS = ('fp32', 'bf16', 'auto')
 BF16_CPU_FLAGS = ('amx_bf16', 'avx512_bf16')  # native bf16 dot products (AMX tiles, AVX512 VDPBF16PS)
@@ -146,7 +149,9 @@ def fold_conv_bn(block: nn.Sequential) -> nn.Sequential:
 
 class FoldedImageEncoder(nn.Module):
     """An inference copy of VIFT's image encoder (``ImageEncoder`` / ``FeatureNet``): BatchNorm folded, in ``dtype``,
-    optionally channels_last. ``forward(pair (B, 6, H, W))`` -> visual latent (B, visual_dim) in float32."""
+    optionally channels_last. ``forward(pair (B, 6, H, W))`` -> visual latent (B, visual_dim) in float32. After
+    :meth:`prepack` (on the device it stays on) it runs on prepacked oneDNN primitives
+    (``vift_ros.inference.onednn``)."""
 
     def __init__(self, encoder: nn.Module, dtype: torch.dtype = torch.bfloat16, channels_last: bool = True) -> None:
         super().__init__()
@@ -157,15 +162,28 @@ class FoldedImageEncoder(nn.Module):
         self.convs = nn.Sequential(*(fold_conv_bn(getattr(encoder, name)) for name, *_ in IMAGE_LAYERS))
         self.head = copy.deepcopy(encoder.visual_head)
         self.to(dtype).to(memory_format=self.memory_format).eval()
+        self.prepacked: PrepackedEncoder | None = None
+
+    def prepack(self, height: int, width: int) -> 'FoldedImageEncoder':
+        """Run on prepacked oneDNN primitives for (1, 6, ``height``, ``width``) pairs where
+        :func:`prepack_supported` (else as before); returns self."""
+        device = self.head.weight.device
+        if self.memory_format == torch.channels_last and prepack_supported(self.dtype, device):
+            self.prepacked = PrepackedEncoder(self.convs, self.head, height, width)
+        return self
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:
         pair = pair.to(self.dtype, memory_format=self.memory_format)
+        if self.prepacked is not None:
+            return self.prepacked(pair).float()
         return self.head(self.convs(pair).flatten(1)).float()
 
 
-def bf16_image_encoder(model: nn.Module, device: torch.device) -> FoldedImageEncoder:
-    """The bf16 image encoder of a visual VIFT model (its ``feature_net``), on ``device``."""
-    return FoldedImageEncoder(model.feature_net, torch.bfloat16, channels_last=True).to(device)
+def bf16_image_encoder(model: nn.Module, device: torch.device, prepack: bool = True) -> FoldedImageEncoder:
+    """The bf16 image encoder of a visual VIFT model (its ``feature_net``) on ``device``, on prepacked oneDNN
+    primitives where they run (``prepack``)."""
+    encoder = FoldedImageEncoder(model.feature_net, torch.bfloat16, channels_last=True).to(device)
+    return encoder.prepack(model.config.img_h, model.config.img_w) if prepack else encoder
 
 
 __all__ = ['BF16_CPU_FLAGS', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder', 'Precision',

@@ -6,12 +6,12 @@ offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
 - ``--rate R`` (default 1): the recorded relative timing scaled by R.
 - ``--lockstep``: as fast as the node can go, deterministically. For each frame message (``--lockstep-topic``,
   default the bag's Image topic, else its CompressedImage topic, else its Odometry topic) every message stamped up
-  to the frame is published first,
-  then the frame, then the replay waits until ``--odom-topic`` carries an Odometry with the frame's header stamp
-  (bounded by ``--lockstep-timeout``). The first frame produces no odometry and is not waited for. An inertial-only
-  node steps on the IMU, so the same rule holds: IMU up to each frame stamp, then wait for that stamp on /odom.
-  ``--lockstep-depth N`` keeps up to N frames in flight (the replay waits only when N are unanswered): with 2 the
-  node receives the next frame and its IMU while it infers the current one, as it would from a camera.
+  to the frame is published first, then the frame. The messages up to the next frame follow at once (a live IMU
+  leads the camera, and the node takes them while it infers), and the next frame waits until ``--odom-topic`` has
+  carried an Odometry with this frame's header stamp (bounded by ``--lockstep-timeout``). The first frame produces
+  no odometry and is not waited for. An inertial-only node steps on the IMU, so the same rule holds.
+  ``--lockstep-depth N`` keeps up to N frames in flight (a frame waits only while N are unanswered): with 2 the
+  node receives the next frame while it infers the current one, as it would from a camera.
 
 Any message type installed for rclpy is played (e.g. ``sensor_msgs/CompressedImage``). Before the first message it
 waits (bounded by ``--wait-for-subscribers``) until the topics in ``--wait-topics`` (default: the Image,
@@ -36,7 +36,7 @@ import numpy as np
 import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.duration import Duration
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import Executor, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
@@ -144,34 +144,34 @@ def qos_from_bag(offered: list[Qos], msgtype: str) -> QoSProfile:
 
 
 class _OdomWaiter:
-    """Records the receipt time of every Odometry stamp on a topic; lets the replay wait for one stamp."""
+    """Records the receipt time of every Odometry stamp on a topic. :meth:`wait` spins ``executor`` in the calling
+    thread until one stamp has come: the odometry is taken where it is waited for, with no hand-over to another
+    thread (which would wait for the GIL) on the latency path."""
 
-    def __init__(self, node: Node, topic: str) -> None:
-        self._cond = threading.Condition()
+    def __init__(self, node: Node, topic: str, executor: Executor) -> None:
+        self._executor = executor
         self._seen: dict[int, float] = {}
         self.subscription = node.create_subscription(Odometry, topic, self._on_odom, QoSProfile(depth=100))
 
     def _on_odom(self, msg: Odometry) -> None:
-        with self._cond:
-            self._seen[stamp_to_ns(msg.header.stamp)] = time.monotonic()
-            self._cond.notify_all()
+        self._seen[stamp_to_ns(msg.header.stamp)] = time.monotonic()
 
     def wait(self, stamp_ns: int, timeout_s: float) -> float | None:
         """Receipt time (monotonic) of the odometry with ``stamp_ns``, or None after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while stamp_ns not in self._seen:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
-            return self._seen.pop(stamp_ns)
+        while stamp_ns not in self._seen:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._executor.spin_once(timeout_sec=left)
+        return self._seen.pop(stamp_ns)
 
 
 class BagReplayer:
-    """Publishes a bag on ``node``; :meth:`run` plays it once and returns a :class:`ReplaySummary`."""
+    """Publishes a bag on ``node``; :meth:`run` plays it once and returns a :class:`ReplaySummary`. In lockstep the
+    replay spins ``executor`` (which holds ``node``) itself while it waits for odometry: nothing else may spin it."""
 
-    def __init__(self, node: Node, options: ReplayOptions) -> None:
+    def __init__(self, node: Node, options: ReplayOptions, executor: Executor | None = None) -> None:
         self.node = node
         self.options = options
         if options.rate <= 0:
@@ -209,7 +209,11 @@ class BagReplayer:
         self.clock_pub = None
         if options.clock:
             self.clock_pub = node.create_publisher(Clock, '/clock', 10)
-        self.odom = _OdomWaiter(node, options.odom_topic) if options.lockstep else None
+        self.odom = None
+        if options.lockstep:
+            if executor is None:
+                raise ReplayError('lockstep needs the executor of the replay node to spin while it waits')
+            self.odom = _OdomWaiter(node, options.odom_topic, executor)
 
     def _frame_topic(self) -> str:
         if self.options.lockstep_topic:
@@ -310,15 +314,15 @@ class BagReplayer:
             self._await_odometry(*in_flight.popleft())
 
     def _publish_frame(self, frame: BagMessage, in_flight: deque[tuple[int, float]]) -> None:
-        """Publish ``frame``; then wait for odometry until fewer than ``lockstep_depth`` frames are unanswered
-        (the first frame produces none)."""
+        """Wait for odometry until fewer than ``lockstep_depth`` frames are unanswered, then publish ``frame`` (the
+        first frame produces none)."""
+        while len(in_flight) >= self.options.lockstep_depth:
+            self._await_odometry(*in_flight.popleft())
         stamp = header_stamp_ns(frame.rawdata)
         self._publish(frame)
         self.summary.frames += 1
         if self.summary.frames > 1:
             in_flight.append((stamp, time.monotonic()))
-        while len(in_flight) >= self.options.lockstep_depth:
-            self._await_odometry(*in_flight.popleft())
 
     def _await_odometry(self, stamp: int, published: float) -> None:
         answered = self.odom.wait(stamp, self.options.lockstep_timeout)
@@ -389,8 +393,9 @@ def main(argv: list[str] | None = None) -> int:
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     try:
-        replayer = BagReplayer(node, options)
-        spinner.start()
+        replayer = BagReplayer(node, options, executor)
+        if not options.lockstep:  # lockstep spins the executor itself while it waits for odometry
+            spinner.start()
         summary = replayer.run()
     except ReplayError as err:
         print(f'vift_replay: error: {err}', file=sys.stderr)
