@@ -115,6 +115,34 @@ def test_best_effort_images_give_one_odometry_per_frame(ros, visual_ckpt, stream
     np.testing.assert_allclose(got, expected, atol=1e-6)
 
 
+def test_a_burst_of_queued_imu_messages_is_taken_in_one_callback(ros) -> None:
+    """take_queued: the callback of the first message takes the rest already queued, in order, each once."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from vift_ros.ros.node import take_queued
+
+    listener = Node('burst_listener', context=ros.context)  # spun only below, by hand
+    batches: list[list[int]] = []
+
+    def on_imu(msg: Imu) -> None:
+        batches.append([stamp_to_ns(m.header.stamp) for m in (msg, *take_queued(subscription, 100))])
+    subscription = listener.create_subscription(Imu, '/burst/imu', on_imu, QoSProfile(depth=100))
+    publisher = ros.node.create_publisher(Imu, '/burst/imu', QoSProfile(depth=100))
+    ros.wait_matched(publisher)
+    for k in range(20):
+        publisher.publish(numpy_to_imu(T0_NS + k, np.zeros(3), np.zeros(3)))
+    assert publisher.wait_for_all_acked()  # reliable: all 20 are in the listener's queue
+    executor = SingleThreadedExecutor(context=ros.context)
+    executor.add_node(listener)
+    executor.spin_once(timeout_sec=DEADLINE_S)
+    assert batches == [[T0_NS + k for k in range(20)]]
+    executor.spin_once(timeout_sec=0.2)  # nothing is left to take: the executor's own take finds none
+    assert len(batches) == 1
+    executor.shutdown()
+    listener.destroy_node()
+
+
 def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) -> None:
     yaw90 = [0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]  # IMU mounted turned 90 deg left: x_imu = y_body
     node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, imu_orientation=yaw90)

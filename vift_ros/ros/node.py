@@ -47,6 +47,20 @@ NODE_NAME = 'vift_node'
 LOG_THROTTLE_S = 5.0  # scheduler warnings: at most one per reason in this time
 
 
+def take_queued(subscription, limit: int) -> list:
+    """The messages already queued on ``subscription`` (at most ``limit``), taken now. rclpy's executor takes one
+    message per subscription per wake-up, a pass of about 0.3 ms of Python through every entity of the node; a
+    burst of IMU samples (the ten of a frame interval) is taken in one callback instead of ten passes."""
+    taken = []
+    with subscription.handle:
+        while len(taken) < limit:
+            message_info = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+            if message_info is None:
+                break
+            taken.append(message_info[0])
+    return taken
+
+
 class VIFTNode(Node):
     """The odometry node. Construct after ``rclpy.init``; raises :class:`NodeSetupError` when it cannot start."""
 
@@ -131,7 +145,7 @@ class VIFTNode(Node):
 
     def _subscribe(self) -> None:
         cfg = self.config
-        self.create_subscription(
+        self._imu_sub = self.create_subscription(
             Imu, cfg.imu_topic, self._on_imu, qos_profile(cfg.imu_qos, cfg.imu_queue_depth),
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=qos_warning(self, cfg.imu_topic, 'imu_qos')))
         if self.inertial:
@@ -150,10 +164,12 @@ class VIFTNode(Node):
 
     # ------------------------------------------------------------------------------------------- callbacks
     def _on_imu(self, msg: Imu) -> None:
-        stamp, acc, gyro = imu_to_numpy(msg)
+        samples = [imu_to_numpy(m) for m in (msg, *take_queued(self._imu_sub, self.config.imu_queue_depth))]
         with self._cond:
-            self._diagnostics.received('imu', time.monotonic())
-            self._log(self._scheduler.add_imu(stamp, self._r_body_imu @ acc, self._r_body_imu @ gyro))
+            now = time.monotonic()
+            for stamp, acc, gyro in samples:
+                self._diagnostics.received('imu', now)
+                self._log(self._scheduler.add_imu(stamp, self._r_body_imu @ acc, self._r_body_imu @ gyro))
             self._cond.notify_all()
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
