@@ -164,7 +164,10 @@ class VIFTNode(Node):
 
     # ------------------------------------------------------------------------------------------- callbacks
     def _on_imu(self, msg: Imu) -> None:
-        samples = [imu_to_numpy(m) for m in (msg, *take_queued(self._imu_sub, self.config.imu_queue_depth))]
+        # An inertial-only model steps on the IMU: one sample per callback, so the worker takes each step it
+        # completes before the next (a burst would overflow the frame queue). Otherwise take the whole burst.
+        queued = () if self.inertial else take_queued(self._imu_sub, self.config.imu_queue_depth)
+        samples = [imu_to_numpy(m) for m in (msg, *queued)]
         with self._cond:
             now = time.monotonic()
             for stamp, acc, gyro in samples:
