@@ -30,6 +30,25 @@ def test_flops_per_frame_counts_the_encoder_and_one_pose_pass() -> None:
     assert engines.config_flops(VIFTConfig.lite())['encoder_flops'] < encoder_flops(paper) / 100
 
 
+def test_the_encoder_forms_tried_mark_the_engines_own_and_stay_close_to_fp32() -> None:
+    import torch
+
+    from vift_ros.bench.variants import FP32_EAGER, PREPACKED, adopted, measure_variants
+    from vift_ros.inference.onednn import prepack_supported
+    from vift_ros.model import VIFT
+
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite()).eval()
+    results = measure_variants(model, torch.rand(1, 6, 64, 208) - 0.5, rounds=1)
+    assert not [name for name, r in results.items() if 'error' in r]
+    assert {name for name, r in results.items() if r['adopted']} == set(adopted().values())
+    assert results[FP32_EAGER]['max_rel_diff'] == 0 and results[FP32_EAGER]['speedup'] == 1
+    packed = [name for name in results if name.endswith(PREPACKED)]
+    assert len(packed) == (1 + prepack_supported(torch.bfloat16, torch.device('cpu')))  # fp32 runs everywhere
+    for name, r in results.items():
+        assert r['max_rel_diff'] < (1e-5 if name.startswith('fp32') else 2e-2), name
+
+
 def test_missing_packaged_model_is_skipped_with_a_message(monkeypatch, tmp_path) -> None:
     import vift_ros.model
 
