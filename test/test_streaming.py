@@ -16,16 +16,13 @@ from vift_ros.model import VIFT, VIFTConfig, load_model
 
 
 class EncodeCounter:
-    """Wraps ``model.encode`` and records the batch size of every call."""
+    """Records the batch size of every encoder pass: every call of the inertial encoder, which ``model.encode`` and
+    the engine's own image encoder forms (``vift_ros.inference.precision``) both run once per pass."""
 
     def __init__(self, model: VIFT) -> None:
         self.batches: list[int] = []
-        self._encode = model.encode
-        model.encode = self  # instance attribute shadows the method
-
-    def __call__(self, pair: torch.Tensor | None, imu: torch.Tensor) -> torch.Tensor:
-        self.batches.append(imu.shape[0])
-        return self._encode(pair, imu)
+        model.feature_net.inertial_encoder.register_forward_hook(
+            lambda module, inputs, output: self.batches.append(inputs[0].shape[0]))
 
 
 @pytest.fixture(autouse=True)

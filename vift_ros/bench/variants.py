@@ -3,10 +3,10 @@ encoder (random weights; the visual latent only) in each form, timed round-robin
 round, so that a load change on a shared machine hits every variant alike), with the largest difference of its
 latent from the fp32 one relative to the latent's largest magnitude.
 
-The engine uses ``fp32 eager`` for fp32 (the model as it is) and ``bf16 weights, BN folded, channels_last, oneDNN
-prepacked`` for bf16 (``vift_ros.inference.precision``; without the prepacked primitives, where oneDNN does not compute
-bf16, the same unpacked); the prepacked forms are measured where they run, ``torch.compile`` (inductor, with freezing)
-where asked, with its compile time.
+The engine uses ``fp32 BN folded, channels_last, oneDNN prepacked`` for fp32 (where oneDNN runs: a CPU; else the model
+as it is) and ``bf16 weights, BN folded, channels_last, oneDNN prepacked`` for bf16 (where oneDNN computes bf16; else
+the same unpacked; ``vift_ros.inference.precision``); the prepacked forms are measured where they run,
+``torch.compile`` (inductor, with freezing) where asked, with its compile time.
 """
 from __future__ import annotations
 
@@ -25,10 +25,13 @@ BF16_FOLDED = 'bf16 weights, BN folded, channels_last'
 PREPACKED = ', oneDNN prepacked'
 
 
+FP32_FOLDED = 'fp32 BN folded, channels_last'
+
+
 def adopted(device: torch.device = torch.device('cpu')) -> dict[str, str]:
-    """``{precision: the form the engine runs here}``."""
-    packed = prepack_supported(torch.bfloat16, device)
-    return {'fp32': FP32_EAGER, 'bf16': BF16_FOLDED + (PREPACKED if packed else '')}
+    """``{precision: the form the engine runs here}`` (``vift_ros.inference.precision.engine_image_encoder``)."""
+    fp32 = FP32_FOLDED + PREPACKED if prepack_supported(torch.float32, device) else FP32_EAGER
+    return {'fp32': fp32, 'bf16': BF16_FOLDED + (PREPACKED if prepack_supported(torch.bfloat16, device) else '')}
 
 
 def _visual(module: torch.nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -44,10 +47,10 @@ def encoder_variants(model: torch.nn.Module, compile_models: bool = False,
     variants = {
         FP32_EAGER: (_visual(encoder), torch.float32, False),
         'fp32 channels_last': (_visual(channels_last), torch.float32, True),
-        'fp32 BN folded, channels_last': (FoldedImageEncoder(encoder, torch.float32, True), torch.float32, True),
+        FP32_FOLDED: (FoldedImageEncoder(encoder, torch.float32, True), torch.float32, True),
     }
     if prepack_supported(torch.float32, device):
-        variants['fp32 BN folded, channels_last' + PREPACKED] = (
+        variants[FP32_FOLDED + PREPACKED] = (
             FoldedImageEncoder(encoder, torch.float32, True).prepack(height, width), torch.float32, True)
     if bf16:
         def autocast(pair: torch.Tensor, module=channels_last) -> torch.Tensor:
@@ -114,4 +117,4 @@ def measure_variants(model: torch.nn.Module, pair: torch.Tensor, rounds: int = 1
     return results
 
 
-__all__ = ['BF16_FOLDED', 'FP32_EAGER', 'PREPACKED', 'adopted', 'encoder_variants', 'measure_variants']
+__all__ = ['BF16_FOLDED', 'FP32_EAGER', 'FP32_FOLDED', 'PREPACKED', 'adopted', 'encoder_variants', 'measure_variants']

@@ -5,14 +5,15 @@ flags ``amx_bf16`` / ``avx512_bf16``), or a CUDA device that supports it; anywhe
 :attr:`Precision.reason` says why (an AVX2-only CPU would emulate bf16 and run slower than fp32).
 
 bf16 applies to the image encoder only, which holds nearly all the FLOPs (15.5 GFLOP per pair at paper size against
-about 0.25 GFLOP for the pose transformer over a window). :class:`Bf16ImageEncoder` is an inference copy of it:
-every BatchNorm folded into its convolution (eval mode: exact up to rounding), weights and activations in bfloat16,
-channels_last (NHWC) memory format, and where oneDNN computes bf16 its weights prepacked once into oneDNN's blocked
-format, each convolution fused with its LeakyReLU (``vift_ros.inference.onednn``), so that every convolution runs on
-AMX / AVX512-BF16 without re-laying out the weights or the activations. Its latent is returned in float32. The inertial encoder (the IMU needs float32's
-mantissa: gravity is 9.81 m/s^2 against changes of mm/s^2) and the pose transformer stay float32, and poses are
-float64 as with fp32. What was measured to pick this form (autocast, unfolded BatchNorm, torch.compile, ...):
-``vift_bench`` (``vift_ros.bench.variants``) and the README.
+about 0.25 GFLOP for the pose transformer over a window). :class:`FoldedImageEncoder` is an inference copy of it:
+every BatchNorm folded into its convolution (eval mode: exact up to rounding), channels_last (NHWC) memory format,
+and where oneDNN runs them its weights prepacked once into oneDNN's blocked format, each convolution fused with its
+LeakyReLU (``vift_ros.inference.onednn``), so that no call re-lays out the weights or the activations. In bf16
+(weights and activations) every convolution runs on AMX / AVX512-BF16; the engine's fp32 uses the same form in fp32
+where oneDNN prepacks (the model's own modules elsewhere). Its latent is returned in float32. The inertial encoder
+(the IMU needs float32's mantissa: gravity is 9.81 m/s^2 against changes of mm/s^2) and the pose transformer stay
+float32, and poses are float64. What was measured to pick these forms (autocast, unfolded BatchNorm, torch.compile,
+...): ``vift_bench`` (``vift_ros.bench.variants``) and the README.
 
 The inertial filter (``InertialFilter``, the packaged default) is not a network: it always runs in float64, and
 ``make_engine`` says so when bf16 is asked for it.
@@ -179,6 +180,18 @@ class FoldedImageEncoder(nn.Module):
         return self.head(self.convs(pair).flatten(1)).float()
 
 
+def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device) -> FoldedImageEncoder | None:
+    """The image encoder the engine runs for ``precision``: bf16 :func:`bf16_image_encoder`; fp32 the BatchNorm-folded
+    fp32 copy on prepacked oneDNN primitives where they run (the same within 1e-7, and faster: ``vift_bench``'s
+    encoder forms), else ``None``: the model's own modules."""
+    if precision.name == 'bf16':
+        return bf16_image_encoder(model, device)
+    if not prepack_supported(torch.float32, device):
+        return None
+    encoder = FoldedImageEncoder(model.feature_net, torch.float32, channels_last=True).to(device)
+    return encoder.prepack(model.config.img_h, model.config.img_w)
+
+
 def bf16_image_encoder(model: nn.Module, device: torch.device, prepack: bool = True) -> FoldedImageEncoder:
     """The bf16 image encoder of a visual VIFT model (its ``feature_net``) on ``device``, on prepacked oneDNN
     primitives where they run (``prepack``)."""
@@ -187,4 +200,5 @@ def bf16_image_encoder(model: nn.Module, device: torch.device, prepack: bool = T
 
 
 __all__ = ['BF16_CPU_FLAGS', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder', 'Precision',
-           'bf16_image_encoder', 'check_precision', 'cpu_info', 'fold_conv_bn', 'resolve_precision']
+           'bf16_image_encoder', 'check_precision', 'cpu_info', 'engine_image_encoder', 'fold_conv_bn',
+           'resolve_precision']

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from vift_ros.geometry import pose6_to_matrix
-from vift_ros.inference.precision import Precision, bf16_image_encoder, resolve_precision
+from vift_ros.inference.precision import Precision, engine_image_encoder, resolve_precision
 from vift_ros.inference.preprocess import infer_encoding, resize_image
 
 
@@ -119,8 +119,8 @@ class StreamingVIO:
 
     ``window`` is the number of latents (default ``model.config.window``: 11 for our checkpoints, 10 for official
     VIFT ones). The model is moved to ``device`` (``'cpu'``, ``'cuda'``, ``'auto'``) and put in eval mode.
-    ``precision`` ``'fp32'`` (the model as it is), ``'bf16'`` (the image encoder in bfloat16, see
-    ``vift_ros.inference.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
+    ``precision`` ``'fp32'`` (the model in float32; its image encoder BatchNorm-folded on prepacked oneDNN
+    primitives where they run), ``'bf16'`` (that image encoder in bfloat16; both in ``vift_ros.inference.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
     resolved one and why. Poses are float64 either way.
 
     Per frame nothing large is allocated: the frame pair is written into one preallocated encoder input (the new
@@ -145,11 +145,13 @@ class StreamingVIO:
         self._image_encoder = None
         if self.visual:
             height, width = self.image_size
-            if self.precision.name == 'bf16':
-                self._image_encoder = bf16_image_encoder(model, self.device)
-                self._pair = torch.empty(1, 6, height, width, dtype=torch.bfloat16, device=self.device,
+            self._image_encoder = engine_image_encoder(model, self.precision, self.device)
+            if self._image_encoder is not None:  # channels_last in the encoder's dtype
+                dtype = self._image_encoder.dtype
+                self._pair = torch.empty(1, 6, height, width, dtype=dtype, device=self.device,
                                          memory_format=torch.channels_last).zero_()
-                self._scratch = torch.zeros(3, height, width, dtype=torch.float32, device=self.device)
+                self._scratch = (None if dtype == torch.float32
+                                 else torch.zeros(3, height, width, dtype=torch.float32, device=self.device))
             else:  # the model's own modules, on exactly the input encode_sequence builds
                 self._pair = torch.zeros(1, 6, height, width, dtype=torch.float32, device=self.device)
                 self._scratch = None
