@@ -128,44 +128,6 @@ def test_lockstep_depth_keeps_that_many_frames_in_flight(ros, bag06_short, tmp_p
     assert 'must be at least 1' in _run('vift_replay', str(bag06_short), '--lockstep', '--lockstep-depth', '0').stderr
 
 
-def test_lockstep_publishes_the_imu_up_to_the_next_frame_before_it_waits(ros, bag06_short, tmp_path) -> None:
-    """A responder that answers each frame only once it holds IMU up to the next frame's stamp: every frame is
-    answered, since the replay publishes the IMU that leads the next frame before it waits for this one's odometry
-    (as a live IMU streams while the node infers); the last frame is answered at once."""
-    infos = topic_infos(bag06_short)
-    image_topic = next(t for t, info in infos.items() if info.msgtype == 'sensor_msgs/msg/Image')
-    imu_topic = next(t for t, info in infos.items() if info.msgtype == 'sensor_msgs/msg/Imu')
-    frame_stamps = [int(s) for s in read_bag(bag06_short, load_images=False).image_stamps]
-    publisher = ros.node.create_publisher(Odometry, '/odom', 100)
-    seen: dict[str, list[int]] = {'image': [], 'imu': []}
-    answered: set[int] = set()
-
-    def answer() -> None:
-        latest_imu = max(seen['imu'], default=-1)
-        for k, stamp in enumerate(frame_stamps[1:], start=1):
-            due = k + 1 == len(frame_stamps) or latest_imu >= frame_stamps[k + 1]
-            if stamp in seen['image'] and stamp not in answered and due:
-                answered.add(stamp)
-                publisher.publish(odometry_message(stamp, 'odom', 'base_link', np.eye(4), np.zeros(6), np.eye(6),
-                                                   np.eye(6)))
-
-    def on(kind: str):
-        def callback(msg) -> None:
-            seen[kind].append(stamp_to_ns(msg.header.stamp))
-            answer()
-        return callback
-    ros.node.create_subscription(Image, image_topic, on('image'), 100)
-    ros.node.create_subscription(Imu, imu_topic, on('imu'), 1000)
-    out = tmp_path / 'ahead.json'
-    done = _run('vift_replay', str(bag06_short), '--lockstep', '--lockstep-timeout', '10', '--quiet',
-                '--wait-topics', image_topic, imu_topic, '--wait-for-subscribers', str(DEADLINE_S),
-                '--summary-json', str(out), timeout=300)
-    summary = json.loads(out.read_text())
-    assert done.returncode == 0, done.stdout + done.stderr
-    frames = len(frame_stamps)
-    assert (summary['frames'], summary['frames_answered'], summary['lockstep_timeouts']) == (frames, frames - 1, 0)
-
-
 def test_rate_replay_with_clock_drives_a_sim_time_inertial_node(ros, bag06_short, inertial_ckpt) -> None:
     ros.start_vift(model_path=inertial_ckpt, device='cpu', use_sim_time=True, diagnostics_period=0.1)
     odom = ros.subscribe(Odometry, '/odom')

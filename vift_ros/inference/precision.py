@@ -167,10 +167,12 @@ class FoldedImageEncoder(nn.Module):
 
     def prepack(self, height: int, width: int) -> 'FoldedImageEncoder':
         """Run on prepacked oneDNN primitives for (1, 6, ``height``, ``width``) pairs where
-        :func:`prepack_supported` (else as before); returns self."""
+        :func:`prepack_supported` (else as before); returns self. The modules' own weights are then released
+        (the packed copies replace them), so the module can no longer be moved or saved."""
         device = self.head.weight.device
         if self.memory_format == torch.channels_last and prepack_supported(self.dtype, device):
             self.prepacked = PrepackedEncoder(self.convs, self.head, height, width)
+            self.convs = self.head = None
         return self
 
     def forward(self, pair: torch.Tensor) -> torch.Tensor:

@@ -6,12 +6,14 @@ offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
 - ``--rate R`` (default 1): the recorded relative timing scaled by R.
 - ``--lockstep``: as fast as the node can go, deterministically. For each frame message (``--lockstep-topic``,
   default the bag's Image topic, else its CompressedImage topic, else its Odometry topic) every message stamped up
-  to the frame is published first, then the frame. The messages up to the next frame follow at once (a live IMU
-  leads the camera, and the node takes them while it infers), and the next frame waits until ``--odom-topic`` has
-  carried an Odometry with this frame's header stamp (bounded by ``--lockstep-timeout``). The first frame produces
-  no odometry and is not waited for. An inertial-only node steps on the IMU, so the same rule holds.
-  ``--lockstep-depth N`` keeps up to N frames in flight (a frame waits only while N are unanswered): with 2 the
-  node receives the next frame while it infers the current one, as it would from a camera.
+  to the frame is published first,
+  then the frame, then the replay waits until ``--odom-topic`` carries an Odometry with the frame's header stamp
+  (bounded by ``--lockstep-timeout``). The first frame produces no odometry and is not waited for. An inertial-only
+  node steps on the IMU, so the same rule holds: IMU up to each frame stamp, then wait for that stamp on /odom.
+  ``--lockstep-depth N`` keeps up to N frames in flight (the replay waits only when N are unanswered): with 2 the
+  node receives the next frame and its IMU while it infers the current one, as it would from a camera. (The IMU of
+  the next interval is not published ahead of the wait: a node would take IMU that runs a whole interval past the
+  image it waits for as a camera drop-out, and bridge it.)
 
 Any message type installed for rclpy is played (e.g. ``sensor_msgs/CompressedImage``). Before the first message it
 waits (bounded by ``--wait-for-subscribers``) until the topics in ``--wait-topics`` (default: the Image,
@@ -314,15 +316,15 @@ class BagReplayer:
             self._await_odometry(*in_flight.popleft())
 
     def _publish_frame(self, frame: BagMessage, in_flight: deque[tuple[int, float]]) -> None:
-        """Wait for odometry until fewer than ``lockstep_depth`` frames are unanswered, then publish ``frame`` (the
-        first frame produces none)."""
-        while len(in_flight) >= self.options.lockstep_depth:
-            self._await_odometry(*in_flight.popleft())
+        """Publish ``frame``; then wait for odometry until fewer than ``lockstep_depth`` frames are unanswered
+        (the first frame produces none)."""
         stamp = header_stamp_ns(frame.rawdata)
         self._publish(frame)
         self.summary.frames += 1
         if self.summary.frames > 1:
             in_flight.append((stamp, time.monotonic()))
+        while len(in_flight) >= self.options.lockstep_depth:
+            self._await_odometry(*in_flight.popleft())
 
     def _await_odometry(self, stamp: int, published: float) -> None:
         answered = self.odom.wait(stamp, self.options.lockstep_timeout)
