@@ -21,11 +21,9 @@ from vift_ros.inference.onednn import prepack_supported
 from vift_ros.inference.precision import FoldedImageEncoder
 
 FP32_EAGER = 'fp32 eager (the model as it is)'
+FP32_FOLDED = 'fp32 BN folded, channels_last'
 BF16_FOLDED = 'bf16 weights, BN folded, channels_last'
 PREPACKED = ', oneDNN prepacked'
-
-
-FP32_FOLDED = 'fp32 BN folded, channels_last'
 
 
 def adopted(device: torch.device = torch.device('cpu')) -> dict[str, str]:

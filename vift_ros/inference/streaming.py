@@ -120,7 +120,8 @@ class StreamingVIO:
     ``window`` is the number of latents (default ``model.config.window``: 11 for our checkpoints, 10 for official
     VIFT ones). The model is moved to ``device`` (``'cpu'``, ``'cuda'``, ``'auto'``) and put in eval mode.
     ``precision`` ``'fp32'`` (the model in float32; its image encoder BatchNorm-folded on prepacked oneDNN
-    primitives where they run), ``'bf16'`` (that image encoder in bfloat16; both in ``vift_ros.inference.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
+    primitives where they run), ``'bf16'`` (that image encoder in bfloat16; both in
+    ``vift_ros.inference.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
     resolved one and why. Poses are float64 either way.
 
     Per frame nothing large is allocated: the frame pair is written into one preallocated encoder input (the new
