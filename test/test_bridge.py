@@ -40,15 +40,16 @@ def stream(gray51_root):
     return kitti_stream(gray51_root, 51)
 
 
-def expected_bridges(frame_ns: np.ndarray) -> tuple[list[int], int, int]:
-    """The scheduler's bridge stamps over the drop-out (the rule of its docstring), how many come while the IMU is at
-    the frame before the returning one, and the frame that resumes (it may be dropped as bridged over)."""
+def expected_bridges(frame_ns: np.ndarray, lead_ns: int) -> tuple[list[int], int, int]:
+    """The scheduler's bridge stamps over the drop-out (the rule of its docstring, with ``lead_ns`` the most the IMU
+    led an arriving image), how many come while the IMU is at the frame before the returning one, and the frame that
+    resumes (it may be dropped as bridged over)."""
     nominal = round(float(np.median(np.diff(frame_ns[:LAST_BEFORE + 1]))))
     stamps, last = [], int(frame_ns[LAST_BEFORE])
-    while last + nominal + round(0.5 * nominal) < frame_ns[FIRST_AFTER]:  # due before the returning image
+    while last + nominal + round(0.5 * nominal) + lead_ns < frame_ns[FIRST_AFTER]:  # due before the returning image
         last += nominal
         stamps.append(last)
-    in_gap = sum(stamp + round(0.5 * nominal) <= frame_ns[FIRST_AFTER - 1] for stamp in stamps)
+    in_gap = sum(stamp + round(0.5 * nominal) + lead_ns <= frame_ns[FIRST_AFTER - 1] for stamp in stamps)
     resume = FIRST_AFTER if frame_ns[FIRST_AFTER] > last + nominal // 2 else FIRST_AFTER + 1
     return stamps, in_gap, resume
 
@@ -75,8 +76,13 @@ def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, 
         sensors.frame(stream, k)
         if k:
             odom.wait_for(k, what='odometry before the drop-out')
-    bridges, in_gap, resume = expected_bridges(stream.frame_ns)
-    assert 27 <= len(bridges) <= 30  # about 3 s of 10 Hz frames
+    # Frames 0 and 1 go out back to back: the node may take frame 1's IMU before image 0 (an IMU callback takes
+    # every sample queued), and then waits that much longer before it declares the camera out.
+    with node._cond:
+        lead_ns = node._scheduler.imu_lead_ns
+    assert lead_ns <= stream.frame_ns[1] - stream.frame_ns[0]
+    bridges, in_gap, resume = expected_bridges(stream.frame_ns, lead_ns)
+    assert 26 <= len(bridges) <= 30  # about 3 s of 10 Hz frames
     for k in range(LAST_BEFORE + 1, FIRST_AFTER):  # the camera is out, the IMU goes on
         idx = stream.imu_between(stream.frame_ns[k - 1], stream.frame_ns[k])
         sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])
@@ -91,12 +97,13 @@ def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, 
     # One odometry per frame: the real ones, a bridge step per expected frame, the resuming frame on, VIO after it.
     assert stamps == [*stream.frame_ns[1:LAST_BEFORE + 1].tolist(), *bridges, *stream.frame_ns[resume:].tolist()]
     poses = np.stack([odometry_to_matrix(m)[1] for m in msgs])
-    # No jump: every bridged step (and the step to the resuming frame) moves at most the car's speed over a frame.
+    # No jump: every bridged step (and the step to the resuming frame) moves at most the car's speed over its time.
     gt = read_poses(gray51_root / 'poses' / '06.txt')[:51]
     top_speed = np.max(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1) / np.diff(stream.frame_ns) * 1e9)
     bridged = slice(LAST_BEFORE - 1, LAST_BEFORE + len(bridges) + 1)
     steps = np.linalg.norm(np.diff(poses[bridged, :3, 3], axis=0), axis=1)
-    assert np.all(steps < top_speed * 0.11 + 0.5), (steps, top_speed)
+    seconds = np.diff(np.asarray(stamps[bridged], dtype=np.float64)) / 1e9
+    assert np.all(steps < top_speed * seconds * 1.1 + 0.5), (steps, seconds, top_speed)
     for m in msgs[bridged.start + 1:bridged.stop]:  # the filter's own covariance, not the VIFT priors
         cov = np.diag(np.asarray(m.pose.covariance).reshape(6, 6))
         assert np.all(np.isfinite(cov)) and np.all(cov > 0) and np.all(cov < 1e6)

@@ -177,6 +177,12 @@ class FrameScheduler:
         """Frames queued."""
         return len(self._pending)
 
+    @property
+    def imu_lead_ns(self) -> int:
+        """The most the IMU was ahead of an arriving image among the recent ones (0 before any): a camera drop-out
+        is declared this much later."""
+        return max(self._leads, default=0)
+
     # ------------------------------------------------------------------------------------------------ inputs
     def add_imu(self, stamp_ns: int, acc: np.ndarray, gyro: np.ndarray) -> list[Event]:
         """Buffer one IMU sample (vehicle frame, sensor stamp); for inertial-only models queue the steps it completes."""
@@ -307,7 +313,7 @@ class FrameScheduler:
                 or len(self._leads) < MIN_HISTORY):
             return None
         stamp_ns = anchor + nominal
-        due = stamp_ns + round((BRIDGE_RATIO - 1) * nominal) + max(self._leads)
+        due = stamp_ns + round((BRIDGE_RATIO - 1) * nominal) + self.imu_lead_ns
         if last_imu < due or (self._pending and self._pending[0].stamp_ns <= due):
             return None
         try:
