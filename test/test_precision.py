@@ -17,7 +17,7 @@ import torch
 from vift_ros.data import KittiSequence
 from vift_ros.inference import StreamingVIO, make_engine
 from vift_ros.inference.onednn import PrepackedEncoder, prepack_supported
-from vift_ros.inference.precision import (BF16_CPU_FLAGS, PRECISIONS, CpuInfo, FoldedImageEncoder, bf16_image_encoder,
+from vift_ros.inference.precision import (BF16_CPU_FLAGS, PRECISIONS, CpuInfo, FoldedImageEncoder,
                                           check_precision, cpu_info, resolve_precision)
 from vift_ros.model import VIFT, VIFTConfig, load_model
 
@@ -113,7 +113,7 @@ def test_the_bf16_engine_runs_prepacked_onednn_and_equals_the_unpacked_form() ->
     model = VIFT(VIFTConfig.lite()).eval()
     engine = StreamingVIO(model, precision='bf16')
     assert engine._image_encoder.prepacked is not None
-    unpacked = bf16_image_encoder(model, torch.device('cpu'), prepack=False)
+    unpacked = FoldedImageEncoder(model.feature_net, torch.bfloat16, channels_last=True)  # not prepacked
     assert unpacked.prepacked is None
     pair = torch.rand(1, 6, 64, 208) - 0.5
     with torch.inference_mode():

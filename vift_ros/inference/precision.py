@@ -183,24 +183,15 @@ class FoldedImageEncoder(nn.Module):
 
 
 def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device) -> FoldedImageEncoder | None:
-    """The image encoder the engine runs for ``precision``: bf16 :func:`bf16_image_encoder`; fp32 the BatchNorm-folded
-    fp32 copy on prepacked oneDNN primitives where they run (the same within 1e-7, and faster: ``vift_bench``'s
-    encoder forms), else ``None``: the model's own modules."""
-    if precision.name == 'bf16':
-        return bf16_image_encoder(model, device)
-    if not prepack_supported(torch.float32, device):
+    """The image encoder the engine runs for ``precision``: the BatchNorm-folded copy of the model's (its
+    ``feature_net``) in bf16, or in fp32 (the same within 1e-7, and faster: ``vift_bench``'s encoder forms), on
+    prepacked oneDNN primitives where they run; for fp32 where they do not, ``None``: the model's own modules."""
+    if precision.dtype == torch.float32 and not prepack_supported(torch.float32, device):
         return None
-    encoder = FoldedImageEncoder(model.feature_net, torch.float32, channels_last=True).to(device)
+    encoder = FoldedImageEncoder(model.feature_net, precision.dtype, channels_last=True).to(device)
     return encoder.prepack(model.config.img_h, model.config.img_w)
 
 
-def bf16_image_encoder(model: nn.Module, device: torch.device, prepack: bool = True) -> FoldedImageEncoder:
-    """The bf16 image encoder of a visual VIFT model (its ``feature_net``) on ``device``, on prepacked oneDNN
-    primitives where they run (``prepack``)."""
-    encoder = FoldedImageEncoder(model.feature_net, torch.bfloat16, channels_last=True).to(device)
-    return encoder.prepack(model.config.img_h, model.config.img_w) if prepack else encoder
-
-
 __all__ = ['BF16_CPU_FLAGS', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder', 'Precision',
-           'bf16_image_encoder', 'check_precision', 'cpu_info', 'engine_image_encoder', 'fold_conv_bn',
+           'check_precision', 'cpu_info', 'engine_image_encoder', 'fold_conv_bn',
            'resolve_precision']
