@@ -10,7 +10,7 @@ import pytest
 from vift_ros.geometry import chain_poses
 from vift_ros.inertial.alignment import gyro_gt_shift_profile
 from vift_ros.inertial.engine import R_CAM_IMU, Cues, InertialOdometry, run_inertial
-from vift_ros.inertial.ekf import EKFConfig, InertialEKF
+from vift_ros.inertial.ekf import EKFConfig, InertialEKF, orthonormalise, so3_exp
 
 G = 9.81
 KITTI = Path(__file__).resolve().parents[1] / 'data' / 'kitti'
@@ -48,6 +48,18 @@ def synthetic_drive(seconds=30.0, frame_dt=0.1, still=1.0, accel=1.0, accel_s=8.
     pos = np.concatenate([[[0.0, 0.0]], np.cumsum(0.5 * (vel[1:] + vel[:-1]) * np.diff(tt)[:, None], axis=0)])
     pick = np.arange(0, len(tt), 10 * sub)
     return imu, times, np.column_stack([pos[pick], np.zeros(len(pick))]), psi[pick]
+
+
+def test_orthonormalise_is_the_polar_factor_on_both_paths():
+    rng = np.random.default_rng(0)
+    rot = so3_exp(rng.normal(size=3)) @ so3_exp(rng.normal(size=3))
+    for noise in (1e-9, 1e-2):  # the Newton step (nearly orthonormal) and the SVD
+        bent = rot + noise * rng.normal(size=(3, 3))
+        u, _, vt = np.linalg.svd(bent)
+        fixed = orthonormalise(bent)
+        np.testing.assert_allclose(fixed, u @ vt, atol=1e-12)
+        np.testing.assert_allclose(fixed.T @ fixed, np.eye(3), atol=1e-14)
+        assert np.linalg.det(fixed) == pytest.approx(1.0)
 
 
 def test_levelling_from_gravity():

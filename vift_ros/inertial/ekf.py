@@ -25,6 +25,7 @@ Measurements:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -34,19 +35,25 @@ N_CLONE = 6
 N_AUG = N_STATE + N_CLONE
 TH, VE, PO, BG, BA, MI, LA, SC, CT, CP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15),
                                           slice(15, 18), slice(18, 21), slice(21, 22), slice(22, 25), slice(25, 28))
+_NOISE_DIAGONAL = np.r_[0:6, 9:15, 21] * (N_AUG + 1)  # flat indices of P's attitude, velocity, bias, scale
 
 
 def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+_I3 = np.eye(3)
+_I_AUG = np.eye(N_AUG)
+
+
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Rodrigues: rotation vector (3,) -> matrix (3, 3)."""
-    angle = float(np.sqrt(phi @ phi))
-    k = skew(phi)
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    angle = math.sqrt(x * x + y * y + z * z)
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     if angle < 1e-8:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + (np.sin(angle) / angle) * k + ((1.0 - np.cos(angle)) / angle ** 2) * (k @ k)
+        return _I3 + k + 0.5 * (k @ k)
+    return _I3 + (math.sin(angle) / angle) * k + ((1.0 - math.cos(angle)) / (angle * angle)) * (k @ k)
 
 
 def so3_log(rot: np.ndarray) -> np.ndarray:
@@ -64,6 +71,11 @@ def so3_log(rot: np.ndarray) -> np.ndarray:
 
 
 def orthonormalise(rot: np.ndarray) -> np.ndarray:
+    """The nearest rotation (polar factor) of ``rot``: one Newton step where it is orthonormal to 1e-6 (as after a
+    product of rotations; exact to rounding there), else the SVD."""
+    gram = rot.T @ rot
+    if np.abs(gram - _I3).max() < 1e-6:
+        return rot @ (1.5 * _I3 - 0.5 * gram)
     u, _, vt = np.linalg.svd(rot)
     return u @ vt
 
@@ -190,22 +202,20 @@ class InertialEKF:
         self.R = R1
         Rm = 0.5 * (R0 + R1)
         fw = 0.5 * (a0 + a1)
-        # F = I + A dt on the 15 navigation states (misalignment and clone are constant)
-        F = np.eye(N_AUG)
-        F[TH, BG] = -Rm * dt
-        F[VE, TH] = -skew(fw) * dt
-        F[VE, BA] = -Rm * dt
-        F[PO, VE] = np.eye(3) * dt
-        F[PO, TH] = -0.5 * skew(fw) * dt * dt
-        P = self.P
-        P = F @ P @ F.T
-        q = np.array([c.gyro_noise ** 2, c.accel_noise ** 2, c.gyro_bias_walk ** 2, c.accel_bias_walk ** 2]) * dt
-        idx = np.arange(3)
-        P[idx, idx] += q[0]  # world-side attitude noise: R n R^T with isotropic n = isotropic
-        P[idx + 3, idx + 3] += q[1]
-        P[idx + 9, idx + 9] += q[2]
-        P[idx + 12, idx + 12] += q[3]
-        P[SC, SC] += c.visual_scale_walk ** 2 * dt
+        # F = I + G, G = A dt: nonzero only in the rows of attitude, velocity, position and the columns of the 15
+        # navigation states (misalignment and clone are constant); F P F^T = A + A G^T with A = P + G P.
+        G = np.zeros((9, 15))
+        G[TH, BG] = -Rm * dt
+        G[VE, TH] = -skew(fw) * dt
+        G[VE, BA] = -Rm * dt
+        G[PO, VE] = _I3 * dt
+        G[PO, TH] = -0.5 * dt * dt * skew(fw)
+        P = self.P.copy()
+        P[:9] += G @ self.P[:15]
+        P[:, :9] += P[:, :15] @ G.T
+        # process noise on the diagonal (world-side attitude noise: R n R^T with isotropic n = isotropic)
+        P.flat[_NOISE_DIAGONAL] += dt * np.repeat([c.gyro_noise ** 2, c.accel_noise ** 2, c.gyro_bias_walk ** 2,
+                                                   c.accel_bias_walk ** 2, c.visual_scale_walk ** 2], [3, 3, 3, 3, 1])
         self.P = P
 
     # ----------------------------------------------------------------------------------------------- updates
@@ -220,7 +230,7 @@ class InertialEKF:
             K[PO] = 0.0
             K[N_STATE:] = 0.0
         dx = K @ residual
-        IKH = np.eye(N_AUG) - K @ H
+        IKH = _I_AUG - K @ H
         self.P = IKH @ P @ IKH.T + (K * noise_var) @ K.T
         self.P = 0.5 * (self.P + self.P.T)
         self._inject(dx)
@@ -241,7 +251,7 @@ class InertialEKF:
 
     def car_velocity_jacobian(self) -> tuple[np.ndarray, np.ndarray]:
         """``(C (R^T v + w x l), its Jacobian)`` (3,), (3, N_AUG) (the gyro-bias path through ``w`` is ignored)."""
-        u = self.R.T @ self.v + np.cross(self.omega, self.lever)
+        u = self.R.T @ self.v + skew(self.omega) @ self.lever  # (np.cross costs 20x more on 3-vectors)
         vc = self.C @ u
         CRt = self.C @ self.R.T
         H = np.zeros((3, N_AUG))
