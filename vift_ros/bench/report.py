@@ -17,16 +17,22 @@ def _ms(summary: dict) -> str:
     return f"{_f(summary.get('median'))} / {_f(summary.get('p95'))}"
 
 
+def _in_flight(depth: int) -> str:
+    if depth == 1:
+        return 'each frame waiting for the odometry of the one before'
+    return f'{depth} frames in flight (the next frame arrives while the node infers, as from a camera)'
+
+
 def machine_line(machine: dict) -> str:
     flags = ', '.join(flag for flag, present in machine['flags'].items() if present) or 'none of ' + ', '.join(
         machine['flags'])
     peaks = machine['gemm_gflops']
-    bf16 = f"{peaks['bf16']:.0f}" if peaks.get('bf16') else 'not measured'
+    bf16 = f"{peaks['bf16']:.0f} GFLOP/s" if peaks.get('bf16') else 'not measured (no native bf16)'
     load = machine.get('load_average_start')
     load_text = f"; load average at the start {load[0]:.2f}" if load else ''
     return (f"{machine['cpu']} ({flags}; torch CPU capability {machine['torch_cpu_capability']}), "
             f"{machine['threads']} torch threads of {machine['cpu_count']} CPUs, torch {machine['torch']}; GEMM "
-            f"{machine['gemm_size']}² peak measured in this run: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {bf16} GFLOP/s"
+            f"{machine['gemm_size']}² peak measured in this run: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {bf16}"
             f"{load_text}; `precision:=auto` -> {machine['auto_precision']['precision']} "
             f"({machine['auto_precision']['reason']})")
 
@@ -72,11 +78,12 @@ def format_report(doc: dict) -> str:
     lines += models_table(doc['models'])
     counted = next((e['flops_counted'] for p in doc['models'].values() if 'skipped' not in p for e in p.values()
                     if 'skipped' not in e and e.get('flops_per_frame')), None)
-    depth = doc['options'].get('lockstep_depth', 1)
-    flight = 'each frame waits for the odometry of the one before' if depth == 1 else f'{depth} frames in flight'
+    options = doc['options']
     lines += ['', 'encoder vs peak: the encoder\'s achieved GFLOP/s (its FLOPs over its median time) over the GEMM '
-                  f'peak of the same precision; node vs engine: node frames/s (lockstep over DDS, {flight}) over '
-                  '1 / median push.' + (f' FLOPs per frame: {counted}.' if counted else '')]
+                  'peak of the same precision; node frames/s: lockstep over DDS with '
+                  f"{_in_flight(options.get('throughput_depth', options.get('lockstep_depth', 1)))}; node latency: "
+                  f"image publish -> its odometry, {_in_flight(options.get('lockstep_depth', 1))}; node vs engine: "
+                  'node frames/s over 1 / median push.' + (f' FLOPs per frame: {counted}.' if counted else '')]
     if doc.get('variants'):
         lines += ['', *variants_table(doc['variants'])]
     long_run = doc.get('long_run')
