@@ -214,8 +214,11 @@ class InertialEKF:
         P[:9] += G @ self.P[:15]
         P[:, :9] += P[:, :15] @ G.T
         # process noise on the diagonal (world-side attitude noise: R n R^T with isotropic n = isotropic)
-        P.flat[_NOISE_DIAGONAL] += dt * np.repeat([c.gyro_noise ** 2, c.accel_noise ** 2, c.gyro_bias_walk ** 2,
-                                                   c.accel_bias_walk ** 2, c.visual_scale_walk ** 2], [3, 3, 3, 3, 1])
+        gyro, accel, gyro_walk, accel_walk = c.gyro_noise ** 2, c.accel_noise ** 2, c.gyro_bias_walk ** 2, \
+            c.accel_bias_walk ** 2
+        P.flat[_NOISE_DIAGONAL] += dt * np.array([gyro, gyro, gyro, accel, accel, accel, gyro_walk, gyro_walk,
+                                                  gyro_walk, accel_walk, accel_walk, accel_walk,
+                                                  c.visual_scale_walk ** 2])
         self.P = P
 
     # ----------------------------------------------------------------------------------------------- updates
