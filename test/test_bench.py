@@ -109,8 +109,6 @@ def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
             assert entry[key] > 0, key
         assert entry['node_latency_ms']['p50'] > 0 and entry['node_rss_mb']['after_run'] > 0
         assert entry['node_frames'] == 4 and entry['node_answered'] + entry['node_timeouts'] == 3  # DDS may lose one
-        assert entry['node_lockstep_depth'] == 1 and entry['node_throughput_depth'] == 2
-        assert entry['node_fps_latency_run'] > 0 and entry['node_throughput_timeouts'] <= 1
         assert entry['precision'] in entry['node_precision']
         if doc['machine']['gemm_gflops'].get(entry['precision']):
             assert entry['encoder_vs_peak'] > 0

@@ -44,11 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--gemm-size', type=int, help='GEMM peak matrix size')
     parser.add_argument('--no-node', action='store_true', help='engine figures only (no DDS runs)')
     parser.add_argument('--lockstep-depth', type=int, default=1, metavar='N',
-                        help='frames in flight in the latency and long node runs (default 1: each frame waits for '
-                             "the odometry of the one before; 2: the node receives a frame while it infers the last)")
-    parser.add_argument('--throughput-depth', type=int, default=2, metavar='N',
-                        help="frames in flight in the node's throughput run (default 2: the next frame arrives "
-                             'while the node infers, as from a camera)')
+                        help='frames in flight in the lockstep node runs (default 1: each frame waits for the '
+                             "odometry of the one before; 2: the node receives a frame while it infers the last)")
     parser.add_argument('--variants', action=argparse.BooleanOptionalAction, default=None,
                         help='the table of image encoder forms tried (default: on, off with --quick)')
     parser.add_argument('--compile', action=argparse.BooleanOptionalAction, default=None,
@@ -73,14 +70,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f'--frames must be 2-51 (the real frames of 06), got {args.frames}')
     if args.warmup_frames is not None and not 2 <= args.warmup_frames <= 51:
         parser.error(f'--warmup-frames must be 2-51, got {args.warmup_frames}')
-    for flag, depth in (('--lockstep-depth', args.lockstep_depth), ('--throughput-depth', args.throughput_depth)):
-        if depth < 1:
-            parser.error(f'{flag} must be at least 1, got {depth}')
+    if args.lockstep_depth < 1:
+        parser.error(f'--lockstep-depth must be at least 1, got {args.lockstep_depth}')
     options = BenchOptions(models=args.models, precisions=list(dict.fromkeys(args.precision)), quick=args.quick,
                            device=args.device, threads=args.threads, frames=args.frames,
                            warmup_frames=args.warmup_frames, encoder_repeats=args.encoder_repeats,
                            gemm_size=args.gemm_size, node=not args.no_node, lockstep_depth=args.lockstep_depth,
-                           throughput_depth=args.throughput_depth,
                            variants=args.variants,
                            compile=args.compile, long_frames=args.long_frames, realtime_s=args.realtime,
                            long_model=args.long_model, long_precision=args.long_precision, render_dir=args.render_dir)

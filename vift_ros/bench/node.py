@@ -1,11 +1,9 @@
 """``vift_node`` end to end over real DDS, as child processes in a DDS domain of their own (``claim_domain``).
 
 - :func:`lockstep_run`: one node (a model, a precision), ``vift_replay --lockstep`` of a warm-up bag, then of the
-  measured bag twice (a looping bag: the node restarts its trajectory at each replay's first frame). Latency = image
-  publish -> its ``/odom`` receipt (replay's clock) in a run where each frame waits for the odometry of the one
-  before; throughput = frames / play time of a run with two frames in flight (the next frame arrives while the node
-  infers, as from a camera: its transport and preprocessing overlap the inference, which a one-in-flight run
-  serialises); the node's RSS (``/proc/<pid>/status`` VmRSS) after the warm-up and after the runs.
+  measured bag (a looping bag: the node restarts its trajectory at the second replay's first frame). Throughput =
+  frames / play time of the measured replay; latency = image publish -> its ``/odom`` receipt (replay's clock); the
+  node's RSS (``/proc/<pid>/status`` VmRSS) after the warm-up and after the run.
 - :func:`long_run`: the same on a long continuous bag cut in two (frames 0..100, then 100..N): RSS at frame 100 and
   at frame N (memory must stay flat).
 - :func:`realtime_run`: a bag replayed at its own rate (10 Hz camera + 100 Hz IMU, ``vift_replay --rate 1``) into
@@ -125,38 +123,26 @@ def latency_summary(latencies_s: list[float]) -> dict:
 
 def lockstep_run(model_path: str, precision: str, run_bag: Callable[[int], Path], warmup_bag: Path, env: dict,
                  tmp: Path, device: str = 'cpu', threads: int = 0,
-                 lockstep_timeout: float = LOCKSTEP_TIMEOUT_S, depth: int = 1, throughput_depth: int = 2) -> dict:
-    """Node latency (``depth`` frames in flight), throughput (``throughput_depth``) and RSS for one model and
-    precision (module docstring). ``run_bag(k)`` is the measured bag of attempt k (each attempt ``RETRY_SHIFT_NS``
-    earlier again, so that it too jumps back)."""
+                 lockstep_timeout: float = LOCKSTEP_TIMEOUT_S, depth: int = 1) -> dict:
+    """Node throughput, latency and RSS for one model and precision (module docstring). ``run_bag(k)`` is the
+    measured bag of attempt k (k > 0: a repeat, ``RETRY_SHIFT_NS`` earlier again, so that it too jumps back)."""
     name = re.sub(r'\W+', '_', f'{Path(model_path).stem}_{precision}')
-    attempts = iter(range(2 * (1 + RUN_RETRIES)))
-
-    def measured(in_flight: int) -> tuple[dict, list]:
-        lost = []
-        for _ in range(1 + RUN_RETRIES):
-            run = replay(run_bag(next(attempts)), env, tmp / f'run_{name}.json', lockstep_timeout=lockstep_timeout,
-                         depth=in_flight)
-            if not run['lockstep_timeouts']:
-                break
-            lost.append(run['lockstep_timeouts'])  # the next replay jumps back again: a new trajectory
-        return run, lost
-
     with Node(model_path, precision, env, tmp / f'node_{name}.log', device, threads) as node:
         replay(warmup_bag, env, tmp / f'warmup_{name}.json', lockstep_timeout=lockstep_timeout, depth=depth)
         rss_warm = node.rss_mb
-        run, lost = measured(depth)
-        flow, flow_lost = measured(throughput_depth) if throughput_depth != depth else (run, [])
+        lost = []
+        for attempt in range(1 + RUN_RETRIES):
+            run = replay(run_bag(attempt), env, tmp / f'run_{name}.json', lockstep_timeout=lockstep_timeout,
+                         depth=depth)
+            if not run['lockstep_timeouts']:
+                break
+            lost.append(run['lockstep_timeouts'])  # the next replay jumps back again: a new trajectory
         rss_run = node.rss_mb
-
-    def fps(done: dict) -> float | None:
-        return done['frames'] / done['play_s'] if done['play_s'] > 0 else None
-    return {'node_fps': fps(flow), 'node_latency_ms': latency_summary(run['latencies_s']),
+    fps = run['frames'] / run['play_s'] if run['play_s'] > 0 else None
+    return {'node_fps': fps, 'node_latency_ms': latency_summary(run['latencies_s']),
             'node_rss_mb': {'after_warmup': rss_warm, 'after_run': rss_run},
             'node_frames': run['frames'], 'node_answered': run['frames_answered'],
-            'node_timeouts': run['lockstep_timeouts'], 'node_throughput_timeouts': flow['lockstep_timeouts'],
-            'node_replays_repeated': lost + flow_lost, 'node_lockstep_depth': depth,
-            'node_throughput_depth': throughput_depth, 'node_fps_latency_run': fps(run),
+            'node_timeouts': run['lockstep_timeouts'], 'node_replays_repeated': lost, 'node_lockstep_depth': depth,
             'node_precision': node.precision_line}
 
 

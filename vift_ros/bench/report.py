@@ -17,12 +17,6 @@ def _ms(summary: dict) -> str:
     return f"{_f(summary.get('median'))} / {_f(summary.get('p95'))}"
 
 
-def _in_flight(depth: int) -> str:
-    if depth == 1:
-        return 'each frame waiting for the odometry of the one before'
-    return f'{depth} frames in flight (the next frame arrives while the node infers, as from a camera)'
-
-
 def machine_line(machine: dict) -> str:
     flags = ', '.join(flag for flag, present in machine['flags'].items() if present) or 'none of ' + ', '.join(
         machine['flags'])
@@ -78,12 +72,11 @@ def format_report(doc: dict) -> str:
     lines += models_table(doc['models'])
     counted = next((e['flops_counted'] for p in doc['models'].values() if 'skipped' not in p for e in p.values()
                     if 'skipped' not in e and e.get('flops_per_frame')), None)
-    options = doc['options']
+    depth = doc['options'].get('lockstep_depth', 1)
+    flight = 'each frame waits for the odometry of the one before' if depth == 1 else f'{depth} frames in flight'
     lines += ['', 'encoder vs peak: the encoder\'s achieved GFLOP/s (its FLOPs over its median time) over the GEMM '
-                  'peak of the same precision; node frames/s: lockstep over DDS with '
-                  f"{_in_flight(options.get('throughput_depth', options.get('lockstep_depth', 1)))}; node latency: "
-                  f"image publish -> its odometry, {_in_flight(options.get('lockstep_depth', 1))}; node vs engine: "
-                  'node frames/s over 1 / median push.' + (f' FLOPs per frame: {counted}.' if counted else '')]
+                  f'peak of the same precision; node vs engine: node frames/s (lockstep over DDS, {flight}) over '
+                  '1 / median push.' + (f' FLOPs per frame: {counted}.' if counted else '')]
     if doc.get('variants'):
         lines += ['', *variants_table(doc['variants'])]
     long_run = doc.get('long_run')

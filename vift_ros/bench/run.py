@@ -34,8 +34,7 @@ class BenchOptions:
     gemm_size: int | None = None
     node: bool = True
     lockstep_timeout: float | None = None  # s for one frame's odometry before the replay moves on
-    lockstep_depth: int = 1             # frames in flight in the latency and long runs (vift_replay --lockstep-depth)
-    throughput_depth: int = 2           # frames in flight in the node's throughput run
+    lockstep_depth: int = 1             # frames in flight in the lockstep runs (vift_replay --lockstep-depth)
     variants: bool | None = None        # the table of what was tried (paper-size encoder)
     compile: bool | None = None         # torch.compile variants (slow to compile)
     long_frames: int | None = None      # long node run (0 = none): RSS at frame 100 and at this frame
@@ -57,7 +56,7 @@ class BenchOptions:
             threads=self.threads, frames=pick(self.frames, 21, 51), warmup_frames=pick(self.warmup_frames, 6, 51),
             encoder_repeats=pick(self.encoder_repeats, 5, 30), gemm_size=pick(self.gemm_size, 2048, 4096),
             node=self.node, lockstep_timeout=pick(self.lockstep_timeout, 10.0, 20.0),
-            lockstep_depth=self.lockstep_depth, throughput_depth=self.throughput_depth,
+            lockstep_depth=self.lockstep_depth,
             variants=pick(self.variants, False, True), compile=pick(self.compile, False, True),
             long_frames=pick(self.long_frames, 0, 1000), realtime_s=pick(self.realtime_s, 0, 60.0),
             long_model=self.long_model, long_precision=self.long_precision, real_root=Path(self.real_root),
@@ -173,8 +172,7 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, peaks: dict, t
             log(f'{name} {requested}: node, lockstep over DDS ...')
             run_bag, warm_bag = bags['visual' if bench.visual else 'inertial']
             node = nodes.lockstep_run(bench.node_model_path, requested, run_bag, warm_bag, env, tmp, opts.device,
-                                      opts.threads, opts.lockstep_timeout, opts.lockstep_depth,
-                                      opts.throughput_depth)
+                                      opts.threads, opts.lockstep_timeout, opts.lockstep_depth)
         results[requested] = entry = _entry(bench, requested, timing, flops, node, peaks)
         log(f"{name} {requested}: push {entry['push_ms']['median']:.1f} ms ({entry['engine_fps']:.1f} frames/s)"
             + (f", node {entry['node_fps']:.2f} frames/s" if entry['node_fps'] else ''))
