@@ -109,6 +109,9 @@ def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
             assert entry[key] > 0, key
         assert entry['node_latency_ms']['p50'] > 0 and entry['node_rss_mb']['after_run'] > 0
         assert entry['node_frames'] == 4 and entry['node_answered'] + entry['node_timeouts'] == 3  # DDS may lose one
+        before, after = entry['push_ms_before_node']['median'], entry['push_ms_after_node']['median']
+        assert min(before, after) <= entry['push_ms']['median'] <= max(before, after)  # pooled
+        assert entry['engine_frames'] == 2 * 3 and 'push_samples_s' not in entry
         assert entry['precision'] in entry['node_precision']
         if doc['machine']['gemm_gflops'].get(entry['precision']):
             assert entry['encoder_vs_peak'] > 0

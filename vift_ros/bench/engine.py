@@ -178,7 +178,7 @@ def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_re
             pushes.append(time.perf_counter() - started)
     push = summary_ms(pushes[1:] if len(pushes) > 2 else pushes)  # the first pass sets up oneDNN primitives
     encoder: list[float] = []
-    if not bench.is_filter:
+    if not bench.is_filter and encoder_repeats > 0:
         imu = torch.from_numpy(np.asarray(intervals[1], dtype=np.float32))[None].to(device)
         for _ in range(encoder_repeats + 1):
             synchronize(device)
@@ -190,7 +190,18 @@ def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_re
     return {'precision': engine.precision.name, 'precision_reason': engine.precision.reason,
             'encoder_ms': summary_ms(encoder) if encoder else {'median': None, 'p95': None},
             'push_ms': push, 'engine_fps': 1e3 / push['median'] if push['median'] else None,
-            'engine_frames': len(pushes)}
+            'engine_frames': len(pushes), 'push_samples_s': pushes[1:] if len(pushes) > 2 else pushes}
+
+
+def pooled_timing(before: dict, after: dict) -> dict:
+    """``before`` (:func:`time_engine`) with the push figures of both runs pooled: the engine timed before and
+    after the node run, so that a machine whose speed drifts in between (shared hosts drift by 20-30 % within
+    minutes) moves the engine figure with the node's. Both runs' own medians are kept."""
+    pushes = before['push_samples_s'] + after['push_samples_s']
+    push = summary_ms(pushes)
+    return {**before, 'push_ms': push, 'engine_fps': 1e3 / push['median'] if push['median'] else None,
+            'engine_frames': before['engine_frames'] + after['engine_frames'], 'push_samples_s': pushes,
+            'push_ms_before_node': before['push_ms'], 'push_ms_after_node': after['push_ms']}
 
 
 def workdir(parent: str | os.PathLike | None = None) -> tempfile.TemporaryDirectory:
@@ -198,4 +209,4 @@ def workdir(parent: str | os.PathLike | None = None) -> tempfile.TemporaryDirect
 
 
 __all__ = ['DEFAULT_MODELS', 'PACKAGED', 'RANDOM_LITE', 'BenchModel', 'SkipModel', 'load_bench_model', 'load_frames',
-           'config_flops', 'model_flops', 'pose_flops', 'summary_ms', 'time_engine', 'workdir']
+           'config_flops', 'model_flops', 'pooled_timing', 'pose_flops', 'summary_ms', 'time_engine', 'workdir']

@@ -74,7 +74,7 @@ def ratio(numerator: float | None, denominator: float | None) -> float | None:
 
 def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict, node: dict | None,
            peaks: dict) -> dict:
-    entry = {**flops, **timing}
+    entry = {**flops, **{key: value for key, value in timing.items() if key != 'push_samples_s'}}
     encoder_ms = timing['encoder_ms']['median']
     achieved = flops['encoder_flops'] / (encoder_ms / 1e3) / 1e9 if flops['encoder_flops'] and encoder_ms else None
     entry['encoder_gflops'] = achieved
@@ -173,6 +173,9 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, peaks: dict, t
             run_bag, warm_bag = bags['visual' if bench.visual else 'inertial']
             node = nodes.lockstep_run(bench.node_model_path, requested, run_bag, warm_bag, env, tmp, opts.device,
                                       opts.threads, opts.lockstep_timeout, opts.lockstep_depth)
+            log(f'{name} {requested}: engine again, after the node ...')
+            timing = engines.pooled_timing(timing, engines.time_engine(bench, requested, frames, device, 0,
+                                                                       opts.threads or None))
         results[requested] = entry = _entry(bench, requested, timing, flops, node, peaks)
         log(f"{name} {requested}: push {entry['push_ms']['median']:.1f} ms ({entry['engine_fps']:.1f} frames/s)"
             + (f", node {entry['node_fps']:.2f} frames/s" if entry['node_fps'] else ''))
