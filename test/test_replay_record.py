@@ -101,6 +101,22 @@ def test_end_to_end_lockstep_matches_offline_streaming(ros, bag06, tmp_path, dep
     np.testing.assert_allclose(published, camera_to_base(expected[1:]), atol=1e-5)
 
 
+def test_lockstep_frame_groups_publish_everything_stamped_up_to_each_frame_before_it() -> None:
+    """Lockstep's order, without DDS: every message stamped up to a frame (also one the bag stores after it) goes
+    before the frame, a later one after; two frames with one stamp both go; what follows the last frame goes last."""
+    from vift_ros.bag.reader import BagMessage
+
+    def msg(topic: str, stamp: int) -> BagMessage:
+        return BagMessage(topic, 'x', stamp, b'')
+    bag = [msg('/imu', 0), msg('/img', 0), msg('/imu', 5), msg('/imu', 10), msg('/img', 10), msg('/info', 10),
+           msg('/img', 10), msg('/imu', 15), msg('/imu', 20)]
+    groups = [([(m.topic, m.timestamp_ns) for m in before], frame and frame.timestamp_ns)
+              for before, frame in replay.frame_groups(bag, '/img')]
+    assert groups == [([('/imu', 0)], 0), ([('/imu', 5), ('/imu', 10), ('/info', 10)], 10), ([], 10),
+                      ([('/imu', 15), ('/imu', 20)], None)]
+    assert list(replay.frame_groups([], '/img')) == []
+
+
 def test_lockstep_depth_keeps_that_many_frames_in_flight(ros, bag06_short, tmp_path) -> None:
     """A responder that answers each frame only once the next one has arrived: in lockstep depth 2 every frame but
     the last is answered (the replay publishes the next frame before it waits); in depth 1 none is (it waits first)."""

@@ -8,7 +8,8 @@ offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
   default the bag's Image topic, else its CompressedImage topic, else its Odometry topic) every message stamped up
   to the frame is published first,
   then the frame, then the replay waits until ``--odom-topic`` carries an Odometry with the frame's header stamp
-  (bounded by ``--lockstep-timeout``). The first frame produces no odometry and is not waited for. An inertial-only
+  (bounded by ``--lockstep-timeout``); the next frame's messages are read from the bag while it waits, so the node
+  gets them as soon as it answers. The first frame produces no odometry and is not waited for. An inertial-only
   node steps on the IMU, so the same rule holds: IMU up to each frame stamp, then wait for that stamp on /odom.
   ``--lockstep-depth N`` keeps up to N frames in flight (the replay waits only when N are unanswered): with 2 the
   node receives the next frame and its IMU while it infers the current one, as it would from a camera. (The IMU of
@@ -112,6 +113,28 @@ class ReplaySummary:
             lines.append(f'  frame -> odometry latency: mean {lat.mean():.1f} ms, p95 {np.percentile(lat, 95):.1f} ms; '
                          f'{self.frames / self.play_s:.2f} frames/s end to end')
         return '\n'.join(lines)
+
+
+def frame_groups(messages: Iterable[BagMessage], frame_topic: str
+                 ) -> Iterator[tuple[list[BagMessage], BagMessage | None]]:
+    """Lockstep's unit: ``(the messages to publish before a frame, the frame)``, in bag order, the messages stamped
+    up to the frame (those stamped with it included, wherever the bag puts them) before it; after the last frame,
+    ``(the rest, None)``."""
+    before: list[BagMessage] = []
+    held: BagMessage | None = None
+    for msg in messages:
+        if held is not None and msg.timestamp_ns > held.timestamp_ns:
+            yield before, held
+            before, held = [], None
+        if msg.topic == frame_topic:
+            if held is not None:  # two frames with one stamp: the first goes as it is
+                yield before, held
+                before = []
+            held = msg
+        else:
+            before.append(msg)
+    if held is not None or before:
+        yield before, held
 
 
 def header_stamp_ns(rawdata: bytes) -> int:
@@ -297,34 +320,30 @@ class BagReplayer:
             bar.update()
 
     def _run_lockstep(self, messages: Iterable[BagMessage], bar: tqdm) -> None:
-        held: BagMessage | None = None  # a frame waiting for the messages stamped up to it
         in_flight: deque[tuple[int, float]] = deque()  # (stamp, publish time) of frames whose odometry is due
-        for msg in messages:
-            if held is not None and msg.timestamp_ns > held.timestamp_ns:
-                self._publish_frame(held, in_flight)
+        groups = frame_groups(messages, self.frame_topic)
+        group = next(groups, None)
+        while group is not None:
+            before, frame = group
+            for msg in before:
+                self._publish(msg)
                 bar.update()
-                held = None
-            if msg.topic == self.frame_topic:
-                held = msg
-                continue
-            self._publish(msg)
-            bar.update()
-        if held is not None:
-            self._publish_frame(held, in_flight)
-            bar.update()
+            if frame is not None:
+                self._publish_frame(frame, in_flight)
+                bar.update()
+            group = next(groups, None)  # read the next frame's messages from the bag while the node infers
+            while len(in_flight) >= self.options.lockstep_depth:
+                self._await_odometry(*in_flight.popleft())
         while in_flight:
             self._await_odometry(*in_flight.popleft())
 
     def _publish_frame(self, frame: BagMessage, in_flight: deque[tuple[int, float]]) -> None:
-        """Publish ``frame``; then wait for odometry until fewer than ``lockstep_depth`` frames are unanswered
-        (the first frame produces none)."""
+        """Publish ``frame``; its odometry is due unless it is the first (which produces none)."""
         stamp = header_stamp_ns(frame.rawdata)
         self._publish(frame)
         self.summary.frames += 1
         if self.summary.frames > 1:
             in_flight.append((stamp, time.monotonic()))
-        while len(in_flight) >= self.options.lockstep_depth:
-            self._await_odometry(*in_flight.popleft())
 
     def _await_odometry(self, stamp: int, published: float) -> None:
         answered = self.odom.wait(stamp, self.options.lockstep_timeout)
