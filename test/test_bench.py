@@ -97,6 +97,8 @@ def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
     assert MACHINE_KEYS <= set(doc['machine'])
     assert set(doc['machine']['flags']) == {'avx2', 'avx512f', 'avx512_bf16', 'amx_bf16'}
     assert doc['machine']['gemm_gflops']['fp32'] > 0 and 'bf16' in doc['machine']['gemm_gflops']
+    peaks = doc['machine']['gemm_gflops']
+    assert peaks['fp32'] == max(doc['machine'][f'gemm_gflops_{when}']['fp32'] for when in ('start', 'end'))
     assert doc['machine']['auto_precision']['reason']
     assert 'no file' in doc['models']['vio-rendered']['skipped']
     for precision in ('fp32', 'bf16'):

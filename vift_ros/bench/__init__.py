@@ -7,7 +7,8 @@ JSON layout: ``{"machine": {"cpu", "flags": {avx2, avx512f, avx512_bf16, amx_bf1
 "push_ms": {...}, "engine_fps", "node_fps", "node_latency_ms": {"p50", "p95", "max"}, "node_rss_mb": {"after_warmup",
 "after_run"}, "flops_per_frame", "encoder_vs_peak", "node_vs_engine", ...}}}, "variants", "long_run", "realtime",
 "skipped"}``; a model or precision not measured holds ``{"skipped": reason}``. With the node runs, ``push_ms`` pools
-the pushes timed before and after the node's (each run's own: ``push_ms_before_node``, ``push_ms_after_node``).
+the pushes timed before and after the node's (each run's own: ``push_ms_before_node``, ``push_ms_after_node``);
+``gemm_gflops`` is the higher of the peaks measured at the start and at the end (``gemm_gflops_start``, ``_end``).
 """
 from vift_ros.bench.report import format_report
 from vift_ros.bench.run import BenchOptions, run_bench

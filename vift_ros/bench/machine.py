@@ -66,6 +66,13 @@ def bf16_measurable(device: torch.device) -> bool:
     return resolve_precision('auto', device).name == 'bf16'
 
 
+def gemm_peaks(device: torch.device, gemm_size: int = 4096, repeats: int = 5) -> dict:
+    """``{'fp32': GFLOP/s, 'bf16': GFLOP/s or None (no native bf16)}`` of :func:`gemm_gflops`, measured now."""
+    return {'fp32': in_worker_thread(gemm_gflops, torch.float32, gemm_size, repeats, device),
+            'bf16': in_worker_thread(gemm_gflops, torch.bfloat16, gemm_size, repeats, device)
+            if bf16_measurable(device) else None}
+
+
 def machine_info(device: torch.device | str = 'cpu', gemm_size: int = 4096, repeats: int = 5) -> dict:
     """The ``machine`` block of the ``vift_bench`` JSON (``gemm_gflops`` measured now)."""
     device = torch.device(device)
@@ -80,13 +87,10 @@ def machine_info(device: torch.device | str = 'cpu', gemm_size: int = 4096, repe
         'load_average_start': list(os.getloadavg()) if hasattr(os, 'getloadavg') else None,
         'gemm_size': gemm_size,
     }
-    peaks = {'fp32': in_worker_thread(gemm_gflops, torch.float32, gemm_size, repeats, device)}
-    peaks['bf16'] = in_worker_thread(gemm_gflops, torch.bfloat16, gemm_size, repeats, device) \
-        if bf16_measurable(device) else None
-    info['gemm_gflops'] = peaks
+    info['gemm_gflops'] = peaks = gemm_peaks(device, gemm_size, repeats)
     if peaks['bf16'] is None:
         info['gemm_gflops_note'] = f'bf16 not measured: {auto.reason}'
     return info
 
 
-__all__ = ['bf16_measurable', 'gemm_gflops', 'in_worker_thread', 'machine_info', 'synchronize']
+__all__ = ['bf16_measurable', 'gemm_gflops', 'gemm_peaks', 'in_worker_thread', 'machine_info', 'synchronize']

@@ -11,7 +11,7 @@ import torch
 
 from vift_ros.bench import engine as engines
 from vift_ros.bench import node as nodes
-from vift_ros.bench.machine import machine_info
+from vift_ros.bench.machine import gemm_peaks, machine_info
 from vift_ros.inference.streaming import resolve_device
 
 REPO = Path(__file__).resolve().parents[2]
@@ -123,9 +123,26 @@ def run_bench(options: BenchOptions) -> dict:
         finally:
             if claim is not None:
                 claim.release()
+    log('machine: GEMM peaks again ...')
+    _take_higher_peaks(doc, gemm_peaks(device, opts.gemm_size, 3 if opts.quick else 5))
     doc['machine']['load_average_end'] = list(os.getloadavg()) if hasattr(os, 'getloadavg') else None
     doc['elapsed_s'] = time.monotonic() - started
     return doc
+
+
+def _take_higher_peaks(doc: dict, again: dict) -> None:
+    """The GEMM peaks measured at the start and again at the end: a peak is what the machine can do, so the higher
+    of the two (a shared host that is slow while the first is measured would otherwise put the encoder above its
+    peak); the encoder ratios against it."""
+    machine = doc['machine']
+    start = machine['gemm_gflops']
+    machine['gemm_gflops_start'], machine['gemm_gflops_end'] = dict(start), again
+    peaks = {key: max((v for v in (start.get(key), again.get(key)) if v), default=None) for key in start}
+    machine['gemm_gflops'] = peaks
+    for precisions in doc['models'].values():
+        for entry in precisions.values():
+            if 'encoder_gflops' in entry:
+                entry['encoder_vs_peak'] = ratio(entry['encoder_gflops'], peaks.get(entry['precision']))
 
 
 def _real_bags(opts: BenchOptions, tmp: Path) -> dict:
