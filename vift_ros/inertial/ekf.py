@@ -36,14 +36,11 @@ N_AUG = N_STATE + N_CLONE
 TH, VE, PO, BG, BA, MI, LA, SC, CT, CP = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15),
                                           slice(15, 18), slice(18, 21), slice(21, 22), slice(22, 25), slice(25, 28))
 _NOISE_DIAGONAL = np.r_[0:6, 9:15, 21] * (N_AUG + 1)  # flat indices of P's attitude, velocity, bias, scale
+_I3, _I_AUG = np.eye(3), np.eye(N_AUG)
 
 
 def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-_I3 = np.eye(3)
-_I_AUG = np.eye(N_AUG)
 
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:

@@ -8,8 +8,7 @@ offered (so ``/tf_static`` is TRANSIENT_LOCAL). Two pacings:
   default the bag's Image topic, else its CompressedImage topic, else its Odometry topic) every message stamped up
   to the frame is published first,
   then the frame, then the replay waits until ``--odom-topic`` carries an Odometry with the frame's header stamp
-  (bounded by ``--lockstep-timeout``); the next frame's messages are read from the bag while it waits, so the node
-  gets them as soon as it answers. The first frame produces no odometry and is not waited for. An inertial-only
+  (bounded by ``--lockstep-timeout``). The first frame produces no odometry and is not waited for. An inertial-only
   node steps on the IMU, so the same rule holds: IMU up to each frame stamp, then wait for that stamp on /odom.
   ``--lockstep-depth N`` keeps up to N frames in flight (the replay waits only when N are unanswered): with 2 the
   node receives the next frame and its IMU while it infers the current one, as it would from a camera. (The IMU of
@@ -331,9 +330,9 @@ class BagReplayer:
             if frame is not None:
                 self._publish_frame(frame, in_flight)
                 bar.update()
-            group = next(groups, None)  # read the next frame's messages from the bag while the node infers
             while len(in_flight) >= self.options.lockstep_depth:
                 self._await_odometry(*in_flight.popleft())
+            group = next(groups, None)
         while in_flight:
             self._await_odometry(*in_flight.popleft())
 
