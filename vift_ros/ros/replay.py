@@ -320,10 +320,7 @@ class BagReplayer:
 
     def _run_lockstep(self, messages: Iterable[BagMessage], bar: tqdm) -> None:
         in_flight: deque[tuple[int, float]] = deque()  # (stamp, publish time) of frames whose odometry is due
-        groups = frame_groups(messages, self.frame_topic)
-        group = next(groups, None)
-        while group is not None:
-            before, frame = group
+        for before, frame in frame_groups(messages, self.frame_topic):  # read lazily: each group after the wait
             for msg in before:
                 self._publish(msg)
                 bar.update()
@@ -332,7 +329,6 @@ class BagReplayer:
                 bar.update()
             while len(in_flight) >= self.options.lockstep_depth:
                 self._await_odometry(*in_flight.popleft())
-            group = next(groups, None)
         while in_flight:
             self._await_odometry(*in_flight.popleft())
 
