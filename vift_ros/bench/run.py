@@ -72,13 +72,13 @@ def ratio(numerator: float | None, denominator: float | None) -> float | None:
     return numerator / denominator if numerator is not None and denominator else None
 
 
-def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict, node: dict | None,
-           peaks: dict) -> dict:
+def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict, node: dict | None) -> dict:
+    """One model at one precision; its ``encoder_vs_peak`` is set once the run's peaks are known
+    (:func:`_take_higher_peaks`)."""
     entry = {**flops, **{key: value for key, value in timing.items() if key != 'push_samples_s'}}
     encoder_ms = timing['encoder_ms']['median']
     achieved = flops['encoder_flops'] / (encoder_ms / 1e3) / 1e9 if flops['encoder_flops'] and encoder_ms else None
     entry['encoder_gflops'] = achieved
-    entry['encoder_vs_peak'] = ratio(achieved, peaks.get(timing['precision']))
     node = node or {'node_fps': None, 'node_latency_ms': {'p50': None, 'p95': None, 'max': None},
                     'node_rss_mb': {'after_warmup': None, 'after_run': None}}
     entry.update(node)
@@ -115,7 +115,7 @@ def run_bench(options: BenchOptions) -> dict:
             if opts.node:
                 bags = _real_bags(opts, tmp)
             for name in opts.models:
-                doc['models'][name] = _measure_model(name, opts, frames, device, peaks, tmp, env, bags, doc)
+                doc['models'][name] = _measure_model(name, opts, frames, device, tmp, env, bags, doc)
             if opts.variants:
                 doc['variants'] = _variants(opts, frames, device)
             if opts.long_frames or opts.realtime_s:
@@ -133,7 +133,7 @@ def run_bench(options: BenchOptions) -> dict:
 def _take_higher_peaks(doc: dict, again: dict) -> None:
     """The GEMM peaks measured at the start and again at the end: a peak is what the machine can do, so the higher
     of the two (a shared host that is slow while the first is measured would otherwise put the encoder above its
-    peak); the encoder ratios against it."""
+    peak); every entry's ``encoder_vs_peak`` against it."""
     machine = doc['machine']
     start = machine['gemm_gflops']
     machine['gemm_gflops_start'], machine['gemm_gflops_end'] = dict(start), again
@@ -164,7 +164,7 @@ def _real_bags(opts: BenchOptions, tmp: Path) -> dict:
     return bags
 
 
-def _measure_model(name: str, opts: BenchOptions, frames, device, peaks: dict, tmp: Path, env, bags, doc) -> dict:
+def _measure_model(name: str, opts: BenchOptions, frames, device, tmp: Path, env, bags, doc) -> dict:
     try:
         bench = engines.load_bench_model(name, tmp)
     except engines.SkipModel as skip:
@@ -193,7 +193,7 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, peaks: dict, t
             log(f'{name} {requested}: engine again, after the node ...')
             timing = engines.pooled_timing(timing, engines.time_engine(bench, requested, frames, device, 0,
                                                                        opts.threads or None))
-        results[requested] = entry = _entry(bench, requested, timing, flops, node, peaks)
+        results[requested] = entry = _entry(bench, requested, timing, flops, node)
         log(f"{name} {requested}: push {entry['push_ms']['median']:.1f} ms ({entry['engine_fps']:.1f} frames/s)"
             + (f", node {entry['node_fps']:.2f} frames/s" if entry['node_fps'] else ''))
     return results
