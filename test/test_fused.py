@@ -220,7 +220,10 @@ def test_packaged_fused_vio_through_the_node_equals_the_offline_engine(rendered,
              imu_time_offset=0.0)
     seq = KittiSequence(rendered, '05')
     torch.set_num_threads(1)
-    run = run_fused(load_model('vio-ekf-rendered').engine(0.0), seq.load_image, seq.imu, seq.times)
+    engine = load_model('vio-ekf-rendered').engine(0.0)
+    assert engine.set_camera(seq.projection[:, :3])  # the node has it from camera_info: the road-plane speed
+    run = run_fused(engine, seq.load_image, seq.imu, seq.times)
+    assert np.count_nonzero(~np.isnan(run['ground_speed'])) >= seq.num_frames - 2
     recorded = read_trajectory(tmp_path / 'demo' / '05_node.txt')
     np.testing.assert_allclose(recorded.poses, chain_poses(run['rel']), atol=1e-4)
 
@@ -255,23 +258,33 @@ def test_the_accelerometer_corrects_the_scale_of_a_biased_speed_sensor() -> None
 
 
 def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rendered) -> None:
-    """``fused_study`` runs the network once and replays its steps: the same scores as the fused engine running the
-    network live; one row per grid setting, the scale walk only with a scale."""
+    """``fused_study`` runs the network and the road plane once and replays their steps: the same scores as the fused
+    engine running them live; one row per grid setting, the scale walk only with a scale."""
     from vift_ros.eval.metrics import evaluate
-    from vift_ros.inertial.fused_study import disparities, disparity_table, noise_grid, study, visual_steps
+    from vift_ros.inertial.fused_study import (disparities, disparity_table, ground_steps, noise_grid, study,
+                                               visual_steps)
 
     seq = KittiSequence(rendered, '05')
-    noise = SpeedNoise(0.5, 0.1, 0.0, 0.1, 0.01, still_below=0.5)
+    noise = SpeedNoise(0.5, 0.1, 0.0, 0.1, 0.01, still_below=0.5, ground_scale=3.0, ground_floor=0.5, ground_gate=9.0)
     model = fused(noise)
-    rows = study(model.filter, [(seq, visual_steps(model.visual, seq), disparities(seq))], [noise], 0.0)
-    live = run_fused(model.engine(0.0), seq.load_image, seq.imu, seq.times)
+    steps, disparity = visual_steps(model.visual, seq), disparities(seq)
+    ground = ground_steps(model.filter, seq, steps, disparity, noise, 0.0)
+    assert np.count_nonzero(~np.isnan(ground['ground_speed'])) >= seq.num_frames - 2
+    rows = study(model.filter, [('w:05', seq, steps, disparity, ground)], [noise], 0.0)
+    live_engine = model.engine(0.0)
+    live_engine.set_camera(seq.projection[:, :3])
+    live = run_fused(live_engine, seq.load_image, seq.imu, seq.times)
     expected = evaluate(seq.poses, chain_poses(live['rel'], start=seq.poses[0]))
-    assert rows[0]['sequences']['05']['ate'] == pytest.approx(expected['ate'], rel=1e-9) and expected['ate'] > 0
+    assert rows[0]['sequences']['w:05']['ate'] == pytest.approx(expected['ate'], rel=1e-9) and expected['ate'] > 0
     assert rows[0]['scale_sigma'] == 0.1 and set(rows[0]) >= {'base', 'per_speed', 'stop_below', 't_rel', 'r_rel'}
     grid = noise_grid([1, 2], [0.1], [0], [0, 0.1], [0, 0.02], [0, 0.5])
     assert len(grid) == 2 * 3 * 2 and all(n.scale_walk == 0 for n in grid if n.scale_sigma == 0)
+    grid = noise_grid([1], [0.1], [0], ground_scales=[0, 3], ground_floors=[0, 1, 2], ground_gates=[0, 9])
+    assert len(grid) == 1 + 2 * 2 and all(n.ground_floor > 0 for n in grid if n.ground_scale > 0)
     with pytest.raises(ValueError, match='disparities'):
-        study(model.filter, [(seq, visual_steps(model.visual, seq), None)], [noise], 0.0)
+        study(model.filter, [('05', seq, steps, None, ground)], [noise], 0.0)
+    with pytest.raises(ValueError, match='ground steps'):
+        study(model.filter, [('05', seq, steps, disparity, None)], [noise], 0.0)
     disparity = disparities(seq)
     table = disparity_table([(seq, disparity)])
     assert sum(row['frames'] for row in table) == np.count_nonzero(~np.isnan(disparity[1:])) > 0

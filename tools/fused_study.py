@@ -5,6 +5,7 @@ setting of the grid replays its steps through the fused filter; prints t_rel / r
     tools/fused_study.py --visual runs/vis_stop_pq/best.pt --data R7/s7_tails_08:08 R7/s7_tails_00:00 \
         --base 0.3 1 2 --per-speed 0 0.05 0.1 --stop-below 0 1 --still-below 0 0.5 --json out/fused_study.json
     tools/fused_study.py --disparity-table --data R1:00 R1:08    # to choose --still-below
+    ... --ground-scale 3 --ground-floor 1 2 --ground-gate 0 9    # with the road-plane speed
 """
 from __future__ import annotations
 
@@ -55,6 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--scale-walk', nargs='+', type=float, default=[0.0], help='its random walk (1/sqrt(s))')
     parser.add_argument('--still-below', nargs='+', type=float, default=[0.0],
                         help='standstill where tracked corners move less than this (pixels at half size; 0: off)')
+    parser.add_argument('--ground-scale', nargs='+', type=float, default=[0.0],
+                        help="road-plane speed: std this times its fit's (0: off; needs each root's calib.txt)")
+    parser.add_argument('--ground-floor', nargs='+', type=float, default=[1.0], help='... plus this (m/s)')
+    parser.add_argument('--ground-gate', nargs='+', type=float, default=[0.0],
+                        help='... rejected above this NIS (0: never)')
     parser.add_argument('--disparity-table', action='store_true',
                         help="only print how the standstill detector's disparity follows the true speed on --data "
                              '(to choose --still-below) and exit')
@@ -68,21 +74,25 @@ def main(argv: list[str] | None = None) -> int:
     visual, inertial = load_model(args.visual), load_model(args.inertial)
     if isinstance(visual, VisualInertialFilter):  # a packaged fused VIO: its network, as stored
         visual = visual.visual
+    grid = fused_study.noise_grid(args.base, args.per_speed, args.stop_below, args.scale_sigma, args.scale_walk,
+                                  args.still_below, args.ground_scale, args.ground_floor, args.ground_gate)
+    with_ground = [noise for noise in grid if noise.ground_scale > 0]
     sequences = []
-    for item in tqdm(args.data, desc='visual network', unit='seq'):
+    for item in tqdm(args.data, desc='visual network, road plane', unit='seq'):
         seq = open_sequence(parser, item, visual.metadata.get('train_config', {}).get('camera', 'image_2'))
         disparity = fused_study.disparities(seq) if max(args.still_below) > 0 else None
-        sequences.append((seq, fused_study.visual_steps(visual, seq), disparity))
-    grid = fused_study.noise_grid(args.base, args.per_speed, args.stop_below, args.scale_sigma, args.scale_walk,
-                                  args.still_below)
+        steps = fused_study.visual_steps(visual, seq)
+        ground = (fused_study.ground_steps(inertial, seq, steps, disparity, with_ground[0], args.imu_time_offset)
+                  if with_ground else None)  # its steps barely depend on the noise: one run, the first setting's
+        sequences.append((item, seq, steps, disparity, ground))
     rows = fused_study.study(inertial, sequences, grid, args.imu_time_offset)
     rows.sort(key=lambda row: row['t_rel'])
     for row in rows:
         cells = ' '.join(f"{name} {v['t_rel']:.2f}/{v['r_rel']:.2f}" for name, v in row['sequences'].items())
         print(f"base {row['base']:g} per_speed {row['per_speed']:g} stop_below {row['stop_below']:g} scale_sigma "
-              f"{row['scale_sigma']:g} scale_walk {row['scale_walk']:g} still_below {row['still_below']:g}: "
-              f"mean t_rel {row['t_rel']:.2f} r_rel "
-              f"{row['r_rel']:.2f} | {cells}")
+              f"{row['scale_sigma']:g} scale_walk {row['scale_walk']:g} still_below {row['still_below']:g} "
+              f"ground {row['ground_scale']:g} {row['ground_floor']:g} {row['ground_gate']:g}: "
+              f"mean t_rel {row['t_rel']:.2f} r_rel {row['r_rel']:.2f} | {cells}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + '\n')
     return 0

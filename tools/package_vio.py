@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Package a vift_train run as vift_ros/models/vio_rendered.pt (compact storage, what it was trained on), or with
---speed-noise a visual-only run as the speed sensor of the inertial filter: vift_ros/models/vio_ekf_rendered.pt."""
+--speed-noise a visual-only run as the speed sensor of the inertial filter: vift_ros/models/vio_ekf_rendered.pt
+(--refit: a packaged fused VIO, its filter and network as stored, with new noise)."""
 import argparse
 import sys
 from pathlib import Path
@@ -9,7 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vift_ros.model.checkpoint import STORAGES  # noqa: E402
 from vift_ros.inertial.fused import SpeedNoise  # noqa: E402
-from vift_ros.train.package import package_fused, package_run  # noqa: E402
+from vift_ros.train.package import package_fused, package_run, refit_fused  # noqa: E402
 
 TRAINED_ON = ('KITTI odometry 00 01 02 04 06 08 09 (last 10 % of each held out for validation): camera-2 images '
               'rendered by vift_render_kitti (world seed{plural} {seed}) along the real ground-truth camera paths, '
@@ -18,11 +19,12 @@ TRAINED_ON = ('KITTI odometry 00 01 02 04 06 08 09 (last 10 % of each held out f
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument('run', type=Path, help='vift_train --out folder')
+    parser.add_argument('run', type=Path, nargs='?', help='vift_train --out folder')
+    parser.add_argument('--refit', metavar='CHECKPOINT',
+                        help='instead of a run: a packaged fused VIO (name or path) given the new --speed-noise')
     parser.add_argument('--out', type=Path, help='default: vift_ros/models/vio_rendered.pt, with --speed-noise '
                         'vift_ros/models/vio_ekf_rendered.pt')
-    parser.add_argument('--seed', type=int, nargs='+', required=True,
-                        help='world seed(s) of the rendered training images')
+    parser.add_argument('--seed', type=int, nargs='+', help='world seed(s) of the rendered training images')
     parser.add_argument('--storage', default='int4', choices=STORAGES)
     parser.add_argument('--first-stage', metavar='TEXT',
                         help='for a latent run: the end2end run whose frozen encoder it used, in words (metadata)')
@@ -35,8 +37,27 @@ def main() -> int:
     parser.add_argument('--still-below', type=float, default=0.0, metavar='PX',
                         help='with --speed-noise: a standstill where the corners tracked between frames move less '
                              'than PX pixels at half size (default 0: off)')
+    parser.add_argument('--ground', nargs=3, type=float, default=(0.0, 0.0, 0.0), metavar=('SCALE', 'FLOOR', 'GATE'),
+                        help="with --speed-noise: the road-plane speed measured too, std FLOOR m/s + SCALE x its "
+                             "fit's, rejected above NIS GATE (0: never); default 0 0 0: off")
     parser.add_argument('--tuned-on', metavar='TEXT', help='with --speed-noise: where the noise was chosen (metadata)')
     args = parser.parse_args()
+    if (args.run is None) == (args.refit is None):
+        parser.error('give a run folder or --refit CHECKPOINT')
+    if args.refit is not None:
+        if args.speed_noise is None or not args.tuned_on:
+            parser.error('--refit needs --speed-noise and --tuned-on')
+        try:
+            noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below,
+                               ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2])
+            path = refit_fused(args.refit, args.out or Path('vift_ros/models/vio_ekf_rendered.pt'), noise,
+                               args.tuned_on, args.storage)
+        except (FileNotFoundError, ValueError) as exc:
+            parser.error(str(exc))
+        print(f'wrote {path} ({path.stat().st_size / 2 ** 20:.1f} MiB)')
+        return 0
+    if not args.seed:
+        parser.error('--seed is required with a run folder')
     trained_on = TRAINED_ON.format(seed=' and '.join(str(seed) for seed in args.seed),
                                    plural='s' if len(args.seed) > 1 else '')
     extra = {'render_seed': args.seed[0] if len(args.seed) == 1 else args.seed,
@@ -46,7 +67,8 @@ def main() -> int:
     try:
         if fused:
             tuned = {'noise_tuned_on': args.tuned_on} if args.tuned_on else {}
-            noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below)
+            noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below,
+                               ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2])
             path = package_fused(args.run, out, trained_on, noise, args.storage, {**extra, **tuned})
         else:
             path = package_run(args.run, out, trained_on, args.storage, extra)

@@ -134,13 +134,14 @@ def summary_ms(seconds: list[float]) -> dict:
 
 
 def load_frames(kitti_root: Path, sequence: str, frames: int):
-    """The real frames (image_0, mono8) and IMU of ``sequence``: (images, imu intervals, stamps)."""
+    """The real frames (image_0, mono8) and IMU of ``sequence``: (images, imu intervals, stamps, the camera matrix
+    (3, 3), which the node has from camera_info)."""
     from vift_ros.data import KittiSequence
 
     seq = KittiSequence(kitti_root, sequence, camera='image_0', frames=(0, frames))
     images = [seq.load_image(i) for i in range(seq.num_frames)]
     intervals = [seq.imu_interval(i - 1) if i else None for i in range(seq.num_frames)]
-    return images, intervals, np.asarray(seq.times, dtype=np.float64)
+    return images, intervals, np.asarray(seq.times, dtype=np.float64), seq.projection[:, :3]
 
 
 def time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
@@ -155,6 +156,9 @@ def time_engine(bench: BenchModel, requested: str, frames, device: torch.device,
 def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
                  threads: int | None = None) -> dict:
     engine = make_engine(bench.model, device=device, precision=requested, imu_time_offset=0.0)
+    set_camera = getattr(engine, 'set_camera', None)
+    if set_camera is not None:  # as the node, from camera_info (the fused VIO's road plane)
+        set_camera(frames[3])
     wanted = threads or default_threads(engine)  # as the node
     if wanted and wanted != torch.get_num_threads():
         restore = torch.get_num_threads()
@@ -167,7 +171,7 @@ def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device
 
 
 def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_repeats: int) -> dict:
-    images, intervals, stamps = frames
+    images, intervals, stamps, _ = frames
     pushes = []
     for image, imu, stamp in zip(images, intervals, stamps):
         synchronize(device)

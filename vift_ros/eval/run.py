@@ -169,7 +169,9 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         gt = seq.poses
         if is_filter:
             if fused:
-                run = run_fused(model.engine(imu_time_offset, device, precision), seq.load_image, seq.imu, seq.times)
+                engine = model.engine(imu_time_offset, device, precision)
+                engine.set_camera(seq.projection[:, :3])  # the road-plane speed, where the model uses it
+                run = run_fused(engine, seq.load_image, seq.imu, seq.times)
             else:
                 engine = model.engine(imu_time_offset)
                 run = run_inertial(seq.imu, seq.times, engine.config, engine.cues)

@@ -219,12 +219,17 @@ class InertialEKF:
         self.P = P
 
     # ----------------------------------------------------------------------------------------------- updates
-    def _update(self, residual: np.ndarray, H: np.ndarray, noise_var: np.ndarray) -> float:
-        """Joseph-form EKF update on the augmented covariance; returns the NIS (residual^T S^-1 residual)."""
+    def _update(self, residual: np.ndarray, H: np.ndarray, noise_var: np.ndarray, gate: float | None = None
+                ) -> float:
+        """Joseph-form EKF update on the augmented covariance; returns the NIS (residual^T S^-1 residual). With a
+        ``gate``, a measurement whose NIS exceeds it is an outlier: nothing changes."""
         P = self.P
         PHt = P @ H.T
         S = H @ PHt + np.diag(noise_var)
         S_inv = np.linalg.inv(S)
+        nis = float(residual @ S_inv @ residual)
+        if gate is not None and nis > gate:
+            return nis
         K = PHt @ S_inv
         if not self.config.correct_position:  # a suboptimal gain, still exact covariance with the Joseph form
             K[PO] = 0.0
@@ -234,7 +239,7 @@ class InertialEKF:
         self.P = IKH @ P @ IKH.T + (K * noise_var) @ K.T
         self.P = 0.5 * (self.P + self.P.T)
         self._inject(dx)
-        return float(residual @ S_inv @ residual)
+        return nis
 
     def _inject(self, dx: np.ndarray) -> None:
         """Fold the error estimate into the nominal state (clone components: into the clone)."""
@@ -270,15 +275,16 @@ class InertialEKF:
         _, H = self.car_velocity_jacobian()
         return float(H[0] @ self.P @ H[0])
 
-    def update_speed(self, speed: float, sigma: float, scaled: bool = False) -> float:
+    def update_speed(self, speed: float, sigma: float, scaled: bool = False, gate: float | None = None) -> float:
         """The forward car speed measured as ``speed`` (m/s, std ``sigma``); ``scaled``: by a sensor whose scale
-        is the state ``s`` (it measures ``s`` times the speed)."""
+        is the state ``s`` (it measures ``s`` times the speed); ``gate``: the NIS above which it is rejected
+        (:meth:`_update`). Returns the NIS."""
         vc, H = self.car_velocity_jacobian()
         if not scaled:
-            return self._update(np.array([speed - vc[0]]), H[:1], np.array([sigma ** 2]))
+            return self._update(np.array([speed - vc[0]]), H[:1], np.array([sigma ** 2]), gate)
         h = self.scale * H[:1]
         h[0, SC] = vc[0]
-        return self._update(np.array([speed - self.scale * vc[0]]), h, np.array([sigma ** 2]))
+        return self._update(np.array([speed - self.scale * vc[0]]), h, np.array([sigma ** 2]), gate)
 
     def update_zero_velocity(self, gyro: np.ndarray | None = None) -> float:
         """``v = 0`` (world); with ``gyro`` (3,) the rate also measures the gyro bias (``w - bg = 0``)."""

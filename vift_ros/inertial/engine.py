@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -47,6 +48,9 @@ class Cues:
     p_stop: float | None = None
     speed_update: bool = True  # False: the speed only initialises the filter
     speed_scaled: bool = False  # True: a sensor with its own scale measured it (the filter estimates the scale)
+
+
+MetricSpeed = Callable[[np.ndarray, float], 'tuple[float, float, float | None] | None']
 
 
 @dataclass(frozen=True)
@@ -173,11 +177,15 @@ class InertialOdometry:
                      roll_pitch_sigma=math.hypot(c.init_roll_pitch, min(tilt, 0.5)))
 
     # ------------------------------------------------------------------------------------------------ push
-    def push(self, stamp: float, imu=None, image=None, encoding: str | None = None,
-             cues: Cues | None = None) -> InertialStepResult | None:
+    def push(self, stamp: float, imu=None, image=None, encoding: str | None = None, cues: Cues | None = None,
+             metric_speed: MetricSpeed | None = None) -> InertialStepResult | None:
         """Add one frame; ``None`` for the first frame after construction/reset (its ``imu`` is ignored).
         ``image`` / ``encoding`` are accepted for the engine protocol and ignored. ``cues``: measurements from
-        outside (e.g. a visual speed) that replace what the learned cues give for this interval."""
+        outside (e.g. a visual speed) that replace what the learned cues give for this interval.
+        ``metric_speed``: called once the interval's IMU is integrated, with the camera's rotation over the interval
+        (3, 3; the new camera frame in the previous one's axes) and the filter's forward speed (m/s); it returns a
+        forward speed measurement ``(speed m/s, std, NIS gate or None)`` or None (e.g. from the road plane, which
+        needs the rotation)."""
         started = time.perf_counter()
         stamp = check_stamp(stamp, self._last_stamp)
         if self._last_stamp is None:
@@ -222,16 +230,25 @@ class InertialOdometry:
             self._late_speed_done = True
             if not stopped:
                 e.update_speed(cues.speed, cues.speed_sigma)
-        if (cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped
-                and (not c.speed_gate or e.speed_variance() > cues.speed_sigma ** 2)):
-            e.update_speed(cues.speed, cues.speed_sigma, cues.speed_scaled)
-            self._record(stamp, rows[-1, 3:], rows[-1, :3])
-
         if self._prev_T is None:  # the first frame's pose, now that its IMU time is covered
             first = self._camera_pose(t0 - c.imu_time_offset)
             self._ref_inv = np.linalg.inv(first)
             self._ref_rot_cam = first[:3, :3]
             self._prev_T = first
+        updated = False
+        if (cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped
+                and (not c.speed_gate or e.speed_variance() > cues.speed_sigma ** 2)):
+            e.update_speed(cues.speed, cues.speed_sigma, cues.speed_scaled)
+            updated = True
+        measured = None
+        if metric_speed is not None and not stopped:
+            rotation = self._prev_T[:3, :3].T @ self._camera_pose(stamp - c.imu_time_offset)[:3, :3]
+            measured = metric_speed(rotation, float((e.C @ e.R.T @ e.v)[0]))
+        if measured is not None:
+            e.update_speed(measured[0], measured[1], gate=measured[2])
+            updated = True
+        if updated:  # the frame's state as the speed measurements corrected it
+            self._record(stamp, rows[-1, 3:], rows[-1, :3])
         T = self._camera_pose(stamp - c.imu_time_offset)
         rel = np.linalg.inv(self._prev_T) @ T
         rel_cov = _CAM6 @ e.relative_covariance() @ _CAM6.T

@@ -6,7 +6,9 @@ the car's constraints; what an IMU cannot observe is how fast the car goes. A vi
 translation over the interval's duration is one more measurement of the forward speed, with the standard deviation
 ``base + per_speed * speed`` (:class:`SpeedNoise`), and a visual speed below ``stop_below`` marks a stop (a
 zero-velocity update while the filter's own speed is low); where the corners tracked between two frames barely
-move (:mod:`vift_ros.inertial.standstill`, ``still_below``) the car stands, whatever the network reads. Rotation
+move (:mod:`vift_ros.inertial.standstill`, ``still_below``) the car stands, whatever the network reads. Given the
+camera matrix (:meth:`FusedOdometry.set_camera`), the road plane seen from the camera's known height gives a second,
+metric speed (:mod:`vift_ros.inertial.ground`, ``ground_scale`` > 0), gated against the filter's prediction. Rotation
 comes from the gyro only: the network's rotation is not used.
 
 :class:`VisualInertialFilter` is the loaded checkpoint (``engine`` ``'visual_ekf'``: the filter's payload, the
@@ -26,7 +28,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from vift_ros.inertial.ekf import so3_log
 from vift_ros.inertial.engine import Cues, InertialOdometry, InertialStepResult
+from vift_ros.inertial.ground import GroundSpeed, GroundStep, half_intrinsics
 from vift_ros.inertial.package import InertialFilter, filter_from_payload, filter_payload
 from vift_ros.inertial.standstill import Disparity, grey_half
 from vift_ros.inference.preprocess import infer_encoding
@@ -45,7 +49,9 @@ class SpeedNoise:
     corrects; 0: the network's speed is taken as metric. ``still_below`` > 0: where the corners tracked from the
     previous frame moved less than this (median, pixels of the half-size grey frame; :mod:`standstill`) the car
     stands: the speed measured is 0 (std ``STILL_SIGMA``), whatever the network reads. (A zero-velocity update,
-    which also zeroes the turn rate, cost rotation accuracy on the validation world.)"""
+    which also zeroes the turn rate, cost rotation accuracy on the validation world.) ``ground_scale`` > 0: the
+    road-plane speed (:mod:`ground`) is measured too, std ``ground_floor + ground_scale`` times its fit's, and
+    rejected where its NIS exceeds ``ground_gate`` (0: never)."""
 
     base: float = 1.0
     per_speed: float = 0.1
@@ -53,11 +59,16 @@ class SpeedNoise:
     scale_sigma: float = 0.0
     scale_walk: float = 0.0
     still_below: float = 0.0
+    ground_scale: float = 0.0
+    ground_floor: float = 0.0
+    ground_gate: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.base > 0 and min(self.per_speed, self.stop_below, self.scale_sigma, self.scale_walk,
-                                      self.still_below) >= 0):
-            raise ValueError(f'speed noise needs base > 0 and the rest >= 0; got {self}')
+                                      self.still_below, self.ground_scale, self.ground_floor, self.ground_gate) >= 0
+                and (self.ground_scale == 0 or self.ground_floor > 0)):
+            raise ValueError(f'speed noise needs base > 0, the rest >= 0 and ground_floor > 0 with a ground_scale; '
+                             f'got {self}')
 
 
 STILL_SIGMA = 0.1  # m/s: the speed measured where the images stand still
@@ -74,10 +85,15 @@ def visual_cues(speed: float, noise: SpeedNoise, disparity: float | None = None)
                 speed_scaled=noise.scale_sigma > 0)
 
 
+def ground_measurement(step: GroundStep, noise: SpeedNoise) -> tuple[float, float, float | None]:
+    """The filter's metric speed measurement from a road-plane step: ``(speed, std, NIS gate or None)``."""
+    return step.speed, noise.ground_floor + noise.ground_scale * step.sigma, noise.ground_gate or None
+
+
 @dataclasses.dataclass(frozen=True)
 class FusedImage:
     """A frame prepared by :meth:`FusedOdometry.prepare_image`: the network's input and the half-size grey frame of
-    the standstill detector (``None`` when it is off)."""
+    the standstill detector and the road plane (``None`` when both are off)."""
 
     visual: Any
     grey: np.ndarray | None
@@ -85,14 +101,15 @@ class FusedImage:
 
 class FusedOdometry:
     """Streaming engine: :class:`InertialOdometry` (gated speed updates off: the images measure every frame) with
-    the speed of :class:`StreamingVIO` on a visual-only network. Results are the filter's
+    the speed of :class:`StreamingVIO` on a visual-only network and, once :meth:`set_camera` gave the camera matrix
+    (or ``ground`` is given), the road-plane speed of :class:`GroundSpeed`. Results are the filter's
     :class:`InertialStepResult` (covariances included)."""
 
     modality = 'visual_inertial'
     applies_time_offset = True  # the filter applies it; the visual network does not use the IMU
 
     def __init__(self, inertial: InertialOdometry, visual: StreamingVIO, noise: SpeedNoise,
-                 disparity: Disparity | None = None) -> None:
+                 disparity: Disparity | None = None, ground: GroundSpeed | None = None) -> None:
         if visual.modality != 'visual':
             raise ValueError(f'the speed network must be visual-only, got modality {visual.modality!r}')
         inertial.config = dataclasses.replace(inertial.config, speed_gate=False, visual_scale_sigma=noise.scale_sigma,
@@ -100,26 +117,47 @@ class FusedOdometry:
         inertial.reset()
         self.inertial, self.visual, self.noise = inertial, visual, noise
         self.disparity = disparity if disparity is not None else (Disparity() if noise.still_below > 0 else None)
+        self.ground = ground if noise.ground_scale > 0 else None
         self.imu_len, self.window = inertial.imu_len, visual.window
         self.precision = visual.precision
         self.last_speed: float | None = None
         self.last_disparity: float | None = None
+        self.last_ground: GroundStep | None = None
+        self._camera: np.ndarray | None = None  # set by set_camera, taken by the next push
+        self._last_grey: np.ndarray | None = None
 
     def reset(self) -> None:
         self.inertial.reset()
         self.visual.reset()
-        if self.disparity is not None:
-            self.disparity.reset()
-        self.last_speed = self.last_disparity = None
+        for part in (self.disparity, self.ground):
+            if part is not None:
+                part.reset()
+        self.last_speed = self.last_disparity = self.last_ground = self._last_grey = None
+
+    def set_camera(self, camera_matrix: np.ndarray) -> bool:
+        """The intrinsics (3, 3) of the full-size input images (``P2[:, :3]`` of KITTI's ``calib.txt``, ``k`` of a
+        ``sensor_msgs/CameraInfo``): the road-plane speed starts with the next push (from the last frame on; a new
+        matrix restarts it). Safe to call while another thread pushes. False (nothing changes) where the checkpoint
+        does not use the road plane; ValueError for a bad matrix."""
+        if self.noise.ground_scale <= 0:
+            return False
+        self._camera = GroundSpeed(half_intrinsics(camera_matrix)).K  # validates
+        return True
+
+    def _take_camera(self) -> None:
+        camera, self._camera = self._camera, None
+        if camera is not None and (self.ground is None or not np.array_equal(camera, self.ground.K)):
+            self.ground = GroundSpeed(camera)
+            self.ground.push(self._last_grey)
 
     def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> FusedImage:
-        """The network's prepared frame and, with the standstill detector, the grey frame; touches no engine state
-        (the node calls it while :meth:`push` runs). ValueError for a bad image or encoding."""
+        """The network's prepared frame and, with the standstill detector or the road plane, the grey frame; touches
+        no engine state (the node calls it while :meth:`push` runs). ValueError for a bad image or encoding."""
         prepared = self.visual.prepare_image(image, encoding)
         return FusedImage(prepared, self._grey(image, encoding))
 
     def _grey(self, image, encoding: str | None) -> np.ndarray | None:
-        if self.disparity is None or not isinstance(image, np.ndarray):
+        if (self.disparity is None and self.noise.ground_scale <= 0) or not isinstance(image, np.ndarray):
             return None
         return grey_half(image, encoding or infer_encoding(image))
 
@@ -143,12 +181,25 @@ class FusedOdometry:
             grey = self._grey(image, encoding)
         seen = self.visual.push(stamp, imu=imu, image=image, encoding=encoding)
         disparity = self.disparity.push(grey) if self.disparity is not None else None
+        self._take_camera()
+        ground, self._last_grey = self.ground, grey
+        if ground is not None:
+            ground.push(grey)
         if seen is None:
             self.inertial.push(stamp)
             return None
-        speed = float(np.linalg.norm(seen.rel_pose[3:])) / (stamp - previous)
-        self.last_speed, self.last_disparity = speed, disparity
-        result = self.inertial.push(stamp, imu, cues=visual_cues(speed, self.noise, disparity))
+        dt = stamp - previous
+        speed = float(np.linalg.norm(seen.rel_pose[3:])) / dt
+        self.last_speed, self.last_disparity, self.last_ground = speed, disparity, None
+        cues = visual_cues(speed, self.noise, disparity)
+
+        def road_speed(rotation: np.ndarray, filter_speed: float) -> tuple[float, float, float | None] | None:
+            step = ground.step(rotation, dt, max(speed, filter_speed), float(so3_log(rotation)[1]) / dt)
+            self.last_ground = step
+            return None if step is None else ground_measurement(step, self.noise)
+
+        still = cues.speed == 0.0  # a standstill: the road plane cannot tell a scale
+        result = self.inertial.push(stamp, imu, cues=cues, metric_speed=None if ground is None or still else road_speed)
         return dataclasses.replace(result, latency_s=time.perf_counter() - started)
 
 
@@ -173,11 +224,13 @@ def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: n
               progress: bool = False) -> dict[str, np.ndarray]:
     """The engine over a whole sequence, one push per frame: ``images(k)`` the raw frame ``k``, ``imu``
     (10(N-1)+1, 6), ``stamps`` (N,). Returns ``rel`` (N-1, 6), ``rel_cov`` (N-1, 6, 6), ``pos_cov`` (N-1, 3, 3),
-    ``speed`` (N-1,) the filter's, ``visual_speed`` (N-1,) the network's (m/s) and ``disparity`` (N-1,) the
-    standstill detector's (pixels; NaN where off or unknown)."""
+    ``speed`` (N-1,) the filter's, ``visual_speed`` (N-1,) the network's (m/s), ``disparity`` (N-1,) the
+    standstill detector's (pixels) and ``ground_speed`` / ``ground_sigma`` (N-1,) the road plane's (m/s); NaN where
+    off or unknown."""
     n = len(stamps)
     rel, rel_cov, pos_cov = np.zeros((n - 1, 6)), np.zeros((n - 1, 6, 6)), np.zeros((n - 1, 3, 3))
     speed, visual_speed, disparity = np.zeros(n - 1), np.zeros(n - 1), np.full(n - 1, np.nan)
+    ground_speed, ground_sigma = np.full(n - 1, np.nan), np.full(n - 1, np.nan)
     engine.reset()
     engine.push(stamps[0], image=images(0))
     for k in tqdm(range(1, n), desc='frames', unit='frame', leave=False, disable=not progress):
@@ -186,8 +239,10 @@ def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: n
         speed[k - 1], visual_speed[k - 1] = out.speed, engine.last_speed
         if engine.last_disparity is not None:
             disparity[k - 1] = engine.last_disparity
+        if engine.last_ground is not None:
+            ground_speed[k - 1], ground_sigma[k - 1] = engine.last_ground.speed, engine.last_ground.sigma
     return {'rel': rel, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'visual_speed': visual_speed,
-            'disparity': disparity}
+            'disparity': disparity, 'ground_speed': ground_speed, 'ground_sigma': ground_sigma}
 
 
 def save_fused(path: str | os.PathLike, inertial: InertialFilter, visual: torch.nn.Module, noise: SpeedNoise,
@@ -226,4 +281,4 @@ def fused_from_payload(raw: Mapping, path: str | os.PathLike, device: str | torc
 
 
 __all__ = ['ENGINE', 'STILL_SIGMA', 'FusedImage', 'FusedOdometry', 'SpeedNoise', 'VisualInertialFilter',
-           'fused_from_payload', 'run_fused', 'save_fused', 'visual_cues']
+           'fused_from_payload', 'ground_measurement', 'run_fused', 'save_fused', 'visual_cues']

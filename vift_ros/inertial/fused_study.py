@@ -1,8 +1,9 @@
 """Choosing the speed noise of the fused VIO (:mod:`vift_ros.inertial.fused`) on validation data.
 
 The visual network runs once per sequence (:func:`visual_steps`); every noise setting then replays its relative
-poses through the real :class:`FusedOdometry` (:class:`ReplayedVisual` stands in for the network, and
-:class:`ReplayedDisparity` for the standstill detector), so a grid costs one filter run per setting. Scores:
+poses through the real :class:`FusedOdometry` (:class:`ReplayedVisual` stands in for the network,
+:class:`ReplayedDisparity` for the standstill detector and :class:`ReplayedGround` for the road plane, whose steps
+:func:`ground_steps` takes from one run of the real engine), so a grid costs one filter run per setting. Scores:
 t_rel / r_rel against the ground truth.
 """
 from __future__ import annotations
@@ -18,6 +19,7 @@ from vift_ros.data import KittiSequence
 from vift_ros.eval.metrics import evaluate, trajectory_distances
 from vift_ros.geometry import chain_poses
 from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, run_fused
+from vift_ros.inertial.ground import GroundStep
 from vift_ros.inertial.package import InertialFilter
 from vift_ros.inertial.standstill import Disparity, grey_half
 from vift_ros.inference import run_streaming
@@ -67,6 +69,41 @@ class ReplayedDisparity:
         return None if np.isnan(self.values[k]) else float(self.values[k])
 
 
+class ReplayedGround:
+    """The road-plane protocol (``push``, ``step``, ``reset``) over precomputed speeds and standard deviations
+    (N-1,) (NaN: no step): ``step`` after push ``k`` returns interval ``k - 1``, whatever the filter predicts."""
+
+    def __init__(self, speed: np.ndarray, sigma: np.ndarray) -> None:
+        self.speed, self.sigma = np.asarray(speed, dtype=np.float64), np.asarray(sigma, dtype=np.float64)
+        self.reset()
+
+    def reset(self) -> None:
+        self._k = -1
+
+    def push(self, grey) -> None:
+        self._k += 1
+
+    def step(self, rotation, dt, predicted_speed, turn_rate=0.0) -> GroundStep | None:
+        k = self._k - 1
+        if k < 0 or np.isnan(self.speed[k]):
+            return None
+        return GroundStep(np.array([0.0, 0.0, self.speed[k] * dt]), float(self.speed[k]), float(self.sigma[k]), 0)
+
+
+def ground_steps(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, disparity: np.ndarray | None,
+                 noise: SpeedNoise, imu_time_offset: float) -> dict[str, np.ndarray]:
+    """The road plane's ``ground_speed`` / ``ground_sigma`` (N-1,) over the images of ``seq`` (the camera of its
+    ``calib.txt``), from one run of the fused filter with the network's steps ``rel`` and ``noise`` (which sets how
+    the filter predicts the speed the road plane starts from), for :class:`ReplayedGround`."""
+    if noise.ground_scale <= 0:
+        raise ValueError(f'{noise}: ground steps need a ground_scale > 0')
+    engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise,
+                           ReplayedDisparity(disparity) if noise.still_below > 0 else None)
+    engine.set_camera(seq.projection[:, :3])
+    run = run_fused(engine, lambda k: seq.load_image(k), seq.imu, seq.times)
+    return {'ground_speed': run['ground_speed'], 'ground_sigma': run['ground_sigma']}
+
+
 def visual_steps(model, seq: KittiSequence) -> np.ndarray:
     """Relative poses (N-1, 6) of the visual network ``model`` streamed over the images of ``seq``."""
     return run_streaming(model, seq, seq.imu, seq.times)
@@ -104,13 +141,19 @@ def disparity_table(sequences: Sequence[tuple[KittiSequence, np.ndarray]]) -> li
 
 
 def score(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, noise: SpeedNoise,
-          imu_time_offset: float, disparity: np.ndarray | None = None) -> dict[str, float]:
+          imu_time_offset: float, disparity: np.ndarray | None = None,
+          ground: dict[str, np.ndarray] | None = None) -> dict[str, float]:
     """t_rel / r_rel (and the ATE, m) of the fused filter on ``seq`` with the network's steps ``rel``, the
-    detector's ``disparity`` (:func:`disparities`; needed where ``noise.still_below`` is set) and ``noise``."""
+    detector's ``disparity`` (:func:`disparities`; needed where ``noise.still_below`` is set), the road plane's
+    steps ``ground`` (:func:`ground_steps`; needed where ``noise.ground_scale`` is set) and ``noise``."""
     if noise.still_below > 0 and disparity is None:
         raise ValueError(f'{noise}: the standstill detector needs the disparities of {seq.sequence}')
+    if noise.ground_scale > 0 and ground is None:
+        raise ValueError(f'{noise}: the road-plane speed needs the ground steps of {seq.sequence}')
     engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise,
-                           ReplayedDisparity(disparity) if noise.still_below > 0 else None)
+                           ReplayedDisparity(disparity) if noise.still_below > 0 else None,
+                           ReplayedGround(ground['ground_speed'], ground['ground_sigma'])
+                           if noise.ground_scale > 0 else None)
     run = run_fused(engine, lambda k: None, seq.imu, seq.times)
     metrics = evaluate(seq.poses, chain_poses(run['rel'], start=seq.poses[0]))
     return {key: float(metrics[key]) for key in ('t_rel', 'r_rel', 'ate')}
@@ -118,25 +161,30 @@ def score(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, noise: 
 
 def noise_grid(bases: Iterable[float], per_speeds: Iterable[float], stops: Iterable[float],
                scale_sigmas: Iterable[float] = (0.0,), scale_walks: Iterable[float] = (0.0,),
-               stills: Iterable[float] = (0.0,)) -> list[SpeedNoise]:
-    """Every combination (a scale walk only with a scale sigma)."""
-    return [SpeedNoise(*values) for values in itertools.product(bases, per_speeds, stops, scale_sigmas, scale_walks,
-                                                                stills)
-            if values[3] > 0 or values[4] == 0]
+               stills: Iterable[float] = (0.0,), ground_scales: Iterable[float] = (0.0,),
+               ground_floors: Iterable[float] = (0.0,), ground_gates: Iterable[float] = (0.0,)) -> list[SpeedNoise]:
+    """Every combination (a scale walk only with a scale sigma; a ground floor, which must be > 0, and gate only
+    with a ground scale: without one they are 0)."""
+    combos = itertools.product(bases, per_speeds, stops, scale_sigmas, scale_walks, stills, ground_scales,
+                               ground_floors, ground_gates)
+    grid = [values if values[6] > 0 else (*values[:7], 0.0, 0.0) for values in combos
+            if (values[3] > 0 or values[4] == 0) and (values[6] == 0 or values[7] > 0)]
+    return [SpeedNoise(*values) for values in dict.fromkeys(grid)]
 
 
-def study(inertial: InertialFilter, sequences: Sequence[tuple[KittiSequence, np.ndarray, np.ndarray | None]],
-          noises: Sequence[SpeedNoise], imu_time_offset: float) -> list[dict]:
+def study(inertial: InertialFilter, sequences: Sequence[tuple], noises: Sequence[SpeedNoise],
+          imu_time_offset: float) -> list[dict]:
     """One row per noise: its settings, each sequence's t_rel / r_rel and their means; ``sequences`` holds
-    (sequence, network steps, disparities or None)."""
+    (name, sequence, network steps, disparities or None, road-plane steps or None), names unique (one sequence may
+    come in several worlds)."""
     rows = []
     for noise in noises:
-        scores = {seq.sequence: score(inertial, seq, rel, noise, imu_time_offset, disparity)
-                  for seq, rel, disparity in sequences}
+        scores = {name: score(inertial, seq, rel, noise, imu_time_offset, disparity, ground)
+                  for name, seq, rel, disparity, ground in sequences}
         mean = {key: float(np.mean([v[key] for v in scores.values()])) for key in ('t_rel', 'r_rel')}
         rows.append({**dataclasses.asdict(noise), 'sequences': scores, **mean})
     return rows
 
 
-__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedVisual', 'disparities', 'disparity_table', 'noise_grid',
-           'score', 'study', 'visual_steps']
+__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedGround', 'ReplayedVisual', 'disparities', 'disparity_table',
+           'ground_steps', 'noise_grid', 'score', 'study', 'visual_steps']

@@ -82,6 +82,7 @@ class VIFTNode(Node):
         self._prepare = getattr(self.engine, 'prepare_image', None) if not self.inertial else None
         self._model_camera = model_camera(getattr(self.model, 'metadata', None))
         self._camera_warned = False
+        self._camera_set = False  # the engine has the camera matrix (fused VIO: road-plane speed)
         self._t_base_camera = extrinsic_to_matrix(cfg.camera_extrinsic)
         self._r_body_imu = quaternion_to_matrix(np.asarray(cfg.imu_orientation, dtype=np.float64))
         self._priors = CovariancePriors(np.asarray(cfg.pose_covariance_diagonal, dtype=np.float64),
@@ -198,6 +199,16 @@ class VIFTNode(Node):
         camera = Camera(int(msg.width), int(msg.height), float(msg.k[0]))
         with self._cond:
             self._diagnostics.info['camera_info'] = camera.describe()
+        set_camera = getattr(self.engine, 'set_camera', None)  # the fused VIO's road-plane speed needs K
+        if set_camera is not None and not self._camera_set:
+            try:
+                self._camera_set = set_camera(np.reshape(np.asarray(msg.k, dtype=np.float64), (3, 3)))
+            except ValueError as err:
+                self.get_logger().error(f'{self.config.camera_info_topic}: {err}', throttle_duration_sec=LOG_THROTTLE_S)
+            else:
+                if self._camera_set:
+                    self.get_logger().info(f'{self.config.camera_info_topic}: road-plane speed on '
+                                           f'({camera.describe()})')
         mismatch = camera_mismatch(camera, self._model_camera)
         if mismatch and not self._camera_warned:
             self._camera_warned = True

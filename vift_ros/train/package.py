@@ -45,3 +45,17 @@ def package_fused(run: str | os.PathLike, out: str | os.PathLike, trained_on: st
     metadata = {'trained_on': trained_on, 'run': str(run), 'inertial': inertial,
                 'train_config': visual.metadata.get('train_config', {}), **(extra or {})}
     return save_fused(out, model, visual, noise, metadata, storage)
+
+
+def refit_fused(checkpoint: str | os.PathLike, out: str | os.PathLike, noise: SpeedNoise, tuned_on: str,
+                storage: str = 'int4') -> Path:
+    """A packaged fused VIO (a ``load_model`` name or path) with new measurement ``noise`` (chosen on
+    ``tuned_on``): the same filter and network as stored, written to ``out``."""
+    from vift_ros.inertial.fused import VisualInertialFilter
+
+    model = load_model(checkpoint)
+    if not isinstance(model, VisualInertialFilter):
+        raise ValueError(f'{checkpoint!r} is not a fused VIO checkpoint')
+    metadata = {key: value for key, value in model.metadata.items() if key != 'checkpoint'}
+    model.filter.metadata.pop('checkpoint', None)
+    return save_fused(out, model.filter, model.visual, noise, {**metadata, 'noise_tuned_on': tuned_on}, storage)

@@ -1,0 +1,122 @@
+"""The road-plane speed (``vift_ros.inertial.ground``) on rendered frames, and the gated metric speed it feeds the
+inertial filter (``metric_speed`` of ``InertialOdometry.push``)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vift_ros.data import KittiSequence
+from vift_ros.inertial.ekf import so3_log
+from vift_ros.inertial.engine import InertialOdometry
+from vift_ros.inertial.fused import SpeedNoise, ground_measurement
+from vift_ros.inertial.ground import GroundConfig, GroundSpeed, GroundStep, half_intrinsics
+from vift_ros.inertial.standstill import grey_half
+from vift_ros.model import load_model
+from vift_ros.render import render_kitti
+
+
+@pytest.fixture(scope='module')
+def road(kitti_root, tmp_path_factory) -> KittiSequence:
+    """Frames 1000-1012 of 05 rendered (the car at about 9 m/s on a straight street)."""
+    root = tmp_path_factory.mktemp('road') / 'kitti'
+    render_kitti(kitti_root, ['05'], root, seed=3, frames=(1000, 1013), progress=False)
+    return KittiSequence(root, '05')
+
+
+def _speeds(seq: KittiSequence, predicted: float, config: GroundConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The road plane's speed of each interval (the true rotation given, the search started at ``predicted``
+    times the true speed) and the true speed."""
+    ground = GroundSpeed(half_intrinsics(seq.projection[:, :3]), config)
+    poses, times = seq.poses, np.asarray(seq.times)
+    ground.push(grey_half(seq.load_image(0), 'rgb8'))
+    measured, true = [], []
+    for k in range(1, seq.num_frames):
+        dt = times[k] - times[k - 1]
+        rotation = poses[k - 1][:3, :3].T @ poses[k][:3, :3]
+        true.append(np.linalg.norm(poses[k][:3, 3] - poses[k - 1][:3, 3]) / dt)
+        ground.push(grey_half(seq.load_image(k), 'rgb8'))
+        step = ground.step(rotation, dt, predicted * true[-1])
+        measured.append(np.nan if step is None else step.speed)
+    return np.array(measured), np.array(true)
+
+
+@pytest.mark.parametrize('predicted', [0.6, 1.0, 1.5])
+def test_the_road_plane_gives_the_metric_speed_whatever_the_prediction(road, predicted) -> None:
+    measured, true = _speeds(road, predicted)
+    assert true.min() > 5.0 and not np.isnan(measured).any()
+    ratio = measured / true
+    assert abs(np.median(ratio) - 1.0) < 0.03 and np.abs(ratio - 1.0).max() < 0.1
+
+
+def test_a_wrong_camera_height_scales_the_speed(road) -> None:
+    """The scale comes from the height: the same frames with the camera said to be 10 % higher read 10 % faster."""
+    measured, true = _speeds(road, 1.0, GroundConfig(height=1.65 * 1.1))
+    assert abs(np.median(measured / true) - 1.1) < 0.035
+
+
+def test_no_step_without_two_frames_of_one_size_or_below_walking_pace(road) -> None:
+    ground = GroundSpeed(half_intrinsics(road.projection[:, :3]))
+    grey = grey_half(road.load_image(0), 'rgb8')
+    assert ground.step(np.eye(3), 0.1, 10.0) is None
+    ground.push(grey)
+    ground.push(grey[:-2])
+    assert ground.step(np.eye(3), 0.1, 10.0) is None
+    ground.push(None)
+    ground.push(grey)
+    assert ground.step(np.eye(3), 0.1, 10.0) is None
+    ground.push(grey)
+    assert ground.step(np.eye(3), 0.1, 0.3) is None
+    step = ground.step(np.eye(3), 0.1, 5.0)  # the same frame twice: the car stood
+    assert step is not None and step.speed < 0.3
+
+
+@pytest.mark.parametrize('matrix', [np.eye(2), np.diag([0.0, 1.0, 1.0]), np.full((3, 3), np.nan)])
+def test_a_bad_camera_matrix_is_refused(matrix) -> None:
+    with pytest.raises(ValueError, match='camera matrix'):
+        GroundSpeed(matrix)
+
+
+def test_the_noise_needs_a_floor_for_the_road_plane() -> None:
+    with pytest.raises(ValueError, match='ground_floor'):
+        SpeedNoise(ground_scale=1.0)
+    step = GroundStep(np.zeros(3), 8.0, 0.05, 1000)
+    assert ground_measurement(step, SpeedNoise(ground_scale=2.0, ground_floor=0.5, ground_gate=9.0)) == (8.0, 0.6, 9.0)
+    assert ground_measurement(step, SpeedNoise(ground_scale=2.0, ground_floor=0.5))[2] is None
+
+
+def _drive(metric_speed, frames: int = 56, yaw_rate: float = 0.0) -> tuple[float, list[np.ndarray]]:
+    """The default filter on a car at a steady speed on a level road (IMU: gravity and ``yaw_rate`` rad/s, no
+    centripetal force), ``metric_speed(k, rotation, filter_speed)`` measuring frame ``k``. Returns the final speed
+    and the rotations the filter passed."""
+    config = dataclasses.replace(load_model('default').config, speed_gate=False)
+    engine = InertialOdometry(config)
+    imu = np.zeros((11, 6))
+    imu[:, 2], imu[:, 5] = 9.81, yaw_rate
+    rotations = []
+    engine.push(0.0)
+    out = None
+    for k in range(1, frames):
+        def measure(rotation, filter_speed, k=k):
+            rotations.append(rotation)
+            return metric_speed(k, rotation, filter_speed)
+        out = engine.push(0.1 * k, imu, metric_speed=measure)
+    return out.speed, rotations
+
+
+def test_the_filter_takes_the_metric_speed_and_its_gate_rejects_outliers() -> None:
+    speed, rotations = _drive(lambda k, rotation, filter_speed: (10.0, 0.2, None))
+    assert abs(speed - 10.0) < 0.1 and all(np.allclose(r, np.eye(3), atol=1e-6) for r in rotations)
+    # every 5th frame reads 30 m/s (the last one too): without a gate it drags the speed up, with one it is rejected
+    outliers = lambda gate: lambda k, rotation, filter_speed: (30.0 if k % 5 == 0 else 10.0, 0.2, gate)  # noqa: E731
+    ungated, _ = _drive(outliers(None))
+    gated, _ = _drive(outliers(9.0))
+    assert ungated > 13.0 and abs(gated - 10.0) < 0.1
+
+
+def test_the_metric_speed_gets_the_camera_rotation_of_the_interval() -> None:
+    """Turning left at 0.1 rad/s: each 0.1 s interval the camera (y down) turns 0.01 rad about its -y axis."""
+    _, rotations = _drive(lambda k, rotation, filter_speed: None, frames=20, yaw_rate=0.1)
+    for rotation in rotations[2:]:
+        np.testing.assert_allclose(so3_log(rotation), [0.0, -0.01, 0.0], atol=2e-4)
