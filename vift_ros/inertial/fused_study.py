@@ -100,7 +100,7 @@ def ground_steps(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, 
     engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise,
                            ReplayedDisparity(disparity) if noise.still_below > 0 else None)
     engine.set_camera(seq.projection[:, :3])
-    run = run_fused(engine, lambda k: seq.load_image(k), seq.imu, seq.times)
+    run = run_fused(engine, seq.load_image, seq.imu, seq.times)
     return {'ground_speed': run['ground_speed'], 'ground_sigma': run['ground_sigma']}
 
 
