@@ -61,20 +61,21 @@ class GroundStep:
 
 @dataclass
 class _Level:
-    """One pyramid level of a frame: the blurred image, its gradients, the level's intrinsics and the spacing of
-    the road pixels aligned on it."""
+    """One pyramid level of a frame: the blurred image, its gradients, the level's intrinsics (and their inverse)
+    and the spacing of the road pixels aligned on it."""
 
     image: np.ndarray
     grad_x: np.ndarray
     grad_y: np.ndarray
     K: np.ndarray
+    K_inv: np.ndarray
     stride: int
 
 
-def _level(image: np.ndarray, K: np.ndarray, stride: int = 1) -> _Level:
+def _level(image: np.ndarray, K: np.ndarray, K_inv: np.ndarray, stride: int = 1) -> _Level:
     blurred = cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)
     return _Level(blurred, cv2.Sobel(blurred, cv2.CV_32F, 1, 0, ksize=3) / 8.0,
-                  cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3) / 8.0, K, stride)
+                  cv2.Sobel(blurred, cv2.CV_32F, 0, 1, ksize=3) / 8.0, K, K_inv, stride)
 
 
 def half_intrinsics(K: np.ndarray) -> np.ndarray:
@@ -85,9 +86,9 @@ def half_intrinsics(K: np.ndarray) -> np.ndarray:
     return out
 
 
-def _homography(params: np.ndarray, R: np.ndarray, K: np.ndarray, height: float) -> np.ndarray:
+def _homography(params: np.ndarray, R: np.ndarray, level: _Level, height: float) -> np.ndarray:
     normal = np.array([params[3], 1.0, params[4]])
-    return K @ (R + np.outer(params[:3], normal / np.linalg.norm(normal)) / height) @ np.linalg.inv(K)
+    return level.K @ (R + np.outer(params[:3], normal / np.linalg.norm(normal)) / height) @ level.K_inv
 
 
 def _project(H: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -104,6 +105,7 @@ class GroundSpeed:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError(f'camera matrix must be a finite (3, 3) with positive focal lengths, got {K}')
         self.K, self.config = K, config or GroundConfig()
+        self._intrinsics = [(k, np.linalg.inv(k)) for k in (K, half_intrinsics(K))]  # fine, coarse level
         self.reset()
 
     def reset(self) -> None:
@@ -128,7 +130,7 @@ class GroundSpeed:
         return x[inside], y[inside]
 
     def _residual(self, prev: _Level, cur: _Level, x, y, params, R):
-        H = _homography(params, R, prev.K, self.config.height)
+        H = _homography(params, R, prev, self.config.height)
         u, v = _project(H, x, y)
         h, w = cur.image.shape
         inside = (u > 1) & (u < w - 2) & (v > 1) & (v < h - 2)
@@ -152,7 +154,7 @@ class GroundSpeed:
             for i in range(5):
                 step = np.zeros(5)
                 step[i] = 1e-4
-                u2, v2 = _project(_homography(params + step, R, prev.K, c.height), x, y)
+                u2, v2 = _project(_homography(params + step, R, prev, c.height), x, y)
                 J[:, i] = (gx * (u2 - u) + gy * (v2 - v)) / 1e-4
             scale = 1.4826 * float(np.median(np.abs(r[inside]))) + 1e-6
             weight = inside * np.minimum(1.0, 2.0 * scale / (np.abs(r) + 1e-9))  # Huber
@@ -175,8 +177,8 @@ class GroundSpeed:
     def push(self, grey: np.ndarray | None) -> None:
         """A new frame (half-size grey; ``None``: missing, so that no step spans the gap)."""
         self._previous = self._current
-        self._current = None if grey is None else (_level(grey, self.K, self.config.stride),
-                                                    _level(cv2.pyrDown(grey), half_intrinsics(self.K)))
+        self._current = None if grey is None else (_level(grey, *self._intrinsics[0], self.config.stride),
+                                                    _level(cv2.pyrDown(grey), *self._intrinsics[1]))
 
     def step(self, rotation: np.ndarray, dt: float, predicted_speed: float, turn_rate: float = 0.0
              ) -> GroundStep | None:
