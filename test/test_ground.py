@@ -6,12 +6,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from vift_ros.data import KittiSequence
 from vift_ros.inertial.ekf import so3_log
 from vift_ros.inertial.engine import InertialOdometry
 from vift_ros.inertial.fused import SpeedNoise, ground_measurement
-from vift_ros.inertial.ground import GroundConfig, GroundSpeed, GroundStep, half_intrinsics
+from vift_ros.inertial.ground import GroundConfig, GroundSpeed, GroundStep, _jacobian, _sample, _warp, half_intrinsics
 from vift_ros.inertial.standstill import grey_half
 from vift_ros.model import load_model
 from vift_ros.render import render_kitti
@@ -76,6 +77,31 @@ def test_no_step_without_two_frames_of_one_size_or_below_walking_pace(road) -> N
 def test_a_bad_camera_matrix_is_refused(matrix) -> None:
     with pytest.raises(ValueError, match='camera matrix'):
         GroundSpeed(matrix)
+
+
+def test_the_alignment_derivatives_are_those_of_the_warp() -> None:
+    """The analytic Jacobian with a unit gradient along x (y) is d u (d v) by the five parameters: against central
+    differences on a tilted plane, a turning camera and a skewed camera matrix."""
+    rng = np.random.default_rng(0)
+    K = np.array([[350.0, 2.0, 300.0], [0.0, 340.0, 90.0], [0.0, 0.0, 1.0]])
+    R = Rotation.from_rotvec([0.01, -0.03, 0.005]).as_matrix()
+    rays = np.stack([rng.uniform(-0.8, 0.8, 50), rng.uniform(0.1, 0.4, 50)])
+    params = np.array([0.05, -0.02, -1.1, 0.03, -0.02])
+    warp = _warp(params, R, K, rays, 1.65)
+    ones, zeros = np.ones(50), np.zeros(50)
+    for grad, name in (((ones, zeros), 'u'), ((zeros, ones), 'v')):
+        J = _jacobian(warp, params, K, rays, 1.65, *grad)
+        for i in range(5):
+            step = np.eye(5)[i] * 1e-6
+            numeric = (getattr(_warp(params + step, R, K, rays, 1.65), name)
+                       - getattr(_warp(params - step, R, K, rays, 1.65), name)) / 2e-6
+            np.testing.assert_allclose(J[i], numeric, rtol=1e-5, atol=1e-4)
+
+
+def test_sampling_takes_more_points_than_one_remap_row() -> None:
+    image = np.add.outer(np.arange(100.0), 2.0 * np.arange(120.0)).astype(np.float32)  # 2 x + y
+    u, v = np.random.default_rng(1).uniform(0, 98, (2, 3, 20000))
+    np.testing.assert_allclose(_sample(image, u, v), 2.0 * u + v, atol=1e-3)
 
 
 def test_the_noise_needs_a_floor_for_the_road_plane() -> None:

@@ -35,8 +35,8 @@ class GroundConfig:
     tilt_prior: float = 1.0
     tilt_memory: float = 0.95
     tilt_min_speed: float = 3.0
-    iterations: int = 15
-    stride: int = 1
+    iterations: int = 6
+    stride: int = 2
     search: tuple[float, ...] = tuple(np.round(np.linspace(0.4, 1.8, 15), 3))
     min_pixels: int = 500
 
@@ -86,14 +86,61 @@ def half_intrinsics(K: np.ndarray) -> np.ndarray:
     return out
 
 
-def _homography(params: np.ndarray, R: np.ndarray, level: _Level, height: float) -> np.ndarray:
+def _plane(params: np.ndarray) -> tuple[np.ndarray, float]:
+    """The road's unit normal from the two tilts (``n`` along ``(tilt_x, 1, tilt_z)``) and that vector's length."""
     normal = np.array([params[3], 1.0, params[4]])
-    return level.K @ (R + np.outer(params[:3], normal / np.linalg.norm(normal)) / height) @ level.K_inv
+    length = float(np.linalg.norm(normal))
+    return normal / length, length
 
 
-def _project(H: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    w = H[2, 0] * x + H[2, 1] * y + H[2, 2]
-    return (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / w, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / w
+@dataclass
+class _Warp:
+    """Where road pixels land in the new frame under one plane motion: ``u``, ``v`` (N,), with what the derivatives
+    need: the road points' inverse depths ``(n . r) / d`` in the earlier camera and ``1 / q_z``."""
+
+    u: np.ndarray
+    v: np.ndarray
+    depth_inv: np.ndarray
+    q_inv: np.ndarray
+
+
+def _warp(params: np.ndarray, R: np.ndarray, K: np.ndarray, rays: np.ndarray, height: float) -> _Warp:
+    """The warp ``q = K (R r + t (n . r) / d)`` of the viewing rays ``rays`` (2, N: x and y over z = 1)."""
+    normal, _ = _plane(params)
+    A, k = K @ R, K @ params[:3]
+    depth_inv = (normal[0] * rays[0] + normal[1] * rays[1] + normal[2]) / height
+    q = [A[i, 0] * rays[0] + A[i, 1] * rays[1] + A[i, 2] + depth_inv * k[i] for i in range(3)]
+    q_inv = 1.0 / q[2]
+    return _Warp(q[0] * q_inv, q[1] * q_inv, depth_inv, q_inv)
+
+
+def _jacobian(warp: _Warp, params: np.ndarray, K: np.ndarray, rays: np.ndarray, height: float,
+              grad_x: np.ndarray, grad_y: np.ndarray) -> np.ndarray:
+    """Derivatives (5, N) of the warped intensities by the five parameters, exact through the image gradients
+    ``grad_x``, ``grad_y`` sampled at the warped pixels."""
+    normal, length = _plane(params)
+    k = K @ params[:3]
+    along = grad_x * warp.u + grad_y * warp.v  # d(u, v) / dq = (I - (u, v) e_z^T) / q_z, folded with the gradient
+    J = np.empty((5, len(warp.u)))
+    scale = warp.depth_inv * warp.q_inv
+    for i in range(3):
+        J[i] = (grad_x * K[0, i] + grad_y * K[1, i] - along * K[2, i]) * scale
+    motion = (grad_x * k[0] + grad_y * k[1] - along * k[2]) * warp.q_inv
+    for column, axis in ((3, 0), (4, 2)):
+        tilt = (np.eye(3)[axis] - normal * normal[axis]) / length
+        J[column] = (tilt[0] * rays[0] + tilt[1] * rays[1] + tilt[2]) / height * motion
+    return J
+
+
+def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray, width: int = 4096) -> np.ndarray:
+    """Bilinear samples of ``image`` at ``u``, ``v`` (any shape; laid out in rows of ``width``, as OpenCV's
+    remap takes maps under 32767 columns)."""
+    n = u.size
+    rows = -(-n // width)
+    maps = [np.zeros(rows * width, np.float32) for _ in range(2)]
+    maps[0][:n], maps[1][:n] = u.ravel(), v.ravel()
+    sampled = cv2.remap(image, maps[0].reshape(rows, width), maps[1].reshape(rows, width), cv2.INTER_LINEAR)
+    return sampled.ravel()[:n].reshape(u.shape)
 
 
 class GroundSpeed:
@@ -114,52 +161,61 @@ class GroundSpeed:
         self.tilt = np.zeros(2)
         self._grids: dict[tuple, tuple[np.ndarray, ...]] = {}
 
-    def _region(self, level: _Level, curvature: float) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel coordinates (x, y) of the road region: ground points ahead within ``half_width`` of the arc."""
+    def _region(self, level: _Level, curvature: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The road region: pixel columns and rows (N,) and viewing rays (2, N) of the ground points ahead within
+        ``half_width`` of the arc."""
         c = self.config
         key = (level.image.shape, level.K[0, 0], level.stride)
         if key not in self._grids:  # per level: ground depth and lateral position of each pixel below the horizon
-            K, (h, w), step = level.K, level.image.shape, level.stride
-            y, x = np.mgrid[0:h:step, 0:w:step].astype(np.float64)
-            ray_y = (y - K[1, 2]) / K[1, 1]
-            below = ray_y > c.height / c.far
-            depth = c.height / ray_y[below]
-            self._grids[key] = (x[below], y[below], depth, (x[below] - K[0, 2]) / K[0, 0] * depth)
-        x, y, depth, lateral = self._grids[key]
+            (h, w), step = level.image.shape, level.stride
+            y, x = np.mgrid[0:h:step, 0:w:step]
+            rays = np.stack([x, y, np.ones_like(x)], axis=-1).astype(np.float64) @ level.K_inv.T
+            below = rays[..., 1] > c.height / c.far * rays[..., 2]
+            rays = (rays[below][:, :2] / rays[below][:, 2:]).T
+            depth = c.height / rays[1]
+            self._grids[key] = (x[below], y[below], rays, depth, rays[0] * depth)
+        x, y, rays, depth, lateral = self._grids[key]
         inside = (depth > c.near) & (np.abs(lateral - curvature * depth ** 2 / 2.0) < c.half_width)
-        return x[inside], y[inside]
+        return x[inside], y[inside], np.ascontiguousarray(rays[:, inside])
 
-    def _residual(self, prev: _Level, cur: _Level, x, y, params, R):
-        H = _homography(params, R, prev, self.config.height)
-        u, v = _project(H, x, y)
-        h, w = cur.image.shape
-        inside = (u > 1) & (u < w - 2) & (v > 1) & (v < h - 2)
-        maps = u.astype(np.float32)[None], v.astype(np.float32)[None]
-        warped = cv2.remap(cur.image, *maps, cv2.INTER_LINEAR)[0].astype(np.float64)
-        return warped - prev.image[y.astype(np.intp), x.astype(np.intp)], inside, u, v, maps
+    @staticmethod
+    def _inside(u: np.ndarray, v: np.ndarray, level: _Level) -> np.ndarray:
+        """Which warped pixels land where ``level``'s image and gradients can be interpolated."""
+        h, w = level.image.shape
+        return (u > 1) & (u < w - 2) & (v > 1) & (v < h - 2)
 
-    def _align(self, prev: _Level, cur: _Level, R: np.ndarray, params: np.ndarray, curvature: float):
+    def _search(self, prev: _Level, cur: _Level, R: np.ndarray, start: np.ndarray, region) -> np.ndarray:
+        """The candidate start (``start`` with its forward motion scaled by each ``search`` factor) whose warp
+        leaves the smallest median absolute photometric error."""
+        x, y, rays = region
+        candidates = np.repeat(start[None], len(self.config.search), axis=0)
+        candidates[:, 2] *= self.config.search
+        warps = [_warp(p, R, prev.K, rays, self.config.height) for p in candidates]
+        u, v = np.stack([w.u for w in warps]), np.stack([w.v for w in warps])
+        inside = self._inside(u, v, cur)
+        error = np.abs(_sample(cur.image, u, v) - prev.image[y, x])
+        cost = [np.median(e[m]) if m.sum() >= self.config.min_pixels else np.inf for e, m in zip(error, inside)]
+        return candidates[int(np.argmin(cost))]
+
+    def _align(self, prev: _Level, cur: _Level, R: np.ndarray, params: np.ndarray, region):
         """Gauss-Newton from ``params`` (t (3), two tilts); returns the parameters, the translation covariance
         (3, 3) and the pixels used, or None where too few road pixels land in the new frame."""
         c = self.config
-        x, y = self._region(prev, curvature)
+        x, y, rays = region
+        template = prev.image[y, x].astype(np.float64)
         params = params.copy()
         for _ in range(c.iterations):
-            r, inside, u, v, maps = self._residual(prev, cur, x, y, params, R)
+            warp = _warp(params, R, prev.K, rays, c.height)
+            inside = self._inside(warp.u, warp.v, cur)
             if inside.sum() < c.min_pixels:
                 return None
-            gx = cv2.remap(cur.grad_x, *maps, cv2.INTER_LINEAR)[0]
-            gy = cv2.remap(cur.grad_y, *maps, cv2.INTER_LINEAR)[0]
-            J = np.empty((len(x), 5))
-            for i in range(5):
-                step = np.zeros(5)
-                step[i] = 1e-4
-                u2, v2 = _project(_homography(params + step, R, prev, c.height), x, y)
-                J[:, i] = (gx * (u2 - u) + gy * (v2 - v)) / 1e-4
+            r = _sample(cur.image, warp.u, warp.v) - template
+            J = _jacobian(warp, params, prev.K, rays, c.height, _sample(cur.grad_x, warp.u, warp.v),
+                          _sample(cur.grad_y, warp.u, warp.v))
             scale = 1.4826 * float(np.median(np.abs(r[inside]))) + 1e-6
             weight = inside * np.minimum(1.0, 2.0 * scale / (np.abs(r) + 1e-9))  # Huber
-            A = (J * weight[:, None]).T @ J
-            b = (J * weight[:, None]).T @ r
+            weighted = J * weight
+            A, b = weighted @ J.T, weighted @ r
             prior = c.tilt_prior * np.trace(A[:3, :3]) / 3.0 * 1e-2
             A[3:, 3:] += prior * np.eye(2)
             b[3:] += prior * (params[3:] - self.tilt)
@@ -169,10 +225,6 @@ class GroundSpeed:
                 break
         cov = scale * scale * np.linalg.inv(A + 1e-9 * np.eye(5))
         return params, cov[:3, :3], int(inside.sum())
-
-    def _cost(self, prev: _Level, cur: _Level, x, y, params, R) -> float:
-        r, inside, *_ = self._residual(prev, cur, x, y, params, R)
-        return float(np.median(np.abs(r[inside]))) if inside.sum() >= self.config.min_pixels else np.inf
 
     def push(self, grey: np.ndarray | None) -> None:
         """A new frame (half-size grey; ``None``: missing, so that no step spans the gap)."""
@@ -195,13 +247,12 @@ class GroundSpeed:
         R = np.asarray(rotation, dtype=np.float64).T
         curvature = turn_rate / max(predicted_speed, 1.0)
         start = np.array([0.0, 0.0, -predicted_speed * dt, *self.tilt])
-        x, y = self._region(previous[1], curvature)
-        candidates = [np.r_[start[:2], start[2] * f, start[3:]] for f in c.search]
-        start = min(candidates, key=lambda p: self._cost(previous[1], current[1], x, y, p, R))
-        coarse_fit = self._align(previous[1], current[1], R, start, curvature)
+        coarse = self._region(previous[1], curvature)
+        start = self._search(previous[1], current[1], R, start, coarse)
+        coarse_fit = self._align(previous[1], current[1], R, start, coarse)
         if coarse_fit is None:
             return None
-        fit = self._align(previous[0], current[0], R, coarse_fit[0], curvature)
+        fit = self._align(previous[0], current[0], R, coarse_fit[0], self._region(previous[0], curvature))
         if fit is None:
             return None
         params, cov, pixels = fit
