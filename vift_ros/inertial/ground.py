@@ -4,8 +4,9 @@ Between two frames the road is a plane seen from two poses, so its image moves b
 ``K (R + t n^T / d) K^-1`` (``X_k = R X_{k-1} + t``, plane ``n . X = d`` in the earlier camera's axes, ``d`` the camera
 height). :class:`GroundSpeed` keeps the last two frames, takes ``R`` from the gyro and aligns the road region of the
 earlier half-size grey frame with the new one directly: Gauss-Newton on the photometric error with Huber weights,
-the translation ``t`` and two tilts of ``n`` free (the tilts held near their running mean by a prior), first on a
-quarter-size level from the best of a few candidate speeds. It returns ``|t|`` over the interval with a standard
+the translation ``t`` and two tilts of ``n`` free (the tilts held near their running mean by a prior), with the
+warp's exact derivatives, first on a quarter-size level from the best of a few candidate speeds, then on every
+second road pixel of the half-size frame (every pixel and more iterations measured no better). It returns ``|t|`` over the interval with a standard
 deviation from the fit. The road region is the ground ahead (``near`` to ``far`` metres) within ``half_width`` of
 the arc the car turns along.
 
@@ -26,7 +27,7 @@ class GroundConfig:
     either side of the turning arc; ``tilt_prior``: weight of the prior that holds the normal's tilt at its running
     mean (``tilt_memory``: that mean's weight of the past, per frame, updated while faster than ``tilt_min_speed``
     m/s); ``search``: the candidate speeds, as factors of the predicted one, tried on the coarse level; ``stride``:
-    the spacing of the road pixels aligned on the fine level."""
+    the spacing of the road pixels aligned on the fine level; ``iterations``: the most Gauss-Newton steps a level."""
 
     height: float = 1.65
     near: float = 4.0
