@@ -19,7 +19,7 @@ from test_node import Sensors, _diag_values
 from vift_ros.data.kitti import read_poses
 from vift_ros.geometry import base_to_camera, chain_poses
 from vift_ros.inference import run_streaming
-from vift_ros.inference.camera import Camera, camera_mismatch, model_camera
+from vift_ros.inference.camera import Camera, camera_mismatch, image_intrinsics, model_camera
 from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
 from vift_ros.ros.conversions import ns_to_stamp, odometry_to_matrix, stamp_to_ns
 
@@ -126,16 +126,36 @@ def test_camera_info_of_another_camera_is_warned_about_once(ros, visual_ckpt, ca
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     publisher = ros.node.create_publisher(CameraInfo, '/camera/camera_info', 10)
     ros.wait_matched(publisher)
-    for width, height in ((640, 480), (800, 600)):
-        info = CameraInfo(width=width, height=height, k=[500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0])
+    for width, height, binning in ((640, 480, 0), (1600, 1200, 2)):  # the second: a 2 x 2 binned sensor
+        info = CameraInfo(width=width, height=height, k=[500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0],
+                          binning_x=binning, binning_y=binning)
         info.header.stamp, info.header.frame_id = ns_to_stamp(1), 'camera_optical'
         publisher.publish(info)
-        status = diag.wait_until(lambda a, w=width: _diag_values(a).get('camera_info', '').startswith(f'{w}x'),
-                                 what=f'camera_info {width}x{height} in diagnostics')
-    assert _diag_values(status)['camera_info'] == '800x600, fx 500.0 px'
+        shown = width // max(binning, 1)
+        status = diag.wait_until(lambda a, w=shown: _diag_values(a).get('camera_info', '').startswith(f'{w}x'),
+                                 what=f'camera_info {width}x{height} / {binning} in diagnostics')
+    assert _diag_values(status)['camera_info'] == '800x600, fx 250.0 px'  # the images' own camera
     assert _diag_values(status)['model_camera'] == '1241x376, fx 718.9 px'
     warnings = [line for line in capfd.readouterr().err.splitlines() if 'trained on' in line]
     assert len(warnings) == 1 and '640x480' in warnings[0] and 'width, height, fx' in warnings[0]
+
+
+def test_camera_info_intrinsics_follow_binning_and_region_of_interest() -> None:
+    k = [700.0, 1.0, 600.0, 0.0, 690.0, 180.0, 0.0, 0.0, 1.0]
+    K, size = image_intrinsics(k, 1240, 376)
+    np.testing.assert_array_equal(K, np.reshape(k, (3, 3)))
+    assert size == (1240, 376)
+    K, size = image_intrinsics(k, 1240, 376, 2, 2)  # pixel centres: x' = (x + 0.5) / 2 - 0.5
+    np.testing.assert_allclose(K, [[350.0, 0.5, 299.75], [0.0, 345.0, 89.75], [0.0, 0.0, 1.0]])
+    assert size == (620, 188)
+    K, size = image_intrinsics(k, 1240, 376, roi=(100, 50, 640, 300))  # a region of interest shifts the centre
+    np.testing.assert_allclose(K[:2, 2], [500.0, 130.0])
+    assert size == (640, 300)
+    for bad in (dict(roi=(700, 0, 640, 300)), dict(binning_x=-1)):
+        with pytest.raises(ValueError, match='region of interest|binning'):
+            image_intrinsics(k, 1240, 376, **bad)
+    with pytest.raises(ValueError, match='9 finite values'):
+        image_intrinsics([1.0, 2.0], 1240, 376)
 
 
 def test_camera_check_needs_a_recorded_training_camera() -> None:

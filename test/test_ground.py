@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from vift_ros.data import KittiSequence
 from vift_ros.inertial.ekf import so3_log
 from vift_ros.inertial.engine import InertialOdometry
-from vift_ros.inertial.fused import SpeedNoise, ground_measurement
+from vift_ros.inertial.fused import SpeedNoise, ground_measurement, run_fused
 from vift_ros.inertial.ground import GroundConfig, GroundSpeed, GroundStep, _jacobian, _sample, _warp, half_intrinsics
 from vift_ros.inertial.standstill import grey_half
 from vift_ros.model import load_model
@@ -77,6 +77,23 @@ def test_no_step_without_two_frames_of_one_size_or_below_walking_pace(road) -> N
 def test_a_bad_camera_matrix_is_refused(matrix) -> None:
     with pytest.raises(ValueError, match='camera matrix'):
         GroundSpeed(matrix)
+
+
+def test_the_road_plane_skips_frames_its_camera_matrix_is_not_for(road) -> None:
+    """camera_info of another size (an unscaled matrix for resized images, say): no road-plane speed, and a note
+    that names both sizes; with the right size it runs."""
+    engine = load_model('vio-ekf-rendered').engine(0.0)
+    height, width = road.load_image(0).shape[:2]
+    assert engine.set_camera(road.projection[:, :3], (2 * width, 2 * height))
+    run = run_fused(engine, road.load_image, road.imu, road.times)
+    assert np.isnan(run['ground_speed']).all()
+    note = engine.camera_note
+    assert f'images are {width}x{height} px' in note and f'for {2 * width}x{2 * height}' in note
+    assert engine.set_camera(road.projection[:, :3], (width, height))
+    run = run_fused(engine, road.load_image, road.imu, road.times)
+    assert np.count_nonzero(~np.isnan(run['ground_speed'])) >= road.num_frames - 2 and engine.camera_note is None
+    with pytest.raises(ValueError, match='image size'):
+        engine.set_camera(road.projection[:, :3], (0, height))
 
 
 def test_the_alignment_derivatives_are_those_of_the_warp() -> None:

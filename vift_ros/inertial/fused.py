@@ -90,13 +90,20 @@ def ground_measurement(step: GroundStep, noise: SpeedNoise) -> tuple[float, floa
     return step.speed, noise.ground_floor + noise.ground_scale * step.sigma, noise.ground_gate or None
 
 
+def _size(image) -> tuple[int, int] | None:
+    """``(width, height)`` of a raw frame (an array), None for anything else."""
+    return (int(image.shape[1]), int(image.shape[0])) if isinstance(image, np.ndarray) and image.ndim >= 2 else None
+
+
 @dataclasses.dataclass(frozen=True)
 class FusedImage:
-    """A frame prepared by :meth:`FusedOdometry.prepare_image`: the network's input and the half-size grey frame of
-    the standstill detector and the road plane (``None`` when both are off)."""
+    """A frame prepared by :meth:`FusedOdometry.prepare_image`: the network's input, the half-size grey frame of
+    the standstill detector and the road plane (``None`` when both are off) and the raw frame's ``(width,
+    height)``."""
 
     visual: Any
     grey: np.ndarray | None
+    size: tuple[int, int] | None = None
 
 
 class FusedOdometry:
@@ -123,7 +130,9 @@ class FusedOdometry:
         self.last_speed: float | None = None
         self.last_disparity: float | None = None
         self.last_ground: GroundStep | None = None
-        self._camera: np.ndarray | None = None  # set by set_camera, taken by the next push
+        self.camera_note: str | None = None  # why the last frame had no road plane, where its camera matrix is wrong
+        self._camera: tuple[np.ndarray, tuple[int, int] | None] | None = None  # set by set_camera, taken by push
+        self._image_size: tuple[int, int] | None = None  # (width, height) the road plane's camera matrix is for
         self._last_grey: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -132,29 +141,49 @@ class FusedOdometry:
         for part in (self.disparity, self.ground):
             if part is not None:
                 part.reset()
-        self.last_speed = self.last_disparity = self.last_ground = self._last_grey = None
+        self.last_speed = self.last_disparity = self.last_ground = self._last_grey = self.camera_note = None
 
-    def set_camera(self, camera_matrix: np.ndarray) -> bool:
-        """The intrinsics (3, 3) of the full-size input images (``P2[:, :3]`` of KITTI's ``calib.txt``, ``k`` of a
-        ``sensor_msgs/CameraInfo``): the road-plane speed starts with the next push (from the last frame on; a new
-        matrix restarts it). Safe to call while another thread pushes. False (nothing changes) where the checkpoint
-        does not use the road plane; ValueError for a bad matrix."""
+    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None) -> bool:
+        """The intrinsics (3, 3) of the full-size input images (``P2[:, :3]`` of KITTI's ``calib.txt``; of a
+        ``sensor_msgs/CameraInfo``: :func:`vift_ros.inference.camera.image_intrinsics`), and the ``(width,
+        height)`` they are for (None: any): the road-plane speed starts with the next push (from the last frame on;
+        a new matrix restarts it) and skips frames of another size (:attr:`camera_note` says so). Safe to call while
+        another thread pushes. False (nothing changes) where the checkpoint does not use the road plane; ValueError
+        for a bad matrix or size."""
         if self.noise.ground_scale <= 0:
             return False
-        self._camera = GroundSpeed(half_intrinsics(camera_matrix)).K  # validates
+        if image_size is not None and not (len(image_size) == 2 and min(image_size) > 0):
+            raise ValueError(f'image size must be (width, height) > 0, got {image_size}')
+        K = GroundSpeed(half_intrinsics(camera_matrix)).K  # validates
+        self._camera = K, None if image_size is None else (int(image_size[0]), int(image_size[1]))
         return True
 
     def _take_camera(self) -> None:
         camera, self._camera = self._camera, None
-        if camera is not None and (self.ground is None or not np.array_equal(camera, self.ground.K)):
-            self.ground = GroundSpeed(camera)
+        if camera is None:
+            return
+        K, self._image_size = camera
+        if self.ground is None or not np.array_equal(K, self.ground.K):
+            self.ground = GroundSpeed(K)
             self.ground.push(self._last_grey)
+
+    def _road_grey(self, grey: np.ndarray | None, size: tuple[int, int] | None) -> np.ndarray | None:
+        """``grey`` where the road plane's camera matrix is for frames of its ``size``; else None, and
+        :attr:`camera_note` says why."""
+        expected = self._image_size
+        if grey is None or expected is None or size is None or size == expected:
+            self.camera_note = None
+            return grey
+        self.camera_note = (f'images are {size[0]}x{size[1]} px but the camera matrix is for {expected[0]}x'
+                            f'{expected[1]} (camera_info after its binning and region of interest): no road-plane '
+                            'speed for them')
+        return None
 
     def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> FusedImage:
         """The network's prepared frame and, with the standstill detector or the road plane, the grey frame; touches
         no engine state (the node calls it while :meth:`push` runs). ValueError for a bad image or encoding."""
         prepared = self.visual.prepare_image(image, encoding)
-        return FusedImage(prepared, self._grey(image, encoding))
+        return FusedImage(prepared, self._grey(image, encoding), _size(image))
 
     def _grey(self, image, encoding: str | None) -> np.ndarray | None:
         if (self.disparity is None and self.noise.ground_scale <= 0) or not isinstance(image, np.ndarray):
@@ -176,15 +205,17 @@ class FusedOdometry:
                 raise ValueError('imu (11, 6) of the interval since the previous frame is required')
             imu = self.inertial.check_rows(imu)
         if isinstance(image, FusedImage):
-            image, grey = image.visual, image.grey
+            image, grey, size = image.visual, image.grey, image.size
         else:
-            grey = self._grey(image, encoding)
+            grey, size = self._grey(image, encoding), _size(image)
         seen = self.visual.push(stamp, imu=imu, image=image, encoding=encoding)
         disparity = self.disparity.push(grey) if self.disparity is not None else None
         self._take_camera()
-        ground, self._last_grey = self.ground, grey
+        ground = self.ground
         if ground is not None:
+            grey = self._road_grey(grey, size)
             ground.push(grey)
+        self._last_grey = grey
         if seen is None:
             self.inertial.push(stamp)
             return None

@@ -1,13 +1,16 @@
-"""The input camera against the one a VIFT checkpoint was trained on (VIFT is camera-specific), without ROS.
+"""The input camera, without ROS: the intrinsics of the images a ``sensor_msgs/CameraInfo`` describes, and that
+camera against the one a VIFT checkpoint was trained on (VIFT is camera-specific).
 
 A checkpoint records its training camera as ``metadata['camera'] = {'width', 'height', 'fx'}`` (pixels); models
 without it (``random``, the official files) have an unknown camera and are not checked.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 CAMERA_TOLERANCE = 0.1  # relative difference of width, height or fx above which the cameras differ strongly
 
@@ -22,6 +25,33 @@ class Camera:
 
     def describe(self) -> str:
         return f'{self.width}x{self.height}, fx {self.fx:.1f} px'
+
+
+def image_intrinsics(k: Sequence[float] | np.ndarray, width: int, height: int, binning_x: int = 0, binning_y: int = 0,
+                     roi: tuple[int, int, int, int] = (0, 0, 0, 0)) -> tuple[np.ndarray, tuple[int, int]]:
+    """The camera matrix (3, 3) and size ``(width, height)`` of the images a ``sensor_msgs/CameraInfo`` describes.
+    ``k`` (9 values, row-major, or (3, 3)) is for the full ``width`` x ``height`` sensor; the images are its region
+    of interest ``roi`` = ``(x_offset, y_offset, roi_width, roi_height)`` (a zero width or height: the full sensor)
+    binned by ``binning_x`` x ``binning_y`` (0 or 1: not binned), as REP 104 and image_geometry read them, with pixel
+    centres kept (``x' = (x - x_offset + 0.5) / binning_x - 0.5``). ValueError for a matrix that is not 3x3 and
+    finite, a negative binning or a region outside the sensor."""
+    K = np.asarray(k, dtype=np.float64)
+    if K.size != 9 or not np.all(np.isfinite(K)):
+        raise ValueError(f'camera matrix k must hold 9 finite values, got {np.asarray(k).tolist()}')
+    K = K.reshape(3, 3).copy()
+    x_offset, y_offset, roi_width, roi_height = (int(v) for v in roi)
+    if roi_width == 0 or roi_height == 0:
+        x_offset, y_offset, roi_width, roi_height = 0, 0, int(width), int(height)
+    if width <= 0 or height <= 0 or x_offset < 0 or y_offset < 0 or x_offset + roi_width > width \
+            or y_offset + roi_height > height:
+        raise ValueError(f'region of interest {roi} lies outside the {width}x{height} image')
+    if binning_x < 0 or binning_y < 0:
+        raise ValueError(f'binning must be 0 (none) or positive, got {binning_x} x {binning_y}')
+    bin_x, bin_y = max(int(binning_x), 1), max(int(binning_y), 1)
+    for row, offset, binning in ((0, x_offset, bin_x), (1, y_offset, bin_y)):
+        K[row, :2] /= binning
+        K[row, 2] = (K[row, 2] - offset + 0.5) / binning - 0.5
+    return K, (roi_width // bin_x, roi_height // bin_y)
 
 
 def model_camera(metadata: Mapping[str, Any] | None) -> Camera | None:

@@ -29,7 +29,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
 from vift_ros.geometry import quaternion_to_matrix
-from vift_ros.inference.camera import Camera, camera_mismatch, model_camera
+from vift_ros.inference.camera import Camera, camera_mismatch, image_intrinsics, model_camera
 from vift_ros.inference.engines import EngineSetupError, LoadedEngines, default_threads, load_engines
 from vift_ros.inference.odometry import CovariancePriors, FrameOdometry, OdometryPipeline, in_base_frame
 from vift_ros.inference.scheduler import Event, FrameScheduler, Step
@@ -196,13 +196,20 @@ class VIFTNode(Node):
             self._cond.notify_all()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        camera = Camera(int(msg.width), int(msg.height), float(msg.k[0]))
+        roi = msg.roi
+        try:  # the images' own intrinsics: CameraInfo's k is for the full sensor, before binning and ROI
+            k, size = image_intrinsics(msg.k, msg.width, msg.height, msg.binning_x, msg.binning_y,
+                                       (roi.x_offset, roi.y_offset, roi.width, roi.height))
+        except ValueError as err:
+            self.get_logger().error(f'{self.config.camera_info_topic}: {err}', throttle_duration_sec=LOG_THROTTLE_S)
+            return
+        camera = Camera(size[0], size[1], float(k[0, 0]))
         with self._cond:
             self._diagnostics.info['camera_info'] = camera.describe()
         set_camera = getattr(self.engine, 'set_camera', None)  # the fused VIO's road-plane speed needs K
         if set_camera is not None and not self._camera_set:
             try:
-                self._camera_set = set_camera(np.reshape(np.asarray(msg.k, dtype=np.float64), (3, 3)))
+                self._camera_set = set_camera(k, size)
             except ValueError as err:
                 self.get_logger().error(f'{self.config.camera_info_topic}: {err}', throttle_duration_sec=LOG_THROTTLE_S)
             else:
@@ -257,6 +264,9 @@ class VIFTNode(Node):
         if step.new_trajectory:
             self._path.clear()
         odometry = self._pipeline.infer(step)
+        note = getattr(self.engine, 'camera_note', None)  # the fused VIO: frames its camera matrix is not for
+        if note is not None:
+            self.get_logger().warning(f'{self.config.camera_info_topic}: {note}', throttle_duration_sec=LOG_THROTTLE_S)
         if odometry is not None:
             self._publish(odometry)
             with self._cond:
