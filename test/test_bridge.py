@@ -121,6 +121,45 @@ def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, 
           f'over {len(costs)} frames')
 
 
+def test_the_fused_vio_bridges_a_drop_out_with_its_own_filter(ros, stream, gray51_root) -> None:
+    """vio-ekf-rendered is an inertial filter: no fallback engine is loaded, the filter steps on the IMU alone over
+    the drop-out and takes the returning image without a restart (the resuming frame has odometry at once)."""
+    node = ros.start_vift(model_path='vio-ekf-rendered', device='cpu', num_threads=1, diagnostics_period=0.2)
+    assert node._fallback is None
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
+    for k in range(LAST_BEFORE + 1):
+        sensors.frame(stream, k)
+        if k:
+            odom.wait_for(k, what='odometry before the drop-out')
+    with node._cond:
+        lead_ns = node._scheduler.imu_lead_ns
+    bridges, in_gap, resume = expected_bridges(stream.frame_ns, lead_ns)
+    for k in range(LAST_BEFORE + 1, FIRST_AFTER):
+        idx = stream.imu_between(stream.frame_ns[k - 1], stream.frame_ns[k])
+        sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])
+    odom.wait_for(LAST_BEFORE + in_gap, what='bridged odometry')
+    for k in range(FIRST_AFTER, 51):
+        sensors.frame(stream, k)
+        odom.wait_for(LAST_BEFORE + len(bridges) + k - FIRST_AFTER + (resume == FIRST_AFTER), what='odometry after')
+    msgs = odom.wait_for(LAST_BEFORE + len(bridges) + 51 - resume)
+    stamps = [stamp_to_ns(m.header.stamp) for m in msgs]
+    assert stamps == [*stream.frame_ns[1:LAST_BEFORE + 1].tolist(), *bridges, *stream.frame_ns[resume:].tolist()]
+    poses = np.stack([odometry_to_matrix(m)[1] for m in msgs])
+    gt = read_poses(gray51_root / 'poses' / '06.txt')[:51]
+    top_speed = np.max(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1) / np.diff(stream.frame_ns) * 1e9)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    seconds = np.diff(np.asarray(stamps, dtype=np.float64)) / 1e9
+    assert np.all(steps < top_speed * seconds * 1.1 + 0.5), (steps, seconds, top_speed)  # no jump anywhere
+    final = diag.wait_until(lambda a: _diag_values(a)['frames_published'] == str(len(msgs)), what='final counts')
+    values = _diag_values(final)
+    assert values['bridged_frames'] == str(len(bridges) + 1) and 'camera drop-out: 1' in values['resets']
+    assert values['fallback'] == "the model's own filter"
+
+
 def test_camera_info_of_another_camera_is_warned_about_once(ros, visual_ckpt, capfd) -> None:
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')

@@ -105,6 +105,12 @@ def test_bad_inputs_are_refused_and_change_nothing() -> None:
         engine.push(stamps[0], imu[:11], image=images[1])
     with pytest.raises(ValueError, match='image'):
         engine.push(stamps[1], imu[:11], image=None)
+    with pytest.raises(ValueError, match='stamps must increase'):  # a drop-out step is checked as a frame
+        engine.bridge(stamps[0], imu[:11])
+    with pytest.raises(ValueError, match='imu'):
+        engine.bridge(stamps[1], imu[:5])
+    with pytest.raises(ValueError, match='nothing to bridge'):
+        fused().engine(0.0).bridge(stamps[0], imu[:11])
     reference = fused().engine(0.0)
     reference.push(stamps[0], image=images[0])
     np.testing.assert_allclose(engine.push(stamps[1], imu[:11], image=images[1]).rel_pose,

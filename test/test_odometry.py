@@ -42,10 +42,17 @@ def lite_model() -> VIFT:
 
 def run_pipeline(kitti06, torch_model: VIFT) -> tuple[list[Step], list[FrameOdometry | None], OdometryPipeline]:
     """Frames 0-4 with images, the IMU of frames 0-10; every step through one pipeline, in the node's order."""
-    seq, stamps, imu_stamps = kitti06
-    lock = threading.Condition()
     scheduler = FrameScheduler(SchedulerConfig(max_queue=100, bridge=True))
-    pipeline = OdometryPipeline(make_engine(torch_model), scheduler, lock, make_engine(load_model('default')))
+    pipeline = OdometryPipeline(make_engine(torch_model), scheduler, threading.Condition(),
+                                make_engine(load_model('default')))
+    steps, outputs = drive(kitti06, scheduler, pipeline, range(IMAGES))
+    return steps, outputs, pipeline
+
+
+def drive(kitti06, scheduler: FrameScheduler, pipeline: OdometryPipeline,
+          with_image) -> tuple[list[Step], list[FrameOdometry | None]]:
+    """The IMU of frames 0-10 and the images of the frames in ``with_image``; every step through ``pipeline``."""
+    seq, stamps, imu_stamps = kitti06
     steps, outputs = [], []
     rows = iter(zip(imu_stamps, seq.imu))
 
@@ -57,13 +64,13 @@ def run_pipeline(kitti06, torch_model: VIFT) -> tuple[list[Step], list[FrameOdom
 
     for k, stamp in enumerate(stamps):
         feed_imu(stamp + NS // 20)  # the IMU runs half an interval ahead of the camera, as on a real rig
-        if k < IMAGES:
+        if k in with_image:
             scheduler.add_image(int(stamp), seq.load_image(k), 'mono8')
         while isinstance(step := scheduler.next(), Step):
             steps.append(step)
             outputs.append(pipeline.infer(step))
             pipeline.finish(step)
-    return steps, outputs, pipeline
+    return steps, outputs
 
 
 def test_model_steps_are_chained_and_a_drop_out_is_bridged_by_the_fallback(kitti06, lite_model) -> None:
@@ -95,6 +102,28 @@ def test_model_steps_are_chained_and_a_drop_out_is_bridged_by_the_fallback(kitti
             np.testing.assert_allclose(out.camera_pose, last, atol=1e-9)
             np.testing.assert_allclose(out.result.rel_cov, result.rel_cov)
     assert np.linalg.norm(last[:3, 3] - outputs[IMAGES - 1].camera_pose[:3, 3]) > 1.0  # the car kept moving
+
+
+def test_an_engine_that_bridges_itself_carries_its_filter_over_a_drop_out(kitti06) -> None:
+    """The fused VIO (an inertial filter) needs no fallback: it takes the bridge steps without images and the first
+    image after them without a restart, so the trajectory is its own unbroken pose."""
+    model = load_model('vio-ekf-rendered')
+    scheduler = FrameScheduler(SchedulerConfig(max_queue=100, bridge=True))
+    pipeline = OdometryPipeline(model.engine(0.0), scheduler, threading.Condition())
+    steps, outputs = drive(kitti06, scheduler, pipeline, [*range(IMAGES), *range(IMAGES + 3, 11)])
+    resumed = [k for k, s in enumerate(steps) if s.imu is None and s.fallback_imu is not None and not s.bridged]
+    assert len(resumed) == 1 and any(s.bridged for s in steps[:resumed[0]]) and len(steps) - resumed[0] >= 2
+    reference = model.engine(0.0)  # fed as the pipeline feeds it, never reset
+    for k, (step, out) in enumerate(zip(steps, outputs)):
+        stamp = step.frame.stamp_ns / NS
+        result = (reference.bridge(stamp, step.fallback_imu) if step.bridged else
+                  reference.push(stamp, imu=step.fallback_imu, image=step.frame.pixels, encoding='mono8'))
+        if k == 0:
+            assert out is None and result is None
+            continue
+        np.testing.assert_allclose(out.camera_pose, result.pose, atol=1e-9)
+        assert out.bridged == (step.bridged or k in resumed) and out.result.pose_cov is not None
+    assert np.linalg.norm(outputs[-1].camera_pose[:3, 3] - outputs[IMAGES - 1].camera_pose[:3, 3]) > 1.0
 
 
 def test_in_base_frame_restart_engine_and_prior_covariances(kitti06, lite_model) -> None:

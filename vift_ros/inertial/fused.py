@@ -196,7 +196,8 @@ class FusedOdometry:
 
     def push(self, stamp: float, imu=None, image=None, encoding: str | None = None) -> InertialStepResult | None:
         """Add one frame (its image, and the IMU of the interval since the previous frame); ``None`` for the
-        first frame after construction / reset. Nothing changes when a ``ValueError`` is raised."""
+        first frame after construction / reset; after :meth:`bridge` the filter takes the frame alone (the network
+        starts its window again). Nothing changes when a ``ValueError`` is raised."""
         started = time.perf_counter()
         previous = self.inertial.last_stamp
         stamp = check_stamp(stamp, previous)
@@ -216,9 +217,9 @@ class FusedOdometry:
             grey = self._road_grey(grey, size)
             ground.push(grey)
         self._last_grey = grey
-        if seen is None:
-            self.inertial.push(stamp)
-            return None
+        if seen is None:  # the network's first frame: of the engine (no result), or after a drop-out
+            result = self.inertial.push(stamp, imu)
+            return None if result is None else dataclasses.replace(result, latency_s=time.perf_counter() - started)
         dt = stamp - previous
         speed = float(np.linalg.norm(seen.rel_pose[3:])) / dt
         self.last_speed, self.last_disparity, self.last_ground = speed, disparity, None
@@ -232,6 +233,25 @@ class FusedOdometry:
         still = cues.speed == 0.0  # a standstill: the road plane cannot tell a scale
         result = self.inertial.push(stamp, imu, cues=cues, metric_speed=None if ground is None or still else road_speed)
         return dataclasses.replace(result, latency_s=time.perf_counter() - started)
+
+    def bridge(self, stamp: float, imu) -> InertialStepResult:
+        """A frame without an image (a camera drop-out; ``imu`` (11, 6) of the interval since the previous frame):
+        the filter steps on the IMU alone, and the network, the standstill detector and the road plane start again
+        at the next image. ValueError (nothing changes) before a first frame, for a bad stamp or bad rows."""
+        started = time.perf_counter()
+        previous = self.inertial.last_stamp
+        if previous is None:
+            raise ValueError('nothing to bridge from: push a first frame with an image')
+        stamp = check_stamp(stamp, previous)
+        if imu is None:
+            raise ValueError('imu (11, 6) of the interval since the previous frame is required')
+        imu = self.inertial.check_rows(imu)
+        self.visual.reset()
+        for part in (self.disparity, self.ground):  # no step may span the drop-out
+            if part is not None:
+                part.push(None)
+        self._last_grey = self.last_speed = self.last_disparity = self.last_ground = None
+        return dataclasses.replace(self.inertial.push(stamp, imu), latency_s=time.perf_counter() - started)
 
 
 @dataclasses.dataclass

@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from vift_ros.inference.odometry import bridges_itself
 from vift_ros.inference.precision import Precision, check_precision
 from vift_ros.inference.streaming import StreamingVIO
 
@@ -73,20 +74,23 @@ class EngineSetupError(ValueError):
 
 @dataclass
 class LoadedEngines:
-    """What :func:`load_engines` built, and what it has to say about it (``notes`` to log, ``warnings``)."""
+    """What :func:`load_engines` built, and what it has to say about it (``notes`` to log, ``warnings``);
+    ``bridges``: camera drop-outs are bridged (by ``fallback``, or by an engine with its own ``bridge``)."""
 
     model: Any
     engine: Any
     fallback: Any | None
     notes: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    bridges: bool = False
 
 
 def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', imu_time_offset: float = 0.0,
                  precision: str = 'fp32', fallback_model_path: str | None = None) -> LoadedEngines:
     """The node's engines: ``make_engine`` of ``load_model(model_path)`` (``window_size`` 0: the model's window) and,
     for a model that sees images, the inertial engine of ``fallback_model_path`` that bridges camera drop-outs
-    (None: no fallback). The fallback gets the IMU already shifted by ``imu_time_offset``, so it applies none.
+    (None: no bridging; an engine with its own ``bridge``, the fused VIO, needs none). The fallback gets the IMU
+    already shifted by ``imu_time_offset``, so it applies none.
     :class:`EngineSetupError` names the parameter that is wrong and how to fix it."""
     from vift_ros.model import load_model
 
@@ -109,8 +113,13 @@ def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', 
                      f'metadata={getattr(model, "metadata", {})}',
                      f'precision {engine.precision.name}: {engine.precision.reason}']
     if engine.modality != 'inertial' and fallback_model_path is not None:
-        loaded.fallback = _load_fallback(fallback_model_path)
-        loaded.notes.append(f'fallback: camera drop-outs are bridged by {fallback_model_path!r}')
+        loaded.bridges = True
+        if bridges_itself(engine):
+            loaded.notes.append('fallback: camera drop-outs are bridged by the model\'s own inertial filter '
+                                f'(fallback_model_path={fallback_model_path!r} not loaded)')
+        else:
+            loaded.fallback = _load_fallback(fallback_model_path)
+            loaded.notes.append(f'fallback: camera drop-outs are bridged by {fallback_model_path!r}')
     return loaded
 
 

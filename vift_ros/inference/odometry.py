@@ -5,7 +5,10 @@ camera drop-outs (``fallback``, optional). It chains each result onto the trajec
 :class:`FrameScheduler`, under the caller's lock (the scheduler is shared with the input callbacks). A step yields at
 most one :class:`FrameOdometry`: the model's result or, on a bridge step and on the first image after one (a new
 window, no pose yet), the fallback's motion chained onto the last pose. The fallback is stepped after the model's
-odometry is handed out (:meth:`OdometryPipeline.finish`), so it stays off the latency path.
+odometry is handed out (:meth:`OdometryPipeline.finish`), so it stays off the latency path. An engine with a
+``bridge(stamp, imu)`` method (the fused VIO: an inertial filter) needs no fallback: it takes the bridge steps
+there and the first image after them without a restart, so its filter state carries over the drop-out, and its
+later poses are chained from where the bridge left it.
 
 :func:`in_base_frame` turns a :class:`FrameOdometry` into what ``nav_msgs/Odometry`` carries (REP-103, ``base_frame``):
 the pose, the body twist and both covariances (row-major 6x6, x y z roll pitch yaw). Engines with their own
@@ -57,6 +60,11 @@ class FrameOdometry:
     bridged: bool
 
 
+def bridges_itself(engine) -> bool:
+    """Whether ``engine`` bridges camera drop-outs itself (a ``bridge(stamp, imu)`` method: the fused VIO)."""
+    return callable(getattr(engine, 'bridge', None))
+
+
 class OdometryPipeline:
     """``infer(step)`` -> :class:`FrameOdometry` or None, then ``finish(step)``, for each step the scheduler hands
     out."""
@@ -66,21 +74,29 @@ class OdometryPipeline:
         self.engine, self.fallback = engine, fallback
         self._scheduler, self._lock = scheduler, lock
         self._fallback_stepped = False
+        self._bridges_itself = bridges_itself(engine)
+        self._engine_origin: np.ndarray | None = None  # such an engine's pose where its poses are chained from
 
     def infer(self, step: Step) -> FrameOdometry | None:
         """The model's odometry of ``step``; on a bridge step, or where the model gives none after bridging, the
         fallback's."""
         frame, result = step.frame, None
         self._fallback_stepped = False
+        if self._bridges_itself and (step.bridged or (step.imu is None and step.fallback_imu is not None)):
+            return self._bridge_by_engine(step)
         if not step.bridged:
             if step.imu is None:  # a new window
                 self.engine.reset()
+                self._engine_origin = None
             result = self.engine.push(frame.stamp_ns / NS_PER_S, imu=step.imu, image=frame.pixels,
                                       encoding=frame.encoding or None)
         if result is not None:
+            pose, start = np.asarray(result.pose, dtype=np.float64), np.eye(3)
+            if self._engine_origin is not None:  # poses of an engine that bridged itself: from the bridge on
+                pose, start = invert_se3(self._engine_origin) @ pose, self._engine_origin[:3, :3].T
             with self._lock:
-                r_origin = self._scheduler.origin[:3, :3]
-                camera_pose = self._scheduler.chain(result.pose, result.warming_up)
+                r_origin = self._scheduler.origin[:3, :3] @ start
+                camera_pose = self._scheduler.chain(pose, result.warming_up)
                 frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
             return self._odometry(step, camera_pose, result, r_origin, frames, restarted, bridged=False)
         fallback = self._step_fallback(step)
@@ -91,6 +107,21 @@ class OdometryPipeline:
             frames = self._scheduler.frames_in_trajectory
         r_origin = camera_pose[:3, :3] @ fallback.pose[:3, :3].T  # the fallback's start axes in the trajectory's
         return self._odometry(step, camera_pose, fallback, r_origin, frames, restarted=False, bridged=True)
+
+    def _bridge_by_engine(self, step: Step) -> FrameOdometry | None:
+        """A bridge step, or the first image after bridge steps, through an engine that bridges itself: its motion
+        chained onto the last pose, as a fallback's."""
+        frame, stamp = step.frame, step.frame.stamp_ns / NS_PER_S
+        result = (self.engine.bridge(stamp, step.fallback_imu) if step.bridged else
+                  self.engine.push(stamp, imu=step.fallback_imu, image=frame.pixels, encoding=frame.encoding or None))
+        if result is None:
+            return None
+        with self._lock:
+            camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64)))
+            frames = self._scheduler.frames_in_trajectory
+        self._engine_origin = np.asarray(result.pose, dtype=np.float64)
+        r_origin = camera_pose[:3, :3] @ self._engine_origin[:3, :3].T
+        return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=True)
 
     def finish(self, step: Step) -> None:
         """Step the fallback on ``step`` where :meth:`infer` has not (after the model's odometry is out)."""
@@ -132,4 +163,4 @@ def in_base_frame(odometry: FrameOdometry, t_base_camera: np.ndarray,
     return base_pose, twist, pose_cov, twist_cov
 
 
-__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline', 'in_base_frame']
+__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline', 'bridges_itself', 'in_base_frame']

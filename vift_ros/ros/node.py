@@ -76,6 +76,7 @@ class VIFTNode(Node):
             torch.set_num_threads(cfg.num_threads)
         loaded = self._load_engines(device)
         self.model, self.engine, self._fallback = loaded.model, loaded.engine, loaded.fallback
+        bridges = loaded.bridges
         self.inertial = self.engine.modality == 'inertial'
         if not cfg.num_threads and default_threads(self.engine):  # 1 for an inertial-only VIFT network
             torch.set_num_threads(default_threads(self.engine))
@@ -93,12 +94,13 @@ class VIFTNode(Node):
         self._cond = threading.Condition()
         self._scheduler = FrameScheduler(cfg.scheduler(self.engine.imu_len, self.inertial,
                                                        shift_imu=not self.engine.applies_time_offset,
-                                                       bridge=self._fallback is not None), time.monotonic)
+                                                       bridge=bridges), time.monotonic)
         self._pipeline = OdometryPipeline(self.engine, self._scheduler, self._cond, self._fallback)
         topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_input, 'imu': cfg.imu_topic}
         self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.engine.modality,
                                             time.monotonic(), cfg.stale_input_timeout)
-        self._diagnostics.info['fallback'] = cfg.fallback_model_path if self._fallback is not None else 'none'
+        self._diagnostics.info['fallback'] = ('none' if not bridges else cfg.fallback_model_path
+                                              if self._fallback is not None else "the model's own filter")
         self._diagnostics.info['precision'] = self.engine.precision.name
         if not self.inertial:
             self._diagnostics.info['model_camera'] = getattr(self._model_camera, 'describe', lambda: 'unknown')()

@@ -71,7 +71,8 @@ class NodeConfig:
                                        "engine of fallback_model_path on the IMU at the usual frame rate, chained onto "
                                        "the last pose) or 'none' (no odometry until images return)")
     fallback_model_path: str = _param('default', "the inertial engine of fallback:=inertial, run beside the model: "
-                                                 "'default' (the packaged inertial filter) or a checkpoint path")
+                                                 "'default' (the packaged inertial filter) or a checkpoint path; "
+                                                 "unused for a model that is itself a filter (vio-ekf-rendered)")
     image_qos: str = _param('sensor_data', "image subscription reliability: 'sensor_data' (best effort, receives "
                                            "from any publisher) or 'reliable'")
     image_queue_depth: int = _param(5, 'image subscription KEEP_LAST depth')
