@@ -200,11 +200,7 @@ class FusedOdometry:
         starts its window again). Nothing changes when a ``ValueError`` is raised."""
         started = time.perf_counter()
         previous = self.inertial.last_stamp
-        stamp = check_stamp(stamp, previous)
-        if previous is not None:  # checked before the network moves on, so that a refused frame changes nothing
-            if imu is None:
-                raise ValueError('imu (11, 6) of the interval since the previous frame is required')
-            imu = self.inertial.check_rows(imu)
+        stamp, imu = self._checked(stamp, imu)  # before the network moves on: a refused frame changes nothing
         if isinstance(image, FusedImage):
             image, grey, size = image.visual, image.grey, image.size
         else:
@@ -234,18 +230,24 @@ class FusedOdometry:
         result = self.inertial.push(stamp, imu, cues=cues, metric_speed=None if ground is None or still else road_speed)
         return dataclasses.replace(result, latency_s=time.perf_counter() - started)
 
+    def _checked(self, stamp: float, imu) -> tuple[float, np.ndarray | None]:
+        """The stamp and, after a first frame, the interval's IMU rows, checked (ValueError)."""
+        previous = self.inertial.last_stamp
+        stamp = check_stamp(stamp, previous)
+        if previous is None:
+            return stamp, imu
+        if imu is None:
+            raise ValueError('imu (11, 6) of the interval since the previous frame is required')
+        return stamp, self.inertial.check_rows(imu)
+
     def bridge(self, stamp: float, imu) -> InertialStepResult:
         """A frame without an image (a camera drop-out; ``imu`` (11, 6) of the interval since the previous frame):
         the filter steps on the IMU alone, and the network, the standstill detector and the road plane start again
         at the next image. ValueError (nothing changes) before a first frame, for a bad stamp or bad rows."""
         started = time.perf_counter()
-        previous = self.inertial.last_stamp
-        if previous is None:
+        if self.inertial.last_stamp is None:
             raise ValueError('nothing to bridge from: push a first frame with an image')
-        stamp = check_stamp(stamp, previous)
-        if imu is None:
-            raise ValueError('imu (11, 6) of the interval since the previous frame is required')
-        imu = self.inertial.check_rows(imu)
+        stamp, imu = self._checked(stamp, imu)
         self.visual.reset()
         for part in (self.disparity, self.ground):  # no step may span the drop-out
             if part is not None:
