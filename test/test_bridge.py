@@ -54,21 +54,10 @@ def expected_bridges(frame_ns: np.ndarray, lead_ns: int) -> tuple[list[int], int
     return stamps, in_gap, resume
 
 
-def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, visual_ckpt, stream,
-                                                                            gray51_root) -> None:
-    node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
-    costs = []
-    original = node._fallback.push
-
-    def timed(*args, **kwargs):
-        started = time.perf_counter()
-        result = original(*args, **kwargs)
-        costs.append(time.perf_counter() - started)
-        return result
-
-    node._fallback.push = timed
+def drop_out(ros, node, stream, while_out=lambda: None) -> tuple[list[Odometry], list[int], int]:
+    """Frames 0-15, the IMU alone to frame 44 (``while_out`` called once bridged odometry came), frames 45-50; the
+    odometry received, the bridge stamps and the resuming frame. Checks one odometry per frame and bridge step."""
     odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros)
     ros.wait_matched(sensors.image)
     ros.wait_matched(sensors.imu)
@@ -87,23 +76,52 @@ def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, 
         idx = stream.imu_between(stream.frame_ns[k - 1], stream.frame_ns[k])
         sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])
     odom.wait_for(LAST_BEFORE + in_gap, what='bridged odometry')
-    status = diag.wait_until(lambda a: a.status[0].message.startswith('inertial fallback'), what='inertial fallback')
-    assert status.status[0].level == DiagnosticStatus.WARN
+    while_out()
     for k in range(FIRST_AFTER, 51):
         sensors.frame(stream, k)
         odom.wait_for(LAST_BEFORE + len(bridges) + k - FIRST_AFTER + (resume == FIRST_AFTER), what='odometry after')
     msgs = odom.wait_for(LAST_BEFORE + len(bridges) + 51 - resume)
-    stamps = [stamp_to_ns(m.header.stamp) for m in msgs]
     # One odometry per frame: the real ones, a bridge step per expected frame, the resuming frame on, VIO after it.
-    assert stamps == [*stream.frame_ns[1:LAST_BEFORE + 1].tolist(), *bridges, *stream.frame_ns[resume:].tolist()]
-    poses = np.stack([odometry_to_matrix(m)[1] for m in msgs])
-    # No jump: every bridged step (and the step to the resuming frame) moves at most the car's speed over its time.
+    assert [stamp_to_ns(m.header.stamp) for m in msgs] == [*stream.frame_ns[1:LAST_BEFORE + 1].tolist(), *bridges,
+                                                           *stream.frame_ns[resume:].tolist()]
+    return msgs, bridges, resume
+
+
+def assert_no_jump(msgs: list[Odometry], gray51_root, stream) -> None:
+    """Each step between consecutive odometry messages moves at most the car's top speed (06 ground truth) over its
+    time."""
     gt = read_poses(gray51_root / 'poses' / '06.txt')[:51]
     top_speed = np.max(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1) / np.diff(stream.frame_ns) * 1e9)
-    bridged = slice(LAST_BEFORE - 1, LAST_BEFORE + len(bridges) + 1)
-    steps = np.linalg.norm(np.diff(poses[bridged, :3, 3], axis=0), axis=1)
-    seconds = np.diff(np.asarray(stamps[bridged], dtype=np.float64)) / 1e9
+    poses = np.stack([odometry_to_matrix(m)[1] for m in msgs])
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    seconds = np.diff(np.asarray([stamp_to_ns(m.header.stamp) for m in msgs], dtype=np.float64)) / 1e9
     assert np.all(steps < top_speed * seconds * 1.1 + 0.5), (steps, seconds, top_speed)
+
+
+def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, visual_ckpt, stream,
+                                                                            gray51_root) -> None:
+    node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
+    costs = []
+    original = node._fallback.push
+
+    def timed(*args, **kwargs):
+        started = time.perf_counter()
+        result = original(*args, **kwargs)
+        costs.append(time.perf_counter() - started)
+        return result
+
+    node._fallback.push = timed
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+
+    def while_out() -> None:
+        status = diag.wait_until(lambda a: a.status[0].message.startswith('inertial fallback'),
+                                 what='inertial fallback')
+        assert status.status[0].level == DiagnosticStatus.WARN
+
+    msgs, bridges, resume = drop_out(ros, node, stream, while_out)
+    bridged = slice(LAST_BEFORE - 1, LAST_BEFORE + len(bridges) + 1)
+    assert_no_jump(msgs[bridged], gray51_root, stream)  # over the bridge, and to the resuming frame
+    poses = np.stack([odometry_to_matrix(m)[1] for m in msgs])
     for m in msgs[bridged.start + 1:bridged.stop]:  # the filter's own covariance, not the VIFT priors
         cov = np.diag(np.asarray(m.pose.covariance).reshape(6, 6))
         assert np.all(np.isfinite(cov)) and np.all(cov > 0) and np.all(cov < 1e6)
@@ -126,34 +144,9 @@ def test_the_fused_vio_bridges_a_drop_out_with_its_own_filter(ros, stream, gray5
     the drop-out and takes the returning image without a restart (the resuming frame has odometry at once)."""
     node = ros.start_vift(model_path='vio-ekf-rendered', device='cpu', num_threads=1, diagnostics_period=0.2)
     assert node._fallback is None
-    odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros)
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
-    for k in range(LAST_BEFORE + 1):
-        sensors.frame(stream, k)
-        if k:
-            odom.wait_for(k, what='odometry before the drop-out')
-    with node._cond:
-        lead_ns = node._scheduler.imu_lead_ns
-    bridges, in_gap, resume = expected_bridges(stream.frame_ns, lead_ns)
-    for k in range(LAST_BEFORE + 1, FIRST_AFTER):
-        idx = stream.imu_between(stream.frame_ns[k - 1], stream.frame_ns[k])
-        sensors.imu_samples(stream.imu_ns[idx], stream.imu[idx])
-    odom.wait_for(LAST_BEFORE + in_gap, what='bridged odometry')
-    for k in range(FIRST_AFTER, 51):
-        sensors.frame(stream, k)
-        odom.wait_for(LAST_BEFORE + len(bridges) + k - FIRST_AFTER + (resume == FIRST_AFTER), what='odometry after')
-    msgs = odom.wait_for(LAST_BEFORE + len(bridges) + 51 - resume)
-    stamps = [stamp_to_ns(m.header.stamp) for m in msgs]
-    assert stamps == [*stream.frame_ns[1:LAST_BEFORE + 1].tolist(), *bridges, *stream.frame_ns[resume:].tolist()]
-    poses = np.stack([odometry_to_matrix(m)[1] for m in msgs])
-    gt = read_poses(gray51_root / 'poses' / '06.txt')[:51]
-    top_speed = np.max(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1) / np.diff(stream.frame_ns) * 1e9)
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    seconds = np.diff(np.asarray(stamps, dtype=np.float64)) / 1e9
-    assert np.all(steps < top_speed * seconds * 1.1 + 0.5), (steps, seconds, top_speed)  # no jump anywhere
+    msgs, bridges, _ = drop_out(ros, node, stream)
+    assert_no_jump(msgs, gray51_root, stream)  # anywhere
     final = diag.wait_until(lambda a: _diag_values(a)['frames_published'] == str(len(msgs)), what='final counts')
     values = _diag_values(final)
     assert values['bridged_frames'] == str(len(bridges) + 1) and 'camera drop-out: 1' in values['resets']
