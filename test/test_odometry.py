@@ -123,6 +123,7 @@ def test_an_engine_that_bridges_itself_carries_its_filter_over_a_drop_out(kitti0
             continue
         np.testing.assert_allclose(out.camera_pose, result.pose, atol=1e-9)
         assert out.bridged == (step.bridged or k in resumed) and out.result.pose_cov is not None
+        assert not out.restarted  # the filter carried on: its own covariance, no restart variance
     assert np.linalg.norm(outputs[-1].camera_pose[:3, 3] - outputs[IMAGES - 1].camera_pose[:3, 3]) > 1.0
 
 

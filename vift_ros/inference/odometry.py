@@ -14,7 +14,8 @@ later poses are chained from where the bridge left it.
 the pose, the body twist and both covariances (row-major 6x6, x y z roll pitch yaw). Engines with their own
 uncertainty (the inertial filter): its pose covariance in ``odom`` axes and its relative-pose covariance over dt^2.
 VIFT gives none, so the documented priors (:class:`CovariancePriors`). The first output after a window or trajectory
-restart carries ``RESTART_VARIANCE`` on both diagonals: it rests on one frame interval of a fresh window.
+restart carries ``RESTART_VARIANCE`` on both diagonals: it rests on one frame interval of a fresh window (not so
+after an engine bridged itself: its filter carried on, and its own covariance stands).
 """
 from __future__ import annotations
 
@@ -92,13 +93,15 @@ class OdometryPipeline:
                                       encoding=frame.encoding or None)
         if result is not None:
             pose, start = np.asarray(result.pose, dtype=np.float64), np.eye(3)
-            if self._engine_origin is not None:  # poses of an engine that bridged itself: from the bridge on
+            carried = self._engine_origin is not None  # an engine that bridged itself: its state carried over
+            if carried:  # its poses are chained from the bridge on
                 pose, start = invert_se3(self._engine_origin) @ pose, self._engine_origin[:3, :3].T
             with self._lock:
                 r_origin = self._scheduler.origin[:3, :3] @ start
                 camera_pose = self._scheduler.chain(pose, result.warming_up)
                 frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
-            return self._odometry(step, camera_pose, result, r_origin, frames, restarted, bridged=False)
+            return self._odometry(step, camera_pose, result, r_origin, frames, restarted and not carried,
+                                  bridged=False)
         fallback = self._step_fallback(step)
         if fallback is None:
             return None
