@@ -21,6 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vift_ros.inference.camera import binned_intrinsics
+
 @dataclass(frozen=True)
 class GroundConfig:
     """``height`` (m) of the camera over the road; the road region ``near``..``far`` m ahead and ``half_width`` m
@@ -81,10 +83,7 @@ def _level(image: np.ndarray, K: np.ndarray, K_inv: np.ndarray, stride: int = 1)
 
 def half_intrinsics(K: np.ndarray) -> np.ndarray:
     """Intrinsics of an image downsampled by 2 (pixel centres: ``x' = (x + 0.5) / 2 - 0.5``)."""
-    out = np.array(K, dtype=np.float64)
-    out[:2, :2] /= 2.0
-    out[:2, 2] = (out[:2, 2] + 0.5) / 2.0 - 0.5
-    return out
+    return binned_intrinsics(K, 2, 2)
 
 
 def _plane(params: np.ndarray) -> tuple[np.ndarray, float]:

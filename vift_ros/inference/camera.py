@@ -48,10 +48,19 @@ def image_intrinsics(k: Sequence[float] | np.ndarray, width: int, height: int, b
     if binning_x < 0 or binning_y < 0:
         raise ValueError(f'binning must be 0 (none) or positive, got {binning_x} x {binning_y}')
     bin_x, bin_y = max(int(binning_x), 1), max(int(binning_y), 1)
-    for row, offset, binning in ((0, x_offset, bin_x), (1, y_offset, bin_y)):
-        K[row, :2] /= binning
-        K[row, 2] = (K[row, 2] - offset + 0.5) / binning - 0.5
-    return K, (roi_width // bin_x, roi_height // bin_y)
+    return binned_intrinsics(K, bin_x, bin_y, (x_offset, y_offset)), (roi_width // bin_x, roi_height // bin_y)
+
+
+def binned_intrinsics(K: np.ndarray, binning_x: int, binning_y: int,
+                      offset: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """The camera matrix (3, 3) of the image cropped at ``offset`` (x, y pixels) and binned (or downsampled by an
+    area average) by ``binning_x`` x ``binning_y``, pixel centres kept: ``x' = (x - x_offset + 0.5) / binning_x -
+    0.5``."""
+    out = np.array(K, dtype=np.float64)
+    for row, shift, binning in ((0, offset[0], binning_x), (1, offset[1], binning_y)):
+        out[row, :2] /= binning
+        out[row, 2] = (out[row, 2] - shift + 0.5) / binning - 0.5
+    return out
 
 
 def model_camera(metadata: Mapping[str, Any] | None) -> Camera | None:
