@@ -7,8 +7,8 @@ earlier half-size grey frame with the new one directly: Gauss-Newton on the phot
 the translation ``t`` and two tilts of ``n`` free (the tilts held near their running mean by a prior), with the
 warp's exact derivatives, first on a quarter-size level from the best of a few candidate speeds, then on every
 second road pixel of the half-size frame (every pixel and more iterations measured no better). It returns ``|t|``
-over the interval with a standard deviation from the fit. The road region is the ground ahead (``near`` to ``far`` metres) within ``half_width`` of
-the arc the car turns along.
+over the interval with a standard deviation from the fit. The road region is the ground ahead (``near`` to ``far``
+metres) within ``half_width`` of the arc the car turns along.
 
 Tracked corners cannot do this: the road's texture is weak, and close to the car its image is stretched so much
 from one frame to the next that a fixed window tracks it badly (a test on rendered frames missed the plane's motion

@@ -166,4 +166,5 @@ def in_base_frame(odometry: FrameOdometry, t_base_camera: np.ndarray,
     return base_pose, twist, pose_cov, twist_cov
 
 
-__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline', 'bridges_itself', 'in_base_frame']
+__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline', 'bridges_itself',
+           'in_base_frame']
