@@ -49,6 +49,33 @@ def test_the_encoder_forms_tried_mark_the_engines_own_and_stay_close_to_fp32() -
         assert r['max_rel_diff'] < (1e-5 if name.startswith('fp32') else 2e-2), name
 
 
+def test_the_pose_transformer_forms_tried_mark_the_engines_own_and_stay_close_to_fp32() -> None:
+    import torch
+
+    from vift_ros.bench.report import variants_table
+    from vift_ros.bench.variants import POSE_EAGER, POSE_PREPACKED, measure_pose_variants
+    from vift_ros.inference import StreamingVIO
+    from vift_ros.inference.onednn import prepack_supported
+    from vift_ros.model import VIFT
+
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite()).eval()
+    results = measure_pose_variants(model, torch.randn(11, model.latent_dim), rounds=2)
+    assert not [name for name, r in results.items() if 'error' in r]
+    cpu = torch.device('cpu')
+    assert list(results) == [POSE_EAGER, f'fp32 {POSE_PREPACKED}',
+                             *[f'bf16 weights {POSE_PREPACKED}'] * prepack_supported(torch.bfloat16, cpu)]
+    adopted = [name for name, r in results.items() if r['adopted']]
+    assert adopted == [f'fp32 {POSE_PREPACKED}'] and StreamingVIO(model)._pose_net is not None  # what the engine runs
+    assert results[POSE_EAGER]['max_rel_diff'] == 0 and results[POSE_EAGER]['speedup'] == 1
+    assert results[adopted[0]]['max_rel_diff'] < 1e-5
+    table = variants_table({'model': 'lite', 'rounds': 2, 'results': results}, 'Pose transformer forms',
+                           'random latents', 'newest pose')
+    assert len(table) == 4 + len(results) and 'newest pose' in table[0]
+    marked = [row for row in table if row.endswith('| yes |')]
+    assert len(marked) == 1 and marked[0].startswith(f'| {adopted[0]} |')
+
+
 def test_missing_packaged_model_is_skipped_with_a_message(monkeypatch, tmp_path) -> None:
     import vift_ros.model
 

@@ -16,7 +16,7 @@ import torch
 
 from vift_ros.data import KittiSequence
 from vift_ros.inference import StreamingVIO, make_engine
-from vift_ros.inference.onednn import PrepackedEncoder, prepack_supported
+from vift_ros.inference.onednn import PrepackedEncoder, PrepackedPoseTransformer, prepack_supported, prepacked_pose_net
 from vift_ros.inference.precision import (BF16_CPU_FLAGS, PRECISIONS, CpuInfo, FoldedImageEncoder,
                                           check_precision, cpu_info, resolve_precision)
 from vift_ros.model import VIFT, VIFTConfig, load_model
@@ -104,6 +104,34 @@ def test_folded_encoder_equals_the_model_in_fp32() -> None:
             folded = form(pair)
             assert folded.dtype == torch.float32
             torch.testing.assert_close(folded, reference, rtol=1e-4, atol=1e-5 * float(reference.abs().max()))
+
+
+@pytest.mark.skipif(not prepack_supported(torch.float32, torch.device('cpu')), reason='a torch build without oneDNN')
+def test_the_prepacked_pose_transformer_equals_the_model() -> None:
+    """The engine's pose transformer (its newest output on prepacked linear layers, the last layer for the newest
+    position alone) equals the model's own at every window length, in windows of 11 and of 10 (official VIFT)."""
+    torch.manual_seed(0)
+    model = VIFT(VIFTConfig.lite()).eval()
+    for parameter in model.pose_net.parameters():  # away from the initialisation: biases and norms matter too
+        parameter.data.add_(0.05 * torch.randn_like(parameter))
+    latents = torch.randn(11, model.latent_dim)
+    for window in (11, 10):
+        packed = prepacked_pose_net(model, window, torch.device('cpu'))
+        assert isinstance(packed, PrepackedPoseTransformer)
+        with torch.inference_mode():
+            for length in range(1, window + 1):
+                reference = model.poses(latents[None, :length])[0, -1]
+                torch.testing.assert_close(packed(latents[:length]), reference, rtol=0,
+                                           atol=1e-5 * float(reference.abs().max()))
+            with pytest.raises(ValueError, match=f'1-{window} latents'):
+                packed(latents[:0])
+    assert StreamingVIO(model)._pose_net is not None  # the engine runs it
+    assert prepacked_pose_net(VIFT(VIFTConfig.lite(pose_net='mlp')), 11, torch.device('cpu')) is None
+    norm_first = VIFT(VIFTConfig.lite()).pose_net
+    for layer in norm_first.transformer_encoder.layers:
+        layer.norm_first = True
+    with pytest.raises(TypeError, match='post-norm ReLU'):
+        PrepackedPoseTransformer(norm_first, 11)
 
 
 @pytest.mark.skipif(not prepack_supported(torch.bfloat16, torch.device('cpu')),

@@ -52,9 +52,10 @@ def models_table(models: dict) -> list[str]:
     return lines
 
 
-def variants_table(variants: dict) -> list[str]:
-    lines = [f"Image encoder forms tried ({variants['model']}, one real frame pair, {variants['rounds']} round-robin "
-             'rounds; difference = largest |latent - fp32 latent| / largest |fp32 latent|):', '',
+def variants_table(variants: dict, what: str = 'Image encoder forms',
+                   inputs: str = 'one real frame pair', output: str = 'latent') -> list[str]:
+    lines = [f"{what} tried ({variants['model']}, {inputs}, {variants['rounds']} round-robin rounds; difference = "
+             f'largest |{output} - fp32 eager {output}| / largest |fp32 eager {output}|):', '',
              '| form | ms (median / p95) | speed-up vs fp32 eager | difference | first call s | adopted |',
              '|---|---|---|---|---|---|']
     for name, r in variants['results'].items():
@@ -79,6 +80,10 @@ def format_report(doc: dict) -> str:
                   '1 / median push (the pushes timed before and after the node run, pooled).' + (f' FLOPs per frame: {counted}.' if counted else '')]
     if doc.get('variants'):
         lines += ['', *variants_table(doc['variants'])]
+    if doc.get('pose_variants'):
+        pose = doc['pose_variants']
+        lines += ['', *variants_table(pose, 'Pose transformer forms', f"random latents, a window of {pose['window']}",
+                                      'newest pose')]
     long_run = doc.get('long_run')
     if long_run:
         rss = ', '.join(f"{k.replace('frame_', 'frame ')}: {_f(v, 0)} MB" for k, v in long_run['node_rss_mb'].items())

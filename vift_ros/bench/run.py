@@ -117,7 +117,7 @@ def run_bench(options: BenchOptions) -> dict:
             for name in opts.models:
                 doc['models'][name] = _measure_model(name, opts, frames, device, tmp, env, bags, doc)
             if opts.variants:
-                doc['variants'] = _variants(opts, frames, device)
+                doc['variants'], doc['pose_variants'] = _variants(opts, frames, device)
             if opts.long_frames or opts.realtime_s:
                 _long_and_realtime(opts, tmp, env, doc)
         finally:
@@ -199,18 +199,25 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, tmp: Path, env
     return results
 
 
-def _variants(opts: BenchOptions, frames, device) -> dict:
+def _variants(opts: BenchOptions, frames, device) -> tuple[dict, dict]:
+    """The image encoder's and the pose transformer's forms tried (``vift_ros.bench.variants``), paper size."""
     from vift_ros.bench.machine import bf16_measurable, in_worker_thread
-    from vift_ros.bench.variants import measure_variants
+    from vift_ros.bench.variants import measure_pose_variants, measure_variants
     from vift_ros.inference.preprocess import preprocess_image
     from vift_ros.model import load_model
 
-    log('variants of the paper-size image encoder ...' + (' (torch.compile: slow to compile)' if opts.compile else ''))
+    log('variants of the paper-size image encoder and pose transformer ...'
+        + (' (torch.compile: slow to compile)' if opts.compile else ''))
+    model, bf16 = load_model('random'), bf16_measurable(device) or 'bf16' in opts.precisions
     images = frames[0]
     pair = torch.cat([preprocess_image(images[0], 'mono8'), preprocess_image(images[1], 'mono8')])[None]
-    return {'model': 'random (paper size)', 'rounds': opts.encoder_repeats,
-            'results': in_worker_thread(measure_variants, load_model('random'), pair.to(device), opts.encoder_repeats,
-                                        opts.compile, bf16=bf16_measurable(device) or 'bf16' in opts.precisions)}
+    latents = torch.randn(model.config.window, model.latent_dim, generator=torch.Generator().manual_seed(0))
+    return ({'model': 'random (paper size)', 'rounds': opts.encoder_repeats,
+             'results': in_worker_thread(measure_variants, model, pair.to(device), opts.encoder_repeats,
+                                         opts.compile, bf16=bf16)},
+            {'model': 'random (paper size)', 'window': model.config.window, 'rounds': 5 * opts.encoder_repeats,
+             'results': in_worker_thread(measure_pose_variants, model, latents.to(device), 5 * opts.encoder_repeats,
+                                         bf16=bf16)})
 
 
 def _render_long(opts: BenchOptions, frames: int) -> tuple[Path | None, str]:

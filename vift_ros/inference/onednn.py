@@ -1,15 +1,20 @@
-"""The folded image encoder on prepacked oneDNN primitives (CPU): every convolution's weight re-laid out once, at
-load, into the blocked format oneDNN computes in (AMX / AVX-512 tiles for bf16), each convolution fused with its
-LeakyReLU, and the head a prepacked linear layer. Eager PyTorch hands oneDNN plain weights on every call, which it
-re-lays out each time (62.8 MB of bf16 weights a frame at paper size); inductor's freezing pass prepacks the same
-way, but compiles at every start and needs a C++ compiler. The ops are the ones inductor emits
+"""VIFT's inference forms on prepacked oneDNN primitives (CPU): weights re-laid out once, at load, into the blocked
+format oneDNN computes in (AMX / AVX-512 tiles for bf16). :class:`PrepackedEncoder`, the folded image encoder: each
+convolution fused with its LeakyReLU, the head a prepacked linear layer. Eager PyTorch hands oneDNN plain weights on
+every call, which it re-lays out each time (62.8 MB of bf16 weights a frame at paper size); inductor's freezing pass
+prepacks the same way, but compiles at every start and needs a C++ compiler. :class:`PrepackedPoseTransformer`, the
+pose transformer's newest output for one window on prepacked linear layers (1.7-2x faster than the model's own
+modules: ``vift_bench``'s pose transformer forms). The ops are the ones inductor emits
 (``torch.ops.mkldnn._convolution_pointwise`` / ``_linear_pointwise``); :func:`prepack_supported` says where they
 run (a CPU build with oneDNN, and for bf16 a CPU that oneDNN computes bf16 on).
 """
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+from vift_ros.model.vift import PoseTransformer, positional_encoding
 
 ONE = [1, 1]  # dilation
 
@@ -55,4 +60,90 @@ class PrepackedEncoder:
                                                   '')
 
 
-__all__ = ['PrepackedEncoder', 'prepack_supported']
+def _packed(weight: torch.Tensor, bias: torch.Tensor | None, rows: int, dtype: torch.dtype) -> tuple:
+    """A linear layer's (prepacked weight, bias) for inputs of ``rows`` rows, in ``dtype``."""
+    weight = weight.detach().to(dtype)
+    return (torch.ops.mkldnn._reorder_linear_weight(weight, rows),
+            None if bias is None else bias.detach().to(dtype).clone())
+
+
+def _linear(x: torch.Tensor, layer: tuple, activation: str = 'none', scalars: list | None = None) -> torch.Tensor:
+    weight, bias = layer
+    return torch.ops.mkldnn._linear_pointwise(x.to(weight.dtype), weight, bias, activation, scalars or [], '')
+
+
+class PrepackedPoseTransformer:
+    """VIFT's pose transformer (:class:`~vift_ros.model.vift.PoseTransformer`, post-norm ReLU layers) for one window:
+    calling it maps latents (S, input_dim), S <= ``window``, to the output at the newest position (6,) in float32,
+    all that streaming needs. Every linear layer is prepacked in ``dtype`` (the layer norms, attention and residuals
+    stay float32); the last layer computes its query, attention, feed-forward and head for the newest position alone
+    (the model is causal: it sees the other positions through their keys and values only). In float32 it equals the
+    model's own output to rounding (2e-7 of its magnitude). Holds its own copies of the weights."""
+
+    def __init__(self, net: PoseTransformer, window: int, dtype: torch.dtype = torch.float32) -> None:
+        layers = list(net.transformer_encoder.layers)
+        for layer in layers:
+            if layer.norm_first or layer.activation_relu_or_gelu != 1 or not layer.self_attn.batch_first:
+                raise TypeError('PrepackedPoseTransformer needs post-norm ReLU layers with batch_first attention')
+        self.embed_dim, self.window = net.embed_dim, window
+        with torch.no_grad():
+            self.fc1 = _packed(net.fc1[0].weight, net.fc1[0].bias, window, dtype)
+            self.layers = [self._layer(layer, window, dtype, last=k == len(layers) - 1)
+                           for k, layer in enumerate(layers)]
+            hidden, activation, out = net.fc2
+            self.fc2 = (_packed(hidden.weight, hidden.bias, 1, dtype), [activation.negative_slope],
+                        _packed(out.weight, out.bias, 1, dtype))
+        self.positions = positional_encoding(window, self.embed_dim)
+
+    def _layer(self, layer: nn.TransformerEncoderLayer, window: int, dtype: torch.dtype, last: bool) -> dict:
+        attention, dim = layer.self_attn, self.embed_dim
+        weight, bias = attention.in_proj_weight, attention.in_proj_bias
+        rows = 1 if last else window  # the last layer's rows after attention: the newest position only
+        packed = {'heads': attention.num_heads, 'last': last,
+                  'out': _packed(attention.out_proj.weight, attention.out_proj.bias, rows, dtype),
+                  'ff1': _packed(layer.linear1.weight, layer.linear1.bias, rows, dtype),
+                  'ff2': _packed(layer.linear2.weight, layer.linear2.bias, rows, dtype),
+                  'norm1': (layer.norm1.weight.detach().clone(), layer.norm1.bias.detach().clone(), layer.norm1.eps),
+                  'norm2': (layer.norm2.weight.detach().clone(), layer.norm2.bias.detach().clone(), layer.norm2.eps)}
+        if last:  # the query of the newest position; keys and values of all
+            packed['q'] = _packed(weight[:dim], bias[:dim], 1, dtype)
+            packed['kv'] = _packed(weight[dim:], bias[dim:], window, dtype)
+        else:
+            packed['qkv'] = _packed(weight, bias, window, dtype)
+        return packed
+
+    def __call__(self, latents: torch.Tensor) -> torch.Tensor:
+        length, dim = latents.shape[0], self.embed_dim
+        if not 1 <= length <= self.window:
+            raise ValueError(f'a window of 1-{self.window} latents, got {length}')
+        tokens = _linear(latents, self.fc1).float() + self.positions[:length]
+        for layer in self.layers:
+            heads = layer['heads']
+            split = (lambda x: x.view(x.shape[0], heads, dim // heads).transpose(0, 1))  # (heads, rows, head_dim)
+            if layer['last']:
+                query = split(_linear(tokens[-1:], layer['q']).float())
+                keys_values = _linear(tokens, layer['kv']).float()
+                mixed = F.scaled_dot_product_attention(query, split(keys_values[:, :dim]), split(keys_values[:, dim:]))
+                tokens = tokens[-1:]
+            else:
+                qkv = _linear(tokens, layer['qkv']).float()
+                mixed = F.scaled_dot_product_attention(*(split(qkv[:, k * dim:(k + 1) * dim]) for k in range(3)),
+                                                       is_causal=True)
+            mixed = _linear(mixed.transpose(0, 1).reshape(tokens.shape[0], dim), layer['out']).float()
+            tokens = F.layer_norm(tokens + mixed, (dim,), *layer['norm1'])
+            feed = _linear(_linear(tokens, layer['ff1'], 'relu'), layer['ff2']).float()
+            tokens = F.layer_norm(tokens + feed, (dim,), *layer['norm2'])
+        hidden, slope, out = self.fc2
+        return _linear(_linear(tokens, hidden, 'leaky_relu', slope), out).float()[0]
+
+
+def prepacked_pose_net(model: nn.Module, window: int, device: torch.device,
+                       dtype: torch.dtype = torch.float32) -> PrepackedPoseTransformer | None:
+    """The prepacked form of ``model.pose_net`` for ``window`` latents where it runs (a pose transformer, on a CPU
+    where :func:`prepack_supported` for ``dtype``); None elsewhere (the MLP pose net, CUDA): the model's own."""
+    if not isinstance(model.pose_net, PoseTransformer) or not prepack_supported(dtype, device):
+        return None
+    return PrepackedPoseTransformer(model.pose_net, window, dtype)
+
+
+__all__ = ['PrepackedEncoder', 'PrepackedPoseTransformer', 'prepack_supported', 'prepacked_pose_net']

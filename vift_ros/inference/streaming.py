@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from vift_ros.geometry import pose6_to_matrix
+from vift_ros.inference.onednn import prepacked_pose_net
 from vift_ros.inference.precision import Precision, engine_image_encoder, resolve_precision
 from vift_ros.inference.preprocess import infer_encoding, resize_image
 
@@ -122,7 +123,10 @@ class StreamingVIO:
     ``precision`` ``'fp32'`` (the model in float32; its image encoder BatchNorm-folded on prepacked oneDNN
     primitives where they run), ``'bf16'`` (that image encoder in bfloat16; both in
     ``vift_ros.inference.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
-    resolved one and why. Poses are float64 either way.
+    resolved one and why. The pose transformer runs in float32 on prepacked oneDNN linear layers where they run
+    (``vift_ros.inference.onednn.PrepackedPoseTransformer``: its newest output only, equal to the model's to rounding),
+    so the engine holds its own copy of those weights: changes to the model's after construction are not seen.
+    Poses are float64 either way.
 
     Per frame nothing large is allocated: the frame pair is written into one preallocated encoder input (the new
     frame into channels 3-5, then moved to 0-2 for the next pair), and latents into a mirrored ring buffer of
@@ -157,6 +161,7 @@ class StreamingVIO:
                 self._pair = torch.zeros(1, 6, height, width, dtype=torch.float32, device=self.device)
                 self._scratch = None
         self._ring = torch.zeros(2 * self.window, self.latent_dim, device=self.device)
+        self._pose_net = prepacked_pose_net(model, self.window, self.device)  # None: the model's own modules
         self.reset()
 
     @property
@@ -284,7 +289,8 @@ class StreamingVIO:
         fill = min(count + 1, size)
         latents = self._ring[:fill] if count < size else self._ring[slot + 1:slot + 1 + size]
         # rolling_poses' newest output of this window: one pass over the window, its last position
-        rel_pose = self.model.poses(latents[None])[0, -1].double().cpu().numpy()
+        newest = self._pose_net(latents) if self._pose_net is not None else self.model.poses(latents[None])[0, -1]
+        rel_pose = newest.double().cpu().numpy()
         pose = self._pose @ pose6_to_matrix(rel_pose)
 
         if self.visual:  # the new frame is the next pair's first
