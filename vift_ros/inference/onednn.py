@@ -78,7 +78,7 @@ class PrepackedPoseTransformer:
     all that streaming needs. Every linear layer is prepacked in ``dtype`` (the layer norms, attention and residuals
     stay float32); the last layer computes its query, attention, feed-forward and head for the newest position alone
     (the model is causal: it sees the other positions through their keys and values only). In float32 it equals the
-    model's own output to rounding (2e-7 of its magnitude). Holds its own copies of the weights."""
+    model's own output to rounding (within 1e-5 of its magnitude in the tests). Holds its own copies of the weights."""
 
     def __init__(self, net: PoseTransformer, window: int, dtype: torch.dtype = torch.float32) -> None:
         layers = list(net.transformer_encoder.layers)
