@@ -10,6 +10,8 @@ run (a CPU build with oneDNN, and for bf16 a CPU that oneDNN computes bf16 on).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -60,16 +62,40 @@ class PrepackedEncoder:
                                                   '')
 
 
-def _packed(weight: torch.Tensor, bias: torch.Tensor | None, rows: int, dtype: torch.dtype) -> tuple:
+Packed = tuple[torch.Tensor, torch.Tensor | None]  # a linear layer's prepacked weight and its bias
+Norm = tuple[torch.Tensor, torch.Tensor, float]  # a layer norm's weight, bias and eps
+
+
+def _packed(weight: torch.Tensor, bias: torch.Tensor | None, rows: int, dtype: torch.dtype) -> Packed:
     """A linear layer's (prepacked weight, bias) for inputs of ``rows`` rows, in ``dtype``."""
     weight = weight.detach().to(dtype)
     return (torch.ops.mkldnn._reorder_linear_weight(weight, rows),
             None if bias is None else bias.detach().to(dtype).clone())
 
 
-def _linear(x: torch.Tensor, layer: tuple, activation: str = 'none', scalars: list | None = None) -> torch.Tensor:
+def _linear(x: torch.Tensor, layer: Packed, activation: str = 'none', scalars: list | None = None) -> torch.Tensor:
     weight, bias = layer
     return torch.ops.mkldnn._linear_pointwise(x.to(weight.dtype), weight, bias, activation, scalars or [], '')
+
+
+def _norm(norm: nn.LayerNorm) -> Norm:
+    return norm.weight.detach().clone(), norm.bias.detach().clone(), norm.eps
+
+
+@dataclass(frozen=True, eq=False)
+class _Layer:
+    """One post-norm encoder layer, prepacked. ``qkv``: the in-projection of every position; the last layer has
+    ``q`` (the newest position's query) and ``kv`` (every position's keys and values) instead."""
+
+    heads: int
+    out: Packed
+    ff1: Packed
+    ff2: Packed
+    norm1: Norm
+    norm2: Norm
+    qkv: Packed | None = None
+    q: Packed | None = None
+    kv: Packed | None = None
 
 
 class PrepackedPoseTransformer:
@@ -95,22 +121,17 @@ class PrepackedPoseTransformer:
                         _packed(out.weight, out.bias, 1, dtype))
         self.positions = positional_encoding(window, self.embed_dim)
 
-    def _layer(self, layer: nn.TransformerEncoderLayer, window: int, dtype: torch.dtype, last: bool) -> dict:
+    def _layer(self, layer: nn.TransformerEncoderLayer, window: int, dtype: torch.dtype, last: bool) -> _Layer:
         attention, dim = layer.self_attn, self.embed_dim
         weight, bias = attention.in_proj_weight, attention.in_proj_bias
         rows = 1 if last else window  # the last layer's rows after attention: the newest position only
-        packed = {'heads': attention.num_heads, 'last': last,
-                  'out': _packed(attention.out_proj.weight, attention.out_proj.bias, rows, dtype),
-                  'ff1': _packed(layer.linear1.weight, layer.linear1.bias, rows, dtype),
-                  'ff2': _packed(layer.linear2.weight, layer.linear2.bias, rows, dtype),
-                  'norm1': (layer.norm1.weight.detach().clone(), layer.norm1.bias.detach().clone(), layer.norm1.eps),
-                  'norm2': (layer.norm2.weight.detach().clone(), layer.norm2.bias.detach().clone(), layer.norm2.eps)}
-        if last:  # the query of the newest position; keys and values of all
-            packed['q'] = _packed(weight[:dim], bias[:dim], 1, dtype)
-            packed['kv'] = _packed(weight[dim:], bias[dim:], window, dtype)
-        else:
-            packed['qkv'] = _packed(weight, bias, window, dtype)
-        return packed
+        projections = ({'q': _packed(weight[:dim], bias[:dim], 1, dtype),
+                        'kv': _packed(weight[dim:], bias[dim:], window, dtype)} if last
+                       else {'qkv': _packed(weight, bias, window, dtype)})
+        return _Layer(attention.num_heads, _packed(attention.out_proj.weight, attention.out_proj.bias, rows, dtype),
+                      _packed(layer.linear1.weight, layer.linear1.bias, rows, dtype),
+                      _packed(layer.linear2.weight, layer.linear2.bias, rows, dtype),
+                      _norm(layer.norm1), _norm(layer.norm2), **projections)
 
     def __call__(self, latents: torch.Tensor) -> torch.Tensor:
         length, dim = latents.shape[0], self.embed_dim
@@ -118,21 +139,22 @@ class PrepackedPoseTransformer:
             raise ValueError(f'a window of 1-{self.window} latents, got {length}')
         tokens = _linear(latents, self.fc1).float() + self.positions[:length]
         for layer in self.layers:
-            heads = layer['heads']
-            split = (lambda x: x.view(x.shape[0], heads, dim // heads).transpose(0, 1))  # (heads, rows, head_dim)
-            if layer['last']:
-                query = split(_linear(tokens[-1:], layer['q']).float())
-                keys_values = _linear(tokens, layer['kv']).float()
+            def split(x: torch.Tensor, heads: int = layer.heads) -> torch.Tensor:  # (heads, rows, head_dim)
+                return x.view(x.shape[0], heads, dim // heads).transpose(0, 1)
+
+            if layer.qkv is None:  # the last layer: the newest position's query against every key
+                query = split(_linear(tokens[-1:], layer.q).float())
+                keys_values = _linear(tokens, layer.kv).float()
                 mixed = F.scaled_dot_product_attention(query, split(keys_values[:, :dim]), split(keys_values[:, dim:]))
                 tokens = tokens[-1:]
             else:
-                qkv = _linear(tokens, layer['qkv']).float()
+                qkv = _linear(tokens, layer.qkv).float()
                 mixed = F.scaled_dot_product_attention(*(split(qkv[:, k * dim:(k + 1) * dim]) for k in range(3)),
                                                        is_causal=True)
-            mixed = _linear(mixed.transpose(0, 1).reshape(tokens.shape[0], dim), layer['out']).float()
-            tokens = F.layer_norm(tokens + mixed, (dim,), *layer['norm1'])
-            feed = _linear(_linear(tokens, layer['ff1'], 'relu'), layer['ff2']).float()
-            tokens = F.layer_norm(tokens + feed, (dim,), *layer['norm2'])
+            mixed = _linear(mixed.transpose(0, 1).reshape(tokens.shape[0], dim), layer.out).float()
+            tokens = F.layer_norm(tokens + mixed, (dim,), *layer.norm1)
+            feed = _linear(_linear(tokens, layer.ff1, 'relu'), layer.ff2).float()
+            tokens = F.layer_norm(tokens + feed, (dim,), *layer.norm2)
         hidden, slope, out = self.fc2
         return _linear(_linear(tokens, hidden, 'leaky_relu', slope), out).float()[0]
 
