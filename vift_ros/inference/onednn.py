@@ -3,7 +3,7 @@ format oneDNN computes in (AMX / AVX-512 tiles for bf16). :class:`PrepackedEncod
 convolution fused with its LeakyReLU, the head a prepacked linear layer. Eager PyTorch hands oneDNN plain weights on
 every call, which it re-lays out each time (62.8 MB of bf16 weights a frame at paper size); inductor's freezing pass
 prepacks the same way, but compiles at every start and needs a C++ compiler. :class:`PrepackedPoseTransformer`, the
-pose transformer's newest output for one window on prepacked linear layers (1.7-2x faster than the model's own
+pose transformer's newest output for one window on prepacked linear layers (1.4-2x faster than the model's own
 modules: ``vift_bench``'s pose transformer forms). The ops are the ones inductor emits
 (``torch.ops.mkldnn._convolution_pointwise`` / ``_linear_pointwise``); :func:`prepack_supported` says where they
 run (a CPU build with oneDNN, and for bf16 a CPU that oneDNN computes bf16 on).
@@ -22,12 +22,33 @@ ONE = [1, 1]  # dilation
 
 
 def prepack_supported(dtype: torch.dtype, device: torch.device) -> bool:
-    """Whether :class:`PrepackedEncoder` runs here for ``dtype`` on ``device``."""
+    """Whether the prepacked forms (:class:`PrepackedEncoder`, :class:`PrepackedPoseTransformer`) run here for ``dtype``
+    on ``device``."""
     if torch.device(device).type != 'cpu' or not torch.backends.mkldnn.is_available():
         return False
     if dtype == torch.bfloat16:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     return dtype == torch.float32
+
+
+Packed = tuple[torch.Tensor, torch.Tensor | None]  # a linear layer's prepacked weight and its bias
+Norm = tuple[torch.Tensor, torch.Tensor, float]  # a layer norm's weight, bias and eps
+
+
+def _packed(weight: torch.Tensor, bias: torch.Tensor | None, rows: int, dtype: torch.dtype) -> Packed:
+    """A linear layer's (prepacked weight, bias) for inputs of ``rows`` rows, in ``dtype``."""
+    weight = weight.detach().to(dtype)
+    return (torch.ops.mkldnn._reorder_linear_weight(weight, rows),
+            None if bias is None else bias.detach().to(dtype).clone())
+
+
+def _linear(x: torch.Tensor, layer: Packed, activation: str = 'none', scalars: list | None = None) -> torch.Tensor:
+    weight, bias = layer
+    return torch.ops.mkldnn._linear_pointwise(x.to(weight.dtype), weight, bias, activation, scalars or [], '')
+
+
+def _norm(norm: nn.LayerNorm) -> Norm:
+    return norm.weight.detach().clone(), norm.bias.detach().clone(), norm.eps
 
 
 class PrepackedEncoder:
@@ -50,36 +71,14 @@ class PrepackedEncoder:
                 self.layers.append((weight, bias, padding, stride, [activation.negative_slope]))
                 (kh, kw), (sh, sw), (ph, pw) = conv.kernel_size, conv.stride, conv.padding
                 height, width = (height + 2 * ph - kh) // sh + 1, (width + 2 * pw - kw) // sw + 1
-            self.head_weight = torch.ops.mkldnn._reorder_linear_weight(head.weight, 1)
-            self.head_bias = None if head.bias is None else head.bias.detach().clone()
+            self.head = _packed(head.weight, head.bias, 1, head.weight.dtype)
 
     def __call__(self, pair: torch.Tensor) -> torch.Tensor:
         features = pair
         for weight, bias, padding, stride, slope in self.layers:
             features = torch.ops.mkldnn._convolution_pointwise(features, weight, bias, padding, stride, ONE, 1,
                                                                'leaky_relu', slope, '')
-        return torch.ops.mkldnn._linear_pointwise(features.flatten(1), self.head_weight, self.head_bias, 'none', [],
-                                                  '')
-
-
-Packed = tuple[torch.Tensor, torch.Tensor | None]  # a linear layer's prepacked weight and its bias
-Norm = tuple[torch.Tensor, torch.Tensor, float]  # a layer norm's weight, bias and eps
-
-
-def _packed(weight: torch.Tensor, bias: torch.Tensor | None, rows: int, dtype: torch.dtype) -> Packed:
-    """A linear layer's (prepacked weight, bias) for inputs of ``rows`` rows, in ``dtype``."""
-    weight = weight.detach().to(dtype)
-    return (torch.ops.mkldnn._reorder_linear_weight(weight, rows),
-            None if bias is None else bias.detach().to(dtype).clone())
-
-
-def _linear(x: torch.Tensor, layer: Packed, activation: str = 'none', scalars: list | None = None) -> torch.Tensor:
-    weight, bias = layer
-    return torch.ops.mkldnn._linear_pointwise(x.to(weight.dtype), weight, bias, activation, scalars or [], '')
-
-
-def _norm(norm: nn.LayerNorm) -> Norm:
-    return norm.weight.detach().clone(), norm.bias.detach().clone(), norm.eps
+        return _linear(features.flatten(1), self.head)
 
 
 @dataclass(frozen=True, eq=False)
