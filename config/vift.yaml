@@ -31,7 +31,8 @@ vift_node:
     max_imu_gap: 0.05
     max_frame_gap: 0.5
     inertial_step_samples: 10    # inertial-only checkpoints: IMU sample periods per step (on the IMU stamps)
-    min_frame_interval: 0.0      # skip images closer than this [s]; ~0.09 for cameras faster than 10 Hz
+    min_frame_interval: 0.0      # skip images closer than this [s]; 0: match_frame_interval decides
+    match_frame_interval: true   # thin a camera faster than the models' 10 Hz to one image in n (30 Hz: 1 in 3)
     max_queue: 5
     pose_covariance_diagonal: [0.001, 0.001, 0.001, 1.0e-05, 1.0e-05, 1.0e-05]
     twist_covariance_diagonal: [0.04, 0.04, 0.04, 0.001, 0.001, 0.001]

@@ -209,15 +209,12 @@ def test_imu_time_offset_realigns_late_imu_stamps(ros, visual_ckpt, stream, offs
         assert np.abs(got - true_stamps[2:]).max() > 1e-3
 
 
-def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_ckpt, stream) -> None:
-    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, min_frame_interval=0.09,
-                   diagnostics_period=0.2)
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+def _colour_camera_at_20hz(ros, stream, odom, answered: list[int]) -> list[np.ndarray]:
+    """A 640x480 colour camera at 20 Hz (real KITTI content, tinted; rgb8 frames, bgr8 50 ms after each), waiting
+    after frame k for ``answered[k]`` odometry messages; returns the frames."""
     sensors = Sensors(ros)
     ros.wait_matched(sensors.image)
     ros.wait_matched(sensors.imu)
-    # A 640x480 colour camera at 20 Hz (real KITTI content, tinted): every other frame is skipped.
     colour = [np.array(PILImage.fromarray(g).resize((640, 480))) for g in stream.images[:4]]
     colour = [np.stack([c, c // 2, 255 - c], axis=2) for c in colour]
     for k in range(4):
@@ -226,8 +223,17 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_c
         sensors.image.publish(numpy_to_image(colour[k], 'rgb8', int(stream.frame_ns[k])))
         mid = int(stream.frame_ns[k]) + 50_000_000
         sensors.image.publish(numpy_to_image(colour[k][:, :, ::-1], 'bgr8', mid))
-        if k:
-            odom.wait_for(k)
+        if answered[k]:
+            odom.wait_for(answered[k])
+    return colour
+
+
+def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_ckpt, stream) -> None:
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, min_frame_interval=0.09,
+                   diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    colour = _colour_camera_at_20hz(ros, stream, odom, [0, 1, 2, 3])  # every other frame is skipped
     # Every image is handled once 4 are skipped; the node counts 3 published: no other odometry can come.
     status = diag.wait_until(lambda a: _diag_values(a)['skipped_frames'] == '4'
                              and _diag_values(a)['frames_published'] == '3', what='4 skipped and 3 published frames')
@@ -237,6 +243,19 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_c
     expected = chain_poses(run_streaming(load_checkpoint(visual_ckpt), colour, stream.imu[:31]))[1:]
     got = base_to_camera(np.stack([odometry_to_matrix(m)[1] for m in odom.messages]))
     np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_a_faster_camera_is_thinned_to_the_trained_interval_by_default(ros, visual_ckpt, stream) -> None:
+    """match_frame_interval (the default): the first three images as they come, then one in 2 of the 20 Hz camera."""
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    _colour_camera_at_20hz(ros, stream, odom, [0, 2, 3, 4])  # the 0.05 s image waits for the IMU of frame 1
+    status = diag.wait_until(lambda a: _diag_values(a)['skipped_frames'] == '3'
+                             and _diag_values(a)['frames_published'] == '4', what='3 skipped and 4 published frames')
+    assert _diag_values(status)['dropped_frames'] == '0'
+    used = [stream.frame_ns[0] + 50_000_000, *stream.frame_ns[1:4]]  # the 0.05 s pair, then 0.1 s apart
+    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == [int(t) for t in used]
 
 
 def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_ckpt, stream) -> None:

@@ -148,6 +148,46 @@ def test_min_frame_interval_skips_images_without_an_event() -> None:
     assert s.counts.skipped == 2 and s.counts.drops == {}
 
 
+def thinned(**overrides) -> FrameScheduler:
+    return make(frame_interval_ns=100 * MS, **overrides)
+
+
+def test_a_faster_camera_is_thinned_to_the_trained_frame_interval() -> None:
+    """30 Hz images: once three intervals are known, one image in 3 (0.1 s apart), told once; no restart."""
+    s = thinned()
+    feed_imu(s, imu_grid(0, 1000))
+    events = [e for k in range(31) for e in frame_at(s, k * 100 / 3)]
+    assert [e.reason for e in events] == ['frame rate']
+    assert 'images every 0.033 s (30.0 Hz): using one image in 3' in events[0].message
+    out = steps(s)
+    gaps = np.diff(stamps_ms(out))
+    np.testing.assert_allclose(gaps[:2], 100 / 3, atol=0.01)  # before the rate is known, every image
+    np.testing.assert_allclose(gaps[2:], 100, atol=0.01)
+    assert s.counts.skipped == 31 - len(out) and s.counts.resets == {} and s.counts.drops == {}
+
+
+def test_thinning_keeps_ten_hz_as_it_is_and_survives_lost_images_and_a_looping_bag() -> None:
+    ten = [0, 103.6, 207.2, 310.8, 414.4, 518, 621.6]
+    s, plain = thinned(), make()
+    assert stamps_ms(run(s, ten)) == stamps_ms(run(plain, ten)) and s.counts.skipped == 0
+    s = thinned()  # 20 Hz, one image lost that would have been skipped, one that would have been used
+    feed_imu(s, imu_grid(0, 1000))
+    for ms in [k * 50 for k in range(21) if k not in (9, 14)]:
+        frame_at(s, ms)
+    assert np.diff(stamps_ms(steps(s)))[2:].tolist() == [100] * 5 + [150, 100, 100] and s.counts.resets == {}
+    s = thinned()  # 30 Hz, played twice: the ratio carries over the jump back, no lost-frame restart after it
+    loops = []
+    for _ in range(2):
+        feed_imu(s, imu_grid(0, 1000))
+        for k in range(31):
+            frame_at(s, k * 100 / 3)
+        loops.append(steps(s))
+    assert loops[1][0].new_trajectory
+    np.testing.assert_allclose(np.diff(stamps_ms(loops[1])), 100, atol=0.01)
+    assert s.counts.resets == {'image time jumped back': 1}
+    assert make(frame_interval_ns=None).config.frame_interval_ns is None
+
+
 def test_backwards_image_jump_restarts_the_trajectory_at_identity() -> None:
     s = make(max_frame_gap_ns=300 * MS)
     assert len(run(s, [0, 100, 200, 300])) == 4
@@ -501,3 +541,5 @@ def test_config_is_checked() -> None:
         SchedulerConfig(inertial_step_samples=0)
     with pytest.raises(ValueError, match='bridge is for image frames'):
         SchedulerConfig(bridge=True, inertial_step_samples=10)
+    with pytest.raises(ValueError, match='frame_interval_ns must be positive and for image frames'):
+        SchedulerConfig(frame_interval_ns=100 * MS, inertial_step_samples=10)

@@ -7,6 +7,10 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
 - IMU stamps are shifted by ``imu_time_offset_ns`` (the IMU's latency against the camera) before anything else.
 - Duplicate and out-of-order image stamps are dropped; images closer than ``min_frame_interval_ns`` to the last queued
   one are skipped. A backwards jump larger than ``max_frame_gap_ns`` (a looping bag) restarts the trajectory.
+- Frame interval matching (``frame_interval_ns``, the interval the model was trained on): once the usual interval
+  between arriving images is known (``MIN_HISTORY`` of them), images coming faster are thinned to every n-th, n the
+  ratio rounded (30 Hz: every 3rd for 0.1 s), by skipping those closer than n - 1/2 usual intervals to the last
+  queued one; a new ratio returns a 'frame rate' event. The images before it is known are used as they come.
 - A queue longer than ``max_queue`` drops its oldest frames and restarts the window.
 - An image interval above ``max_frame_gap_ns`` or 1.6 times the usual one (a frame lost upstream), an IMU gap above
   ``imu.max_gap_ns`` or missing IMU inside an interval, and a frame whose IMU does not arrive within
@@ -31,6 +35,7 @@ Drops and restarts are counted in :attr:`FrameScheduler.counts` under stable rea
 """
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -45,6 +50,7 @@ SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a f
 HISTORY = 20  # recent intervals kept to estimate the usual frame interval and IMU sample period
 MIN_HISTORY = 3  # intervals needed before the estimate is used
 BRIDGE_RATIO = 1.5  # no image for this many usual intervals (on the IMU clock): bridge the camera drop-out
+TRAINED_FRAME_INTERVAL_NS = NS_PER_S // 10  # VIFT and every packaged model were trained on KITTI's 10 Hz frames
 
 
 @dataclass(frozen=True)
@@ -60,12 +66,16 @@ class SchedulerConfig:
     inertial_step_samples: int | None = None
     imu_time_offset_ns: int = 0  # added to every IMU stamp (negative: the IMU stamps are late)
     bridge: bool = False  # bridge camera drop-outs with inertial steps (visual-inertial models)
+    frame_interval_ns: int | None = None  # thin faster images to this interval (the model's); None: every image
 
     def __post_init__(self) -> None:
         if self.max_queue < 1:
             raise ValueError(f'SchedulerConfig.max_queue must be >= 1, got {self.max_queue}')
         if self.bridge and self.inertial_step_samples is not None:
             raise ValueError('SchedulerConfig.bridge is for image frames; an inertial-only scheduler has no drop-outs')
+        if self.frame_interval_ns is not None and (self.frame_interval_ns <= 0 or self.inertial_step_samples):
+            raise ValueError(f'SchedulerConfig.frame_interval_ns must be positive and for image frames, got '
+                             f'{self.frame_interval_ns}')
         if self.inertial_step_samples is not None and self.inertial_step_samples < 1:
             raise ValueError(f'SchedulerConfig.inertial_step_samples must be >= 1 or None, '
                              f'got {self.inertial_step_samples}')
@@ -154,6 +164,10 @@ class FrameScheduler:
         self._intervals: deque[int] = deque(maxlen=HISTORY)
         self._bridge_ns: int | None = None  # stamp of the last bridge step while the camera is out
         self._leads: deque[int] = deque(maxlen=HISTORY)  # how far the IMU was ahead of each arriving image
+        self._last_arrival_ns: int | None = None  # frame interval matching: the last image that was not dropped
+        self._arrivals: deque[int] = deque(maxlen=HISTORY)  # intervals between arriving images
+        self._every = 1  # frame interval matching: every n-th image is used
+        self._rate_change_ns: int | None = None  # the ratio changed at this image: frames from it on forget intervals
         self._new_trajectory = True
         self._origin = np.eye(4)  # camera pose at which the current window started
         self._last_pose = np.eye(4)
@@ -223,6 +237,11 @@ class FrameScheduler:
         elif last is not None and stamp_ns - last < self.config.min_frame_interval_ns:
             self.counts.skipped += 1  # rate limiting by request, not a problem
             return []
+        thin, notes = self._thin(stamp_ns)
+        events += notes
+        if thin:
+            self.counts.skipped += 1
+            return events
         self._last_image_ns, self._imu_jumped = stamp_ns, False
         if self.imu.last_stamp is not None:
             self._leads.append(max(0, self.imu.last_stamp - stamp_ns))
@@ -251,6 +270,9 @@ class FrameScheduler:
         if self._prev_ns is None:
             return self._hand_out(None)
         interval = frame.stamp_ns - self._prev_ns
+        if self._rate_change_ns is not None and frame.stamp_ns >= self._rate_change_ns:
+            self._intervals.clear()  # thinned from here on: the usual interval is measured again
+            self._rate_change_ns = None
         if not self.inertial:  # inertial steps are regular by construction; an IMU gap is reported below
             gap = self._frame_gap(frame.stamp_ns, interval)
             if gap is not None:
@@ -367,6 +389,27 @@ class FrameScheduler:
         return [previous_ns + (i - start) * dt // periods for i in range(start + 1, self._sample_index + 1)
                 if i % every == 0]
 
+    def _thin(self, stamp_ns: int) -> tuple[bool, list[Event]]:
+        """Whether frame interval matching skips the image at ``stamp_ns``, and the event of a new ratio."""
+        target, arrival = self.config.frame_interval_ns, self._last_arrival_ns
+        if target is None:
+            return False, []
+        self._last_arrival_ns = stamp_ns
+        if arrival is not None and stamp_ns > arrival:  # not across a backwards jump
+            self._arrivals.append(stamp_ns - arrival)
+        if len(self._arrivals) < MIN_HISTORY:
+            return False, []
+        usual = float(np.median(self._arrivals))
+        every, events = max(1, math.floor(target / usual + 0.5)), []
+        if every != self._every:
+            self._every, self._rate_change_ns = every, stamp_ns  # the frames' interval changes: not a lost frame
+            use = 'every image' if every == 1 else f'one image in {every}'
+            events.append(Event('frame rate', f'images every {usual / NS_PER_S:.3f} s ({NS_PER_S / usual:.1f} Hz): '
+                                              f'using {use}, for the {target / NS_PER_S:.3f} s frame interval the '
+                                              'model was trained on (match_frame_interval)'))
+        last = self._last_image_ns
+        return every > 1 and last is not None and stamp_ns - last < (every - 0.5) * usual, events
+
     def _frame_gap(self, stamp_ns: int, interval: int) -> Event | None:
         nominal = float(np.median(self._intervals)) if len(self._intervals) >= MIN_HISTORY else None
         too_long = interval > self.config.max_frame_gap_ns
@@ -390,7 +433,7 @@ class FrameScheduler:
     def _restart_inputs(self, reason: str, detail: str) -> Event:
         """A backwards time jump: forget queued frames and restart the trajectory."""
         self._pending.clear()
-        self._last_image_ns = None
+        self._last_image_ns = self._rate_change_ns = None
         self._trajectory_reset = reason
         return Event(reason, f'{detail}: trajectory restarts')
 

@@ -15,7 +15,7 @@ from rclpy.utilities import remove_ros_args
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI
 from vift_ros.inference.imu import NS_PER_S, ImuBufferConfig
 from vift_ros.inference.precision import PRECISIONS
-from vift_ros.inference.scheduler import SchedulerConfig
+from vift_ros.inference.scheduler import TRAINED_FRAME_INTERVAL_NS, SchedulerConfig
 from vift_ros.ros.conversions import extrinsic_to_matrix
 
 QOS_CHOICES = ('sensor_data', 'reliable')
@@ -90,8 +90,12 @@ class NodeConfig:
     inertial_step_samples: int = _param(10, 'inertial-only models: one step per this many IMU sample periods, '
                                             'counted on the IMU stamps so that a lost message shifts no later step '
                                             '(10 = 10 Hz frames from a 100 Hz IMU, as trained)')
-    min_frame_interval: float = _param(0.0, 'images closer than this to the last used one are skipped [s]; VIFT '
-                                            'was trained on 10 Hz frames, so use ~0.09 for faster cameras')
+    min_frame_interval: float = _param(0.0, 'images closer than this to the last used one are skipped [s]; 0: '
+                                            'match_frame_interval decides')
+    match_frame_interval: bool = _param(True, 'models that see images: a camera faster than the 0.1 s frame '
+                                              'interval they were trained on (KITTI, 10 Hz) is thinned to one image '
+                                              'in n, n the ratio rounded (30 Hz: one in 3); off when '
+                                              'min_frame_interval is set')
     max_queue: int = _param(5, 'frames waiting for inference; beyond it the oldest are dropped and the window restarts')
     pose_covariance_diagonal: list = _param([1e-3, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5],
                                             'pose variance added per frame [m^2 x3, rad^2 x3] (x y z roll pitch yaw)')
@@ -165,7 +169,9 @@ class NodeConfig:
             min_frame_interval_ns=ns(self.min_frame_interval), max_imu_wait_s=self.max_imu_wait,
             imu=ImuBufferConfig(horizon_ns=ns(self.imu_buffer_sec), max_gap_ns=ns(self.max_imu_gap)),
             imu_len=imu_len, inertial_step_samples=self.inertial_step_samples if inertial else None,
-            imu_time_offset_ns=ns(self.imu_time_offset) if shift_imu else 0, bridge=bridge)
+            imu_time_offset_ns=ns(self.imu_time_offset) if shift_imu else 0, bridge=bridge,
+            frame_interval_ns=(TRAINED_FRAME_INTERVAL_NS if self.match_frame_interval and not inertial
+                               and self.min_frame_interval == 0 else None))
 
 
 def parameter_table() -> list[tuple[str, Any, str]]:
