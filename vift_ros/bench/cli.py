@@ -47,10 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='frames in flight in the lockstep node runs (default 1: each frame waits for the '
                              "odometry of the one before; 2: the node receives a frame while it infers the last)")
     parser.add_argument('--variants', action=argparse.BooleanOptionalAction, default=None,
-                        help="the tables of the image encoder's and the pose transformer's forms tried (default: on, off with "
-                             '--quick)')
+                        help="the tables of the image encoder's and the pose transformer's forms tried "
+                             '(default: on, off with --quick)')
     parser.add_argument('--compile', action=argparse.BooleanOptionalAction, default=None,
-                        help='torch.compile variants in that table (default: on, off with --quick)')
+                        help="torch.compile variants in the image encoder's table (default: on, off with --quick)")
     parser.add_argument('--long-frames', type=int, metavar='N',
                         help='long lockstep run of N frames (RSS at frame 100 and N; default 1000, 0 with --quick)')
     parser.add_argument('--realtime', type=float, metavar='S',
