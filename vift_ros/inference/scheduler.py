@@ -220,7 +220,8 @@ class FrameScheduler:
         return events
 
     def add_image(self, stamp_ns: int, pixels: np.ndarray, encoding: str) -> list[Event]:
-        """Queue an image, or drop (duplicate, out-of-order) or skip it (``min_frame_interval_ns``)."""
+        """Queue an image, or drop (duplicate, out-of-order) or skip it (``min_frame_interval_ns``,
+        ``frame_interval_ns``)."""
         if self.inertial:
             raise ValueError('an inertial-only scheduler steps on the IMU and takes no images')
         events = []
@@ -234,13 +235,11 @@ class FrameScheduler:
                                                f'image time jumped back {(last - stamp_ns) / NS_PER_S:.3f} s'))
             if not self._imu_jumped:  # IMU after the new stamp is the old timeline's (the new one is not in yet)
                 self.imu.discard_after(stamp_ns)
-        elif last is not None and stamp_ns - last < self.config.min_frame_interval_ns:
-            self.counts.skipped += 1  # rate limiting by request, not a problem
-            return []
-        thin, notes = self._thin(stamp_ns)
+        limit, notes = self._skip_limit(stamp_ns)
         events += notes
-        if thin:
-            self.counts.skipped += 1
+        last = self._last_image_ns  # None after a jump back
+        if last is not None and stamp_ns - last < limit:
+            self.counts.skipped += 1  # rate limiting (min_frame_interval or frame interval matching), not a problem
             return events
         self._last_image_ns, self._imu_jumped = stamp_ns, False
         if self.imu.last_stamp is not None:
@@ -389,16 +388,17 @@ class FrameScheduler:
         return [previous_ns + (i - start) * dt // periods for i in range(start + 1, self._sample_index + 1)
                 if i % every == 0]
 
-    def _thin(self, stamp_ns: int) -> tuple[bool, list[Event]]:
-        """Whether frame interval matching skips the image at ``stamp_ns``, and the event of a new ratio."""
+    def _skip_limit(self, stamp_ns: int) -> tuple[float, list[Event]]:
+        """How close (ns) to the last queued image the image at ``stamp_ns`` is skipped: ``min_frame_interval_ns``,
+        or with frame interval matching n - 1/2 usual intervals (0 while n is 1); and the event of a new ratio."""
         target, arrival = self.config.frame_interval_ns, self._last_arrival_ns
         if target is None:
-            return False, []
+            return self.config.min_frame_interval_ns, []
         self._last_arrival_ns = stamp_ns
         if arrival is not None and stamp_ns > arrival:  # not across a backwards jump
             self._arrivals.append(stamp_ns - arrival)
         if len(self._arrivals) < MIN_HISTORY:
-            return False, []
+            return 0, []
         usual = float(np.median(self._arrivals))
         every, events = max(1, math.floor(target / usual + 0.5)), []
         if every != self._every:
@@ -407,8 +407,7 @@ class FrameScheduler:
             events.append(Event('frame rate', f'images every {usual / NS_PER_S:.3f} s ({NS_PER_S / usual:.1f} Hz): '
                                               f'using {use}, for the {target / NS_PER_S:.3f} s frame interval the '
                                               'model was trained on (match_frame_interval)'))
-        last = self._last_image_ns
-        return every > 1 and last is not None and stamp_ns - last < (every - 0.5) * usual, events
+        return (every - 0.5) * usual if every > 1 else 0, events
 
     def _frame_gap(self, stamp_ns: int, interval: int) -> Event | None:
         nominal = float(np.median(self._intervals)) if len(self._intervals) >= MIN_HISTORY else None
