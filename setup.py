@@ -8,8 +8,8 @@ PACKAGE = 'vift_ros'
 setup(
     name=PACKAGE,
     version='0.1.0',
-    packages=find_packages(exclude=['test', 'test.*']),
-    package_data={PACKAGE: ['models/*.pt', 'models/*.md', 'data/calib/README.md', 'data/calib/SHA256SUMS',
+    packages=find_packages(exclude=['test', 'test.*', 'analysis', 'analysis.*']),
+    package_data={PACKAGE: ['checkpoints/packaged/*.pt', 'checkpoints/packaged/*.md', 'data/calib/README.md', 'data/calib/SHA256SUMS',
                             'data/calib/*/calib.txt', 'fastdds.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
@@ -31,7 +31,7 @@ setup(
             'vift_eval = vift_ros.eval.cli:main',
             'vift_kitti_to_bag = vift_ros.bag.cli:main',
             'vift_train = vift_ros.train.cli:main',
-            'vift_import_official = vift_ros.model.cli:main',
+            'vift_import_official = vift_ros.checkpoints.cli:main',
             'vift_bench = vift_ros.bench.cli:main',
             'vift_render_kitti = vift_ros.render.cli:main',
         ],

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from vift_ros.bench import engine as engines
+from vift_ros.bench import timing as engines
 from vift_ros.bench.cli import main
 from vift_ros.bench.node import final_counts
 from vift_ros.bench.report import format_report
@@ -34,7 +34,7 @@ def test_the_encoder_forms_tried_mark_the_engines_own_and_stay_close_to_fp32() -
     import torch
 
     from vift_ros.bench.variants import FP32_EAGER, PREPACKED, adopted, measure_variants
-    from vift_ros.inference.onednn import prepack_supported
+    from vift_ros.engines.onednn import prepack_supported
     from vift_ros.model import VIFT
 
     torch.manual_seed(0)
@@ -54,8 +54,8 @@ def test_the_pose_transformer_forms_tried_mark_the_engines_own_and_stay_close_to
 
     from vift_ros.bench.report import variants_table
     from vift_ros.bench.variants import POSE_EAGER, POSE_PREPACKED, measure_pose_variants
-    from vift_ros.inference import StreamingVIO
-    from vift_ros.inference.onednn import prepack_supported
+    from vift_ros.engines.onednn import prepack_supported
+    from vift_ros.engines.vift import StreamingVIO
     from vift_ros.model import VIFT
 
     torch.manual_seed(0)
@@ -77,9 +77,9 @@ def test_the_pose_transformer_forms_tried_mark_the_engines_own_and_stay_close_to
 
 
 def test_missing_packaged_model_is_skipped_with_a_message(monkeypatch, tmp_path) -> None:
-    import vift_ros.model
+    import vift_ros.checkpoints
 
-    monkeypatch.setattr(vift_ros.model, 'default_model_path', lambda name='default': tmp_path / f'{name}.pt')
+    monkeypatch.setattr(vift_ros.checkpoints, 'default_model_path', lambda name='default': tmp_path / f'{name}.pt')
     with pytest.raises(engines.SkipModel, match=r'no file .*vio-rendered\.pt'):
         engines.load_bench_model('vio-rendered', tmp_path)
     with pytest.raises(engines.SkipModel, match='no checkpoint file'):
@@ -112,9 +112,9 @@ def test_final_counts_are_read_from_the_node_log(tmp_path) -> None:
 
 def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
     """``vift_bench --quick --json`` on a tiny configuration: every key of the issue's layout, measured."""
-    import vift_ros.model
+    import vift_ros.checkpoints
 
-    monkeypatch.setattr(vift_ros.model, 'default_model_path', lambda name='default': tmp_path / f'{name}.pt')
+    monkeypatch.setattr(vift_ros.checkpoints, 'default_model_path', lambda name='default': tmp_path / f'{name}.pt')
     out = tmp_path / 'bench.json'
     code = main(['--quick', '--models', 'random-lite', 'vio-rendered', '--precision', 'fp32', 'bf16', '--frames',
                  '4', '--warmup-frames', '3', '--encoder-repeats', '2', '--gemm-size', '256', '--json', str(out)])
@@ -153,7 +153,7 @@ def test_bench_library_imports_no_rclpy() -> None:
     import subprocess
     import sys
 
-    code = ('import sys, vift_ros.bench.cli, vift_ros.bench.node, vift_ros.inference.precision\n'
+    code = ('import sys, vift_ros.bench.cli, vift_ros.bench.node, vift_ros.engines.precision\n'
             'print(sorted(m for m in sys.modules if m.split(".")[0] in ("rclpy", "rosidl_runtime_py")))\n')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == '[]', out.stdout

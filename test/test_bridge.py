@@ -12,16 +12,17 @@ import pytest
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
-from sensor_msgs.msg import CameraInfo
-
 from ros_harness import kitti_stream
+from sensor_msgs.msg import CameraInfo
 from test_node import Sensors, _diag_values
+
+from vift_ros.checkpoints import load_checkpoint, save_checkpoint
 from vift_ros.data.kitti import read_poses
+from vift_ros.engines.offline import run_streaming
 from vift_ros.geometry import base_to_camera, chain_poses
-from vift_ros.inference import run_streaming
-from vift_ros.inference.camera import Camera, camera_mismatch, image_intrinsics, model_camera
-from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
+from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.ros.conversions import ns_to_stamp, odometry_to_matrix, stamp_to_ns
+from vift_ros.vision.camera import Camera, camera_mismatch, image_intrinsics, model_camera
 
 KITTI_CAMERA = {'width': 1241, 'height': 376, 'fx': 718.856}
 LAST_BEFORE, FIRST_AFTER = 15, 45  # images stop after frame 15 and return at frame 45: a 3 s drop-out

@@ -9,12 +9,12 @@ from pathlib import Path
 
 import pytest
 import torch
-
-import vift_ros.model
 from test_model import randomise_batch_norms, vift_pose_shapes, vsvio_feature_shapes
-from vift_ros.model import (VIFT, CheckpointError, VIFTConfig, load_checkpoint, load_model, load_official,
-                            save_checkpoint)
-from vift_ros.model import checkpoint as checkpoint_module
+
+import vift_ros.checkpoints
+from vift_ros.checkpoints import CheckpointError, load_checkpoint, load_model, load_official, save_checkpoint
+from vift_ros.checkpoints import table as checkpoint_module
+from vift_ros.model import VIFT, VIFTConfig
 
 POSE_NET = {  # VSVIO's LSTM pose head and policy net: present in the file, not used by VIFT (docs/conventions.md §3)
     'Pose_net.rnn.weight_ih_l0': (4096, 768), 'Pose_net.rnn.weight_hh_l0': (4096, 1024),
@@ -296,7 +296,7 @@ def test_load_model_random_is_seeded_and_flagged():
 
 
 def test_load_model_default_and_path(tmp_path, monkeypatch):
-    missing = tmp_path / 'models' / 'default.pt'
+    missing = tmp_path / 'packaged' / 'inertial.pt'
     monkeypatch.setattr(checkpoint_module, 'default_model_path', lambda name='default': missing)
     with pytest.raises(CheckpointError, match=f"no packaged model 'default' at {missing}"):
         load_model('default')
@@ -306,12 +306,12 @@ def test_load_model_default_and_path(tmp_path, monkeypatch):
     assert load_model('default').metadata['name'] == 'packaged'
     assert load_model(str(missing)).metadata['name'] == 'packaged'
     with pytest.raises(ValueError, match="no packaged model 'nope'"):
-        vift_ros.model.default_model_path('nope')  # the unpatched function
+        vift_ros.checkpoints.default_model_path('nope')  # the unpatched function
 
 
 def test_packaged_models():
     """'default' is the inertial filter, 'vift-inertial' VIFT's inertial branch; files without 'engine' are VIFT."""
-    from vift_ros.inertial.package import InertialFilter
+    from vift_ros.engines.inertial import InertialFilter
 
     assert isinstance(load_model('default'), InertialFilter)
     old = load_model('vift-inertial')

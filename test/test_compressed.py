@@ -7,11 +7,11 @@ import subprocess
 import cv2
 import numpy as np
 import pytest
+from ros_harness import DEADLINE_S, console_script
 from rosbags.rosbag2 import Writer
 from sensor_msgs.msg import CompressedImage
-
-from ros_harness import DEADLINE_S, console_script
 from test_kitti_data import COLOUR4, partial_colour_root
+
 from vift_ros.bag import cli
 from vift_ros.bag.compressed import CompressedImageError, compressed_format, decode_image, encode_image
 from vift_ros.bag.convert import TYPESTORE, ConversionError, ConversionOptions, convert_kitti

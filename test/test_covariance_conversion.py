@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vift_ros.geometry import T_BASE_CAMERA_KITTI, invert_se3
-from vift_ros.geometry import body_twist, pose_covariance_to_base, twist_covariance_to_base
+from vift_ros.geometry import (
+    T_BASE_CAMERA_KITTI,
+    body_twist,
+    invert_se3,
+    pose_covariance_to_base,
+    twist_covariance_to_base,
+)
 
 EPS = 1e-6
 

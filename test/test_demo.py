@@ -7,12 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from vift_ros.checkpoints import default_model_path, load_model, make_engine
 from vift_ros.data import KittiSequence
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
+from vift_ros.data.trajectory import read_trajectory
 from vift_ros.demo import run_demo
-from vift_ros.eval.trajectory import read_trajectory
-from vift_ros.inference import make_engine
-from vift_ros.model import default_model_path, load_model
 
 
 def offline_engine(seq: KittiSequence) -> np.ndarray:

@@ -42,7 +42,7 @@ RUNTIME_DIRS = ('vift_ros', 'launch')
 DEV_DIRS = ('test', 'tools', 'bench')
 # Modules that exist only while a test runs.
 GENERATED = {'fake_vift_src': 'test_checkpoint.py writes this package into tmp_path and imports it'}
-OWN = {'vift_ros'}
+OWN = {'vift_ros', 'analysis'}  # the package, and the studies beside it
 
 RUNTIME_TAGS = ('depend', 'exec_depend')
 TEST_TAGS = RUNTIME_TAGS + ('test_depend',)

@@ -213,7 +213,7 @@ def test_readme_links_every_docs_page() -> None:
 def test_training_page_shows_the_command_that_made_vift_inertial() -> None:
     import torch
 
-    from vift_ros.model import default_model_path
+    from vift_ros.checkpoints import default_model_path
     meta = torch.load(default_model_path('vift-inertial'), weights_only=True)['metadata']
     commands = _all_commands(REPO / 'docs' / 'training.md')
     assert ' '.join(meta['training_command'].split()) in [' '.join(c.split()) for c in commands]

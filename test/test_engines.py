@@ -4,10 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vift_ros.inertial.engine import InertialOdometry
-from vift_ros.inference import StreamingVIO
-from vift_ros.inference.engines import make_engine
-from vift_ros.model import VIFT, VIFTConfig, load_model
+from vift_ros.checkpoints import load_model
+from vift_ros.engines.inertial import InertialOdometry
+from vift_ros.engines.vift import StreamingVIO
+from vift_ros.model import VIFT, VIFTConfig
+from vift_ros.pipeline.setup import make_engine
 
 
 def _rows(k: int) -> np.ndarray:

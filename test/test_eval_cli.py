@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 import torch
 
+from vift_ros.checkpoints import save_checkpoint
+from vift_ros.data.trajectory import read_times, read_trajectory, write_kitti, write_tum
 from vift_ros.eval.cli import build_parser, evaluate_files, format_table, main
 from vift_ros.eval.metrics import METRIC_KEYS, evaluate
-from vift_ros.eval.trajectory import read_times, read_trajectory, write_kitti, write_tum
 from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
-from vift_ros.model import VIFT, VIFTConfig, save_checkpoint
+from vift_ros.model import VIFT, VIFTConfig
 
 SEQ = '07'
 

@@ -9,10 +9,11 @@ import pytest
 import scipy.io
 import torch
 
+from vift_ros.checkpoints import load_checkpoint, load_model
+from vift_ros.checkpoints.inertial import save_filter
 from vift_ros.data.kitti import IMU_KEY, KITTI_MAT_IMU_TIME_OFFSET_S
+from vift_ros.engines.inertial import InertialFilter
 from vift_ros.eval.cli import main as eval_main
-from vift_ros.inertial.package import InertialFilter, save_filter
-from vift_ros.model import load_checkpoint, load_model
 
 FRAMES = 200
 

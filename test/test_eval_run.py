@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vift_ros.checkpoints import load_checkpoint
 from vift_ros.data import KittiSequence
+from vift_ros.data.trajectory import read_trajectory
+from vift_ros.engines.offline import run_streaming, run_vift_protocol
 from vift_ros.eval.cli import main as eval_main
+from vift_ros.eval.evaluate import evaluate_checkpoint
 from vift_ros.eval.metrics import evaluate
-from vift_ros.eval.run import evaluate_checkpoint
-from vift_ros.eval.trajectory import read_trajectory
 from vift_ros.geometry import chain_poses
-from vift_ros.inference import run_streaming, run_vift_protocol
-from vift_ros.model import load_checkpoint
 from vift_ros.train import TrainConfig, train
 
 

@@ -1,4 +1,4 @@
-"""The fused VIO (``vift_ros.inertial.fused``): the inertial filter with the speed a visual-only network reads from
+"""The fused VIO (``vift_ros.engines.fused``): the inertial filter with the speed a visual-only network reads from
 the images, as an engine, a checkpoint, in ``vift_eval`` and through the node."""
 from __future__ import annotations
 
@@ -9,17 +9,19 @@ import numpy as np
 import pytest
 import torch
 
+from vift_ros.checkpoints import default_model_path, load_model
+from vift_ros.checkpoints.fused import save_fused
 from vift_ros.data import KittiSequence
+from vift_ros.data.trajectory import read_trajectory
 from vift_ros.demo import run_demo
-from vift_ros.eval.run import evaluate_checkpoint
-from vift_ros.eval.trajectory import read_trajectory
+from vift_ros.engines.fused import FusedOdometry, SpeedNoise, VisualInertialFilter, run_fused, visual_cues
+from vift_ros.engines.vift import StreamingVIO
+from vift_ros.eval.evaluate import evaluate_checkpoint
 from vift_ros.geometry import chain_poses
-from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, VisualInertialFilter, run_fused, save_fused, visual_cues
-from vift_ros.inertial.standstill import Disparity, grey_half
-from vift_ros.inference import StreamingVIO
-from vift_ros.inference.engines import make_engine
-from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model
+from vift_ros.model import VIFT, VIFTConfig
+from vift_ros.pipeline.setup import make_engine
 from vift_ros.render import render_kitti
+from vift_ros.vision.standstill import Disparity, grey_half
 
 TINY = dict(embed_dim=16, num_layers=1, nhead=2, dim_feedforward=32, inertial_dim=16, window=4)
 FRAMES = 12
@@ -238,7 +240,7 @@ def test_the_accelerometer_corrects_the_scale_of_a_biased_speed_sensor() -> None
     """A car speeding up and slowing down on a level road, its speed measured 10 % long every frame: with the
     scale as a filter state the accelerometer pins it (the filter's speed is the true one), without it the filter
     believes the sensor."""
-    from vift_ros.inertial.engine import Cues, InertialOdometry
+    from vift_ros.engines.inertial import Cues, InertialOdometry
 
     t = np.arange(0, 90.001, 0.01)
     speed = 10.0 + 4.0 * np.sin(0.25 * t)
@@ -266,9 +268,8 @@ def test_the_accelerometer_corrects_the_scale_of_a_biased_speed_sensor() -> None
 def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rendered) -> None:
     """``fused_study`` runs the network and the road plane once and replays their steps: the same scores as the fused
     engine running them live; one row per grid setting, the scale walk only with a scale."""
+    from analysis.fused_study import disparities, disparity_table, ground_steps, noise_grid, study, visual_steps
     from vift_ros.eval.metrics import evaluate
-    from vift_ros.inertial.fused_study import (disparities, disparity_table, ground_steps, noise_grid, study,
-                                               visual_steps)
 
     seq = KittiSequence(rendered, '05')
     noise = SpeedNoise(0.5, 0.1, 0.0, 0.1, 0.01, still_below=0.5, ground_scale=3.0, ground_floor=0.5, ground_gate=9.0)

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
+from vift_ros.eval.evaluate import evaluate_checkpoint
 from vift_ros.eval.fusion import fusion_table, main
-from vift_ros.eval.run import evaluate_checkpoint
 
 
 @pytest.fixture(scope='module')

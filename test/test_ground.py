@@ -1,4 +1,4 @@
-"""The road-plane speed (``vift_ros.inertial.ground``) on rendered frames, and the gated metric speed it feeds the
+"""The road-plane speed (``vift_ros.vision.road_plane``) on rendered frames, and the gated metric speed it feeds the
 inertial filter (``metric_speed`` of ``InertialOdometry.push``)."""
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from vift_ros.checkpoints import load_model
 from vift_ros.data import KittiSequence
-from vift_ros.inertial.ekf import so3_log
-from vift_ros.inertial.engine import InertialOdometry
-from vift_ros.inertial.fused import SpeedNoise, ground_measurement, run_fused
-from vift_ros.inertial.ground import GroundConfig, GroundSpeed, GroundStep, _jacobian, _sample, _warp, half_intrinsics
-from vift_ros.inertial.standstill import grey_half
-from vift_ros.model import load_model
+from vift_ros.engines.fused import SpeedNoise, ground_measurement, run_fused
+from vift_ros.engines.inertial import InertialOdometry
+from vift_ros.filter.ekf import so3_log
 from vift_ros.render import render_kitti
+from vift_ros.vision.road_plane import GroundConfig, GroundSpeed, GroundStep, _jacobian, _sample, _warp, half_intrinsics
+from vift_ros.vision.standstill import grey_half
 
 
 @pytest.fixture(scope='module')

@@ -11,17 +11,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from nav_msgs.msg import Odometry
-
 from bag_fixtures import kitti_copy
+from nav_msgs.msg import Odometry
 from ros_harness import kitti_stream
 from test_checkpoint import lightning_checkpoint, official_files, source_model  # noqa: F401 (fixtures)
 from test_node import Sensors
+
+from vift_ros.checkpoints import CheckpointError, load_model, load_official
+from vift_ros.checkpoints.cli import main
+from vift_ros.checkpoints.official import load_encoder
+from vift_ros.engines.offline import run_streaming
 from vift_ros.geometry import base_to_camera, chain_poses
-from vift_ros.inference import run_streaming
-from vift_ros.model import VIFT, CheckpointError, VIFTConfig, load_model, load_official
-from vift_ros.model.cli import main
-from vift_ros.model.official import load_encoder
+from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.ros.conversions import odometry_to_matrix, stamp_to_ns
 from vift_ros.train.cli import main as train_main
 

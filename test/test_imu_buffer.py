@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from scipy.io import loadmat
 
-from vift_ros.inference.imu import (
+from vift_ros.pipeline.imu import (
+    NS_PER_S,
     ImuBuffer,
     ImuBufferConfig,
     ImuCoverageError,
     ImuGapError,
-    NS_PER_S,
 )
 
 T0 = 1_317_000_000 * NS_PER_S  # a realistic absolute stamp: float64 cannot hold it to the nanosecond

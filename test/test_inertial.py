@@ -1,4 +1,4 @@
-"""Fast tests of the inertial EKF engine (vift_ros.inertial): synthetic drives with known motion, levelling,
+"""Fast tests of the inertial EKF engine (vift_ros.engines.inertial, vift_ros.filter): synthetic drives with known motion, levelling,
 zero-velocity updates, covariance sanity, and a short real KITTI stretch without ground truth."""
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from analysis.alignment import gyro_gt_shift_profile
+from vift_ros.engines.inertial import R_CAM_IMU, Cues, InertialOdometry, run_inertial
+from vift_ros.filter.ekf import EKFConfig, InertialEKF, orthonormalise, so3_exp
 from vift_ros.geometry import chain_poses
-from vift_ros.inertial.alignment import gyro_gt_shift_profile
-from vift_ros.inertial.engine import R_CAM_IMU, Cues, InertialOdometry, run_inertial
-from vift_ros.inertial.ekf import EKFConfig, InertialEKF, orthonormalise, so3_exp
 
 G = 9.81
 KITTI = Path(__file__).resolve().parents[1] / 'data' / 'kitti'
@@ -152,7 +152,7 @@ def test_real_kitti_stretch_without_ground_truth():
     travelled = np.sum(np.linalg.norm(out['rel'][:, 3:], axis=1))
     gt_travelled = np.sum(np.linalg.norm(np.diff(seq.poses[:, :3, 3], axis=0), axis=1))
     assert abs(travelled - gt_travelled) < 0.5 * gt_travelled + 2.0
-    # the .mat gyro is late against the ground truth by about half a frame (see vift_ros.inertial.alignment)
+    # the .mat gyro is late against the ground truth by about half a frame (see analysis.alignment)
     profile = gyro_gt_shift_profile(seq.imu, seq.times, seq.poses, np.arange(-1.5, 0.51, 0.05))
     assert -1.0 < profile.best < -0.2
 
@@ -171,8 +171,8 @@ def test_time_offset_reports_poses_on_the_motion_timeline(offset):
 
 
 def test_shipped_learned_cues_predict():
-    from vift_ros.inertial.learn import LearnedCues
-    from vift_ros.model import load_model
+    from vift_ros.checkpoints import load_model
+    from vift_ros.filter.cues import LearnedCues
 
     cues = LearnedCues(load_model('default').cues)
     rows = np.zeros((11, 6))
@@ -188,7 +188,7 @@ def test_shipped_learned_cues_predict():
 
 
 def test_packaged_filter_engine_matches_batch_run():
-    from vift_ros.model import load_model
+    from vift_ros.checkpoints import load_model
 
     imu, times, _, _ = synthetic_drive(seconds=5.0)
     model = load_model('default')

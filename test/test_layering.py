@@ -1,11 +1,13 @@
 """The core is ROS-free: importing every module outside vift_ros/ros must not load rclpy."""
+import pkgutil
 import subprocess
 import sys
 
-CORE = ['vift_ros.geometry', 'vift_ros.model', 'vift_ros.model.rpmg', 'vift_ros.model.losses', 'vift_ros.inference',
-        'vift_ros.inference.imu', 'vift_ros.data', 'vift_ros.data.windows', 'vift_ros.eval', 'vift_ros.eval.cli',
-        'vift_ros.eval.run', 'vift_ros.eval.baselines', 'vift_ros.bag', 'vift_ros.bag.cli', 'vift_ros.train',
-        'vift_ros.train.cli', 'vift_ros.processes', 'vift_ros.demo']
+import vift_ros
+
+# every module of the package outside vift_ros.ros (the one layer that talks ROS)
+CORE = sorted(info.name for info in pkgutil.walk_packages(vift_ros.__path__, 'vift_ros.')
+              if not info.name.startswith('vift_ros.ros'))
 
 
 def test_core_modules_do_not_import_rclpy():

@@ -7,12 +7,21 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
-
 from test_rpmg import rpmg_gradient_numpy
+
 from vift_ros.geometry import euler_to_matrix, euler_to_matrix_torch
-from vift_ros.model.losses import (AngleWeightedPoseLoss, DataWeightedPoseLoss, DataWeightedRPMGPoseLoss, LOSSES,
-                                   RPMGPoseLoss, SpeedWeighted, balancing_weights, build_loss, lds_kernel,
-                                   window_rotation_angle)
+from vift_ros.model.losses import (
+    LOSSES,
+    AngleWeightedPoseLoss,
+    DataWeightedPoseLoss,
+    DataWeightedRPMGPoseLoss,
+    RPMGPoseLoss,
+    SpeedWeighted,
+    balancing_weights,
+    build_loss,
+    lds_kernel,
+    window_rotation_angle,
+)
 
 
 @pytest.fixture

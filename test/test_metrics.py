@@ -7,9 +7,16 @@ from evo.core import metrics as evo_metrics
 from evo.core.trajectory import PosePath3D
 from scipy.spatial.transform import Rotation
 
-from vift_ros.eval.metrics import (KITTI_LENGTHS, ate, evaluate, evaluate_detailed, kitti_segment_errors,
-                                   relative_rmse, rpe)
-from vift_ros.eval.trajectory import read_trajectory
+from vift_ros.data.trajectory import read_trajectory
+from vift_ros.eval.metrics import (
+    KITTI_LENGTHS,
+    ate,
+    evaluate,
+    evaluate_detailed,
+    kitti_segment_errors,
+    relative_rmse,
+    rpe,
+)
 from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
 
 

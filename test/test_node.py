@@ -13,24 +13,39 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from PIL import Image as PILImage
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry, Path
+from PIL import Image as PILImage
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_harness import (
+    DEADLINE_S,
+    SLOW_MACHINE_IMU_WAIT,
+    T0_NS,
+    Harness,
+    console_script,
+    kitti_stream,
+    start_process,
+    stop_process,
+    wait_for_log,
+)
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, Imu
 from std_srvs.srv import Trigger
 
-from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, Harness, T0_NS, console_script, kitti_stream,
-                         start_process, stop_process, wait_for_log)
+from vift_ros.checkpoints import load_checkpoint, load_model, save_checkpoint
 from vift_ros.data.kitti import KittiSequence, imu_row_times
-from vift_ros.geometry import T_BASE_CAMERA_KITTI, base_to_camera, chain_poses
-from vift_ros.inference import run_streaming
-from vift_ros.inference.engines import make_engine
-from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_checkpoint
-from vift_ros.geometry import pose_covariance_to_base, twist_covariance_to_base
-from vift_ros.ros.conversions import ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
+from vift_ros.engines.offline import run_streaming
+from vift_ros.geometry import (
+    T_BASE_CAMERA_KITTI,
+    base_to_camera,
+    chain_poses,
+    pose_covariance_to_base,
+    twist_covariance_to_base,
+)
+from vift_ros.model import VIFT, VIFTConfig
+from vift_ros.pipeline.setup import make_engine
 from vift_ros.processes import NODE_READY
+from vift_ros.ros.conversions import ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
 from vift_ros.ros.node import NodeConfig, parameter_table
 
 BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)

@@ -10,9 +10,9 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile
+from ros_harness import Harness, kitti_stream
 from sensor_msgs.msg import CompressedImage, Image, Imu
 
-from ros_harness import Harness, kitti_stream
 from vift_ros.bag.compressed import encode_image
 from vift_ros.ros.conversions import numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
 

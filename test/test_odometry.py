@@ -10,15 +10,25 @@ import threading
 import numpy as np
 import pytest
 
+from vift_ros.checkpoints import load_model
 from vift_ros.data import KittiSequence
 from vift_ros.data.kitti import imu_row_times
-from vift_ros.geometry import (EXTRINSIC_BASE_CAMERA_KITTI, pose6_to_matrix, pose_covariance_to_base,
-                               twist_covariance_to_base)
-from vift_ros.inference.engines import make_engine
-from vift_ros.inference.odometry import (RESTART_VARIANCE, CovariancePriors, FrameOdometry, OdometryPipeline,
-                                         in_base_frame)
-from vift_ros.inference.scheduler import FrameScheduler, SchedulerConfig, Step
-from vift_ros.model import VIFT, VIFTConfig, load_model
+from vift_ros.geometry import (
+    EXTRINSIC_BASE_CAMERA_KITTI,
+    pose6_to_matrix,
+    pose_covariance_to_base,
+    twist_covariance_to_base,
+)
+from vift_ros.model import VIFT, VIFTConfig
+from vift_ros.pipeline.odometry import (
+    RESTART_VARIANCE,
+    CovariancePriors,
+    FrameOdometry,
+    OdometryPipeline,
+    in_base_frame,
+)
+from vift_ros.pipeline.scheduler import FrameScheduler, SchedulerConfig, Step
+from vift_ros.pipeline.setup import make_engine
 from vift_ros.ros.conversions import extrinsic_to_matrix
 
 NS = 1_000_000_000

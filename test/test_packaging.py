@@ -14,8 +14,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from vift_ros.eval.run import format_tables
-from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model, save_checkpoint
+from vift_ros.checkpoints import default_model_path, save_checkpoint
+from vift_ros.eval.evaluate import format_tables
+from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.processes import NODE_READY, console_script, isolated_ros_env, start_logged, stop, wait_for_log
 from vift_ros.ros.node import parameter_table
 
@@ -77,8 +78,8 @@ def test_colcon_install_tree_has_the_ament_layout(colcon_install) -> None:
     for exe in ('vift_node', 'vift_replay', 'vift_record', 'vift_eval', 'vift_kitti_to_bag', 'vift_render_kitti'):
         path = prefix / 'lib' / 'vift_ros' / exe
         assert path.is_file() and os.access(path, os.X_OK), path
-    installed = _installed_site(colcon_install) / 'vift_ros' / 'models'
-    assert (installed / 'default.pt').read_bytes() == default_model_path().read_bytes()
+    installed = _installed_site(colcon_install) / 'vift_ros' / 'checkpoints' / 'packaged'
+    assert (installed / 'inertial.pt').read_bytes() == default_model_path().read_bytes()
     assert (installed / 'README.md').is_file()
     calib = _installed_site(colcon_install) / 'vift_ros' / 'data' / 'calib'  # vift_render_kitti's calibrations
     assert sorted(p.parent.name for p in calib.glob('*/calib.txt')) == [f'{s:02d}' for s in range(11)]
@@ -117,12 +118,12 @@ def test_ros2_run_finds_and_starts_the_node(colcon_install, ros_domain, tmp_path
 
 def test_installed_node_starts_on_the_packaged_default_model_and_stops_on_sigint(colcon_install, ros_domain,
                                                                                    tmp_path) -> None:
-    """`ros2 run vift_ros vift_node` with model_path:=default: the install tree's own copy of default.pt."""
+    """`ros2 run vift_ros vift_node` with model_path:=default: the install tree's own copy of inertial.pt."""
     env = isolated_ros_env(ros_domain, _installed_env(colcon_install))
-    probe = subprocess.run([sys.executable, '-c', 'from vift_ros.model import default_model_path as p; print(p())'],
+    probe = subprocess.run([sys.executable, '-c', 'from vift_ros.checkpoints import default_model_path as p; print(p())'],
                            env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert probe.returncode == 0, probe.stderr
-    assert Path(probe.stdout.strip()) == _installed_site(colcon_install) / 'vift_ros' / 'models' / 'default.pt'
+    assert Path(probe.stdout.strip()) == _installed_site(colcon_install) / 'vift_ros' / 'checkpoints' / 'packaged' / 'inertial.pt'
     exe = colcon_install / 'vift_ros' / 'lib' / 'vift_ros' / 'vift_node'
     log = tmp_path / 'node.log'
     proc = start_logged([str(exe), '--ros-args', '-p', 'model_path:=default', '-p', 'device:=cpu'], log, env)
@@ -185,11 +186,11 @@ def _section(text: str, name: str) -> str:
 
 
 def test_model_card_and_readme_figures_come_from_the_packaged_checkpoint(repo_root) -> None:
-    """Every figure the card and the README quote about default.pt (the inertial filter) is its metadata's."""
+    """Every figure the card and the README quote about inertial.pt (the inertial filter) is its metadata's."""
     raw = torch.load(default_model_path(), weights_only=True)
     assert raw['engine'] == 'inertial_ekf' and raw['ekf_config']['imu_time_offset'] == 0.0
     meta = raw['metadata']
-    card = ' '.join((repo_root / 'vift_ros' / 'models' / 'README.md').read_text().split())
+    card = ' '.join((repo_root / 'vift_ros' / 'checkpoints' / 'packaged' / 'README.md').read_text().split())
     readme = (repo_root / 'README.md').read_text()
     streamed = meta['test']['sequences']
     quoted = re.findall(r'(\d\d) (?:t_rel )?(\d+\.\d\d) %, (?:r_rel )?(\d+\.\d\d)', card)

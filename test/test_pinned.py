@@ -2,18 +2,22 @@
 give the trajectories of ``test/pinned/trajectories.json`` (``test/pinned/regenerate.py`` writes it)."""
 from __future__ import annotations
 
+import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 PINNED = Path(__file__).resolve().parent / 'pinned'
-sys.path.insert(0, str(PINNED))
-import regenerate  # noqa: E402 - the generator is the one definition of every case
+_SPEC = importlib.util.spec_from_file_location('pinned_regenerate', PINNED / 'regenerate.py')
+regenerate = importlib.util.module_from_spec(_SPEC)  # the generator is the one definition of every case
+_SPEC.loader.exec_module(regenerate)
 
-RTOL, ATOL = 1e-9, 1e-12
+# |computed - pinned| <= SCALED_TOL * max|pinned| for each array: the float64 filter reproduces to rounding on any
+# CPU; the float32 networks differ by ~1e-7 of their scale between AVX2 and AVX-512 kernels. A refactor that changes
+# behaviour moves them by orders of magnitude more.
+SCALED_TOL = {'inertial': 1e-9, 'fused': 1e-5, 'vift': 1e-5}
 
 
 @pytest.fixture(scope='module')
@@ -36,5 +40,7 @@ def test_every_pinned_case_is_computed(pinned, computed) -> None:
                                   'fused/rendered/05', 'vift/rendered/05'])
 def test_trajectory_equals_the_pinned_one(pinned, computed, case) -> None:
     for key, expected in pinned['cases'][case].items():
-        np.testing.assert_allclose(np.asarray(computed[case][key]), np.asarray(expected), rtol=RTOL, atol=ATOL,
+        expected = np.asarray(expected)
+        atol = SCALED_TOL[case.split('/')[0]] * np.abs(expected).max()
+        np.testing.assert_allclose(np.asarray(computed[case][key]), expected, rtol=0, atol=atol,
                                    err_msg=f'{case} {key}')

@@ -14,12 +14,20 @@ import numpy as np
 import pytest
 import torch
 
+from vift_ros.checkpoints import load_model, make_engine
 from vift_ros.data import KittiSequence
-from vift_ros.inference import StreamingVIO, make_engine
-from vift_ros.inference.onednn import PrepackedEncoder, PrepackedPoseTransformer, prepack_supported, prepacked_pose_net
-from vift_ros.inference.precision import (BF16_CPU_FLAGS, PRECISIONS, CpuInfo, FoldedImageEncoder,
-                                          check_precision, cpu_info, resolve_precision)
-from vift_ros.model import VIFT, VIFTConfig, load_model
+from vift_ros.engines.onednn import PrepackedEncoder, PrepackedPoseTransformer, prepack_supported, prepacked_pose_net
+from vift_ros.engines.precision import (
+    BF16_CPU_FLAGS,
+    PRECISIONS,
+    CpuInfo,
+    FoldedImageEncoder,
+    check_precision,
+    cpu_info,
+    resolve_precision,
+)
+from vift_ros.engines.vift import StreamingVIO
+from vift_ros.model import VIFT, VIFTConfig
 
 LATENT_RTOL = 2e-2
 POSE_ATOL = 1e-3
@@ -202,7 +210,7 @@ def test_prepared_images_give_the_same_poses(gray51_root: Path) -> None:
 def test_vift_eval_precision_is_recorded_and_costs_the_filter_nothing(kitti_root: Path, tmp_path: Path) -> None:
     """vift_eval --precision: the filter runs in float64 whatever is asked, so its metrics are identical."""
     from vift_ros.eval.cli import main
-    from vift_ros.eval.run import evaluate_checkpoint
+    from vift_ros.eval.evaluate import evaluate_checkpoint
 
     runs = {precision: evaluate_checkpoint('default', kitti_root, ['04'], tmp_path / precision, baselines=False,
                                            plots=False, progress=False, precision=precision)
@@ -221,7 +229,7 @@ def test_vift_eval_precision_is_recorded_and_costs_the_filter_nothing(kitti_root
 
 def test_node_precision_parameter(ros, tmp_path: Path) -> None:
     """vift_node's precision: checked, resolved by the engine, in /diagnostics; the fallback filter stays float64."""
-    from vift_ros.model import save_checkpoint
+    from vift_ros.checkpoints import save_checkpoint
     from vift_ros.ros.params import NodeConfig, NodeSetupError
 
     with pytest.raises(ValueError, match=r"parameter precision='fp16': expected fp32 \| bf16 \| auto"):

@@ -9,7 +9,7 @@ import torch
 from PIL import Image
 
 from vift_ros.data import KittiSequence
-from vift_ros.inference import image_pair, infer_encoding, preprocess_batch, preprocess_image
+from vift_ros.vision.preprocess import image_pair, infer_encoding, preprocess_batch, preprocess_image
 
 
 @pytest.fixture(scope='module')

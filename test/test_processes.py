@@ -9,8 +9,7 @@ from xml.etree import ElementTree
 
 import pytest
 
-from vift_ros.processes import (DOMAINS, FASTDDS_PROFILE, claim_domain, console_script, dds_profile_env,
-                                isolated_ros_env)
+from vift_ros.processes import DOMAINS, FASTDDS_PROFILE, claim_domain, console_script, dds_profile_env, isolated_ros_env
 
 FAST_DDS_PORT_BASE, FAST_DDS_DOMAIN_GAIN, LINUX_EPHEMERAL_PORTS_FROM = 7400, 250, 32768
 

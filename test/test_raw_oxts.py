@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from bag_fixtures import format_stamp, oxts_line, write_raw_drive
 
-from vift_ros.bag import raw_oxts
-from vift_ros.bag.raw_oxts import RawOxtsError
+from vift_ros.data import raw_oxts
 from vift_ros.data.kitti import read_times
+from vift_ros.data.raw_oxts import RawOxtsError
 
 
 def test_timestamp_is_exact_nanoseconds_read_as_utc(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -11,18 +11,18 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from ros_harness import DEADLINE_S, SLOW_MACHINE_IMU_WAIT, console_script, start_process, stop_process, wait_for_log
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, Imu
 
-from ros_harness import (DEADLINE_S, SLOW_MACHINE_IMU_WAIT, console_script, start_process, stop_process,
-                         wait_for_log)
 from vift_ros.bag import ConversionOptions, convert_kitti, iter_messages, read_bag, topic_infos
-from vift_ros.eval.trajectory import read_trajectory
+from vift_ros.checkpoints import load_model, save_checkpoint
+from vift_ros.data.trajectory import read_trajectory
+from vift_ros.engines.offline import run_streaming
 from vift_ros.geometry import camera_to_base, chain_poses
-from vift_ros.inference import run_streaming
-from vift_ros.model import VIFT, VIFTConfig, load_model, save_checkpoint
-from vift_ros.ros.conversions import odometry_message, odometry_to_matrix, stamp_to_ns
+from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.ros import record, replay
+from vift_ros.ros.conversions import odometry_message, odometry_to_matrix, stamp_to_ns
 from vift_ros.ros.replay import header_stamp_ns, qos_from_bag
 
 E2E_FRAMES = 14  # 13 latents: the window of 11 fills, then slides twice

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vift_ros.inference.imu import ImuBufferConfig
-from vift_ros.inference.scheduler import Event, FrameScheduler, SchedulerConfig, Step, Wait
+from vift_ros.pipeline.imu import ImuBufferConfig
+from vift_ros.pipeline.scheduler import Event, FrameScheduler, SchedulerConfig, Step, Wait
 
 MS = 1_000_000
 T0 = 1_317_384_000 * 1_000_000_000  # absolute ns stamps, as from a real sensor

@@ -8,16 +8,18 @@ import numpy as np
 import pytest
 import torch
 
+from vift_ros.checkpoints import load_model
 from vift_ros.data import KittiSequence
+from vift_ros.engines.offline import run_streaming, run_vift_protocol, vift_partitions
+from vift_ros.engines.vift import StreamingVIO, rolling_poses
 from vift_ros.geometry import chain_poses
-from vift_ros.inference import StreamingVIO, preprocess_image, run_streaming, run_vift_protocol, vift_partitions
-from vift_ros.inference.streaming import rolling_poses
-from vift_ros.model import VIFT, VIFTConfig, load_model
+from vift_ros.model import VIFT, VIFTConfig
+from vift_ros.vision.preprocess import preprocess_image
 
 
 class EncodeCounter:
     """Records the batch size of every encoder pass: every call of the inertial encoder, which ``model.encode`` and
-    the engine's own image encoder forms (``vift_ros.inference.precision``) both run once per pass."""
+    the engine's own image encoder forms (``vift_ros.engines.precision``) both run once per pass."""
 
     def __init__(self, model: VIFT) -> None:
         self.batches: list[int] = []

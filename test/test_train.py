@@ -15,14 +15,16 @@ import pytest
 import scipy.io
 import torch
 
+from vift_ros.checkpoints import load_checkpoint, save_checkpoint
 from vift_ros.data import KittiSequence, read_imu_mat
+from vift_ros.engines.offline import run_streaming
 from vift_ros.eval.cli import main as eval_main
-from vift_ros.inference import preprocess_image, run_streaming
-from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, save_checkpoint
+from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.train import TrainConfig, build_model, streaming_poses, train
 from vift_ros.train.cli import build_parser, config_from_args
 from vift_ros.train.cli import main as train_main
 from vift_ros.train.data import build_data, cache_latents
+from vift_ros.vision.preprocess import preprocess_image
 
 TINY = dict(embed_dim=16, num_layers=1, nhead=2, dim_feedforward=32, inertial_dim=16)
 

@@ -7,8 +7,15 @@ import stat
 import numpy as np
 import pytest
 
-from vift_ros.eval.trajectory import (Trajectory, TrajectoryError, match_frames, read_times, read_trajectory,
-                                      write_kitti, write_tum)
+from vift_ros.data.trajectory import (
+    Trajectory,
+    TrajectoryError,
+    match_frames,
+    read_times,
+    read_trajectory,
+    write_kitti,
+    write_tum,
+)
 from vift_ros.geometry import chain_poses
 from vift_ros.io import atomic_write, atomic_write_bytes
 

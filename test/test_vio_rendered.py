@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+from vift_ros.checkpoints import default_model_path, load_model
 from vift_ros.data import KittiSequence
+from vift_ros.data.trajectory import read_trajectory
 from vift_ros.demo import run_demo
-from vift_ros.eval.trajectory import read_trajectory
+from vift_ros.engines.offline import run_streaming
 from vift_ros.geometry import chain_poses
-from vift_ros.inference import run_streaming
-from vift_ros.model import VIFTConfig, default_model_path, load_model
+from vift_ros.model import VIFTConfig
 from vift_ros.render import render_kitti
 
 FRAMES = (1000, 1016)  # 15 latents: the window of 11 fills, then slides

@@ -18,11 +18,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tqdm import tqdm  # noqa: E402
 
+from analysis import fused_study as fused_study  # noqa: E402
+from vift_ros.checkpoints import load_model  # noqa: E402
 from vift_ros.data import KittiSequence  # noqa: E402
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S  # noqa: E402
-from vift_ros.inertial import fused_study  # noqa: E402
-from vift_ros.inertial.fused import VisualInertialFilter  # noqa: E402
-from vift_ros.model import load_model  # noqa: E402
+from vift_ros.engines.fused import VisualInertialFilter  # noqa: E402
 
 
 def open_sequence(parser: argparse.ArgumentParser, item: str, camera: str) -> KittiSequence:

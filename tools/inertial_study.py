@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Inertial odometry study: train the learned cues, tune / calibrate the EKF, run the variants on KITTI sequences,
-package the filter as vift_ros/models/default.pt.
+package the filter as vift_ros/checkpoints/packaged/inertial.pt.
 
     tools/inertial_study.py train --work /tmp/cuenet --out out/inertial/cues.json      # 00 01 02 08 09, val 04 06
     tools/inertial_study.py calibrate --config out/inertial/ekf.json --cues out/inertial/cues.json   # on 04 06
@@ -25,12 +25,12 @@ os.environ.setdefault('OMP_NUM_THREADS', '1')
 os.environ.setdefault('MKL_NUM_THREADS', '1')
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from analysis import inertial_study as study  # noqa: E402
+from vift_ros.checkpoints import default_model_path, load_model  # noqa: E402
+from vift_ros.checkpoints.inertial import save_filter  # noqa: E402
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S  # noqa: E402
-from vift_ros.inertial import study  # noqa: E402
-from vift_ros.inertial.ekf import EKFConfig  # noqa: E402
-from vift_ros.inertial.learn import sequence_features, sequence_labels, train, train_stop  # noqa: E402
-from vift_ros.inertial.package import save_filter  # noqa: E402
-from vift_ros.model import default_model_path, load_model  # noqa: E402
+from vift_ros.filter.cues import sequence_features, sequence_labels, train, train_stop  # noqa: E402
+from vift_ros.filter.ekf import EKFConfig  # noqa: E402
 
 WORK = Path('out') / 'inertial'
 
@@ -134,7 +134,7 @@ def cmd_package(args) -> None:
                    f'--variant {args.variant}',
         'time_offsets_s': {'config_imu_time_offset': 0.0, 'kitti_mat_imu': KITTI_MAT_IMU_TIME_OFFSET_S,
                            'note': 'the KITTI .mat IMU is late by 58 ms against the ground truth '
-                                   '(vift_ros.inertial.alignment); vift_eval and the demo apply it on KITTI data'},
+                                   '(analysis.alignment); vift_eval and the demo apply it on KITTI data'},
     }
     save_filter(args.out, config, args.variant, params, metadata, scales)
     print('wrote', args.out)
@@ -171,7 +171,7 @@ def main(argv=None) -> None:
     p.add_argument('--out', default=str(WORK / 'ekf.json'))
     inputs(p)
     p.set_defaults(func=cmd_calibrate)
-    p = sub.add_parser('package', help='write the filter checkpoint (vift_ros/models/default.pt)')
+    p = sub.add_parser('package', help='write the filter checkpoint (vift_ros/checkpoints/packaged/inertial.pt)')
     p.add_argument('--config', default=str(WORK / 'ekf.json'))
     p.add_argument('--cues', default=str(WORK / 'cues.json'))
     p.add_argument('--variant', default='fixed', choices=list(study.VARIANTS))

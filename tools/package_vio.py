@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Package a vift_train run as vift_ros/models/vio_rendered.pt (compact storage, what it was trained on), or with
---speed-noise a visual-only run as the speed sensor of the inertial filter: vift_ros/models/vio_ekf_rendered.pt
+"""Package a vift_train run as vift_ros/checkpoints/packaged/vio_rendered.pt (compact storage, what it was trained on), or with
+--speed-noise a visual-only run as the speed sensor of the inertial filter: vift_ros/checkpoints/packaged/vio_ekf_rendered.pt
 (--refit: a packaged fused VIO, its filter and network as stored, with new noise)."""
 import argparse
 import sys
@@ -8,8 +8,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from vift_ros.model.checkpoint import STORAGES  # noqa: E402
-from vift_ros.inertial.fused import SpeedNoise  # noqa: E402
+from vift_ros.checkpoints.format import STORAGES  # noqa: E402
+from vift_ros.engines.fused import SpeedNoise  # noqa: E402
 from vift_ros.train.package import package_fused, package_run, refit_fused  # noqa: E402
 
 TRAINED_ON = ('KITTI odometry 00 01 02 04 06 08 09 (last 10 % of each held out for validation): camera-2 images '
@@ -22,8 +22,8 @@ def main() -> int:
     parser.add_argument('run', type=Path, nargs='?', help='vift_train --out folder')
     parser.add_argument('--refit', metavar='CHECKPOINT',
                         help='instead of a run: a packaged fused VIO (name or path) given the new --speed-noise')
-    parser.add_argument('--out', type=Path, help='default: vift_ros/models/vio_rendered.pt, with --speed-noise '
-                        'vift_ros/models/vio_ekf_rendered.pt')
+    parser.add_argument('--out', type=Path, help='default: vift_ros/checkpoints/packaged/vio_rendered.pt, with --speed-noise '
+                        'vift_ros/checkpoints/packaged/vio_ekf_rendered.pt')
     parser.add_argument('--seed', type=int, nargs='+', help='world seed(s) of the rendered training images')
     parser.add_argument('--storage', default='int4', choices=STORAGES)
     parser.add_argument('--first-stage', metavar='TEXT',
@@ -50,7 +50,7 @@ def main() -> int:
         try:
             noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below,
                                ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2])
-            path = refit_fused(args.refit, args.out or Path('vift_ros/models/vio_ekf_rendered.pt'), noise,
+            path = refit_fused(args.refit, args.out or Path('vift_ros/checkpoints/packaged/vio_ekf_rendered.pt'), noise,
                                args.tuned_on, args.storage)
         except (FileNotFoundError, ValueError) as exc:
             parser.error(str(exc))
@@ -63,7 +63,7 @@ def main() -> int:
     extra = {'render_seed': args.seed[0] if len(args.seed) == 1 else args.seed,
              **({'first_stage': args.first_stage} if args.first_stage else {})}
     fused = args.speed_noise is not None
-    out = args.out or Path('vift_ros/models') / ('vio_ekf_rendered.pt' if fused else 'vio_rendered.pt')
+    out = args.out or Path('vift_ros/checkpoints/packaged') / ('vio_ekf_rendered.pt' if fused else 'vio_rendered.pt')
     try:
         if fused:
             tuned = {'noise_tuned_on': args.tuned_on} if args.tuned_on else {}

@@ -21,8 +21,16 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
-from vift_ros.processes import (NODE_READY, claim_domain, console_script, dds_profile_env, isolated_ros_env,
-                                start_logged, stop, wait_for_log)
+from vift_ros.processes import (
+    NODE_READY,
+    claim_domain,
+    console_script,
+    dds_profile_env,
+    isolated_ros_env,
+    start_logged,
+    stop,
+    wait_for_log,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SEED = 7  # a world the packaged VIO models were not trained on (training seed: see their model cards)
@@ -93,7 +101,8 @@ def run_demo_vio(out: Path = REPO / 'out' / 'demo_vio', frames: tuple[int, int] 
                  model: str = 'vio-ekf-rendered') -> Path:
     """Render frames ``frames`` of 05 (world ``seed``) into ``out/kitti``, then :func:`run_demo` with images. The IMU
     time offset: 0 for a VIFT network (it learnt the ``.mat`` timing), the KITTI ``.mat`` offset for the filters."""
-    from vift_ros.model import VIFT, load_model
+    from vift_ros.checkpoints import load_model
+    from vift_ros.model import VIFT
     from vift_ros.render import render_kitti
 
     tic = time.monotonic()

@@ -22,12 +22,12 @@ from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
 
+from vift_ros.ros.log_lines import FINAL_COUNTS, NODE_READY
+
 DOMAINS = range(1, 102)
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vift_ros-domain-locks'
 PACKAGE = 'vift_ros'
 
-NODE_READY = 'ready: subscribed, publishing odometry'  # vift_node's last start-up log line
-FINAL_COUNTS = 'final counts: '  # vift_node's last log line, then JSON totals (published, drops, resets)
 
 
 class DomainClaim:

@@ -28,10 +28,10 @@ def _arrays(run: dict) -> dict:
 
 def inertial_cases() -> dict:
     """The packaged inertial filter, streaming, on the whole of 05, 07 and 10 with the KITTI .mat offset."""
+    from vift_ros.checkpoints import load_model
     from vift_ros.data import KittiSequence
     from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
-    from vift_ros.inertial.engine import run_inertial
-    from vift_ros.model import load_model
+    from vift_ros.engines.inertial import run_inertial
 
     cases = {}
     for name in ('05', '07', '10'):
@@ -44,10 +44,10 @@ def inertial_cases() -> dict:
 
 def fused_run(root: Path, name: str, camera: str) -> dict:
     """The packaged fused VIO (``vio-ekf-rendered``) over one sequence, with the road plane on that camera."""
+    from vift_ros.checkpoints import load_model
     from vift_ros.data import KittiSequence
     from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
-    from vift_ros.inertial.fused import run_fused
-    from vift_ros.model import load_model
+    from vift_ros.engines.fused import run_fused
 
     seq = KittiSequence(root, name, camera=camera)
     engine = load_model('vio-ekf-rendered').engine(KITTI_MAT_IMU_TIME_OFFSET_S, 'cpu', 'fp32')
@@ -57,9 +57,9 @@ def fused_run(root: Path, name: str, camera: str) -> dict:
 
 def vift_run(root: Path, name: str, camera: str) -> dict:
     """The packaged lite VIFT (``vio-rendered``), streaming, over one sequence."""
+    from vift_ros.checkpoints import load_model
     from vift_ros.data import KittiSequence
-    from vift_ros.inference import run_streaming
-    from vift_ros.model import load_model
+    from vift_ros.engines.offline import run_streaming
 
     seq = KittiSequence(root, name, camera=camera)
     images = [seq.load_image(i) for i in range(seq.num_frames)]

@@ -27,11 +27,11 @@ from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from vift_ros.bag import raw_oxts, topics
+from vift_ros.bag import topics
 from vift_ros.bag.compressed import CompressedImageError, encode_image
 from vift_ros.bag.topics import FrameNames, TopicNames
-from vift_ros.data.kitti import (CAMERAS, KittiDataError, KittiSequence, imu_row_times, parse_frame_range,
-                                 read_times)
+from vift_ros.data import raw_oxts
+from vift_ros.data.kitti import CAMERAS, KittiDataError, KittiSequence, imu_row_times, parse_frame_range, read_times
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_quaternion
 
 DEFAULT_START_TIME_NS = 1_317_380_000 * 10**9

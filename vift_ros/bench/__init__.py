@@ -11,6 +11,6 @@ the pushes timed before and after the node's (each run's own: ``push_ms_before_n
 ``gemm_gflops`` is the higher of the peaks measured at the start and at the end (``gemm_gflops_start``, ``_end``).
 """
 from vift_ros.bench.report import format_report
-from vift_ros.bench.run import BenchOptions, run_bench
+from vift_ros.bench.suite import BenchOptions, run_bench
 
 __all__ = ['BenchOptions', 'format_report', 'run_bench']

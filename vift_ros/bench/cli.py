@@ -10,10 +10,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from vift_ros.bench.engine import DEFAULT_MODELS
 from vift_ros.bench.report import format_report
-from vift_ros.bench.run import BenchOptions, run_bench
-from vift_ros.inference.precision import PRECISIONS
+from vift_ros.bench.suite import BenchOptions, run_bench
+from vift_ros.bench.timing import DEFAULT_MODELS
+from vift_ros.engines.precision import PRECISIONS
 from vift_ros.io import atomic_write_bytes
 
 PROG = 'vift_bench'

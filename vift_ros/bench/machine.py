@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from vift_ros.inference.precision import cpu_info, resolve_precision
+from vift_ros.engines.precision import cpu_info, resolve_precision
 
 
 def in_worker_thread(function, *args, **kwargs):

@@ -5,12 +5,12 @@ from the model's own (fp32 eager) relative to that output's largest magnitude.
 - The image encoder (:func:`measure_variants`): one frame pair through the paper-size image encoder (random
   weights; the visual latent only). The engine uses ``fp32 BN folded, channels_last, oneDNN prepacked`` for fp32
   (where oneDNN runs: a CPU; else the model as it is) and ``bf16 weights, BN folded, channels_last, oneDNN
-  prepacked`` for bf16 (where oneDNN computes bf16; else the same unpacked; ``vift_ros.inference.precision``); the
+  prepacked`` for bf16 (where oneDNN computes bf16; else the same unpacked; ``vift_ros.engines.precision``); the
   prepacked forms are measured where they run, ``torch.compile`` (inductor, with freezing) where asked, with its
   compile time.
 - The pose transformer (:func:`measure_pose_variants`): its newest output over a full window of latents. The engine
   uses ``fp32 oneDNN prepacked, newest position only`` where oneDNN runs, in either precision
-  (``vift_ros.inference.onednn.PrepackedPoseTransformer``); the bf16 form is measured where oneDNN computes bf16.
+  (``vift_ros.engines.onednn.PrepackedPoseTransformer``); the bf16 form is measured where oneDNN computes bf16.
 """
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ from collections.abc import Callable
 
 import torch
 
-from vift_ros.inference.onednn import PrepackedPoseTransformer, prepack_supported
-from vift_ros.inference.precision import FoldedImageEncoder
+from vift_ros.engines.onednn import PrepackedPoseTransformer, prepack_supported
+from vift_ros.engines.precision import FoldedImageEncoder
 
 FP32_EAGER = 'fp32 eager (the model as it is)'
 FP32_FOLDED = 'fp32 BN folded, channels_last'
@@ -33,7 +33,7 @@ POSE_PREPACKED = 'oneDNN prepacked, newest position only'
 
 
 def adopted(device: torch.device = torch.device('cpu')) -> dict[str, str]:
-    """``{precision: the form the engine runs here}`` (``vift_ros.inference.precision.engine_image_encoder``)."""
+    """``{precision: the form the engine runs here}`` (``vift_ros.engines.precision.engine_image_encoder``)."""
     fp32 = FP32_FOLDED + PREPACKED if prepack_supported(torch.float32, device) else FP32_EAGER
     return {'fp32': fp32, 'bf16': BF16_FOLDED + (PREPACKED if prepack_supported(torch.bfloat16, device) else '')}
 
@@ -86,7 +86,7 @@ def encoder_variants(model: torch.nn.Module, compile_models: bool = False,
 def _race(forms: dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], torch.Tensor]], rounds: int,
           used: set[str]) -> dict[str, dict]:
     """Each form's ``function(input)`` timed round-robin; the first form is the reference (module docstring)."""
-    from vift_ros.bench.engine import summary_ms
+    from vift_ros.bench.timing import summary_ms
 
     reference, results, times = None, {}, {}
     for name, (function, value) in list(forms.items()):

@@ -28,7 +28,7 @@ from vift_ros.geometry import matrix_to_pose6, relative_poses
 IMU_KEY = 'imu_data_interp'
 IMU_ROWS_PER_FRAME = 10
 # The .mat IMU (imu_data_interp) is late against the ground-truth poses: a row stamped t measures the motion at
-# t - 0.058 s. Measured by vift_ros.inertial.alignment.gyro_gt_shift_profile (the shift minimising the RMS gap
+# t - 0.058 s. Measured by analysis.alignment.gyro_gt_shift_profile (the shift minimising the RMS gap
 # between the integrated gyro and the ground-truth rotation per interval): -0.558 frame on average over the training
 # and validation sequences 00 01 02 04 06 08 09 (spread over all sequences -0.53 .. -0.59 frame). A property of
 # this data, not of any model: engines take it as imu_time_offset (vift_eval, the demo on KITTI bags).

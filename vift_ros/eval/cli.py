@@ -10,11 +10,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
+from vift_ros.data.trajectory import FORMATS, TrajectoryError, match_frames, read_times, read_trajectory
+from vift_ros.engines.precision import PRECISIONS
 from vift_ros.eval.metrics import ALIGN_MODES, METRIC_KEYS, METRIC_UNITS, Evaluation, evaluate_detailed
-from vift_ros.eval.trajectory import FORMATS, TrajectoryError, match_frames, read_times, read_trajectory
-from vift_ros.inference.precision import PRECISIONS
 from vift_ros.io import atomic_write_bytes
 
 PROG = 'vift_eval'
@@ -66,7 +65,7 @@ def evaluate_files(gt_path: str | os.PathLike, est_path: str | os.PathLike, *, a
                    json_path: str | os.PathLike | None = None,
                    plot_path: str | os.PathLike | None = None, title: str | None = None,
                    est_label: str = 'estimate') -> FileEvaluation:
-    """Read both files, match poses (:func:`~vift_ros.eval.trajectory.match_frames`), compute every metric,
+    """Read both files, match poses (:func:`~vift_ros.data.trajectory.match_frames`), compute every metric,
     and optionally write the JSON and the plot. Raises :class:`TrajectoryError` / ``ValueError`` on bad input.
 
     ``gt_times`` (one time per ground-truth pose, e.g. KITTI ``times.txt``) gives a KITTI ground truth the stamps a
@@ -233,8 +232,8 @@ def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) 
                      'without alignment and writes its trajectories and plots into --out')
     if not args.kitti_root:
         parser.error('--checkpoint needs --kitti-root')
-    from vift_ros.eval.run import evaluate_checkpoint
-    from vift_ros.model import CheckpointError
+    from vift_ros.checkpoints import CheckpointError
+    from vift_ros.eval.evaluate import evaluate_checkpoint
     try:
         report = evaluate_checkpoint(args.checkpoint, args.kitti_root, args.sequences, args.out,
                                      baselines=not args.no_baselines, device=args.device,

@@ -2,7 +2,7 @@
 
 Conventions: absolute poses (N, 4, 4) in one world frame (KITTI: camera 0 at frame 0). Where the estimate lacks
 frames, ``est_frames`` (M,) gives the ground-truth row of every estimated pose (strictly increasing), as produced by
-:func:`vift_ros.eval.trajectory.match_frames`; the metrics then use only what both trajectories have, like
+:func:`vift_ros.data.trajectory.match_frames`; the metrics then use only what both trajectories have, like
 kitti-odom-eval: a segment needs its first and last frame, a relative pose two consecutive frames, ATE the common
 frames. Ground-truth distances always come from the complete ground truth.
 

@@ -24,8 +24,14 @@ import numpy as np
 import scipy.io
 from tqdm import tqdm
 
-from vift_ros.data.kitti import (IMU_KEY, IMU_ROWS_PER_FRAME, KittiDataError, KittiSequence, parse_frame_range,
-                                 read_calib)
+from vift_ros.data.kitti import (
+    IMU_KEY,
+    IMU_ROWS_PER_FRAME,
+    KittiDataError,
+    KittiSequence,
+    parse_frame_range,
+    read_calib,
+)
 from vift_ros.render.gl import Renderer, create_context
 from vift_ros.render.world import generate_world
 

@@ -13,8 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
-from vift_ros.inference.scheduler import Counts, FrameScheduler
-
+from vift_ros.pipeline.scheduler import Counts, FrameScheduler
 
 LATENCY_FRAMES = 100  # the latency figures of /diagnostics are over the last 100 published frames
 

@@ -1,9 +1,9 @@
 """vift_node: VIFT visual-inertial odometry (or the inertial filter) as a ROS 2 node.
 
 Callbacks convert messages and hand them to a :class:`FrameScheduler` (frame queue, IMU buffer, window and
-trajectory rules: ``vift_ros.inference.scheduler``). One worker thread takes the steps it hands out, runs them through
+trajectory rules: ``vift_ros.pipeline.scheduler``). One worker thread takes the steps it hands out, runs them through
 an :class:`OdometryPipeline` (the model's engine, the inertial fallback that bridges camera drop-outs, chaining:
-``vift_ros.inference.odometry``) and publishes ``nav_msgs/Odometry``, ``~/path``, TF and ``/diagnostics``
+``vift_ros.pipeline.odometry``) and publishes ``nav_msgs/Odometry``, ``~/path``, TF and ``/diagnostics``
 (``vift_ros.ros.diagnostics``). Parameters: ``vift_ros.ros.params``. Covariances, bridging, camera_info and the
 per-frame path are described in docs/node.md.
 """
@@ -28,18 +28,35 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
+from vift_ros.engines.vift import resolve_device
 from vift_ros.geometry import quaternion_to_matrix
-from vift_ros.inference.camera import Camera, camera_mismatch, image_intrinsics, model_camera
-from vift_ros.inference.engines import EngineSetupError, LoadedEngines, default_threads, load_engines
-from vift_ros.inference.odometry import CovariancePriors, FrameOdometry, OdometryPipeline, in_base_frame
-from vift_ros.inference.scheduler import Event, FrameScheduler, Step
-from vift_ros.inference.streaming import resolve_device
-from vift_ros.processes import FINAL_COUNTS, NODE_READY
-from vift_ros.ros.conversions import (compressed_to_numpy, extrinsic_to_matrix, image_to_numpy, imu_to_numpy,
-                                      ns_to_stamp, odometry_message, pose_stamped, stamp_to_ns, transform_stamped)
+from vift_ros.pipeline.odometry import CovariancePriors, FrameOdometry, OdometryPipeline, in_base_frame
+from vift_ros.pipeline.scheduler import Event, FrameScheduler, Step
+from vift_ros.pipeline.setup import EngineSetupError, LoadedEngines, default_threads, load_engines
+from vift_ros.ros.conversions import (
+    compressed_to_numpy,
+    extrinsic_to_matrix,
+    image_to_numpy,
+    imu_to_numpy,
+    ns_to_stamp,
+    odometry_message,
+    pose_stamped,
+    stamp_to_ns,
+    transform_stamped,
+)
 from vift_ros.ros.diagnostics import NodeDiagnostics
-from vift_ros.ros.params import (NodeConfig, NodeSetupError, declare_parameters, parameter_log, parameter_table,
-                                 parse_command_line, qos_profile, qos_warning)
+from vift_ros.ros.log_lines import FINAL_COUNTS, NODE_READY
+from vift_ros.ros.params import (
+    NodeConfig,
+    NodeSetupError,
+    declare_parameters,
+    parameter_log,
+    parameter_table,
+    parse_command_line,
+    qos_profile,
+    qos_warning,
+)
+from vift_ros.vision.camera import Camera, camera_mismatch, image_intrinsics, model_camera
 
 __all__ = ['NodeConfig', 'NodeSetupError', 'VIFTNode', 'main', 'parameter_table']  # the schema is re-exported
 

@@ -12,10 +12,10 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
+from vift_ros.engines.precision import PRECISIONS
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI
-from vift_ros.inference.imu import NS_PER_S, ImuBufferConfig
-from vift_ros.inference.precision import PRECISIONS
-from vift_ros.inference.scheduler import TRAINED_FRAME_INTERVAL_NS, SchedulerConfig
+from vift_ros.pipeline.imu import NS_PER_S, ImuBufferConfig
+from vift_ros.pipeline.scheduler import TRAINED_FRAME_INTERVAL_NS, SchedulerConfig
 from vift_ros.ros.conversions import extrinsic_to_matrix
 
 QOS_CHOICES = ('sensor_data', 'reliable')

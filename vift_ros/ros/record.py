@@ -26,7 +26,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from vift_ros.eval.trajectory import write_kitti, write_tum
+from vift_ros.data.trajectory import write_kitti, write_tum
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, base_to_camera
 from vift_ros.ros.conversions import NS_PER_S, extrinsic_to_matrix, odometry_to_matrix
 

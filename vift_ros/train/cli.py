@@ -9,8 +9,16 @@ import time
 from collections.abc import Sequence
 
 from vift_ros.model.losses import LOSSES
-from vift_ros.train.config import (MODES, POSE_NETS, QAT_FORMATS, SCHEDULERS, SELECT, TEST_SEQUENCES, TRAIN_SEQUENCES,
-                                   TrainConfig)
+from vift_ros.train.config import (
+    MODES,
+    POSE_NETS,
+    QAT_FORMATS,
+    SCHEDULERS,
+    SELECT,
+    TEST_SEQUENCES,
+    TRAIN_SEQUENCES,
+    TrainConfig,
+)
 
 PROG = 'vift_train'
 # Defaults that differ from the paper's latent recipe when --mode inertial is chosen (see docs/training.md).
@@ -185,7 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f'{PROG}: {len(result.history)} epochs in {result.out} ({minutes:.1f} min this call); best epoch '
           f'{result.best_epoch + 1} by {config.select}: {json.dumps(result.best)}')
     if config.test_sequences and result.model is not None and config.mode == 'inertial':
-        from vift_ros.eval.run import evaluate_checkpoint
+        from vift_ros.eval.evaluate import evaluate_checkpoint
         report = evaluate_checkpoint(result.out / 'best.pt', config.kitti_root, config.test_sequences,
                                      result.out / 'test', baselines=True, update_checkpoint=True)
         print(report.table)

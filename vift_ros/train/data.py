@@ -13,10 +13,10 @@ from tqdm import tqdm
 from vift_ros.data import KittiSequence
 from vift_ros.data.windows import SAMPLES_PER_FRAME, SequenceArrays, WindowDataset, split_tail
 from vift_ros.geometry import matrix_to_pose6, relative_poses
-from vift_ros.inference.preprocess import resize_image, to_model_input
 from vift_ros.model import VIFT
 from vift_ros.model.losses import balancing_weights
 from vift_ros.train.config import TrainConfig
+from vift_ros.vision.preprocess import resize_image, to_model_input
 
 
 @dataclass
@@ -52,7 +52,7 @@ def sequence_name(sequence: str, root_index: int) -> str:
 class ImageCache:
     """Every frame of the training sequences decoded once and resized to the model input, kept as uint8.
 
-    ``cache(sequence, frame)`` is the (3, H, W) float tensor :func:`vift_ros.inference.preprocess_image` gives
+    ``cache(sequence, frame)`` is the (3, H, W) float tensor :func:`vift_ros.vision.preprocess.preprocess_image` gives
     (upstream's test-time preprocessing), bit for bit; 17,000 frames at 64 x 208 take 0.7 GB.
     """
 

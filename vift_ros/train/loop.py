@@ -26,14 +26,15 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
+from vift_ros.checkpoints import load_checkpoint, load_model, save_checkpoint
+from vift_ros.checkpoints.official import load_encoder
 from vift_ros.data.windows import SequenceArrays, WindowDataset, unfold_windows
+from vift_ros.engines.vift import rolling_poses
 from vift_ros.eval.metrics import evaluate
 from vift_ros.geometry import chain_poses, matrix_to_pose6, relative_poses
-from vift_ros.inference.streaming import rolling_poses
 from vift_ros.io import atomic_write
-from vift_ros.model import VIFT, VIFTConfig, load_checkpoint, load_model, save_checkpoint
+from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.model.losses import SpeedWeighted, build_loss
-from vift_ros.model.official import load_encoder
 from vift_ros.train.config import TrainConfig
 from vift_ros.train.data import TrainData, build_data, imu_keep, jitter, part_key, pose_statistics, sequence_latents
 from vift_ros.train.pairs import PairHead, PairLoss, pair_poses
@@ -199,8 +200,8 @@ def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chu
 
     ``imu`` has ``imu_len - 1`` rows per frame interval; ``images`` (N, 3, H, W) preprocessed, for models that use
     them. The latents are encoded ``pairs`` frame pairs at a time, then
-    :func:`vift_ros.inference.streaming.rolling_poses` runs ``chunk`` windows at a time: the numbers of
-    :func:`vift_ros.inference.run_streaming` (a test checks it), on the model's device, leaving its train/eval mode.
+    :func:`vift_ros.engines.vift.rolling_poses` runs ``chunk`` windows at a time: the numbers of
+    :func:`vift_ros.engines.offline.run_streaming` (a test checks it), on the model's device, leaving its train/eval mode.
     """
     was_training = model.training
     model.eval()

@@ -5,8 +5,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-from vift_ros.inertial.fused import SpeedNoise, save_fused
-from vift_ros.model import load_checkpoint, load_model, save_checkpoint
+from vift_ros.checkpoints import load_checkpoint, load_model, save_checkpoint
+from vift_ros.checkpoints.fused import save_fused
+from vift_ros.engines.fused import SpeedNoise
 
 
 def _best(run: str | os.PathLike):
@@ -30,9 +31,9 @@ def package_run(run: str | os.PathLike, out: str | os.PathLike, trained_on: str,
 
 def package_fused(run: str | os.PathLike, out: str | os.PathLike, trained_on: str, noise: SpeedNoise,
                   storage: str = 'int4', extra: dict[str, Any] | None = None, inertial: str = 'default') -> Path:
-    """The fused VIO (:mod:`vift_ros.inertial.fused`): the visual-only network of ``run/best.pt`` measuring the speed
+    """The fused VIO (:mod:`vift_ros.engines.fused`): the visual-only network of ``run/best.pt`` measuring the speed
     of the inertial filter ``inertial`` (a ``load_model`` name or path) with ``noise``; written to ``out``."""
-    from vift_ros.inertial.package import InertialFilter
+    from vift_ros.engines.inertial import InertialFilter
 
     visual = _best(run)
     if visual.config.modality != 'visual':
@@ -51,7 +52,7 @@ def refit_fused(checkpoint: str | os.PathLike, out: str | os.PathLike, noise: Sp
                 storage: str = 'int4') -> Path:
     """A packaged fused VIO (a ``load_model`` name or path) with new measurement ``noise`` (chosen on
     ``tuned_on``): the same filter and network as stored, written to ``out``."""
-    from vift_ros.inertial.fused import VisualInertialFilter
+    from vift_ros.engines.fused import VisualInertialFilter
 
     model = load_model(checkpoint)
     if not isinstance(model, VisualInertialFilter):

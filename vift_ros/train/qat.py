@@ -1,7 +1,7 @@
 """Quantisation-aware training: the passes of a training step see the weights as a storage format will restore them.
 
 The optimiser keeps the float weights (masters). Inside :func:`quantised` each weight holds its round trip through
-the storage (``vift_ros.model.checkpoint.storage_roundtrip``: int4 codes for the large weights, fp16 for the rest);
+the storage (``vift_ros.checkpoints.format.storage_roundtrip``: int4 codes for the large weights, fp16 for the rest);
 the gradient computed there is applied to the master (the straight-through estimator). Frozen weights are rounded
 once, for good (:func:`round_in_place`). A checkpoint of the masters saved in that storage is then the model that
 was trained and validated.
@@ -13,7 +13,7 @@ from contextlib import contextmanager
 
 import torch
 
-from vift_ros.model.checkpoint import storage_roundtrip
+from vift_ros.checkpoints.format import storage_roundtrip
 
 
 def round_in_place(tensors: Iterable[torch.Tensor], storage: str) -> None:

@@ -1,6 +1,6 @@
 """Time alignment of the KITTI ``.mat`` IMU against the ground truth and against the raw OXTS stamps.
 
-Convention used everywhere in :mod:`vift_ros.inertial`: a *shift* ``s`` (in frame intervals, or seconds for
+Convention used everywhere in the inertial studies: a *shift* ``s`` (in frame intervals, or seconds for
 ``imu_time_offset``) means that the IMU row with nominal time ``tau`` measures the motion at true time ``tau + s``.
 A negative value = the IMU is *late* (the motion it describes happened earlier than its stamp says).
 
@@ -115,7 +115,7 @@ def gyro_gt_shift_profile(imu: np.ndarray, times: np.ndarray, poses: np.ndarray,
 
 def read_oxts_sync(drive_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """``(stamps_s (K,), records (K, 30))`` of a raw ``<drive>_oxts`` folder (stamps relative to the first packet)."""
-    from vift_ros.bag.raw_oxts import read_timestamps
+    from vift_ros.data.raw_oxts import read_timestamps
 
     drive_dir = Path(drive_dir)
     stamps = read_timestamps(drive_dir / 'timestamps.txt')
@@ -126,7 +126,7 @@ def read_oxts_sync(drive_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def sequence_oxts(oxts_root: str | Path, sequence: str, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
     """The sync packets of the frames of ``sequence`` (stamps relative to frame 0, records)."""
-    from vift_ros.bag.raw_oxts import drive_for_sequence
+    from vift_ros.data.raw_oxts import drive_for_sequence
 
     drive = drive_for_sequence(sequence)
     stamps, records = read_oxts_sync(Path(oxts_root) / f'{drive.name}_oxts')

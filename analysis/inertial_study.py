@@ -1,6 +1,6 @@
 """Measuring the inertial engine on KITTI: t_rel / r_rel, covariance consistency (NEES), standstill drift.
 
-Ground truth is used here only to *score* a run (and, in :mod:`vift_ros.inertial.learn`, as training labels on the
+Ground truth is used here only to *score* a run (and, in :mod:`vift_ros.filter.cues`, as training labels on the
 training sequences); the engine itself never sees it.
 
 - ``nees``, ``nees_pose``, ``standstill_drift_m``: :func:`vift_ros.eval.metrics.nees` / ``standstill_drift``.
@@ -16,11 +16,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vift_ros.data import KittiSequence
+from vift_ros.engines.inertial import run_inertial
 from vift_ros.eval.baselines import gyro_oracle_speed
 from vift_ros.eval.metrics import STANDSTILL_M, evaluate, nees, standstill_drift
+from vift_ros.filter.cues import VARIANTS, make_cues  # noqa: F401 (re-exported for the study CLI)
 from vift_ros.geometry import chain_poses, pose6_to_matrix, relative_poses
-from vift_ros.inertial.engine import run_inertial
-from vift_ros.inertial.learn import VARIANTS, make_cues  # noqa: F401 (re-exported for the study CLI)
 
 TRAIN_SEQUENCES = ('00', '01', '02', '08', '09')  # tuning / training
 VALIDATION_SEQUENCES = ('04', '06')  # selection and covariance calibration

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from vift_ros.engines.onednn import prepacked_pose_net
+from vift_ros.engines.precision import Precision, engine_image_encoder, resolve_precision
 from vift_ros.geometry import pose6_to_matrix
-from vift_ros.inference.onednn import prepacked_pose_net
-from vift_ros.inference.precision import Precision, engine_image_encoder, resolve_precision
-from vift_ros.inference.preprocess import infer_encoding, resize_image
+from vift_ros.vision.preprocess import infer_encoding, resize_image
 
 
 @dataclass(frozen=True)
@@ -122,9 +122,9 @@ class StreamingVIO:
     VIFT ones). The model is moved to ``device`` (``'cpu'``, ``'cuda'``, ``'auto'``) and put in eval mode.
     ``precision`` ``'fp32'`` (the model in float32; its image encoder BatchNorm-folded on prepacked oneDNN
     primitives where they run), ``'bf16'`` (that image encoder in bfloat16; both in
-    ``vift_ros.inference.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
+    ``vift_ros.engines.precision``) or ``'auto'`` (bf16 where the hardware has it); :attr:`precision` holds the
     resolved one and why. The pose transformer runs in float32 on prepacked oneDNN linear layers where they run
-    (``vift_ros.inference.onednn.PrepackedPoseTransformer``: its newest output only, equal to the model's to rounding),
+    (``vift_ros.engines.onednn.PrepackedPoseTransformer``: its newest output only, equal to the model's to rounding),
     so the engine holds its own copy of those weights: changes to the model's after construction are not seen.
     Poses are float64 either way.
 

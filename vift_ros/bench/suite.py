@@ -9,10 +9,10 @@ from pathlib import Path
 
 import torch
 
-from vift_ros.bench import engine as engines
 from vift_ros.bench import node as nodes
+from vift_ros.bench import timing as engines
 from vift_ros.bench.machine import gemm_peaks, machine_info
-from vift_ros.inference.streaming import resolve_device
+from vift_ros.engines.vift import resolve_device
 
 REPO = Path(__file__).resolve().parents[2]
 REAL_ROOT = REPO / 'data' / 'kitti_gray51'
@@ -203,8 +203,8 @@ def _variants(opts: BenchOptions, frames, device) -> tuple[dict, dict]:
     """The image encoder's and the pose transformer's forms tried (``vift_ros.bench.variants``), paper size."""
     from vift_ros.bench.machine import bf16_measurable, in_worker_thread
     from vift_ros.bench.variants import measure_pose_variants, measure_variants
-    from vift_ros.inference.preprocess import preprocess_image
-    from vift_ros.model import load_model
+    from vift_ros.checkpoints import load_model
+    from vift_ros.vision.preprocess import preprocess_image
 
     log('variants of the paper-size image encoder and pose transformer ...'
         + (' (torch.compile: slow to compile)' if opts.compile else ''))

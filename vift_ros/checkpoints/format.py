@@ -34,19 +34,6 @@ class CheckpointError(Exception):
     """A weight file is missing, unreadable, unsafe to unpickle, or does not fit the model."""
 
 
-PACKAGED = {'default': 'default.pt', 'vift-inertial': 'vift_inertial.pt',  # load_model names -> vift_ros/models/
-            'vio-rendered': 'vio_rendered.pt', 'vio-ekf-rendered': 'vio_ekf_rendered.pt'}
-
-
-def default_model_path(name: str = 'default') -> Path:
-    """A packaged checkpoint: ``'default'`` (the inertial filter, ``vift_ros/models/default.pt``),
-    ``'vift-inertial'`` (VIFT's inertial branch, ``vift_inertial.pt``) or ``'vio-rendered'`` (the lite VIO trained
-    on rendered KITTI, ``vio_rendered.pt``)."""
-    if name not in PACKAGED:
-        raise ValueError(f'no packaged model {name!r}; one of {", ".join(PACKAGED)}')
-    return Path(__file__).resolve().parents[1] / 'models' / PACKAGED[name]
-
-
 class _Unavailable:
     """Stands in for a pickled class or function that cannot be imported here (e.g. VIFT's ``src.*`` objects in
     a Lightning checkpoint's ``hyper_parameters``); it accepts and discards whatever the pickle gives it."""
@@ -69,7 +56,7 @@ class _TolerantUnpickler(pickle.Unpickler):
 _TOLERANT_PICKLE = types.SimpleNamespace(__name__='pickle', Unpickler=_TolerantUnpickler, load=pickle.load)
 
 
-def _read(path: str | os.PathLike, what: str, allow_pickle: bool) -> Any:
+def read_torch_file(path: str | os.PathLike, what: str, allow_pickle: bool) -> Any:
     """torch.load on CPU, weights only unless ``allow_pickle``; every failure becomes a CheckpointError."""
     path = Path(path)
     if not path.is_file():
@@ -96,7 +83,7 @@ def _read(path: str | os.PathLike, what: str, allow_pickle: bool) -> Any:
                               f'({type(error).__name__}: {error})') from error
 
 
-def _check_and_load(module: nn.Module, state: Mapping[str, Any], prefix: str, source: str, hint: str = '') -> None:
+def check_and_load(module: nn.Module, state: Mapping[str, Any], prefix: str, source: str, hint: str = '') -> None:
     """Strict load that first names every missing, unexpected, non-tensor or wrongly shaped key (with ``prefix``).
 
     ``module`` may live on the meta device: the loaded tensors (cast to the module's dtypes) become its parameters."""
@@ -121,15 +108,15 @@ def _check_and_load(module: nn.Module, state: Mapping[str, Any], prefix: str, so
                            strict=True, assign=True)
 
 
-def _seeded(build: Callable[[], ModuleT], seed: int = 0) -> ModuleT:
+def seeded(build: Callable[[], ModuleT], seed: int = 0) -> ModuleT:
     """``build()`` with reproducible random weights, leaving the caller's RNG state untouched."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return build()
 
 
-def _unmaterialised(config: VIFTConfig) -> VIFT:
-    """The model's structure on the meta device (no memory, no init), to be filled by ``_check_and_load``."""
+def unmaterialised(config: VIFTConfig) -> VIFT:
+    """The model's structure on the meta device (no memory, no init), to be filled by ``check_and_load``."""
     with torch.device('meta'):
         return VIFT(config)
 
@@ -177,21 +164,21 @@ def load_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLike 
     (e.g. an ablation with another ``dim_feedforward``, or ``VIFTConfig.inertial``).
     """
     config = config or VIFTConfig.paper(window=window)
-    encoder_raw = _read(encoder_path, 'Visual-Selective-VIO encoder file', allow_pickle)
+    encoder_raw = read_torch_file(encoder_path, 'Visual-Selective-VIO encoder file', allow_pickle)
     encoder_state, stripped = _encoder_state(encoder_raw, str(encoder_path), config)
-    pose_raw = None if pose_path is None else _read(pose_path, 'VIFT checkpoint', allow_pickle)
+    pose_raw = None if pose_path is None else read_torch_file(pose_path, 'VIFT checkpoint', allow_pickle)
     if stripped:
         warnings.warn(f"{encoder_path}: keys carry an outer 'module.' prefix (a DataParallel save); stripped it",
                       stacklevel=2)
-    model = _unmaterialised(config)
-    _check_and_load(model.feature_net, encoder_state, ENCODER_PREFIX, f'encoder file {encoder_path}')
+    model = unmaterialised(config)
+    check_and_load(model.feature_net, encoder_state, ENCODER_PREFIX, f'encoder file {encoder_path}')
     metadata: dict[str, Any] = {'source': 'official', 'encoder': str(encoder_path), 'encoder_prefix_stripped':
                                 stripped, 'pose': None, 'random': False, 'random_pose_net': pose_path is None}
     if pose_path is None:
-        model.pose_net = _seeded(lambda: build_pose_net(config))
+        model.pose_net = seeded(lambda: build_pose_net(config))
     else:
         hint = ' (pass config=VIFTConfig.paper(...) with the dimensions it was trained with)'
-        _check_and_load(model.pose_net, _pose_state(pose_raw, str(pose_path)), POSE_PREFIX,
+        check_and_load(model.pose_net, _pose_state(pose_raw, str(pose_path)), POSE_PREFIX,
                         f'VIFT checkpoint {pose_path}', hint)
         metadata['pose'] = str(pose_path)
         if isinstance(pose_raw, Mapping):
@@ -201,7 +188,7 @@ def load_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLike 
     return model.eval()
 
 
-def _plain(value: Any, where: str) -> Any:
+def plain(value: Any, where: str) -> Any:
     """``value`` as types that load with weights_only (numpy and paths converted); anything else is an error."""
     if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
         return value
@@ -212,9 +199,9 @@ def _plain(value: Any, where: str) -> Any:
     if isinstance(value, os.PathLike):
         return os.fspath(value)
     if isinstance(value, Mapping):
-        return {key: _plain(item, f'{where}[{key!r}]') for key, item in value.items()}
+        return {key: plain(item, f'{where}[{key!r}]') for key, item in value.items()}
     if isinstance(value, (list, tuple)):
-        return type(value)(_plain(item, f'{where}[{i}]') for i, item in enumerate(value))
+        return type(value)(plain(item, f'{where}[{i}]') for i, item in enumerate(value))
     raise TypeError(f'{where} is a {type(value).__name__}; checkpoint metadata may hold only numbers, strings, '
                     'bools, None, tensors, lists and dicts')
 
@@ -330,37 +317,11 @@ def vift_payload(model: VIFT, metadata: Mapping[str, Any] | None = None, storage
         'engine': 'vift',
         'config': model.config.to_dict(),
         'state_dict': state,
-        'metadata': _plain({**model.metadata, **(metadata or {}), **compact}, 'metadata'),
+        'metadata': plain({**model.metadata, **(metadata or {}), **compact}, 'metadata'),
     }
     if quantised:
         payload['int4' if storage == 'int4' else 'scales'] = quantised
     return payload
-
-
-def load_checkpoint(path: str | os.PathLike, device: str | torch.device = 'cpu'):
-    """A model saved by ``save_checkpoint`` (``engine`` 'vift', the default for files without the key), in eval mode
-    on ``device``, an ``InertialFilter`` (``engine`` 'inertial_ekf', ``vift_ros.inertial.package``; CPU only) or a
-    ``VisualInertialFilter`` (``engine`` 'visual_ekf', ``vift_ros.inertial.fused``)."""
-    raw = _read(path, 'checkpoint', allow_pickle=False)
-    if not isinstance(raw, Mapping) or raw.get('format') != FORMAT:
-        raise CheckpointError(f"{path} is not a vift_ros checkpoint (no 'format': {FORMAT!r} marker); for "
-                              'Visual-Selective-VIO / VIFT files use load_official')
-    version = raw.get('version')
-    if not isinstance(version, int) or not 1 <= version <= VERSION:
-        raise CheckpointError(f'{path} has format version {version!r}; this vift_ros reads versions 1..{VERSION}')
-    engine = raw.get('engine', 'vift')
-    if engine == 'inertial_ekf':
-        from vift_ros.inertial.package import filter_from_payload  # the filter imports this module
-
-        return filter_from_payload(raw, path)
-    if engine == 'visual_ekf':
-        from vift_ros.inertial.fused import fused_from_payload  # as the filter
-
-        return fused_from_payload(raw, path, device)
-    if engine != 'vift':
-        raise CheckpointError(f"{path}: unknown engine {engine!r}; this vift_ros reads 'vift', 'inertial_ekf' and "
-                              "'visual_ekf'")
-    return vift_from_payload(raw, path, device)
 
 
 def vift_from_payload(raw: Mapping[str, Any], path: str | os.PathLike, device: str | torch.device = 'cpu') -> VIFT:
@@ -376,24 +337,9 @@ def vift_from_payload(raw: Mapping[str, Any], path: str | os.PathLike, device: s
     for key, table in (('scales', scales), ('int4', int4)):
         if not isinstance(table, Mapping):
             raise CheckpointError(f"{path}: '{key}' is not a dict (got {type(table).__name__})")
-    model = _unmaterialised(config)
-    _check_and_load(model, _restored(raw['state_dict'], scales, int4, path), '', f'checkpoint {path}')
+    model = unmaterialised(config)
+    check_and_load(model, _restored(raw['state_dict'], scales, int4, path), '', f'checkpoint {path}')
     model.metadata = {**raw['metadata'], 'checkpoint': str(path)}
     return model.to(device).eval()
 
 
-def load_model(spec: str | os.PathLike, device: str | torch.device = 'cpu'):
-    """``'random'``: paper-size VIFT with seeded (seed 0) random weights, ``metadata['random'] = True``;
-    ``'default'``: the packaged inertial filter (``InertialFilter``); ``'vift-inertial'``: the packaged VIFT inertial
-    branch; anything else: a path to a checkpoint file (``load_checkpoint``). ``make_engine`` runs either kind."""
-    if spec == 'random':
-        model = _seeded(lambda: VIFT(VIFTConfig.paper()))
-        model.metadata = {'source': 'random', 'random': True, 'seed': 0}
-        return model.to(device).eval()
-    if isinstance(spec, str) and spec in PACKAGED:
-        path = default_model_path(spec)
-        if not path.is_file():
-            raise CheckpointError(f'no packaged model {spec!r} at {path}: pass a checkpoint path, or '
-                                  "'random' for untrained weights")
-        return load_checkpoint(path, device)
-    return load_checkpoint(spec, device)

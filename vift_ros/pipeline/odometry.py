@@ -25,11 +25,16 @@ from typing import Any
 
 import numpy as np
 
-from vift_ros.geometry import (body_twist, camera_to_base, invert_se3, pose6_to_matrix, pose_covariance_to_base,
-                               twist_covariance_to_base)
-from vift_ros.inference.imu import NS_PER_S
-from vift_ros.inference.scheduler import FrameScheduler, Step
-
+from vift_ros.geometry import (
+    body_twist,
+    camera_to_base,
+    invert_se3,
+    pose6_to_matrix,
+    pose_covariance_to_base,
+    twist_covariance_to_base,
+)
+from vift_ros.pipeline.imu import NS_PER_S
+from vift_ros.pipeline.scheduler import FrameScheduler, Step
 
 RESTART_VARIANCE = 1e6  # diagonal of both covariances of the first odometry after a window or trajectory restart
 

@@ -8,7 +8,7 @@ bf16 applies to the image encoder only, which holds nearly all the FLOPs (15.5 G
 about 0.25 GFLOP for the pose transformer over a window). :class:`FoldedImageEncoder` is an inference copy of it:
 every BatchNorm folded into its convolution (eval mode: exact up to rounding), channels_last (NHWC) memory format,
 and where oneDNN runs them its weights prepacked once into oneDNN's blocked format, each convolution fused with its
-LeakyReLU (``vift_ros.inference.onednn``), so that no call re-lays out the weights or the activations. In bf16
+LeakyReLU (``vift_ros.engines.onednn``), so that no call re-lays out the weights or the activations. In bf16
 (weights and activations) every convolution runs on AMX / AVX512-BF16; the engine's fp32 uses the same form in fp32
 where oneDNN prepacks (the model's own modules elsewhere). Its latent is returned in float32. The inertial encoder
 (the IMU needs float32's mantissa: gravity is 9.81 m/s^2 against changes of mm/s^2) and the pose transformer stay
@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from vift_ros.inference.onednn import PrepackedEncoder, prepack_supported
+from vift_ros.engines.onednn import PrepackedEncoder, prepack_supported
 
 PRECISIONS = ('fp32', 'bf16', 'auto')
 BF16_CPU_FLAGS = ('amx_bf16', 'avx512_bf16')  # native bf16 dot products (AMX tiles, AVX512 VDPBF16PS)
@@ -152,7 +152,7 @@ class FoldedImageEncoder(nn.Module):
     """An inference copy of VIFT's image encoder (``ImageEncoder`` / ``FeatureNet``): BatchNorm folded, in ``dtype``,
     optionally channels_last. ``forward(pair (B, 6, H, W))`` -> visual latent (B, visual_dim) in float32. After
     :meth:`prepack` (on the device it stays on) it runs on prepacked oneDNN primitives
-    (``vift_ros.inference.onednn``)."""
+    (``vift_ros.engines.onednn``)."""
 
     def __init__(self, encoder: nn.Module, dtype: torch.dtype = torch.bfloat16, channels_last: bool = True) -> None:
         super().__init__()
@@ -192,6 +192,16 @@ def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.d
     return encoder.prepack(model.config.img_h, model.config.img_w)
 
 
-__all__ = ['BF16_CPU_FLAGS', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder', 'Precision',
-           'check_precision', 'cpu_info', 'engine_image_encoder', 'fold_conv_bn',
+FILTER_PRECISION = 'fp64'
+
+
+def filter_precision(requested: str) -> Precision:
+    """What the inertial filter runs in for any ``precision`` asked: float64, and why."""
+    check_precision(requested)
+    note = '' if requested == 'fp32' else f' (precision {requested} does not apply: bf16 makes no sense for it)'
+    return Precision(FILTER_PRECISION, requested, f'the inertial filter is not a network: it runs in float64{note}')
+
+
+__all__ = ['BF16_CPU_FLAGS', 'FILTER_PRECISION', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder', 'Precision',
+           'check_precision', 'cpu_info', 'engine_image_encoder', 'filter_precision', 'fold_conv_bn',
            'resolve_precision']

@@ -1,4 +1,4 @@
-"""Choosing the speed noise of the fused VIO (:mod:`vift_ros.inertial.fused`) on validation data.
+"""Choosing the speed noise of the fused VIO (:mod:`vift_ros.engines.fused`) on validation data.
 
 The visual network runs once per sequence (:func:`visual_steps`); every noise setting then replays its relative
 poses through the real :class:`FusedOdometry` (:class:`ReplayedVisual` stands in for the network,
@@ -16,14 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from vift_ros.data import KittiSequence
+from vift_ros.engines.fused import FusedOdometry, SpeedNoise, run_fused
+from vift_ros.engines.inertial import InertialFilter
+from vift_ros.engines.offline import run_streaming
+from vift_ros.engines.precision import Precision
 from vift_ros.eval.metrics import evaluate, trajectory_distances
 from vift_ros.geometry import chain_poses
-from vift_ros.inertial.fused import FusedOdometry, SpeedNoise, run_fused
-from vift_ros.inertial.ground import GroundStep
-from vift_ros.inertial.package import InertialFilter
-from vift_ros.inertial.standstill import Disparity, grey_half
-from vift_ros.inference import run_streaming
-from vift_ros.inference.precision import Precision
+from vift_ros.vision.road_plane import GroundStep
+from vift_ros.vision.standstill import Disparity, grey_half
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vift_ros.inference.imu import (NS_PER_S, SAMPLES_PER_INTERVAL, ImuBuffer, ImuBufferConfig, ImuCoverageError,
-                                    ImuError)
+from vift_ros.pipeline.imu import NS_PER_S, SAMPLES_PER_INTERVAL, ImuBuffer, ImuBufferConfig, ImuCoverageError, ImuError
 
 SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a frame was lost upstream
 HISTORY = 20  # recent intervals kept to estimate the usual frame interval and IMU sample period

@@ -50,8 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``vift_import_official``; returns the exit status."""
     args = build_parser().parse_args(argv)
-    from vift_ros.model import CheckpointError  # torch only after the argument errors
-    from vift_ros.model.official import import_official
+    from vift_ros.checkpoints import CheckpointError  # torch only after the argument errors
+    from vift_ros.checkpoints.official import import_official
     try:
         model = import_official(args.encoder, args.pose, args.out, window=args.window,
                                 allow_pickle=args.allow_pickle, force=args.force)

@@ -1,5 +1,5 @@
 """The published weights as one vift_ros checkpoint: Visual-Selective-VIO's encoder file and a VIFT Lightning
-checkpoint, loaded as :func:`~vift_ros.model.load_official` loads them, written by
+checkpoint, loaded as :func:`~vift_ros.checkpoints.load_official` loads them, written by
 :func:`~vift_ros.model.save_checkpoint` (weights only: it loads without unpickling anything).
 
 The node (``model_path``), ``vift_eval --checkpoint`` and ``vift_train --encoder`` (:func:`load_encoder`) then take
@@ -16,8 +16,16 @@ from typing import Any
 
 import torch
 
-from vift_ros.model.checkpoint import (FORMAT, CheckpointError, _check_and_load, _seeded, _unmaterialised,
-                                       load_checkpoint, load_official, save_checkpoint)
+from vift_ros.checkpoints.format import (
+    FORMAT,
+    CheckpointError,
+    check_and_load,
+    load_official,
+    save_checkpoint,
+    seeded,
+    unmaterialised,
+)
+from vift_ros.checkpoints.table import load_checkpoint
 from vift_ros.model.vift import VIFT, VIFTConfig, build_pose_net
 
 _BLOCK = 1 << 20
@@ -40,9 +48,9 @@ def import_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLik
                     window: int = 10, allow_pickle: bool = False, force: bool = False) -> VIFT:
     """Convert the official files into the vift_ros checkpoint ``out``; returns the model as written.
 
-    ``window``, ``allow_pickle``: as in :func:`~vift_ros.model.load_official` (a file that needs unpickling is
+    ``window``, ``allow_pickle``: as in :func:`~vift_ros.checkpoints.load_official` (a file that needs unpickling is
     refused, naming what it would unpickle, unless ``allow_pickle``). An existing ``out`` is replaced only with
-    ``force``. Raises :class:`~vift_ros.model.CheckpointError`; ``out`` is written atomically, and only once both
+    ``force``. Raises :class:`~vift_ros.checkpoints.CheckpointError`; ``out`` is written atomically, and only once both
     files have loaded.
     """
     out = Path(out)
@@ -75,17 +83,19 @@ def _is_vift_ros_checkpoint(path: Path) -> bool:
 
 def load_encoder(path: str | os.PathLike, config: VIFTConfig) -> VIFT:
     """VIFT of ``config`` in eval mode with the encoders of ``path`` and the seeded random pose network of
-    :func:`~vift_ros.model.load_official` without a pose checkpoint: ``path`` is Visual-Selective-VIO's encoder file
+    :func:`~vift_ros.checkpoints.load_official` without a pose checkpoint: ``path`` is Visual-Selective-VIO's encoder file
     or a vift_ros checkpoint (its ``feature_net``, e.g. ``vift_import_official``'s output). Both give the same model
     from the same encoder weights. Used by ``vift_train --encoder``."""
     path = Path(path)
     if not _is_vift_ros_checkpoint(path):
         return load_official(path, None, config=config)
     source = load_checkpoint(path)
-    model = _unmaterialised(config)
-    _check_and_load(model.feature_net, source.feature_net.state_dict(), 'feature_net.', f'checkpoint {path}',
+    if not isinstance(source, VIFT):
+        raise CheckpointError(f'{path} is a {type(source).__name__} checkpoint: it has no VIFT image encoder to load')
+    model = unmaterialised(config)
+    check_and_load(model.feature_net, source.feature_net.state_dict(), 'feature_net.', f'checkpoint {path}',
                     ' (its encoder does not fit the configured image size or latent dimensions)')
-    model.pose_net = _seeded(lambda: build_pose_net(config))
+    model.pose_net = seeded(lambda: build_pose_net(config))
     model.metadata = {'source': 'checkpoint_encoder', 'encoder': str(path), 'random': False, 'random_pose_net': True,
                       'encoder_metadata': {k: v for k, v in source.metadata.items() if k != 'checkpoint'}}
     return model.eval()

@@ -10,7 +10,7 @@ start at zero; the initial speed comes from the learned cues when given (else 0 
 time offset ``config.imu_time_offset`` is applied explicitly: poses are reported at the frame stamps on the motion's
 timeline, i.e. at IMU time ``stamp - offset`` (extrapolated from the newest state with its rates when that lies in
 the future, interpolated in the sample history when in the past). The packaged filter (``load_model('default')``,
-:mod:`vift_ros.inertial.package`) keeps it at 0; on KITTI ``.mat`` data apply
+:mod:`vift_ros.checkpoints.inertial`) keeps it at 0; on KITTI ``.mat`` data apply
 :data:`vift_ros.data.kitti.KITTI_MAT_IMU_TIME_OFFSET_S`.
 
 Optional ``cues``: an object with ``predict(rows (M, 6), dt) -> Cues`` that sees the causal IMU history (oldest
@@ -23,13 +23,13 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from vift_ros.engines.vift import check_stamp
+from vift_ros.filter.ekf import PO, TH, EKFConfig, InertialEKF, so3_exp, so3_log
 from vift_ros.geometry import R_CAM_IMU, matrix_to_pose6
-from vift_ros.inference.streaming import check_stamp
-from vift_ros.inertial.ekf import PO, TH, EKFConfig, InertialEKF, so3_exp, so3_log
 
 ROWS_PER_INTERVAL = 11
 _CAM6 = np.zeros((6, 6))
@@ -292,6 +292,27 @@ def _pose_covariance(A: np.ndarray, P: np.ndarray, c: EKFConfig) -> np.ndarray:
     return cov * np.outer(scale, scale)
 
 
+@dataclass
+class InertialFilter:
+    """A loaded filter checkpoint; :meth:`engine` (or ``make_engine``) builds a fresh streaming engine from it."""
+
+    config: EKFConfig
+    variant: str = 'fixed'
+    cues: dict | None = None
+    cue_scales: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)
+    modality = 'inertial'
+
+    def engine(self, imu_time_offset: float | None = None) -> InertialOdometry:
+        """An :class:`InertialOdometry`; ``imu_time_offset`` (s) replaces the config's (e.g. the KITTI ``.mat``
+        offset, :data:`vift_ros.data.kitti.KITTI_MAT_IMU_TIME_OFFSET_S`)."""
+        from vift_ros.filter.cues import make_cues
+
+        config = self.config if imu_time_offset is None else replace(
+            self.config, imu_time_offset=float(imu_time_offset))
+        return InertialOdometry(config, make_cues(self.variant, self.cues, None, self.cue_scales or None))
+
+
 def run_inertial(imu: np.ndarray, stamps: np.ndarray, config: EKFConfig | None = None, cues=None,
                  progress: bool = False) -> dict[str, np.ndarray]:
     """Run the engine over a whole sequence (``imu`` (10(N-1)+1, 6), ``stamps`` (N,)), one push per frame.
@@ -312,4 +333,4 @@ def run_inertial(imu: np.ndarray, stamps: np.ndarray, config: EKFConfig | None =
     return {'rel': rel, 'poses': poses, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'stopped': stopped}
 
 
-__all__ = ['Cues', 'InertialOdometry', 'InertialStepResult', 'run_inertial']
+__all__ = ['Cues', 'InertialFilter', 'InertialOdometry', 'InertialStepResult', 'run_inertial']

@@ -1,9 +1,9 @@
 """The models ``vift_bench`` measures, and the engine timings: one encoder pass per frame pair, one
 ``StreamingVIO.push`` (or filter push) per frame, on the real frames.
 
-Model names: ``random`` (paper-size VIFT, seeded random weights), the packaged ``default`` (the inertial filter:
-float64, not a network), ``vift-inertial`` and ``vio-rendered`` (skipped with a message while its file does not
-exist), ``vio-ekf-rendered`` (the inertial filter with the visual-only network's speed, timed as that network and the
+Model names: ``random`` (paper-size VIFT, seeded random weights), the packaged ``inertial`` (alias ``default``: the
+inertial filter, float64, not a network), ``vift-inertial`` and ``vio-rendered`` (skipped with a message while its
+file does not exist), ``vio-ekf-rendered`` (the inertial filter with the visual-only network's speed, timed as that network and the
 fused push), ``random-lite`` (``VIFTConfig.lite()`` with seeded random weights: the lite model's cost before its trained
 file exists, and the tiny configuration of the tests), or a checkpoint path.
 """
@@ -19,11 +19,13 @@ import numpy as np
 import torch
 
 from vift_ros.bench.machine import in_worker_thread, synchronize
-from vift_ros.inference.engines import default_threads, filter_precision, make_engine
-from vift_ros.inference.precision import Precision
-from vift_ros.inference.streaming import model_precision
+from vift_ros.checkpoints import ALIASES, make_engine
+from vift_ros.checkpoints import PACKAGED as CHECKPOINTS
+from vift_ros.engines.precision import Precision, filter_precision
+from vift_ros.engines.vift import model_precision
+from vift_ros.pipeline.setup import default_threads
 
-PACKAGED = ('default', 'vift-inertial', 'vio-rendered', 'vio-ekf-rendered')
+PACKAGED = tuple(CHECKPOINTS)  # the packaged checkpoints' names (vift_ros.checkpoints.PACKAGED)
 DEFAULT_MODELS = ('random', *PACKAGED)
 RANDOM_LITE = 'random-lite'
 
@@ -43,13 +45,13 @@ class BenchModel:
 
     @property
     def is_filter(self) -> bool:
-        from vift_ros.inertial.package import InertialFilter  # the inertial engine imports vift_ros.inference
+        from vift_ros.engines.inertial import InertialFilter
 
         return isinstance(self.model, InertialFilter)
 
     @property
     def fused(self) -> bool:
-        from vift_ros.inertial.fused import VisualInertialFilter
+        from vift_ros.engines.fused import VisualInertialFilter
 
         return isinstance(self.model, VisualInertialFilter)
 
@@ -81,7 +83,8 @@ class BenchModel:
 
 def load_bench_model(name: str, workdir: Path) -> BenchModel:
     """Load ``name`` (module docstring); :class:`SkipModel` when a packaged file is missing."""
-    from vift_ros.model import VIFT, VIFTConfig, default_model_path, load_model, save_checkpoint
+    from vift_ros.checkpoints import default_model_path, load_model, save_checkpoint
+    from vift_ros.model import VIFT, VIFTConfig
 
     if name == RANDOM_LITE:
         torch.manual_seed(0)
@@ -89,11 +92,12 @@ def load_bench_model(name: str, workdir: Path) -> BenchModel:
         model.metadata = {'source': 'random', 'random': True, 'seed': 0}
         path = save_checkpoint(Path(workdir) / 'random_lite.pt', model)
         return BenchModel(name, model, str(path))
-    if name in PACKAGED and not default_model_path(name).is_file():
+    packaged = name in CHECKPOINTS or name in ALIASES
+    if packaged and not default_model_path(name).is_file():
         raise SkipModel(f'no file {default_model_path(name)} (packaged model {name!r} not trained / installed yet)')
-    if name not in PACKAGED and name != 'random' and not Path(name).is_file():
+    if not packaged and name != 'random' and not Path(name).is_file():
         raise SkipModel(f'no checkpoint file {name}')
-    return BenchModel(name, load_model(name), name if name in (*PACKAGED, 'random') else str(Path(name).resolve()))
+    return BenchModel(name, load_model(name), name if packaged or name == 'random' else str(Path(name).resolve()))
 
 
 def pose_flops(config, window: int) -> int:

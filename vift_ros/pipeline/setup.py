@@ -11,7 +11,7 @@ IMU time offset (s added to IMU stamps, negative when they are late): the filter
 at the frame stamps by extrapolating its state (``applies_time_offset`` True), so a frame never waits for IMU stamped
 after it; StreamingVIO cannot (False): its caller shifts the IMU stamps before resampling the intervals.
 
-Precision (``precision`` 'fp32' | 'bf16' | 'auto', ``vift_ros.inference.precision``): every engine has a
+Precision (``precision`` 'fp32' | 'bf16' | 'auto', ``vift_ros.engines.precision``): every engine has a
 ``precision`` attribute (a ``Precision``: the name it runs in and why). StreamingVIO resolves it; the filter is not
 a network and always runs in float64 (``fp64``), whatever was asked.
 """
@@ -20,20 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
-
-from vift_ros.inference.odometry import bridges_itself
-from vift_ros.inference.precision import Precision, check_precision
-from vift_ros.inference.streaming import StreamingVIO
-
-FILTER_PRECISION = 'fp64'
-
-
-def filter_precision(requested: str) -> Precision:
-    """What the inertial filter runs in for any ``precision`` asked: float64, and why."""
-    check_precision(requested)
-    note = '' if requested == 'fp32' else f' (precision {requested} does not apply: bf16 makes no sense for it)'
-    return Precision(FILTER_PRECISION, requested, f'the inertial filter is not a network: it runs in float64{note}')
+from vift_ros.checkpoints import load_model, make_engine
+from vift_ros.engines.vift import StreamingVIO
+from vift_ros.pipeline.odometry import bridges_itself
 
 
 def default_threads(engine) -> int | None:
@@ -41,31 +30,6 @@ def default_threads(engine) -> int | None:
     frame: split over threads it only adds OpenMP barriers, which a loaded machine turns into 100x: measured 1.5 ms a
     frame on 1 thread, 200 ms on 2), else ``None`` (torch's default). The filter is numpy and uses none."""
     return 1 if isinstance(engine, StreamingVIO) and not engine.visual else None
-
-
-def make_engine(model, window: int | None = None, device: str | torch.device = 'cpu', imu_time_offset: float = 0.0,
-                precision: str = 'fp32'):
-    """``StreamingVIO(model, window, device, precision)`` for a VIFT model, ``InertialOdometry`` for an
-    ``InertialFilter`` (which runs on the CPU in float64 and has no window: ``window`` must then be ``None``),
-    ``FusedOdometry`` for a ``VisualInertialFilter`` (the filter with a visual network's speed; ``window`` None).
-    ``imu_time_offset`` reaches only the filters (see the module docstring); for a VIFT model it must be applied to
-    the IMU stamps by the caller. ValueError for a bad ``precision``."""
-    from vift_ros.inertial.fused import VisualInertialFilter  # the inertial engines import this package
-    from vift_ros.inertial.package import InertialFilter
-
-    if isinstance(model, VisualInertialFilter):
-        if window is not None:
-            raise ValueError(f'window={window}: the visual speed network of the fused filter keeps its own window; '
-                             'leave it unset')
-        return model.engine(imu_time_offset, device, precision)
-    if isinstance(model, InertialFilter):
-        if window is not None:
-            raise ValueError(f'window={window}: the inertial filter has no window of latents; leave it unset')
-        resolved = filter_precision(precision)
-        engine = model.engine(imu_time_offset)
-        engine.precision = resolved
-        return engine
-    return StreamingVIO(model, window, device, precision)
 
 
 class EngineSetupError(ValueError):
@@ -92,8 +56,6 @@ def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', 
     (None: no bridging; an engine with its own ``bridge``, the fused VIO, needs none). The fallback gets the IMU
     already shifted by ``imu_time_offset``, so it applies none.
     :class:`EngineSetupError` names the parameter that is wrong and how to fix it."""
-    from vift_ros.model import load_model
-
     try:
         model = load_model(model_path, device=device)
     except Exception as err:  # noqa: BLE001 - any loader failure is fatal, with the loader's own message
@@ -124,8 +86,6 @@ def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', 
 
 
 def _load_fallback(spec: str):
-    from vift_ros.model import load_model
-
     try:
         engine = make_engine(load_model(spec), imu_time_offset=0.0)
     except Exception as err:  # noqa: BLE001 - as for model_path
@@ -137,5 +97,4 @@ def _load_fallback(spec: str):
     return engine
 
 
-__all__ = ['FILTER_PRECISION', 'EngineSetupError', 'LoadedEngines', 'default_threads', 'filter_precision',
-           'load_engines', 'make_engine']
+__all__ = ['EngineSetupError', 'LoadedEngines', 'default_threads', 'load_engines']

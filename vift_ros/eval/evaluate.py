@@ -1,14 +1,14 @@
 """Run a checkpoint over whole KITTI sequences in both protocols, with the inertial baselines, and report.
 
-- ``sequences``: the streaming protocol of the node: for VIFT :func:`vift_ros.inference.run_streaming` (one frame at
+- ``sequences``: the streaming protocol of the node: for VIFT :func:`vift_ros.engines.offline.run_streaming` (one frame at
   a time, rolling window, newest output); for the inertial filter its engine, one push per frame, with the IMU time
   offset ``imu_time_offset`` (default: the KITTI ``.mat`` offset, ``KITTI_MAT_IMU_TIME_OFFSET_S``).
-- ``offline_sequences``: VIFT's test protocol (:func:`vift_ros.inference.run_vift_protocol`); the filter has no other
+- ``offline_sequences``: VIFT's test protocol (:func:`vift_ros.engines.offline.run_vift_protocol`); the filter has no other
   protocol, so there it holds the streaming run's metrics (``offline_is_streaming``).
 - ``baselines``: :mod:`vift_ros.eval.baselines` on the same sequences (they need the IMU and the ground truth); for
   the filter also the packaged VIFT inertial branch (``vift-inertial``, streaming).
 
-``precision`` ('fp32', 'bf16', 'auto'; ``vift_ros.inference.precision``) is the streaming engine's, as the node's
+``precision`` ('fp32', 'bf16', 'auto'; ``vift_ros.engines.precision``) is the streaming engine's, as the node's
 ``precision`` parameter: ``metrics['precision']`` records what it resolved to and why. The offline protocol and the
 baselines stay fp32, and the inertial filter runs in float64 whatever is asked, so comparing an fp32 and a bf16 run
 of the same checkpoint gives what bf16 costs the node in accuracy.
@@ -32,22 +32,20 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from vift_ros.checkpoints import ALIASES, PACKAGED, default_model_path, kind_of, load_model, save_model
 from vift_ros.data import KittiSequence
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
+from vift_ros.data.trajectory import write_kitti
+from vift_ros.engines.fused import VisualInertialFilter, run_fused
+from vift_ros.engines.inertial import InertialFilter, run_inertial
+from vift_ros.engines.offline import run_streaming, run_vift_protocol
+from vift_ros.engines.precision import check_precision, filter_precision
+from vift_ros.engines.vift import model_precision
 from vift_ros.eval.baselines import BASELINES
 from vift_ros.eval.metrics import METRIC_KEYS, evaluate, nees, standstill_drift
 from vift_ros.eval.plot import plot_trajectories
-from vift_ros.eval.trajectory import write_kitti
 from vift_ros.geometry import chain_poses
-from vift_ros.inertial.engine import run_inertial
-from vift_ros.inertial.fused import VisualInertialFilter, run_fused, save_fused
-from vift_ros.inertial.package import InertialFilter, save_filter
-from vift_ros.inference import run_streaming, run_vift_protocol
-from vift_ros.inference.engines import filter_precision
-from vift_ros.inference.precision import check_precision
-from vift_ros.inference.streaming import model_precision
-from vift_ros.model import VIFT, default_model_path, load_model, save_checkpoint
-from vift_ros.model.checkpoint import PACKAGED
+from vift_ros.model import VIFT
 
 TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate', 'nees', 'nees_pose', 'standstill_drift_m')
 HEADERS = {'t_rel': 't_rel (%)', 'r_rel': 'r_rel (°/100 m)', 't_rmse': 't_rmse (m)', 'r_rmse': 'r_rmse (°)',
@@ -155,7 +153,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
     out.mkdir(parents=True, exist_ok=True)
     metrics: dict[str, Any] = {
         'sequences': {}, 'offline_sequences': {}, 'baselines': {}, 'checkpoint': str(checkpoint),
-        'engine': 'visual_ekf' if fused else 'inertial_ekf' if is_filter else 'vift',
+        'engine': kind_of(model).key,
         'window': None if network is None else network.config.window,
         'modality': _modality(model), 'kitti_root': str(kitti_root),
         'imu_time_offset_s': float(imu_time_offset) if is_filter else None, 'offline_is_streaming': is_filter}
@@ -214,14 +212,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         model.metadata['test'] = {k: metrics[k] for k in ('sequences', 'offline_sequences', 'baselines', 'engine',
                                                           'imu_time_offset_s')}
         model.metadata.pop('checkpoint', None)
-        path = default_model_path(str(checkpoint)) if str(checkpoint) in PACKAGED else checkpoint
-        if fused:
-            save_fused(path, model.filter, model.visual, model.noise, model.metadata,
-                       model.visual.metadata.get('storage', 'fp32'))
-        elif is_filter:
-            save_filter(path, model.config, model.variant, model.cues, model.metadata, model.cue_scales)
-        else:
-            save_checkpoint(path, model.cpu())
+        is_packaged = isinstance(checkpoint, str) and (checkpoint in PACKAGED or checkpoint in ALIASES)
+        save_model(default_model_path(checkpoint) if is_packaged else checkpoint, model)
     return EvalReport(metrics, table, out, files)
 
 

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vift_ros.inference.camera import binned_intrinsics
+from vift_ros.vision.camera import binned_intrinsics
+
 
 @dataclass(frozen=True)
 class GroundConfig:
@@ -144,7 +145,7 @@ def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray, width: int = 4096) 
 
 
 class GroundSpeed:
-    """Streaming road-plane speed over half-size grey frames (:func:`vift_ros.inertial.standstill.grey_half`) of
+    """Streaming road-plane speed over half-size grey frames (:func:`vift_ros.vision.standstill.grey_half`) of
     a camera with intrinsics ``K`` (3, 3) at that size."""
 
     def __init__(self, K: np.ndarray, config: GroundConfig | None = None) -> None:

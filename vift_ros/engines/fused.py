@@ -1,44 +1,37 @@
 """VIO that keeps the physics: the inertial filter, with the speed read from the images by a visual-only network.
 
-The error-state EKF (:mod:`vift_ros.inertial.ekf`) integrates the gyro and the accelerometer with their biases and
+The error-state EKF (:mod:`vift_ros.filter.ekf`) integrates the gyro and the accelerometer with their biases and
 the car's constraints; what an IMU cannot observe is how fast the car goes. A visual-only VIFT network
-(:class:`vift_ros.inference.StreamingVIO` on the images alone) gives each frame interval's relative pose; its
+(:class:`vift_ros.engines.vift.StreamingVIO` on the images alone) gives each frame interval's relative pose; its
 translation over the interval's duration is one more measurement of the forward speed, with the standard deviation
 ``base + per_speed * speed`` (:class:`SpeedNoise`), and a visual speed below ``stop_below`` marks a stop (a
 zero-velocity update while the filter's own speed is low); where the corners tracked between two frames barely
-move (:mod:`vift_ros.inertial.standstill`, ``still_below``) the car stands, whatever the network reads. Given the
+move (:mod:`vift_ros.vision.standstill`, ``still_below``) the car stands, whatever the network reads. Given the
 camera matrix (:meth:`FusedOdometry.set_camera`), the road plane seen from the camera's known height gives a second,
-metric speed (:mod:`vift_ros.inertial.ground`, ``ground_scale`` > 0), gated against the filter's prediction. Rotation
+metric speed (:mod:`vift_ros.vision.road_plane`, ``ground_scale`` > 0), gated against the filter's prediction. Rotation
 comes from the gyro only: the network's rotation is not used.
 
 :class:`VisualInertialFilter` is the loaded checkpoint (``engine`` ``'visual_ekf'``: the filter's payload, the
 network's payload and the speed noise in one file, :func:`save_fused`); :class:`FusedOdometry` is its streaming
-engine, with the protocol of the other engines (``vift_ros.inference.engines``).
+engine, with the protocol of the other engines (``vift_ros.pipeline.setup``).
 """
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
-from collections.abc import Callable, Mapping
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from vift_ros.inertial.ekf import so3_log
-from vift_ros.inertial.engine import Cues, InertialOdometry, InertialStepResult
-from vift_ros.inertial.ground import GroundSpeed, GroundStep, half_intrinsics
-from vift_ros.inertial.package import InertialFilter, filter_from_payload, filter_payload
-from vift_ros.inertial.standstill import Disparity, grey_half
-from vift_ros.inference.preprocess import infer_encoding
-from vift_ros.inference.streaming import StreamingVIO, check_stamp
-from vift_ros.io import atomic_write
-from vift_ros.model.checkpoint import FORMAT, CheckpointError, _plain, vift_from_payload, vift_payload
-
-ENGINE = 'visual_ekf'
+from vift_ros.engines.inertial import Cues, InertialFilter, InertialOdometry, InertialStepResult
+from vift_ros.engines.vift import StreamingVIO, check_stamp
+from vift_ros.filter.ekf import so3_log
+from vift_ros.vision.preprocess import infer_encoding
+from vift_ros.vision.road_plane import GroundSpeed, GroundStep, half_intrinsics
+from vift_ros.vision.standstill import Disparity, grey_half
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,7 +138,7 @@ class FusedOdometry:
 
     def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None) -> bool:
         """The intrinsics (3, 3) of the full-size input images (``P2[:, :3]`` of KITTI's ``calib.txt``; of a
-        ``sensor_msgs/CameraInfo``: :func:`vift_ros.inference.camera.image_intrinsics`), and the ``(width,
+        ``sensor_msgs/CameraInfo``: :func:`vift_ros.vision.camera.image_intrinsics`), and the ``(width,
         height)`` they are for (None: any): the road-plane speed starts with the next push (from the last frame on;
         a new matrix restarts it) and skips frames of another size (:attr:`camera_note` says so). Safe to call while
         another thread pushes. False (nothing changes) where the checkpoint does not use the road plane; ValueError
@@ -298,40 +291,5 @@ def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: n
             'disparity': disparity, 'ground_speed': ground_speed, 'ground_sigma': ground_sigma}
 
 
-def save_fused(path: str | os.PathLike, inertial: InertialFilter, visual: torch.nn.Module, noise: SpeedNoise,
-               metadata: Mapping[str, Any], storage: str = 'fp32') -> Path:
-    """Write a ``'visual_ekf'`` checkpoint atomically (the network's weights in ``storage``, as save_checkpoint)."""
-    if visual.config.modality != 'visual':
-        raise ValueError(f'the speed network must be visual-only, got modality {visual.config.modality!r}')
-    payload = {'format': FORMAT, 'version': 1, 'engine': ENGINE,
-               'filter': filter_payload(inertial.config, inertial.variant, inertial.cues, inertial.metadata,
-                                        inertial.cue_scales),
-               'visual': vift_payload(visual, None, storage),
-               'speed_noise': dataclasses.asdict(noise), 'metadata': _plain(dict(metadata), 'metadata')}
-    path = Path(path)
-    with atomic_write(path) as stream:
-        torch.save(payload, stream)
-    return path
-
-
-def fused_from_payload(raw: Mapping, path: str | os.PathLike, device: str | torch.device = 'cpu'
-                       ) -> VisualInertialFilter:
-    """The :class:`VisualInertialFilter` of a loaded checkpoint dict whose ``engine`` is ``'visual_ekf'``."""
-    for key in ('filter', 'visual', 'speed_noise', 'metadata'):
-        if not isinstance(raw.get(key), Mapping):
-            raise CheckpointError(f"{path}: '{key}' is missing or not a dict (got {type(raw.get(key)).__name__})")
-    inertial = filter_from_payload(raw['filter'], path)
-    visual = vift_from_payload(raw['visual'], path, device)
-    if visual.config.modality != 'visual':
-        raise CheckpointError(f'{path}: the speed network must be visual-only, got {visual.config.modality!r}')
-    try:
-        noise = SpeedNoise(**raw['speed_noise'])
-    except (TypeError, ValueError) as error:
-        raise CheckpointError(f"{path}: invalid 'speed_noise': {error}") from error
-    metadata = {**raw['metadata'], 'checkpoint': str(path)}
-    metadata.setdefault('train_config', visual.metadata.get('train_config', {}))
-    return VisualInertialFilter(inertial, visual, noise, metadata)
-
-
-__all__ = ['ENGINE', 'STILL_SIGMA', 'FusedImage', 'FusedOdometry', 'SpeedNoise', 'VisualInertialFilter',
-           'fused_from_payload', 'ground_measurement', 'run_fused', 'save_fused', 'visual_cues']
+__all__ = ['STILL_SIGMA', 'FusedImage', 'FusedOdometry', 'SpeedNoise', 'VisualInertialFilter',
+           'ground_measurement', 'run_fused', 'visual_cues']

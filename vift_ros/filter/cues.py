@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vift_ros.engines.inertial import Cues
 from vift_ros.geometry import R_CAM_IMU, relative_poses
-from vift_ros.inertial.engine import Cues
 
 WINDOW = 10  # intervals
 ROWS = 10 * WINDOW

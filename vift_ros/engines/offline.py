@@ -9,7 +9,7 @@ setting) over ``data_partition``'s windows (docs/conventions.md §4, "Inference"
 - for every latent of a later window the history is rolled left by one, the latent written at its end, the
   transformer run on the full history, and only its last output kept.
 
-Those are the windows of the streaming protocol (:func:`vift_ros.inference.streaming.rolling_poses`), which computes
+Those are the windows of the streaming protocol (:func:`vift_ros.engines.vift.rolling_poses`), which computes
 them here, many at a time, once every window's pairs are encoded (``VIFT.encode_sequence``, one batch per window).
 Each frame pair is encoded exactly once. N images give N-1 relative poses.
 """
@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from vift_ros.inference.preprocess import infer_encoding, preprocess_image
-from vift_ros.inference.streaming import StreamingVIO, imu_tensor, resolve_device, rolling_poses
+from vift_ros.engines.vift import StreamingVIO, imu_tensor, resolve_device, rolling_poses
+from vift_ros.vision.preprocess import infer_encoding, preprocess_image
 
 ImageGetter = Callable[[int], torch.Tensor]
 
