@@ -240,7 +240,8 @@ def test_the_accelerometer_corrects_the_scale_of_a_biased_speed_sensor() -> None
     """A car speeding up and slowing down on a level road, its speed measured 10 % long every frame: with the
     scale as a filter state the accelerometer pins it (the filter's speed is the true one), without it the filter
     believes the sensor."""
-    from vift_ros.engines.inertial import Cues, InertialOdometry
+    from vift_ros.engines.inertial import InertialOdometry
+    from vift_ros.filter.cues import Cues
 
     t = np.arange(0, 90.001, 0.01)
     speed = 10.0 + 4.0 * np.sin(0.25 * t)
@@ -258,7 +259,7 @@ def test_the_accelerometer_corrects_the_scale_of_a_biased_speed_sensor() -> None
             measured = 1.1 * speed[10 * k] + noise[k]
             out = engine.push(stamps[k], imu[10 * (k - 1):10 * k + 1],
                               cues=Cues(speed=measured, speed_sigma=1.0, speed_scaled=sigma > 0))
-        ends[sigma] = (engine.ekf.scale, out.speed, speed[-1])
+        ends[sigma] = (engine.state.scale, out.speed, speed[-1])
     scale, estimated, true = ends[0.1]
     assert abs(scale - 1.1) < 0.02 and abs(estimated - true) < 0.03 * true
     scale, estimated, true = ends[0.0]

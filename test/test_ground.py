@@ -12,7 +12,7 @@ from vift_ros.checkpoints import load_model
 from vift_ros.data import KittiSequence
 from vift_ros.engines.fused import SpeedNoise, ground_measurement, run_fused
 from vift_ros.engines.inertial import InertialOdometry
-from vift_ros.filter.ekf import so3_log
+from vift_ros.geometry import so3_log
 from vift_ros.render import render_kitti
 from vift_ros.vision.road_plane import GroundConfig, GroundSpeed, GroundStep, _jacobian, _sample, _warp, half_intrinsics
 from vift_ros.vision.standstill import grey_half

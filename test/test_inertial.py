@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 from analysis.alignment import gyro_gt_shift_profile
-from vift_ros.engines.inertial import R_CAM_IMU, Cues, InertialOdometry, run_inertial
-from vift_ros.filter.ekf import EKFConfig, InertialEKF, orthonormalise, so3_exp
-from vift_ros.geometry import chain_poses
+from vift_ros.engines.inertial import R_CAM_IMU, InertialOdometry, run_inertial
+from vift_ros.filter.config import EKFConfig
+from vift_ros.filter.cues import Cues
+from vift_ros.filter.state import FilterState
+from vift_ros.geometry import chain_poses, orthonormalise, so3_exp
 
 G = 9.81
 KITTI = Path(__file__).resolve().parents[1] / 'data' / 'kitti'
@@ -67,7 +69,7 @@ def test_levelling_from_gravity():
     cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
     rot = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]]) @ np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     f = rot.T @ np.array([0.0, 0.0, G])
-    level = InertialEKF.level(np.tile(f, (11, 1)))
+    level = FilterState.level(np.tile(f, (11, 1)))
     np.testing.assert_allclose(level @ f, [0, 0, G], atol=1e-9)
     np.testing.assert_allclose(level, rot, atol=1e-9)
 

@@ -9,7 +9,7 @@ import torch
 from scipy.spatial.transform import Rotation
 from test_rpmg import rpmg_gradient_numpy
 
-from vift_ros.geometry import euler_to_matrix, euler_to_matrix_torch
+from vift_ros.geometry import euler_to_matrix, euler_to_matrix_torch, rotation_angle
 from vift_ros.model.losses import (
     LOSSES,
     AngleWeightedPoseLoss,
@@ -20,7 +20,6 @@ from vift_ros.model.losses import (
     balancing_weights,
     build_loss,
     lds_kernel,
-    window_rotation_angle,
 )
 
 
@@ -125,7 +124,7 @@ def read_kitti_poses(path) -> np.ndarray:
     return poses
 
 
-def test_window_rotation_angle_is_the_geodesic_angle(kitti_root):
+def test_rotation_angle_is_the_geodesic_angle(kitti_root):
     first = np.tile(np.eye(4), (50, 1, 1))
     first[:, :3, :3] = Rotation.random(50, random_state=0).as_matrix()
     first[:, :3, 3] = np.random.default_rng(1).normal(size=(50, 3)) * 100
@@ -135,12 +134,12 @@ def test_window_rotation_angle_is_the_geodesic_angle(kitti_root):
                                            / Rotation.random(50, random_state=2).magnitude()[:, None]
                                            * angles[:, None]).as_matrix()
     step[:, :3, 3] = 5.0
-    np.testing.assert_allclose(window_rotation_angle(first, first @ step), angles, atol=1e-9)
+    np.testing.assert_allclose(rotation_angle(first, first @ step), angles, atol=1e-9)
     # real ground truth: KITTI rotations have 6-7 significant digits, arccos near 0 amplifies that to ~1e-4 rad
     poses = read_kitti_poses(kitti_root / 'poses' / '07.txt')
     reference = Rotation.from_matrix(np.transpose(poses[:-10, :3, :3], (0, 2, 1)) @ poses[10:, :3, :3]).magnitude()
-    np.testing.assert_allclose(window_rotation_angle(poses[:-10], poses[10:]), reference, atol=5e-4)
-    assert window_rotation_angle(poses[0], poses[0]) == 0.0
+    np.testing.assert_allclose(rotation_angle(poses[:-10], poses[10:]), reference, atol=5e-4)
+    assert rotation_angle(poses[0], poses[0]) == 0.0
 
 
 def gaussian_filter_by_hand(signal: list[float], sigma: float) -> list[float]:
@@ -159,7 +158,7 @@ def gaussian_filter_by_hand(signal: list[float], sigma: float) -> list[float]:
 def test_balancing_weights_on_real_kitti_windows(kitti_root):
     poses = read_kitti_poses(kitti_root / 'poses' / '05.txt')
     starts = range(len(poses) - 11)  # upstream's windows of 11 images (the last possible one is skipped)
-    rotations = np.array([window_rotation_angle(poses[i], poses[i + 10]) for i in starts])
+    rotations = np.array([rotation_angle(poses[i], poses[i + 10]) for i in starts])
     weights = balancing_weights(rotations)
 
     values = [(r * 180 / math.pi) ** (1 / 3) for r in rotations]

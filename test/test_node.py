@@ -44,8 +44,8 @@ from vift_ros.geometry import (
 )
 from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.pipeline.setup import make_engine
-from vift_ros.processes import NODE_READY
 from vift_ros.ros.conversions import ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
+from vift_ros.ros.log_lines import NODE_READY
 from vift_ros.ros.node import NodeConfig, parameter_table
 
 BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)

@@ -17,7 +17,8 @@ import torch
 from vift_ros.checkpoints import default_model_path, save_checkpoint
 from vift_ros.eval.evaluate import format_tables
 from vift_ros.model import VIFT, VIFTConfig
-from vift_ros.processes import NODE_READY, console_script, isolated_ros_env, start_logged, stop, wait_for_log
+from vift_ros.processes import console_script, isolated_ros_env, start_logged, stop, wait_for_log
+from vift_ros.ros.log_lines import NODE_READY
 from vift_ros.ros.node import parameter_table
 
 PACKAGE_FILES = ('setup.py', 'setup.cfg', 'package.xml', 'resource', 'vift_ros', 'launch', 'config')

@@ -29,8 +29,8 @@ from analysis import inertial_study as study  # noqa: E402
 from vift_ros.checkpoints import default_model_path, load_model  # noqa: E402
 from vift_ros.checkpoints.inertial import save_filter  # noqa: E402
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S  # noqa: E402
+from vift_ros.filter.config import EKFConfig  # noqa: E402
 from vift_ros.filter.cues import sequence_features, sequence_labels, train, train_stop  # noqa: E402
-from vift_ros.filter.ekf import EKFConfig  # noqa: E402
 
 WORK = Path('out') / 'inertial'
 

@@ -22,7 +22,6 @@ from pathlib import Path
 
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
 from vift_ros.processes import (
-    NODE_READY,
     claim_domain,
     console_script,
     dds_profile_env,
@@ -31,6 +30,7 @@ from vift_ros.processes import (
     stop,
     wait_for_log,
 )
+from vift_ros.ros.log_lines import NODE_READY
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SEED = 7  # a world the packaged VIO models were not trained on (training seed: see their model cards)
@@ -101,8 +101,7 @@ def run_demo_vio(out: Path = REPO / 'out' / 'demo_vio', frames: tuple[int, int] 
                  model: str = 'vio-ekf-rendered') -> Path:
     """Render frames ``frames`` of 05 (world ``seed``) into ``out/kitti``, then :func:`run_demo` with images. The IMU
     time offset: 0 for a VIFT network (it learnt the ``.mat`` timing), the KITTI ``.mat`` offset for the filters."""
-    from vift_ros.checkpoints import load_model
-    from vift_ros.model import VIFT
+    from vift_ros.checkpoints import kind_of, load_model
     from vift_ros.render import render_kitti
 
     tic = time.monotonic()
@@ -110,7 +109,7 @@ def run_demo_vio(out: Path = REPO / 'out' / 'demo_vio', frames: tuple[int, int] 
           flush=True)
     render_kitti(REPO / 'data' / 'kitti', ['05'], out / 'kitti', seed=seed, frames=frames, overwrite=True)
     print(f'rendered in {time.monotonic() - tic:.0f} s', flush=True)
-    offset = 0.0 if isinstance(load_model(model), VIFT) else KITTI_MAT_IMU_TIME_OFFSET_S
+    offset = KITTI_MAT_IMU_TIME_OFFSET_S if kind_of(load_model(model)).is_filter else 0.0
     return run_demo('05', out / 'kitti', out, model, camera='image_2', imu_time_offset=offset)
 
 

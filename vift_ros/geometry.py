@@ -5,6 +5,7 @@ Visual-Selective-VIO and VIFT. All numpy functions broadcast over leading dimens
 """
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,6 +25,57 @@ T_BASE_CAMERA_KITTI.setflags(write=False)
 R_CAM_IMU = R_BASE_CAMERA_KITTI.T
 
 
+# ---------------------------------------------------------------- SO(3) of single rotations (the filter's hot path)
+_I3 = np.eye(3)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix (3, 3) of a 3-vector: ``skew(a) @ b == cross(a, b)``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation vector (3,) -> matrix (3, 3)."""
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    angle = math.sqrt(x * x + y * y + z * z)
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    if angle < 1e-8:
+        return _I3 + k + 0.5 * (k @ k)
+    return _I3 + (math.sin(angle) / angle) * k + ((1.0 - math.cos(angle)) / (angle * angle)) * (k @ k)
+
+
+def so3_log(rot: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) -> rotation vector (3,)."""
+    cos = np.clip((np.trace(rot) - 1.0) * 0.5, -1.0, 1.0)
+    angle = np.arccos(cos)
+    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * w
+    if np.pi - angle < 1e-4:  # near pi: from the diagonal
+        axis = np.sqrt(np.maximum((np.diag(rot) + 1.0) * 0.5, 0.0))
+        axis *= np.sign(w + (w == 0))
+        return angle * axis / np.linalg.norm(axis)
+    return angle / (2.0 * np.sin(angle)) * w
+
+
+def orthonormalise(rot: np.ndarray) -> np.ndarray:
+    """The nearest rotation (polar factor) of ``rot``: one Newton step where it is orthonormal to 1e-6 (as after a
+    product of rotations; exact to rounding there), else the SVD."""
+    gram = rot.T @ rot
+    if np.abs(gram - _I3).max() < 1e-6:
+        return rot @ (1.5 * _I3 - 0.5 * gram)
+    u, _, vt = np.linalg.svd(rot)
+    return u @ vt
+
+
+def rotation_angle(t_first: np.ndarray, t_last: np.ndarray) -> np.ndarray:
+    """Geodesic angle (rad) of inv(T_first) @ T_last for (..., 4, 4) poses: arccos(clip((tr R - 1) / 2))."""
+    relative = np.linalg.inv(t_first) @ t_last
+    cosine = 0.5 * (np.trace(relative[..., :3, :3], axis1=-2, axis2=-1) - 1.0)
+    return np.arccos(np.clip(cosine, -1.0, 1.0))
+
+
+# ---------------------------------------------------------------- VIFT's Euler pose 6-vectors
 def euler_to_matrix(euler: np.ndarray) -> np.ndarray:
     """Euler angles ``[rx, ry, rz]`` (..., 3) to rotation matrices (..., 3, 3), ``R = Rz @ Ry @ Rx``."""
     e = np.asarray(euler, dtype=np.float64)
@@ -154,18 +206,13 @@ def body_twist(relative: np.ndarray, dt_s: float) -> np.ndarray:
     """
     rotvec = Rotation.from_matrix(relative[:3, :3]).as_rotvec()
     theta = float(np.linalg.norm(rotvec))
-    skew = np.array([[0.0, -rotvec[2], rotvec[1]], [rotvec[2], 0.0, -rotvec[0]], [-rotvec[1], rotvec[0], 0.0]])
+    k = skew(rotvec)
     if theta < 1e-6:
-        v_inv = np.eye(3) - 0.5 * skew + skew @ skew / 12.0
+        v_inv = np.eye(3) - 0.5 * k + k @ k / 12.0
     else:
         half = 0.5 * theta
-        v_inv = (np.eye(3) - 0.5 * skew
-                 + (1.0 - half * np.cos(half) / np.sin(half)) / theta ** 2 * (skew @ skew))
+        v_inv = (np.eye(3) - 0.5 * k + (1.0 - half * np.cos(half) / np.sin(half)) / theta ** 2 * (k @ k))
     return np.concatenate([v_inv @ relative[:3, 3], rotvec]) / dt_s
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def pose_covariance_to_base(pose_cov: np.ndarray, t_base_camera: np.ndarray, t_odom_base: np.ndarray,
@@ -180,7 +227,7 @@ def pose_covariance_to_base(pose_cov: np.ndarray, t_base_camera: np.ndarray, t_o
     r_bc = t_base_camera[:3, :3] @ (np.eye(3) if r_origin is None else r_origin)
     jac = np.zeros((6, 6))
     jac[:3, 3:] = r_bc
-    jac[:3, :3] = _skew(t_odom_base[:3, :3] @ t_base_camera[:3, 3]) @ r_bc
+    jac[:3, :3] = skew(t_odom_base[:3, :3] @ t_base_camera[:3, 3]) @ r_bc
     jac[3:, :3] = r_bc
     return jac @ np.asarray(pose_cov, dtype=np.float64) @ jac.T
 
@@ -194,6 +241,6 @@ def twist_covariance_to_base(rel_cov: np.ndarray, t_base_camera: np.ndarray, dt_
     r_bc = t_base_camera[:3, :3]
     jac = np.zeros((6, 6))
     jac[:3, 3:] = r_bc
-    jac[:3, :3] = _skew(t_base_camera[:3, 3]) @ r_bc
+    jac[:3, :3] = skew(t_base_camera[:3, 3]) @ r_bc
     jac[3:, :3] = r_bc
     return jac @ np.asarray(rel_cov, dtype=np.float64) @ jac.T / dt_s ** 2

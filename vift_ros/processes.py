@@ -22,8 +22,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
 
-from vift_ros.ros.log_lines import FINAL_COUNTS, NODE_READY
-
 DOMAINS = range(1, 102)
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vift_ros-domain-locks'
 PACKAGE = 'vift_ros'

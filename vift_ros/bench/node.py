@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vift_ros.processes import FINAL_COUNTS, NODE_READY, console_script, start_logged, stop, wait_for_log
+from vift_ros.processes import console_script, start_logged, stop, wait_for_log
+from vift_ros.ros.log_lines import FINAL_COUNTS, NODE_READY
 
 BASE_FRAME = 100  # long runs: RSS growth from the first mark at or after this frame
 NODE_START_TIMEOUT_S = 300.0  # loading torch and a paper-size model on a loaded 2-core machine

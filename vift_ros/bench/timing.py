@@ -19,11 +19,10 @@ import numpy as np
 import torch
 
 from vift_ros.bench.machine import in_worker_thread, synchronize
-from vift_ros.checkpoints import ALIASES, make_engine
+from vift_ros.checkpoints import ALIASES, kind_of, make_engine
 from vift_ros.checkpoints import PACKAGED as CHECKPOINTS
 from vift_ros.engines.precision import Precision, filter_precision
 from vift_ros.engines.vift import model_precision
-from vift_ros.pipeline.setup import default_threads
 
 PACKAGED = tuple(CHECKPOINTS)  # the packaged checkpoints' names (vift_ros.checkpoints.PACKAGED)
 DEFAULT_MODELS = ('random', *PACKAGED)
@@ -44,21 +43,14 @@ class BenchModel:
     node_model_path: str
 
     @property
-    def is_filter(self) -> bool:
-        from vift_ros.engines.inertial import InertialFilter
-
-        return isinstance(self.model, InertialFilter)
-
-    @property
-    def fused(self) -> bool:
-        from vift_ros.engines.fused import VisualInertialFilter
-
-        return isinstance(self.model, VisualInertialFilter)
-
-    @property
     def network(self):
         """The VIFT network that is timed (the fused filter's visual one), ``None`` for the inertial filter."""
-        return None if self.is_filter else self.model.visual if self.fused else self.model
+        return kind_of(self.model).network(self.model)
+
+    @property
+    def is_filter(self) -> bool:
+        """The inertial filter alone: no network to time."""
+        return self.network is None
 
     @property
     def visual(self) -> bool:
@@ -160,10 +152,8 @@ def time_engine(bench: BenchModel, requested: str, frames, device: torch.device,
 def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
                  threads: int | None = None) -> dict:
     engine = make_engine(bench.model, device=device, precision=requested, imu_time_offset=0.0)
-    set_camera = getattr(engine, 'set_camera', None)
-    if set_camera is not None:  # as the node, from camera_info (the fused VIO's road plane)
-        set_camera(frames[3])
-    wanted = threads or default_threads(engine)  # as the node
+    engine.set_camera(frames[3])  # as the node, from camera_info (the fused VIO's road plane)
+    wanted = threads or engine.default_threads  # as the node
     if wanted and wanted != torch.get_num_threads():
         restore = torch.get_num_threads()
         torch.set_num_threads(wanted)
@@ -191,7 +181,7 @@ def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_re
         for _ in range(encoder_repeats + 1):
             synchronize(device)
             started = time.perf_counter()
-            (engine.visual if bench.fused else engine).encoder_pass(imu)
+            engine.network_engine.encoder_pass(imu)
             synchronize(device)
             encoder.append(time.perf_counter() - started)
         encoder = encoder[1:]

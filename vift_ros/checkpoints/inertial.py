@@ -19,7 +19,7 @@ import torch
 
 from vift_ros.checkpoints.format import FORMAT, VERSION, CheckpointError, plain
 from vift_ros.engines.inertial import InertialFilter
-from vift_ros.filter.ekf import EKFConfig
+from vift_ros.filter.config import EKFConfig
 from vift_ros.io import atomic_write
 
 ENGINE = 'inertial_ekf'

@@ -93,20 +93,25 @@ def _save_fused(path: str | os.PathLike, model: VisualInertialFilter) -> Path:
 @dataclass(frozen=True)
 class Kind:
     """One kind of checkpoint: the ``engine`` key of its file, the model class :func:`load_model` returns, how the
-    file's dict is read, how the model is saved and which engine runs it."""
+    file's dict is read, how the model is saved, which engine runs it, the VIFT network it runs (``network``, None:
+    none) and whether that engine is a filter (``is_filter``: streaming is its only protocol, it has its own
+    covariances and applies the data's IMU time offset itself)."""
 
     key: str
     model: type
     read: Callable[[Mapping, str | os.PathLike, str | torch.device], Any]
     save: Callable[[str | os.PathLike, Any], Path]
     engine: Callable[..., Any]
+    network: Callable[[Any], VIFT | None]
+    is_filter: bool
 
 
 KINDS = {kind.key: kind for kind in (
-    Kind('vift', VIFT, vift_from_payload, _save_vift, _vift_engine),
+    Kind('vift', VIFT, vift_from_payload, _save_vift, _vift_engine, lambda model: model, is_filter=False),
     Kind('inertial_ekf', InertialFilter, lambda raw, path, device: filter_from_payload(raw, path), _save_filter,
-         _filter_engine),
-    Kind('visual_ekf', VisualInertialFilter, fused_from_payload, _save_fused, _fused_engine),
+         _filter_engine, lambda model: None, is_filter=True),
+    Kind('visual_ekf', VisualInertialFilter, fused_from_payload, _save_fused, _fused_engine,
+         lambda model: model.visual, is_filter=True),
 )}
 
 

@@ -15,8 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from vift_ros.geometry import matrix_to_pose6, relative_poses
-from vift_ros.model.losses import window_rotation_angle
+from vift_ros.geometry import matrix_to_pose6, relative_poses, rotation_angle
 
 SAMPLES_PER_FRAME = 10
 
@@ -85,7 +84,7 @@ def window_starts(num_frames: int, latents: int, stride: int = 1) -> np.ndarray:
 def window_rotation(poses: np.ndarray, start: int | np.ndarray, latents: int) -> np.ndarray:
     """Geodesic angle (radians) between absolute poses ``start`` and ``start + latents``, as upstream computes it
     (``arccos`` of ``inv(T_first) @ T_last``, with the general inverse: KITTI's rotations are not exactly orthonormal)."""
-    return window_rotation_angle(poses[start], poses[np.asarray(start) + latents])
+    return rotation_angle(poses[start], poses[np.asarray(start) + latents])
 
 
 class WindowDataset(Dataset):

@@ -1,6 +1,6 @@
 """VIO that keeps the physics: the inertial filter, with the speed read from the images by a visual-only network.
 
-The error-state EKF (:mod:`vift_ros.filter.ekf`) integrates the gyro and the accelerometer with their biases and
+The error-state EKF (:mod:`vift_ros.filter`) integrates the gyro and the accelerometer with their biases and
 the car's constraints; what an IMU cannot observe is how fast the car goes. A visual-only VIFT network
 (:class:`vift_ros.engines.vift.StreamingVIO` on the images alone) gives each frame interval's relative pose; its
 translation over the interval's duration is one more measurement of the forward speed, with the standard deviation
@@ -13,7 +13,7 @@ comes from the gyro only: the network's rotation is not used.
 
 :class:`VisualInertialFilter` is the loaded checkpoint (``engine`` ``'visual_ekf'``: the filter's payload, the
 network's payload and the speed noise in one file, :func:`save_fused`); :class:`FusedOdometry` is its streaming
-engine, with the protocol of the other engines (``vift_ros.pipeline.setup``).
+engine, with the interface of the other engines (:mod:`vift_ros.engines.base`).
 """
 from __future__ import annotations
 
@@ -26,9 +26,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from vift_ros.engines.inertial import Cues, InertialFilter, InertialOdometry, InertialStepResult
+from vift_ros.engines.base import EngineDefaults
+from vift_ros.engines.inertial import InertialFilter, InertialOdometry, InertialStepResult
 from vift_ros.engines.vift import StreamingVIO, check_stamp
-from vift_ros.filter.ekf import so3_log
+from vift_ros.filter.cues import Cues
+from vift_ros.geometry import so3_log
 from vift_ros.vision.preprocess import infer_encoding
 from vift_ros.vision.road_plane import GroundSpeed, GroundStep, half_intrinsics
 from vift_ros.vision.standstill import Disparity, grey_half
@@ -99,14 +101,16 @@ class FusedImage:
     size: tuple[int, int] | None = None
 
 
-class FusedOdometry:
-    """Streaming engine: :class:`InertialOdometry` (gated speed updates off: the images measure every frame) with
+class FusedOdometry(EngineDefaults):
+    """Streaming engine (:class:`~vift_ros.engines.base.OdometryEngine`, bridging drop-outs itself):
+    :class:`InertialOdometry` (gated speed updates off: the images measure every frame) with
     the speed of :class:`StreamingVIO` on a visual-only network and, once :meth:`set_camera` gave the camera matrix
     (or ``ground`` is given), the road-plane speed of :class:`GroundSpeed`. Results are the filter's
     :class:`InertialStepResult` (covariances included)."""
 
     modality = 'visual_inertial'
     applies_time_offset = True  # the filter applies it; the visual network does not use the IMU
+    bridges_dropouts = True  # bridge(): the filter steps on the IMU alone, its state carries over
 
     def __init__(self, inertial: InertialOdometry, visual: StreamingVIO, noise: SpeedNoise,
                  disparity: Disparity | None = None, ground: GroundSpeed | None = None) -> None:
@@ -186,6 +190,10 @@ class FusedOdometry:
     @property
     def last_stamp(self) -> float | None:
         return self.inertial.last_stamp
+
+    @property
+    def network_engine(self) -> StreamingVIO:
+        return self.visual
 
     def push(self, stamp: float, imu=None, image=None, encoding: str | None = None) -> InertialStepResult | None:
         """Add one frame (its image, and the IMU of the interval since the previous frame); ``None`` for the

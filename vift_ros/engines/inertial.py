@@ -27,9 +27,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from vift_ros.engines.base import EngineDefaults
+from vift_ros.engines.precision import filter_precision
 from vift_ros.engines.vift import check_stamp
-from vift_ros.filter.ekf import PO, TH, EKFConfig, InertialEKF, so3_exp, so3_log
-from vift_ros.geometry import R_CAM_IMU, matrix_to_pose6
+from vift_ros.filter.config import EKFConfig
+from vift_ros.filter.cues import Cues
+from vift_ros.filter.propagator import propagate
+from vift_ros.filter.state import PO, TH, FilterState
+from vift_ros.filter.updaters.nonholonomic import update_nhc
+from vift_ros.filter.updaters.road_plane import RoadPlaneSpeed, update_road_plane
+from vift_ros.filter.updaters.speed import speed_variance, update_speed
+from vift_ros.filter.updaters.zero_velocity import update_zero_velocity
+from vift_ros.geometry import R_CAM_IMU, matrix_to_pose6, so3_exp, so3_log
 
 ROWS_PER_INTERVAL = 11
 _CAM6 = np.zeros((6, 6))
@@ -37,20 +46,7 @@ _CAM6[:3, :3] = R_CAM_IMU
 _CAM6[3:, 3:] = R_CAM_IMU
 
 
-@dataclass
-class Cues:
-    """What a learned model tells the filter for the newest interval (``None``: use the fixed configuration)."""
-
-    sigma_lat: float | None = None
-    sigma_up: float | None = None
-    speed: float | None = None
-    speed_sigma: float | None = None
-    p_stop: float | None = None
-    speed_update: bool = True  # False: the speed only initialises the filter
-    speed_scaled: bool = False  # True: a sensor with its own scale measured it (the filter estimates the scale)
-
-
-MetricSpeed = Callable[[np.ndarray, float], 'tuple[float, float, float | None] | None']
+MetricSpeed = Callable[[np.ndarray, float], 'RoadPlaneSpeed | None']
 
 
 @dataclass(frozen=True)
@@ -78,15 +74,16 @@ class InertialStepResult:
     warming_up: bool = False
 
 
-class InertialOdometry:
-    """Streaming error-state EKF odometry from the IMU alone. ``history`` intervals of rows are kept for ``cues``.
-
-    Follows the engine protocol of StreamingVIO (``push``, ``reset``, ``modality``, ``imu_len``, ``window``: ``None``,
-    the filter has no window)."""
+class InertialOdometry(EngineDefaults):
+    """Streaming error-state EKF odometry from the IMU alone (:class:`~vift_ros.engines.base.OdometryEngine`; no
+    window). ``history`` intervals of rows are kept for ``cues``. :meth:`push` is the filter's one step per frame:
+    propagation with the constraint updates between the IMU rows (:mod:`vift_ros.filter`), then the frame's speed
+    measurements, then the clone of the new frame's pose."""
 
     modality = 'inertial'
     window = None
     applies_time_offset = True  # config.imu_time_offset: poses at the frame stamps, no later IMU needed
+    precision = filter_precision('fp32')  # not a network: float64 whatever is asked (make_engine records the ask)
 
     def __init__(self, config: EKFConfig | None = None, cues=None, history: int = 10) -> None:
         self.config = config or EKFConfig()
@@ -96,7 +93,7 @@ class InertialOdometry:
         self.reset()
 
     def reset(self) -> None:
-        self.ekf = InertialEKF(self.config)
+        self.state = FilterState(self.config)
         self._rows: deque[np.ndarray] = deque(maxlen=self.history)
         self._last_stamp: float | None = None
         self._initialised = False
@@ -115,7 +112,7 @@ class InertialOdometry:
 
     # ------------------------------------------------------------------------------------------------ helpers
     def _record(self, tau: float, w: np.ndarray, f: np.ndarray) -> None:
-        e = self.ekf
+        e = self.state
         a = e.R @ (f - e.ba) + e.g
         self._samples.append((tau, e.R.copy(), e.p.copy(), e.v.copy(), w - e.bg, a))
 
@@ -165,7 +162,7 @@ class InertialOdometry:
         """Level from gravity: the mean specific force of the first interval minus the centripetal part
         ``w x (speed x)`` of the (learned or zero) initial speed; the roll / pitch uncertainty grows with what the
         levelling cannot know (the turn rate times the speed uncertainty, the deviation of |f| from g)."""
-        c, e = self.config, self.ekf
+        c, e = self.config, self.state
         late = c.speed_init_late and cues.speed is not None and not cues.speed_update
         speed = cues.speed if cues.speed is not None and not late else 0.0
         speed_sigma = c.init_speed if cues.speed_sigma is None or late else cues.speed_sigma
@@ -173,7 +170,7 @@ class InertialOdometry:
         f = rows[:, :3].mean(axis=0) - np.cross(w, [speed, 0.0, 0.0])
         tilt = math.hypot(float(np.linalg.norm(w[:2]) + abs(w[2])) * speed_sigma / c.gravity,
                           abs(float(np.linalg.norm(f)) - c.gravity) / c.gravity)
-        e.initialise(InertialEKF.level(f), speed=speed, speed_sigma=speed_sigma,
+        e.initialise(FilterState.level(f), speed=speed, speed_sigma=speed_sigma,
                      roll_pitch_sigma=math.hypot(c.init_roll_pitch, min(tilt, 0.5)))
 
     # ------------------------------------------------------------------------------------------------ push
@@ -195,7 +192,7 @@ class InertialOdometry:
         if imu is None:
             raise ValueError('imu (11, 6) of the interval since the previous frame is required')
         rows = self.check_rows(imu)
-        c, e = self.config, self.ekf
+        c, e = self.config, self.state
         t0 = self._last_stamp
         self._rows.append(rows[:-1] if len(self._rows) else rows[:-1])
         dt = (stamp - t0) / (ROWS_PER_INTERVAL - 1)
@@ -218,18 +215,18 @@ class InertialOdometry:
         sig_lat = c.nhc_lat if cues.sigma_lat is None else cues.sigma_lat
         sig_up = c.nhc_up if cues.sigma_up is None else cues.sigma_up
         for j in range(ROWS_PER_INTERVAL - 1):
-            e.propagate(rows[j, 3:], rows[j + 1, 3:], rows[j, :3], rows[j + 1, :3], dt)
+            propagate(e, rows[j, 3:], rows[j + 1, 3:], rows[j, :3], rows[j + 1, :3], dt)
             if stopped:
-                e.update_zero_velocity(rows[j + 1, 3:] if still_gyro else None)
+                update_zero_velocity(e, rows[j + 1, 3:] if still_gyro else None)
             elif (j + 1) % c.nhc_every == 0:
-                e.update_nhc(sig_lat, sig_up)
+                update_nhc(e, sig_lat, sig_up)
             self._record(t0 + (j + 1) * dt, rows[j + 1, 3:], rows[j + 1, :3])
         if (c.speed_init_late and cues.speed is not None and cues.speed_sigma is not None and not cues.speed_update
                 and len(self._rows) == self.history and not self._late_speed_done):
             # the learned initial speed, once the cue has a full window (its features are padded before)
             self._late_speed_done = True
             if not stopped:
-                e.update_speed(cues.speed, cues.speed_sigma)
+                update_speed(e, cues.speed, cues.speed_sigma)
         if self._prev_T is None:  # the first frame's pose, now that its IMU time is covered
             first = self._camera_pose(t0 - c.imu_time_offset)
             self._ref_inv = np.linalg.inv(first)
@@ -237,15 +234,15 @@ class InertialOdometry:
             self._prev_T = first
         updated = False
         if (cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped
-                and (not c.speed_gate or e.speed_variance() > cues.speed_sigma ** 2)):
-            e.update_speed(cues.speed, cues.speed_sigma, cues.speed_scaled)
+                and (not c.speed_gate or speed_variance(e) > cues.speed_sigma ** 2)):
+            update_speed(e, cues.speed, cues.speed_sigma, cues.speed_scaled)
             updated = True
         measured = None
         if metric_speed is not None and not stopped:
             rotation = self._prev_T[:3, :3].T @ self._camera_pose(stamp - c.imu_time_offset)[:3, :3]
-            measured = metric_speed(rotation, float((e.C @ e.R.T @ e.v)[0]))
+            measured = metric_speed(rotation, e.forward_speed)
         if measured is not None:
-            e.update_speed(measured[0], measured[1], gate=measured[2])
+            update_road_plane(e, measured)
             updated = True
         if updated:  # the frame's state as the speed measurements corrected it
             self._record(stamp, rows[-1, 3:], rows[-1, :3])
@@ -263,7 +260,7 @@ class InertialOdometry:
         self._prev_T = T
         self._last_stamp = stamp
         self.frames += 1
-        speed = float((e.C @ e.R.T @ e.v)[0])
+        speed = e.forward_speed
         return InertialStepResult(stamp=stamp, rel_pose=matrix_to_pose6(rel), pose=self._ref_inv @ T,
                                   rel_cov=rel_cov, position_cov=pose_cov[3:, 3:].copy(), pose_cov=pose_cov,
                                   speed=speed, stopped=bool(stopped),
@@ -333,4 +330,4 @@ def run_inertial(imu: np.ndarray, stamps: np.ndarray, config: EKFConfig | None =
     return {'rel': rel, 'poses': poses, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'stopped': stopped}
 
 
-__all__ = ['Cues', 'InertialFilter', 'InertialOdometry', 'InertialStepResult', 'run_inertial']
+__all__ = ['InertialFilter', 'InertialOdometry', 'InertialStepResult', 'run_inertial']

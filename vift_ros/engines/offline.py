@@ -150,3 +150,26 @@ def run_streaming(model: torch.nn.Module, images: Any, imu: np.ndarray, stamps: 
         if result is not None:
             rel_poses.append(result.rel_pose)
     return np.stack(rel_poses)
+
+
+def run_engine(engine: Any, stamps: np.ndarray, imu: np.ndarray, load_image: Callable[[int], np.ndarray] | None = None,
+               progress: bool = False) -> dict[str, np.ndarray | None]:
+    """Any engine (:class:`~vift_ros.engines.base.OdometryEngine`) over a whole sequence, one push per frame from
+    a reset: ``stamps`` (N,), ``imu`` (10(N-1)+1, 6), ``load_image(k)`` the raw frame ``k`` (None: an inertial
+    engine). Returns ``rel`` (N-1, 6) and, where the engine has its own uncertainty, ``rel_cov`` (N-1, 6, 6) and
+    ``pos_cov`` (N-1, 3, 3) (else None)."""
+    engine.reset()
+    per_interval = engine.imu_len - 1
+    rel, rel_cov, pos_cov = [], [], []
+    for k in tqdm(range(len(stamps)), desc='frames', unit='frame', leave=False, disable=not progress):
+        interval = imu[per_interval * (k - 1):per_interval * k + 1] if k else None
+        out = engine.push(stamps[k], interval, image=None if load_image is None else load_image(k))
+        if out is None:
+            continue
+        rel.append(out.rel_pose)
+        if out.rel_cov is not None:
+            rel_cov.append(out.rel_cov)
+            pos_cov.append(out.pose_cov[3:, 3:])
+    own = len(rel_cov) == len(rel)
+    return {'rel': np.stack(rel), 'rel_cov': np.stack(rel_cov) if own else None,
+            'pos_cov': np.stack(pos_cov) if own else None}

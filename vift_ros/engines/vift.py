@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from vift_ros.engines.base import EngineDefaults
 from vift_ros.engines.onednn import prepacked_pose_net
 from vift_ros.engines.precision import Precision, engine_image_encoder, resolve_precision
 from vift_ros.geometry import pose6_to_matrix
@@ -115,8 +116,9 @@ class PreparedImage:
     pixels: torch.Tensor
 
 
-class StreamingVIO:
-    """Frame-by-frame VIFT with a rolling window of latents and the chained absolute pose.
+class StreamingVIO(EngineDefaults):
+    """Frame-by-frame VIFT with a rolling window of latents and the chained absolute pose
+    (:class:`~vift_ros.engines.base.OdometryEngine`; no covariance of its own, no camera matrix, no bridging).
 
     ``window`` is the number of latents (default ``model.config.window``: 11 for our checkpoints, 10 for official
     VIFT ones). The model is moved to ``device`` (``'cpu'``, ``'cuda'``, ``'auto'``) and put in eval mode.
@@ -142,8 +144,11 @@ class StreamingVIO:
         self.model = model.to(self.device).eval()
         config = model.config
         self.modality = config.modality
-        self.applies_time_offset = False  # the caller shifts IMU stamps (see inference.engines)
+        self.applies_time_offset = False  # the caller shifts the IMU stamps (vift_ros.engines.base)
         self.visual = config.uses_images
+        # An inertial-only network is about 20 MFLOP a frame: split over threads it only adds OpenMP barriers, which
+        # a loaded machine turns into 100x (measured 1.5 ms a frame on 1 thread, 200 ms on 2).
+        self.default_threads = None if self.visual else 1
         self.image_size = (config.img_h, config.img_w)
         self.imu_len = config.imu_len
         self.precision = model_precision(config, precision, self.device)
@@ -167,6 +172,10 @@ class StreamingVIO:
     @property
     def latent_dim(self) -> int:
         return int(self.model.latent_dim)
+
+    @property
+    def network_engine(self) -> StreamingVIO:
+        return self
 
     def reset(self, start_pose: np.ndarray | None = None) -> None:
         """Forget the window and the previous frame; the trajectory restarts at ``start_pose`` (default identity)."""

@@ -32,20 +32,16 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from vift_ros.checkpoints import ALIASES, PACKAGED, default_model_path, kind_of, load_model, save_model
+from vift_ros.checkpoints import ALIASES, PACKAGED, default_model_path, kind_of, load_model, make_engine, save_model
 from vift_ros.data import KittiSequence
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S
 from vift_ros.data.trajectory import write_kitti
-from vift_ros.engines.fused import VisualInertialFilter, run_fused
-from vift_ros.engines.inertial import InertialFilter, run_inertial
-from vift_ros.engines.offline import run_streaming, run_vift_protocol
-from vift_ros.engines.precision import check_precision, filter_precision
-from vift_ros.engines.vift import model_precision
+from vift_ros.engines.offline import run_engine, run_streaming, run_vift_protocol
+from vift_ros.engines.precision import check_precision
 from vift_ros.eval.baselines import BASELINES
 from vift_ros.eval.metrics import METRIC_KEYS, evaluate, nees, standstill_drift
 from vift_ros.eval.plot import plot_trajectories
 from vift_ros.geometry import chain_poses
-from vift_ros.model import VIFT
 
 TABLE_KEYS = ('t_rel', 'r_rel', 't_rmse', 'r_rmse', 'ate', 'nees', 'nees_pose', 'standstill_drift_m')
 HEADERS = {'t_rel': 't_rel (%)', 'r_rel': 'r_rel (°/100 m)', 't_rmse': 't_rmse (m)', 'r_rmse': 'r_rmse (°)',
@@ -118,12 +114,8 @@ def format_tables(metrics: dict[str, Any]) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def _modality(model: VIFT | InertialFilter | VisualInertialFilter) -> str:
-    return model.config.modality if isinstance(model, VIFT) else model.modality
-
-
-def _open(root: str | os.PathLike, name: str, model: VIFT | InertialFilter) -> KittiSequence:
-    camera = None if _modality(model) == 'inertial' else \
+def _open(root: str | os.PathLike, name: str, model: Any) -> KittiSequence:
+    camera = None if model.modality == 'inertial' else \
         model.metadata.get('train_config', {}).get('camera', 'image_2')  # the images it was trained on
     seq = KittiSequence(root, name, camera=camera)
     if seq.poses is None or seq.imu is None:
@@ -146,18 +138,23 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
     model = load_model(str(checkpoint), device=device)
     if model.metadata.get('random'):
         raise ValueError('refusing to report metrics of random weights; pass a trained checkpoint')
-    fused = isinstance(model, VisualInertialFilter)
-    is_filter = fused or isinstance(model, InertialFilter)
-    network = model.visual if fused else None if is_filter else model  # the VIFT network it runs, if any
+    kind = kind_of(model)
+    is_filter = kind.is_filter  # streaming is a filter's only protocol, with its own covariances
+    network = kind.network(model)  # the VIFT network it runs, if any
+    offset = imu_time_offset if is_filter else 0.0  # VIFT learnt the data's timing
+
+    def fresh_engine():
+        return make_engine(model, device=device, imu_time_offset=offset, precision=precision)
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     metrics: dict[str, Any] = {
         'sequences': {}, 'offline_sequences': {}, 'baselines': {}, 'checkpoint': str(checkpoint),
-        'engine': kind_of(model).key,
+        'engine': kind.key,
         'window': None if network is None else network.config.window,
-        'modality': _modality(model), 'kitti_root': str(kitti_root),
+        'modality': model.modality, 'kitti_root': str(kitti_root),
         'imu_time_offset_s': float(imu_time_offset) if is_filter else None, 'offline_is_streaming': is_filter}
-    resolved = filter_precision(precision) if network is None else model_precision(network.config, precision, device)
+    resolved = fresh_engine().precision
     metrics['precision'] = {'requested': precision, 'streaming': resolved.name, 'reason': resolved.reason,
                             'offline': resolved.name if is_filter else 'fp32'}
     reference = load_model(BASELINE_MODEL, device=device) if is_filter and baselines else None
@@ -166,13 +163,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
         seq = _open(kitti_root, name, model)
         gt = seq.poses
         if is_filter:
-            if fused:
-                engine = model.engine(imu_time_offset, device, precision)
-                engine.set_camera(seq.projection[:, :3])  # the road-plane speed, where the model uses it
-                run = run_fused(engine, seq.load_image, seq.imu, seq.times)
-            else:
-                engine = model.engine(imu_time_offset)
-                run = run_inertial(seq.imu, seq.times, engine.config, engine.cues)
+            engine = fresh_engine()
+            images = None if model.modality == 'inertial' else seq.load_image
+            if images is not None:
+                engine.set_camera(seq.projection[:, :3])  # the road-plane speed, where the engine uses it
+            run = run_engine(engine, seq.times, seq.imu, images)
             streamed = chain_poses(run['rel'], start=gt[0])
             metrics['sequences'][name] = metrics['offline_sequences'][name] = _score(gt, streamed, run['rel_cov'],
                                                                                      run['pos_cov'])

@@ -19,12 +19,27 @@ from __future__ import annotations
 import json
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from vift_ros.engines.inertial import Cues
 from vift_ros.geometry import R_CAM_IMU, relative_poses
+
+
+@dataclass
+class Cues:
+    """What a learned model (or a visual network) tells the filter for the newest interval (``None``: use the fixed
+    configuration)."""
+
+    sigma_lat: float | None = None
+    sigma_up: float | None = None
+    speed: float | None = None
+    speed_sigma: float | None = None
+    p_stop: float | None = None
+    speed_update: bool = True  # False: the speed only initialises the filter
+    speed_scaled: bool = False  # True: a sensor with its own scale measured it (the filter estimates the scale)
+
 
 WINDOW = 10  # intervals
 ROWS = 10 * WINDOW
@@ -261,7 +276,7 @@ class PrecomputedCues:
         return cues
 
 
-__all__ = ['LearnedCues', 'PrecomputedCues', 'features', 'sequence_features', 'sequence_labels', 'train',
+__all__ = ['Cues', 'LearnedCues', 'PrecomputedCues', 'features', 'sequence_features', 'sequence_labels', 'train',
            'train_stop']
 
 

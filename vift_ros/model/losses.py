@@ -125,13 +125,6 @@ def build_loss(name: str, angle_weight: float | None = None) -> nn.Module:
     return cls(**{**kwargs, **({} if angle_weight is None else {'angle_weight': angle_weight})})
 
 
-def window_rotation_angle(t_first: np.ndarray, t_last: np.ndarray) -> np.ndarray:
-    """Geodesic angle (rad) of inv(T_first) @ T_last for (..., 4, 4) poses: arccos(clip((tr R - 1) / 2))."""
-    relative = np.linalg.inv(t_first) @ t_last
-    cosine = 0.5 * (np.trace(relative[..., :3, :3], axis1=-2, axis2=-1) - 1.0)
-    return np.arccos(np.clip(cosine, -1.0, 1.0))
-
-
 def lds_kernel(size: int = 7, sigma: float = 5.0) -> np.ndarray:
     """LDS gaussian window: gaussian_filter1d of a one-hot of length ``size``, divided by its maximum."""
     one_hot = np.zeros(size)

@@ -297,6 +297,11 @@ class VIFT(nn.Module):
     def latent_dim(self) -> int:
         return self.config.latent_dim
 
+    @property
+    def modality(self) -> str:
+        """'visual_inertial', 'inertial' or 'visual' (``config.modality``), as every loaded model says."""
+        return self.config.modality
+
     def encode(self, pair: torch.Tensor | None, imu: torch.Tensor) -> torch.Tensor:
         """Latent of frame pairs: pair (B, 6, img_h, img_w) float in [-0.5, 0.5] (frame t RGB, frame t+1 RGB;
         ignored, may be None, for the inertial modality), imu (B, imu_len, 6) (checked, not used by the visual

@@ -5,8 +5,8 @@ camera drop-outs (``fallback``, optional). It chains each result onto the trajec
 :class:`FrameScheduler`, under the caller's lock (the scheduler is shared with the input callbacks). A step yields at
 most one :class:`FrameOdometry`: the model's result or, on a bridge step and on the first image after one (a new
 window, no pose yet), the fallback's motion chained onto the last pose. The fallback is stepped after the model's
-odometry is handed out (:meth:`OdometryPipeline.finish`), so it stays off the latency path. An engine with a
-``bridge(stamp, imu)`` method (the fused VIO: an inertial filter) needs no fallback: it takes the bridge steps
+odometry is handed out (:meth:`OdometryPipeline.finish`), so it stays off the latency path. An engine whose
+``bridges_dropouts`` is True (the fused VIO: an inertial filter) needs no fallback: it takes the bridge steps
 there and the first image after them without a restart, so its filter state carries over the drop-out, and its
 later poses are chained from where the bridge left it.
 
@@ -66,11 +66,6 @@ class FrameOdometry:
     bridged: bool
 
 
-def bridges_itself(engine) -> bool:
-    """Whether ``engine`` bridges camera drop-outs itself (a ``bridge(stamp, imu)`` method: the fused VIO)."""
-    return callable(getattr(engine, 'bridge', None))
-
-
 class OdometryPipeline:
     """``infer(step)`` -> :class:`FrameOdometry` or None, then ``finish(step)``, for each step the scheduler hands
     out."""
@@ -80,7 +75,7 @@ class OdometryPipeline:
         self.engine, self.fallback = engine, fallback
         self._scheduler, self._lock = scheduler, lock
         self._fallback_stepped = False
-        self._bridges_itself = bridges_itself(engine)
+        self._bridges_itself = engine.bridges_dropouts
         self._engine_origin: np.ndarray | None = None  # such an engine's pose where its poses are chained from
 
     def infer(self, step: Step) -> FrameOdometry | None:
@@ -171,5 +166,5 @@ def in_base_frame(odometry: FrameOdometry, t_base_camera: np.ndarray,
     return base_pose, twist, pose_cov, twist_cov
 
 
-__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline', 'bridges_itself',
+__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline',
            'in_base_frame']

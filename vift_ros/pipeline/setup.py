@@ -1,35 +1,12 @@
-"""make_engine: the streaming engine of a loaded model (``load_model``): VIFT's, the inertial filter's or the fused
-VIO's (the filter with a visual network's speed).
-
-The engines follow one protocol: ``push(stamp, imu=None, image=None, encoding=None) -> result | None`` (``None`` for
-the first frame after construction / ``reset()``), ``reset()``, ``modality`` ('visual_inertial' | 'inertial' | 'visual'),
-``imu_len`` (11 rows per interval) and ``window`` (latents; ``None`` for the filter). Results carry ``stamp``,
-``rel_pose`` (6,), ``pose`` (4, 4) in the first camera frame's axes, ``warming_up``, ``latency_s``, ``rel_cov`` and
-``pose_cov`` (6, 6) (``None`` for VIFT).
-
-IMU time offset (s added to IMU stamps, negative when they are late): the filter applies it itself, reporting poses
-at the frame stamps by extrapolating its state (``applies_time_offset`` True), so a frame never waits for IMU stamped
-after it; StreamingVIO cannot (False): its caller shifts the IMU stamps before resampling the intervals.
-
-Precision (``precision`` 'fp32' | 'bf16' | 'auto', ``vift_ros.engines.precision``): every engine has a
-``precision`` attribute (a ``Precision``: the name it runs in and why). StreamingVIO resolves it; the filter is not
-a network and always runs in float64 (``fp64``), whatever was asked.
-"""
+"""The node's engines: the model's (``load_model`` + ``make_engine``, :mod:`vift_ros.checkpoints`) and, for a model
+that sees images, the inertial fallback that bridges camera drop-outs; every error names the parameter to fix.
+The engines' interface is :mod:`vift_ros.engines.base`."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Any
 
 from vift_ros.checkpoints import load_model, make_engine
-from vift_ros.engines.vift import StreamingVIO
-from vift_ros.pipeline.odometry import bridges_itself
-
-
-def default_threads(engine) -> int | None:
-    """torch threads for ``engine`` when the user set none: 1 for an inertial-only VIFT network (about 20 MFLOP a
-    frame: split over threads it only adds OpenMP barriers, which a loaded machine turns into 100x: measured 1.5 ms a
-    frame on 1 thread, 200 ms on 2), else ``None`` (torch's default). The filter is numpy and uses none."""
-    return 1 if isinstance(engine, StreamingVIO) and not engine.visual else None
 
 
 class EngineSetupError(ValueError):
@@ -72,11 +49,11 @@ def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', 
                                'use this only for tests and benchmarks.')
     window = f'{engine.window} latents' if engine.window else 'none (filter)'
     loaded.notes += [f'model {model_path!r}: modality={engine.modality}, window={window}, device={device}, '
-                     f'metadata={getattr(model, "metadata", {})}',
+                     f'metadata={model.metadata}',
                      f'precision {engine.precision.name}: {engine.precision.reason}']
     if engine.modality != 'inertial' and fallback_model_path is not None:
         loaded.bridges = True
-        if bridges_itself(engine):
+        if engine.bridges_dropouts:
             loaded.notes.append('fallback: camera drop-outs are bridged by the model\'s own inertial filter '
                                 f'(fallback_model_path={fallback_model_path!r} not loaded)')
         else:
@@ -97,4 +74,4 @@ def _load_fallback(spec: str):
     return engine
 
 
-__all__ = ['EngineSetupError', 'LoadedEngines', 'default_threads', 'load_engines']
+__all__ = ['EngineSetupError', 'LoadedEngines', 'load_engines']

@@ -32,7 +32,7 @@ from vift_ros.engines.vift import resolve_device
 from vift_ros.geometry import quaternion_to_matrix
 from vift_ros.pipeline.odometry import CovariancePriors, FrameOdometry, OdometryPipeline, in_base_frame
 from vift_ros.pipeline.scheduler import Event, FrameScheduler, Step
-from vift_ros.pipeline.setup import EngineSetupError, LoadedEngines, default_threads, load_engines
+from vift_ros.pipeline.setup import EngineSetupError, LoadedEngines, load_engines
 from vift_ros.ros.conversions import (
     compressed_to_numpy,
     extrinsic_to_matrix,
@@ -95,10 +95,9 @@ class VIFTNode(Node):
         self.model, self.engine, self._fallback = loaded.model, loaded.engine, loaded.fallback
         bridges = loaded.bridges
         self.inertial = self.engine.modality == 'inertial'
-        if not cfg.num_threads and default_threads(self.engine):  # 1 for an inertial-only VIFT network
-            torch.set_num_threads(default_threads(self.engine))
-        self._prepare = getattr(self.engine, 'prepare_image', None) if not self.inertial else None
-        self._model_camera = model_camera(getattr(self.model, 'metadata', None))
+        if not cfg.num_threads and self.engine.default_threads:  # 1 for an inertial-only VIFT network
+            torch.set_num_threads(self.engine.default_threads)
+        self._model_camera = model_camera(self.model.metadata)
         self._camera_warned = False
         self._camera_set = False  # the engine has the camera matrix (fused VIO: road-plane speed)
         self._t_base_camera = extrinsic_to_matrix(cfg.camera_extrinsic)
@@ -120,7 +119,7 @@ class VIFTNode(Node):
                                               if self._fallback is not None else "the model's own filter")
         self._diagnostics.info['precision'] = self.engine.precision.name
         if not self.inertial:
-            self._diagnostics.info['model_camera'] = getattr(self._model_camera, 'describe', lambda: 'unknown')()
+            self._diagnostics.info['model_camera'] = self._model_camera.describe() if self._model_camera else 'unknown'
         self._stop = False
         self._logged: dict[str, float] = {}  # scheduler event reason -> last logged
         self._path: deque = deque(maxlen=cfg.path_max_size)  # worker only
@@ -200,8 +199,8 @@ class VIFTNode(Node):
         try:  # raw: UnsupportedEncodingError or a malformed message; compressed: data OpenCV cannot decode
             pixels, encoding = (compressed_to_numpy(msg) if isinstance(msg, CompressedImage)
                                 else (image_to_numpy(msg), msg.encoding))
-            if self._prepare is not None:  # resize here, outside the lock, while the worker may be inferring
-                pixels = self._prepare(pixels, encoding)
+            # resize here, outside the lock, while the worker may be inferring
+            pixels = self.engine.prepare_image(pixels, encoding)
         except ValueError as err:
             reason = 'undecodable image' if isinstance(msg, CompressedImage) else 'unsupported image'
             with self._cond:
@@ -225,10 +224,9 @@ class VIFTNode(Node):
         camera = Camera(size[0], size[1], float(k[0, 0]))
         with self._cond:
             self._diagnostics.info['camera_info'] = camera.describe()
-        set_camera = getattr(self.engine, 'set_camera', None)  # the fused VIO's road-plane speed needs K
-        if set_camera is not None and not self._camera_set:
+        if not self._camera_set:  # the fused VIO's road-plane speed needs K; the other engines return False
             try:
-                self._camera_set = set_camera(k, size)
+                self._camera_set = self.engine.set_camera(k, size)
             except ValueError as err:
                 self.get_logger().error(f'{self.config.camera_info_topic}: {err}', throttle_duration_sec=LOG_THROTTLE_S)
             else:
@@ -283,7 +281,7 @@ class VIFTNode(Node):
         if step.new_trajectory:
             self._path.clear()
         odometry = self._pipeline.infer(step)
-        note = getattr(self.engine, 'camera_note', None)  # the fused VIO: frames its camera matrix is not for
+        note = self.engine.camera_note  # the fused VIO: frames its camera matrix is not for
         if note is not None:
             self.get_logger().warning(f'{self.config.camera_info_topic}: {note}', throttle_duration_sec=LOG_THROTTLE_S)
         if odometry is not None:

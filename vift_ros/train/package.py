@@ -5,7 +5,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from vift_ros.checkpoints import load_checkpoint, load_model, save_checkpoint
+from vift_ros.checkpoints import kind_of, load_checkpoint, load_model, save_checkpoint
 from vift_ros.checkpoints.fused import save_fused
 from vift_ros.engines.fused import SpeedNoise
 
@@ -30,17 +30,15 @@ def package_run(run: str | os.PathLike, out: str | os.PathLike, trained_on: str,
 
 
 def package_fused(run: str | os.PathLike, out: str | os.PathLike, trained_on: str, noise: SpeedNoise,
-                  storage: str = 'int4', extra: dict[str, Any] | None = None, inertial: str = 'default') -> Path:
+                  storage: str = 'int4', extra: dict[str, Any] | None = None, inertial: str = 'inertial') -> Path:
     """The fused VIO (:mod:`vift_ros.engines.fused`): the visual-only network of ``run/best.pt`` measuring the speed
     of the inertial filter ``inertial`` (a ``load_model`` name or path) with ``noise``; written to ``out``."""
-    from vift_ros.engines.inertial import InertialFilter
-
     visual = _best(run)
     if visual.config.modality != 'visual':
         raise ValueError(f'{run}: the speed network must be visual-only (vift_train --no-imu), got '
                          f'{visual.config.modality!r}')
     model = load_model(inertial)
-    if not isinstance(model, InertialFilter):
+    if kind_of(model).key != 'inertial_ekf':
         raise ValueError(f'{inertial!r} is not an inertial filter checkpoint')
     model.metadata.pop('checkpoint', None)
     metadata = {'trained_on': trained_on, 'run': str(run), 'inertial': inertial,
@@ -52,10 +50,8 @@ def refit_fused(checkpoint: str | os.PathLike, out: str | os.PathLike, noise: Sp
                 storage: str = 'int4') -> Path:
     """A packaged fused VIO (a ``load_model`` name or path) with new measurement ``noise`` (chosen on
     ``tuned_on``): the same filter and network as stored, written to ``out``."""
-    from vift_ros.engines.fused import VisualInertialFilter
-
     model = load_model(checkpoint)
-    if not isinstance(model, VisualInertialFilter):
+    if kind_of(model).key != 'visual_ekf':
         raise ValueError(f'{checkpoint!r} is not a fused VIO checkpoint')
     metadata = {key: value for key, value in model.metadata.items() if key != 'checkpoint'}
     model.filter.metadata.pop('checkpoint', None)

@@ -1,0 +1,92 @@
+"""The one interface of the streaming engines: everything above them (the pipeline, the node, the tools) calls
+:class:`OdometryEngine` members only, never asks which engine it has.
+
+``push(stamp, imu=None, image=None, encoding=None)`` adds one frame (``imu`` (``imu_len``, 6): the interval since
+the previous frame; ``image`` a raw frame or what :meth:`~OdometryEngine.prepare_image` made of it) and returns an
+:class:`EngineResult`, or ``None`` for the first frame after construction / :meth:`~OdometryEngine.reset`; a
+``ValueError`` changes nothing.
+
+IMU time offset (s added to IMU stamps, negative when they are late): an engine whose ``applies_time_offset`` is
+True applies it itself (the filters report poses at the frame stamps by extrapolating their state), so a frame never
+waits for IMU stamped after it; for the others (VIFT) the caller shifts the IMU stamps before resampling.
+"""
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from vift_ros.engines.precision import Precision
+
+
+@runtime_checkable
+class EngineResult(Protocol):
+    """One frame's output: ``rel_pose`` (6,) ``[rx, ry, rz, tx, ty, tz]`` of the new camera frame in the previous
+    one, ``pose`` (4, 4) in the first camera frame's axes, ``rel_cov`` / ``pose_cov`` (6, 6) or ``None`` (no
+    uncertainty of its own), ``warming_up`` while a window fills, ``latency_s`` of the push."""
+
+    stamp: float
+    rel_pose: np.ndarray
+    pose: np.ndarray
+    rel_cov: np.ndarray | None
+    pose_cov: np.ndarray | None
+    warming_up: bool
+    latency_s: float
+
+
+@runtime_checkable
+class OdometryEngine(Protocol):
+    """A streaming odometry engine (module docstring). ``modality``: 'visual_inertial' | 'inertial' | 'visual';
+    ``window``: latents (``None`` for the filter); ``precision``: what it runs in and why; ``default_threads``:
+    torch threads when the user sets none (``None``: torch's default); ``bridges_dropouts``: :meth:`bridge` steps on
+    the IMU alone through a camera drop-out; ``camera_note``: why the last frame had no image measurement (``None``:
+    nothing to say); ``network_engine``: the StreamingVIO that runs its network (``None``: none)."""
+
+    modality: str
+    imu_len: int
+    window: int | None
+    precision: Precision
+    applies_time_offset: bool
+    bridges_dropouts: bool
+    default_threads: int | None
+    camera_note: str | None
+    network_engine: Any
+
+    @property
+    def last_stamp(self) -> float | None: ...
+
+    def reset(self) -> None: ...
+
+    def push(self, stamp: float, imu: Any = None, image: Any = None, encoding: str | None = None
+             ) -> EngineResult | None: ...
+
+    def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> Any:
+        """The frame as :meth:`push` takes it, made without touching the engine's state (the node prepares the next
+        frame while a push runs); ValueError for a bad image or encoding."""
+
+    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None) -> bool:
+        """The intrinsics of the input images; False (nothing changes) where the engine has no use for them."""
+
+    def bridge(self, stamp: float, imu: Any) -> EngineResult:
+        """A frame without an image; only where ``bridges_dropouts``."""
+
+
+class EngineDefaults:
+    """The members an engine without the matching ability shares: no bridging, no camera, torch's threads."""
+
+    bridges_dropouts = False
+    default_threads: int | None = None
+    camera_note: str | None = None
+    network_engine = None
+
+    def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> Any:
+        return image
+
+    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None) -> bool:
+        return False
+
+    def bridge(self, stamp: float, imu: Any) -> EngineResult:
+        raise NotImplementedError(f'{type(self).__name__} does not bridge camera drop-outs (bridges_dropouts False)')
+
+
+__all__ = ['EngineDefaults', 'EngineResult', 'OdometryEngine']
