@@ -8,7 +8,7 @@
     with KITTI to rosbag2 conversion, replay, record, training and evaluation tools.
     PyTorch (torch==2.13.0), rosbags, evo and moderngl (vift_render_kitti) are required at run time; they have no
     rosdep keys and are installed with pip from requirements-pip.txt into a venv created with --system-site-packages
-    (see README, "Install").
+    (see README, "Install"), as is import-linter, which the tests run on the layer contract.
   </description>
   <maintainer email="vift_ros@example.com">vift_ros maintainers</maintainer>
   <license>MIT</license>
@@ -46,10 +46,12 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
 
-  <!-- Tests (import name: pytest, yaml, ruamel.yaml). -->
+  <!-- Tests (import name: pytest, yaml, ruamel.yaml, ament_flake8, ament_pep257). -->
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-yaml</test_depend>
   <test_depend>python3-ruamel.yaml</test_depend>
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -9,8 +9,8 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*', 'analysis', 'analysis.*']),
-    package_data={PACKAGE: ['checkpoints/packaged/*.pt', 'checkpoints/packaged/*.md', 'data/calib/README.md', 'data/calib/SHA256SUMS',
-                            'data/calib/*/calib.txt', 'fastdds.xml']},
+    package_data={PACKAGE: ['checkpoints/packaged/*.pt', 'checkpoints/packaged/*.md', 'data/calib/README.md',
+                            'data/calib/SHA256SUMS', 'data/calib/*/calib.txt', 'fastdds.xml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),

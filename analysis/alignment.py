@@ -44,6 +44,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vift_ros.data.kitti import imu_row_times
+from vift_ros.data.raw_oxts import drive_for_sequence, read_oxts_record, read_timestamps
 from vift_ros.geometry import R_CAM_IMU, relative_poses
 
 SAMPLES_PER_FRAME = 10
@@ -114,20 +115,16 @@ def gyro_gt_shift_profile(imu: np.ndarray, times: np.ndarray, poses: np.ndarray,
 # --- raw OXTS (sync product, 10 Hz) --------------------------------------------------------------------------------
 
 def read_oxts_sync(drive_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(stamps_s (K,), records (K, 30))`` of a raw ``<drive>_oxts`` folder (stamps relative to the first packet)."""
-    from vift_ros.data.raw_oxts import read_timestamps
-
+    """``(stamps_s (K,), records (K, 30))`` of a raw ``<drive>_oxts`` folder (stamps relative to the first packet),
+    each file read by :func:`vift_ros.data.raw_oxts.read_oxts_record`."""
     drive_dir = Path(drive_dir)
     stamps = read_timestamps(drive_dir / 'timestamps.txt')
-    files = sorted((drive_dir / 'data').glob('*.txt'))
-    records = np.array([np.array(f.read_text().split(), dtype=np.float64) for f in files])
+    records = np.array([read_oxts_record(f) for f in sorted((drive_dir / 'data').glob('*.txt'))])
     return (stamps - stamps[0]) * 1e-9, records
 
 
 def sequence_oxts(oxts_root: str | Path, sequence: str, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
     """The sync packets of the frames of ``sequence`` (stamps relative to frame 0, records)."""
-    from vift_ros.data.raw_oxts import drive_for_sequence
-
     drive = drive_for_sequence(sequence)
     stamps, records = read_oxts_sync(Path(oxts_root) / f'{drive.name}_oxts')
     sel = slice(drive.first_frame, drive.first_frame + num_frames)

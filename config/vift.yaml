@@ -1,43 +1,87 @@
-# vift_node parameters: ros2 run vift_ros vift_node --ros-args --params-file config/vift.yaml
-# Every key is a declared parameter (see README, section "node"); values shown are the defaults.
-# Integers are accepted for float parameters, but a list must not mix integers and floats (rcl refuses it).
+# vift_node parameters at their defaults, generated from vift_ros/ros/params.py (NodeConfig) by
+# tools/node_params.py; a test keeps it equal. Use: vift_node --ros-args --params-file config/vift.yaml
 vift_node:
   ros__parameters:
-    model_path: default          # packaged model; a checkpoint path; or 'random' (tests/benchmarks only)
-    device: auto                 # auto | cpu | cuda
-    num_threads: 0               # torch CPU threads, 0 = torch default (1 for inertial-only VIFT networks)
-    precision: fp32              # fp32 | bf16 | auto (bf16 where the CPU has AMX / AVX512-BF16, or CUDA)
+    # checkpoint: 'default' (the packaged model the node runs by default: today 'inertial', the inertial filter),
+    # another packaged model ('inertial', 'vio-ekf-rendered', 'vio-rendered', 'vift-inertial') or a file path
+    model_path: default
+    # torch device: 'auto' (cuda if available), 'cpu' or 'cuda'
+    device: auto
+    # torch CPU threads for inference; 0 = torch default (all cores), 1 for inertial-only VIFT networks (too small a
+    # frame to split)
+    num_threads: 0
+    # numeric precision of a VIFT network: 'fp32', 'bf16' (the image encoder in bfloat16, poses still float64; fast on
+    # CPUs with AMX or AVX512-BF16 and on CUDA, emulated and slow elsewhere) or 'auto' (bf16 where the hardware has
+    # it, else fp32; the choice and why are logged). The inertial filter always runs in float64
+    precision: fp32
+    # sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)
     image_topic: /camera/image_raw
-    image_transport: raw         # raw | compressed (CompressedImage JPEG/PNG on image_topic/compressed)
+    # 'raw' (sensor_msgs/Image on image_topic) or 'compressed' (sensor_msgs/CompressedImage, JPEG or PNG, on
+    # image_topic/compressed)
+    image_transport: raw
+    # sensor_msgs/Imu input (linear_acceleration with gravity, angular_velocity)
     imu_topic: /imu/data
+    # nav_msgs/Odometry output, one per processed frame after the first
     odom_topic: /odom
+    # header.frame_id of the odometry (the base frame at the first frame)
     odom_frame: odom
+    # child_frame_id of the odometry (REP-103: x forward, y left, z up)
     base_frame: base_link
-    # Camera optical frame in base_link [x, y, z, qx, qy, qz, qw]; default: KITTI camera looking forward.
+    # pose of the camera optical frame in base_frame, [x, y, z, qx, qy, qz, qw]; default: camera at the base origin
+    # looking forward (KITTI)
     camera_extrinsic: [0.0, 0.0, 0.0, -0.5, 0.5, -0.5, 0.5]
-    # IMU frame in the body frame VIFT was trained in (x forward, y left, z up) [qx, qy, qz, qw].
+    # rotation of the IMU frame in the body frame VIFT was trained in (x forward, y left, z up, as KITTI OXTS), [qx,
+    # qy, qz, qw]; applied to every IMU sample
     imu_orientation: [0.0, 0.0, 0.0, 1.0]
-    imu_time_offset: 0.0         # [s] added to IMU stamps; negative = IMU stamps late (KITTI .mat: -0.058)
-    camera_info_topic: /camera/camera_info  # '' = off; warns once when the camera differs from the model's training one
-    fallback: inertial           # inertial (bridge camera drop-outs with the inertial engine) | none
-    fallback_model_path: default # the inertial engine of fallback: default (packaged filter) or a checkpoint path
-    image_qos: sensor_data       # sensor_data (best effort: works with any publisher) | reliable
+    # added to every IMU stamp before use [s]; negative when the IMU stamps are late against the camera (KITTI .mat
+    # IMU: -0.058; docs/node.md: how to measure). The inertial filter applies it itself (poses at the step stamps)
+    imu_time_offset: 0.0
+    # sensor_msgs/CameraInfo input, optional (visual-inertial models; '' = off): warns once when the size or fx
+    # differs by more than 10 % from the checkpoint's training camera (metadata 'camera'), both in /diagnostics
+    camera_info_topic: /camera/camera_info
+    # camera drop-outs with a model that sees images: the inertial engine run beside it that publishes on the IMU at
+    # the usual frame rate, chained onto the last pose: 'inertial' (the packaged filter), a checkpoint path, or 'none'
+    # (no odometry until images return); unused for a model that is itself a filter (vio-ekf-rendered)
+    fallback_model_path: inertial
+    # image subscription reliability: 'sensor_data' (best effort, receives from any publisher) or 'reliable'
+    image_qos: sensor_data
+    # image subscription KEEP_LAST depth
     image_queue_depth: 5
-    imu_qos: reliable            # reliable | sensor_data (needed for best-effort IMU drivers)
+    # IMU subscription reliability: 'reliable' or 'sensor_data' (needed for best-effort IMU publishers)
+    imu_qos: reliable
+    # IMU subscription KEEP_LAST depth (covers seconds of IMU)
     imu_queue_depth: 1000
-    window_size: 0               # 0 = from the checkpoint
+    # latents in the rolling window; 0 = the checkpoint value (32 vift-inertial, 10 VIFT); must stay 0 for the
+    # inertial filter
+    window_size: 0
+    # IMU history kept [s]
     imu_buffer_sec: 10.0
+    # longest wait for the IMU to cover an image [s, wall time]; then it is dropped
     max_imu_wait: 0.5
+    # largest IMU gap interpolated across inside a frame interval [s]; larger gaps restart the window
     max_imu_gap: 0.05
+    # frame interval above which the window restarts, and backwards time jump above which the trajectory restarts [s]
     max_frame_gap: 0.5
-    inertial_step_samples: 10    # inertial-only checkpoints: IMU sample periods per step (on the IMU stamps)
-    min_frame_interval: 0.0      # skip images closer than this [s]; 0: match_frame_interval decides
-    match_frame_interval: true   # thin a camera faster than the models' 10 Hz to one image in n (30 Hz: 1 in 3)
+    # inertial-only models: steps per second [Hz], each a whole number of IMU sample periods counted on the IMU
+    # stamps, so that a lost message shifts no later step (10: the 10 Hz frames they were trained on)
+    inertial_rate: 10.0
+    # models that see images: 0 matches the 0.1 s frame interval they were trained on (a faster camera is thinned to
+    # one image in n, n the ratio rounded: 30 Hz, one in 3); > 0: images closer than this to the last used one are
+    # skipped [s] (0.001 keeps every image)
+    min_frame_interval: 0.0
+    # frames waiting for inference; beyond it the oldest are dropped and the window restarts
     max_queue: 5
+    # pose variance added per frame [m^2 x3, rad^2 x3] (x y z roll pitch yaw)
     pose_covariance_diagonal: [0.001, 0.001, 0.001, 1.0e-05, 1.0e-05, 1.0e-05]
+    # twist variance [(m/s)^2 x3, (rad/s)^2 x3]
     twist_covariance_diagonal: [0.04, 0.04, 0.04, 0.001, 0.001, 0.001]
+    # covariance multiplier while the window is filling
     warmup_covariance_scale: 100.0
+    # broadcast odom_frame -> base_frame on /tf (needs tf2_ros)
     publish_tf: true
+    # poses kept in ~/path
     path_max_size: 1024
+    # /diagnostics publishing period [s, wall time]
     diagnostics_period: 1.0
+    # an input silent this long makes /diagnostics say 'waiting for data' [s, wall time]
     stale_input_timeout: 5.0

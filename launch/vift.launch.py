@@ -1,6 +1,7 @@
 """Launch vift_node with config/vift.yaml (full ROS 2 installs: `ros2 launch vift_ros vift.launch.py`).
 
-Arguments: model_path, device, image_topic, imu_topic, use_sim_time (true for `ros2 bag play --clock`).
+Arguments: the node parameters of ARGUMENTS (their defaults are the node's own, NodeConfig) and use_sim_time (true for
+`ros2 bag play --clock`).
 """
 import os
 
@@ -10,16 +11,16 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from vift_ros.ros.params import NodeConfig
+
+ARGUMENTS = ('model_path', 'device', 'image_topic', 'imu_topic', 'use_sim_time')
+
 
 def generate_launch_description() -> LaunchDescription:
     params_file = os.path.join(get_package_share_directory('vift_ros'), 'config', 'vift.yaml')
-    arguments = {
-        'model_path': 'default',
-        'device': 'auto',
-        'image_topic': '/camera/image_raw',
-        'imu_topic': '/imu/data',
-        'use_sim_time': 'false',
-    }
+    defaults = NodeConfig()
+    arguments = {name: str(getattr(defaults, name)) for name in ARGUMENTS if name != 'use_sim_time'}
+    arguments['use_sim_time'] = 'false'
     overrides = {name: LaunchConfiguration(name) for name in arguments}
     return LaunchDescription([
         *[DeclareLaunchArgument(name, default_value=value) for name, value in arguments.items()],

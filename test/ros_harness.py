@@ -124,7 +124,8 @@ class Harness:
         readers = [sub for node in self._nodes for sub in node.subscriptions if sub.topic_name == publisher.topic_name]
         deadline = time.monotonic() + timeout
         while any(sub.get_publisher_count() == 0 for sub in readers):
-            assert time.monotonic() < deadline, f'{publisher.topic_name}: a subscription saw no publisher in {timeout} s'
+            assert time.monotonic() < deadline, (f'{publisher.topic_name}: a subscription saw no publisher '
+                                                 f'in {timeout} s')
             time.sleep(0.02)
 
     def call(self, client, request, timeout: float = DEADLINE_S):
@@ -181,5 +182,3 @@ def kitti_stream(gray51_root: Path, frames: int, sequence: str = '06') -> KittiS
 def start_process(*args: str, log: Path) -> subprocess.Popen:
     """A console script of the venv (``vift_node``, ...) with the test's ROS environment, output to ``log``."""
     return start_logged([console_script(args[0]), *args[1:]], log)
-
-

@@ -100,7 +100,7 @@ def assert_no_jump(msgs: list[Odometry], gray51_root, stream) -> None:
 
 
 def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, visual_ckpt, stream,
-                                                                            gray51_root) -> None:
+                                                                           gray51_root) -> None:
     node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
     costs = []
     original = node._fallback.push
@@ -135,7 +135,7 @@ def test_camera_drop_out_is_bridged_by_the_inertial_filter_and_vio_resumes(ros, 
     final = diag.wait_until(lambda a: _diag_values(a)['frames_published'] == str(len(msgs)), what='final counts')
     values = _diag_values(final)
     assert values['bridged_frames'] == str(len(bridges) + 1) and 'camera drop-out: 1' in values['resets']
-    assert values['fallback'] == 'default' and final.status[0].message != 'inertial fallback'
+    assert values['fallback'] == 'inertial' and final.status[0].message != 'inertial fallback'
     print(f'\nfallback engine: {1e3 * np.mean(costs):.2f} ms mean, {1e3 * np.max(costs):.2f} ms max per frame '
           f'over {len(costs)} frames')
 

@@ -28,7 +28,7 @@ POSE_NET = {  # VSVIO's LSTM pose head and policy net: present in the file, not 
     'Policy_net.net.6.weight': (2, 32), 'Policy_net.net.6.bias': (2,),
     **{f'Policy_net.net.{i}.{entry}': (() if entry == 'num_batches_tracked' else (n,))
        for i, n in ((2, 256), (5, 32)) for entry in ('weight', 'bias', 'running_mean', 'running_var',
-                                                      'num_batches_tracked')},
+                                                     'num_batches_tracked')},
 }
 
 

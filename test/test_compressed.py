@@ -60,7 +60,7 @@ def test_png_bag_decodes_exactly_to_the_raw_images(tmp_path, gray51_root, colour
     assert read_bag(grey.path, load_images=False).image_encodings == ['mono8'] * 5
 
     colour = convert_kitti(colour_root, '00', tmp_path / 'colour', ConversionOptions(image_format='png',
-                                                                                      frames=(0, 4)))
+                                                                                     frames=(0, 4)))
     assert _formats(colour.path) == {'rgb8; png compressed bgr8'}
     data = read_bag(colour.path)
     assert data.image_encodings == ['rgb8'] * 4

@@ -119,9 +119,9 @@ def _makefile_targets() -> set[str]:
 def _launch_arguments(path: Path) -> set[str]:
     tree = ast.parse(path.read_text())
     for node in ast.walk(tree):
-        if isinstance(node, ast.Assign) and getattr(node.targets[0], 'id', None) == 'arguments':
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], 'id', None) == 'ARGUMENTS':
             return set(ast.literal_eval(node.value))
-    raise AssertionError(f'{path}: no arguments dict')
+    raise AssertionError(f'{path}: no ARGUMENTS tuple')
 
 
 def check_command(command: str, where: str, exact: bool) -> None:

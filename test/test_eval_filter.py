@@ -1,4 +1,5 @@
-"""vift_eval --checkpoint default (the inertial filter) on a short real stretch, and the filter checkpoint round trip."""
+"""vift_eval --checkpoint default (the inertial filter) on a short real stretch, and the filter checkpoint round
+trip."""
 from __future__ import annotations
 
 import json

@@ -14,7 +14,8 @@ import torch
 from bag_fixtures import kitti_copy
 from nav_msgs.msg import Odometry
 from ros_harness import kitti_stream
-from test_checkpoint import lightning_checkpoint, official_files, source_model  # noqa: F401 (fixtures)
+import test_checkpoint
+from test_checkpoint import lightning_checkpoint
 from test_node import Sensors
 
 from vift_ros.checkpoints import CheckpointError, load_model, load_official
@@ -27,6 +28,10 @@ from vift_ros.ros.conversions import odometry_to_matrix, stamp_to_ns
 from vift_ros.train.cli import main as train_main
 
 NODE_FRAMES = 11  # 10 latents: the window of an official checkpoint, full at the last frame
+
+# test_checkpoint's fixtures, shared: pytest finds them among this module's names
+official_files = test_checkpoint.official_files
+source_model = test_checkpoint.source_model
 
 
 def _touch(path: str) -> None:

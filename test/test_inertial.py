@@ -1,5 +1,5 @@
-"""Fast tests of the inertial EKF engine (vift_ros.engines.inertial, vift_ros.filter): synthetic drives with known motion, levelling,
-zero-velocity updates, covariance sanity, and a short real KITTI stretch without ground truth."""
+"""Fast tests of the inertial EKF engine (vift_ros.engines.inertial, vift_ros.filter): synthetic drives with known
+motion, levelling, zero-velocity updates, covariance sanity, and a short real KITTI stretch without ground truth."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -113,8 +113,11 @@ def test_frames_slicing_and_imu_intervals(gray51_root: Path) -> None:
     assert KittiSequence(gray51_root, '06', camera='image_0', frames=slice(45, None)).num_frames == 6
     with pytest.raises(IndexError):
         whole.imu_interval(50)
-    with pytest.raises(KittiDataError, match='select no frame'):
+    with pytest.raises(KittiDataError, match=r'frames 60:70 is not a non-empty range inside the 51 frames of sequence '
+                                             r'06 \(0 <= START < STOP <= 51\)'):
         KittiSequence(gray51_root, '06', camera='image_0', frames=(60, 70))
+    with pytest.raises(KittiDataError, match='frames 40:60 is not a non-empty range'):  # refused, never clipped
+        KittiSequence(gray51_root, '06', camera='image_0', frames=(40, 60))
     with pytest.raises(KittiDataError, match='contiguous'):
         KittiSequence(gray51_root, '06', camera='image_0', frames=slice(0, 10, 2))
 
@@ -137,7 +140,7 @@ def test_partial_download_opens_the_frames_it_has(kitti_root: Path, tmp_path: Pa
     with pytest.raises(KittiDataError, match=r'frames 2:6 need 4 images, 2 missing from .*image_2 '
                                              r'\(first 000004\.png; 4 PNGs there\)'):
         KittiSequence(root, '00', camera='image_2', frames=(2, 6))
-    with pytest.raises(KittiDataError, match='frames 4541:4545 select no frame of the 4541'):
+    with pytest.raises(KittiDataError, match='frames 4541:4545 is not a non-empty range inside the 4541 frames'):
         KittiSequence(root, '00', camera='image_2', frames=(4541, 4545))
     # images before the selection may be missing too
     start_missing = partial_colour_root(kitti_root, tmp_path / 'later', images=range(2, 4))
@@ -224,7 +227,7 @@ def test_missing_folders_and_files(gray51_root: Path, tmp_path: Path) -> None:
     with pytest.raises(KittiDataError, match='unknown camera'):
         KittiSequence(root, '06', camera='image_9')
     (root / 'sequences' / '06' / 'times.txt').unlink()
-    with pytest.raises(KittiDataError, match=r'times file not found: .*06/times\.txt'):
+    with pytest.raises(KittiDataError, match=r'06/times\.txt: no such file'):
         KittiSequence(root, '06', camera='image_0')
 
 
@@ -288,29 +291,31 @@ def test_counts_that_disagree(gray51_root: Path, tmp_path: Path) -> None:
 
 
 def test_malformed_text_files(tmp_path: Path) -> None:
+    """Poses and times are read by vift_ros.data.trajectory (the one reader), their errors as KittiDataError."""
     path = tmp_path / 'poses.txt'
     row = ' '.join(['1.0'] * 12)
+    identity = ' '.join(str(v) for v in np.eye(4)[:3].ravel())
     path.write_text(f'{row}\n{row}\n1.0 2.0\n')
-    with pytest.raises(KittiDataError, match=r'poses\.txt:3: expected 12 values in the poses file, got 2'):
+    with pytest.raises(KittiDataError, match=r'poses\.txt:3: expected 12 values like the first pose line, got 2'):
         read_poses(path)
     path.write_text(f'{row}\n' + ' '.join(['1.0'] * 11) + ' abc\n')
-    with pytest.raises(KittiDataError, match=r'poses\.txt:2: not a number'):
+    with pytest.raises(KittiDataError, match=r"poses\.txt:2: value 12 is not a number: 'abc'"):
         read_poses(path)
-    path.write_text(f'{row}\n\n{row}\n')
-    with pytest.raises(KittiDataError, match=r'poses\.txt:2: blank line inside'):
+    path.write_text(f'{identity}\n' + ' '.join(['nan'] * 12) + '\n')
+    with pytest.raises(KittiDataError, match=r'poses\.txt:2: value 1 is nan \(not finite\)'):
         read_poses(path)
-    path.write_text(f'{row}\n' + ' '.join(['nan'] * 12) + '\n')
-    with pytest.raises(KittiDataError, match=r'poses\.txt:2: non-finite'):
+    path.write_text(f'{row}\n')
+    with pytest.raises(KittiDataError, match=r'poses\.txt:1: rotation is not orthonormal'):
         read_poses(path)
     path.write_text('\n\n')
-    with pytest.raises(KittiDataError, match='poses file is empty'):
+    with pytest.raises(KittiDataError, match=r'no poses'):
         read_poses(path)
     times = tmp_path / 'times.txt'
     times.write_text('0.0\n0.1\n0.1\n')
-    with pytest.raises(KittiDataError, match=r'times\.txt:3: times must increase strictly'):
+    with pytest.raises(KittiDataError, match=r'times\.txt:3: time 0\.1 does not increase'):
         read_times(times)
     times.write_text('0.0\n0.1 0.2\n')
-    with pytest.raises(KittiDataError, match=r'times\.txt:2: expected 1 values'):
+    with pytest.raises(KittiDataError, match=r'times\.txt:2: expected 1 value'):
         read_times(times)
     calib = tmp_path / 'calib.txt'
     calib.write_text('P0: ' + ' '.join(['x'] * 12) + '\n')

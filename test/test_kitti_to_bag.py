@@ -329,7 +329,7 @@ def test_option_errors(tmp_path, gray51_root) -> None:
         convert_kitti(gray51_root, '06', tmp_path / 'b', ConversionOptions(imu='raw'))
     with pytest.raises(ConversionError, match='image folder not found: .*image_2 \\(cameras there: image_0\\)'):
         convert_kitti(gray51_root, '06', tmp_path / 'b', ConversionOptions(camera='image_2'))
-    with pytest.raises(ConversionError, match='select no frame'):
+    with pytest.raises(ConversionError, match='frames 60:70 is not a non-empty range inside the 51 frames'):
         convert_kitti(gray51_root, '06', tmp_path / 'b', ConversionOptions(frames=(60, 70)))
     assert not (tmp_path / 'b').exists()
 
@@ -338,8 +338,8 @@ def test_options_that_would_be_ignored_are_refused(tmp_path, gray51_root, capsys
     base = ['--kitti-root', str(gray51_root), '--sequence', '06', '--out', str(tmp_path / 'bag'), '--quiet']
     for extra, message in (
             (['--compress-mode', 'file'], 'compression mode file without compression: pass --compress zstd'),
-            (['--imu', 'none', '--imu-path', str(gray51_root / 'imus')], r'an IMU path \(.*imus\) is given but the '
-                                                                        'IMU source is none')):
+            (['--imu', 'none', '--imu-path', str(gray51_root / 'imus')], (r'an IMU path \(.*imus\) is given but the '
+                                                                          'IMU source is none'))):
         assert cli.main([*base, *extra]) == 2
         assert re.search(message, capsys.readouterr().err)
     for extra, flags in ((['--imu', 'none', '--accel-std', '0.1', '--imu-topic', '/imu'], '--accel-std, --imu-topic'),

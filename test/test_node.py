@@ -261,7 +261,8 @@ def test_min_frame_interval_feeds_10hz_from_a_faster_colour_camera(ros, visual_c
 
 
 def test_a_faster_camera_is_thinned_to_the_trained_interval_by_default(ros, visual_ckpt, stream) -> None:
-    """match_frame_interval (the default): the first three images as they come, then one in 2 of the 20 Hz camera."""
+    """min_frame_interval 0 (the default, matching the trained interval): the first three images as they come, then
+    one in 2 of the 20 Hz camera."""
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
@@ -322,8 +323,9 @@ def test_backwards_time_jump_restarts_the_trajectory(ros, visual_ckpt, stream) -
 
 
 def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> None:
-    # fallback:=none: no bridging (test_bridge.py), the lost frame only restarts the window
-    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2, fallback='none')
+    # fallback_model_path:=none: no bridging (test_bridge.py), the lost frame only restarts the window
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2,
+                   fallback_model_path='none')
     odom = ros.subscribe(Odometry, '/odom')
     diag = ros.subscribe(DiagnosticArray, '/diagnostics')
     sensors = Sensors(ros)
@@ -428,7 +430,7 @@ def test_default_filter_model_equals_the_offline_engine_with_its_covariances(ros
     # REP-103 order: the forward (base x) position variance is the camera-z one, and it grows with the distance.
     last = np.reshape(msgs[-1].pose.covariance, (6, 6))
     assert last[0, 0] == pytest.approx(result.pose_cov[5, 5]) and last[0, 0] > np.reshape(msgs[0].pose.covariance,
-                                                                                         (6, 6))[0, 0]
+                                                                                          (6, 6))[0, 0]
 
 
 def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> None:
@@ -530,12 +532,40 @@ def test_params_file_is_loaded(ros_domain, repo_root, inertial_ckpt, tmp_path) -
     assert f"model_path: '{inertial_ckpt}'" in text
 
 
+def test_deprecated_undeclared_and_ignored_parameters_each_get_one_warning(ros_domain, tmp_path) -> None:
+    """Old names still work, read as their replacement; a typo or a renamed parameter is named, not silently
+    dropped; a parameter the loaded model does not use (the filter: precision, covariance priors, images) is named."""
+    log = tmp_path / 'node.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'fallback:=none', '-p', 'inertial_step_samples:=5',
+                         '-p', 'imu_samples_per_step:=10', '-p', 'max_imu_wiat:=1.0', '-p', 'precision:=bf16',
+                         '-p', 'pose_covariance_diagonal:=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0]',
+                         '-p', 'image_topic:=/cam', log=log)
+    try:
+        text = wait_for_log(log, NODE_READY, proc)
+    finally:
+        assert stop_process(proc) == 0
+    warnings = [line for line in text.splitlines() if '[WARN]' in line]
+    expected = ["parameter fallback is deprecated: use fallback_model_path (fallback:='none' read as "
+                "fallback_model_path:='none')",
+                "parameter inertial_step_samples is deprecated: use inertial_rate (inertial_step_samples:=5 read as "
+                "inertial_rate:=20.0)",
+                'parameter imu_samples_per_step:=10 is not a vift_node parameter and is ignored',
+                'parameter max_imu_wiat:=1.0 is not a vift_node parameter and is ignored; did you mean max_imu_wait?',
+                'parameter precision is set but ignored: the model is a filter, not a network',
+                'parameter pose_covariance_diagonal is set but ignored: the model publishes its own covariance',
+                'parameter image_topic is set but ignored: the model is inertial-only']
+    for line in expected:
+        assert sum(line in w for w in warnings) == 1, (line, warnings)
+    assert "fallback_model_path: 'none'" in text and 'inertial_rate: 20.0' in text
+    assert '20 steps per second' in text
+
+
 def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, tmp_path) -> None:
     log = tmp_path / 'missing.log'
     proc = start_process('vift_node', '--ros-args', '-p', 'model_path:=/nonexistent/vift.pt', log=log)
     assert proc.wait(60) == 1
     text = log.read_text()
-    assert "cannot load model_path='/nonexistent/vift.pt'" in text and 'model_path:=random' in text
+    assert "cannot load model_path='/nonexistent/vift.pt'" in text and 'model_path:=default' in text
     log = tmp_path / 'device.log'
     proc = start_process('vift_node', '--ros-args', '-p', 'device:=tpu', log=log)
     assert proc.wait(60) == 1

@@ -76,5 +76,6 @@ def test_png_is_exactly_raw_jpeg_is_close_and_corrupt_data_is_dropped(ros, strea
     jpeg, jpeg_diag = run(ros, stream, 'compressed', 'jpeg')
     difference = np.abs(jpeg - raw).max()
     motion = np.abs(raw - np.eye(4)).max()
-    print(f'JPEG (quality 95) vs raw: largest pose difference {difference:.2e} (largest pose entry change {motion:.2e})')
+    print(f'JPEG (quality 95) vs raw: largest pose difference {difference:.2e} '
+          f'(largest pose entry change {motion:.2e})')
     assert 0 < difference < JPEG_TOLERANCE and jpeg_diag['drops'] == 'none'

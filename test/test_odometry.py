@@ -15,6 +15,7 @@ from vift_ros.data import KittiSequence
 from vift_ros.data.kitti import imu_row_times
 from vift_ros.geometry import (
     EXTRINSIC_BASE_CAMERA_KITTI,
+    extrinsic_to_matrix,
     pose6_to_matrix,
     pose_covariance_to_base,
     twist_covariance_to_base,
@@ -29,7 +30,6 @@ from vift_ros.pipeline.odometry import (
 )
 from vift_ros.pipeline.scheduler import FrameScheduler, SchedulerConfig, Step
 from vift_ros.pipeline.setup import make_engine
-from vift_ros.ros.conversions import extrinsic_to_matrix
 
 NS = 1_000_000_000
 T0_NS = 1_317_384_000 * NS

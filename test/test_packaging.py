@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from vift_ros.checkpoints import default_model_path, save_checkpoint
 from vift_ros.eval.evaluate import format_tables
@@ -118,13 +119,15 @@ def test_ros2_run_finds_and_starts_the_node(colcon_install, ros_domain, tmp_path
 
 
 def test_installed_node_starts_on_the_packaged_default_model_and_stops_on_sigint(colcon_install, ros_domain,
-                                                                                   tmp_path) -> None:
+                                                                                 tmp_path) -> None:
     """`ros2 run vift_ros vift_node` with model_path:=default: the install tree's own copy of inertial.pt."""
     env = isolated_ros_env(ros_domain, _installed_env(colcon_install))
-    probe = subprocess.run([sys.executable, '-c', 'from vift_ros.checkpoints import default_model_path as p; print(p())'],
+    probe = subprocess.run([sys.executable, '-c',
+                            'from vift_ros.checkpoints import default_model_path as p; print(p())'],
                            env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert probe.returncode == 0, probe.stderr
-    assert Path(probe.stdout.strip()) == _installed_site(colcon_install) / 'vift_ros' / 'checkpoints' / 'packaged' / 'inertial.pt'
+    assert Path(probe.stdout.strip()) == (_installed_site(colcon_install) / 'vift_ros' / 'checkpoints' / 'packaged'
+                                          / 'inertial.pt')
     exe = colcon_install / 'vift_ros' / 'lib' / 'vift_ros' / 'vift_node'
     log = tmp_path / 'node.log'
     proc = start_logged([str(exe), '--ros-args', '-p', 'model_path:=default', '-p', 'device:=cpu'], log, env)
@@ -159,14 +162,34 @@ def test_launch_file_compiles_and_names_only_existing_things(repo_root) -> None:
     assert ast.literal_eval(keywords['executable']) in _console_scripts(repo_root)
     assert ast.literal_eval(keywords['name']) == 'vift_node'
     arguments = next(ast.literal_eval(n.value) for n in ast.walk(tree)
-                     if isinstance(n, ast.Assign) and getattr(n.targets[0], 'id', None) == 'arguments')
+                     if isinstance(n, ast.Assign) and getattr(n.targets[0], 'id', None) == 'ARGUMENTS')
     declared = {name for name, _, _ in parameter_table()} | {'use_sim_time'}
     assert set(arguments) <= declared, set(arguments) - declared
+    # its defaults are the node's own: NodeConfig, not literals
+    assert any(isinstance(n, ast.Call) and getattr(n.func, 'id', None) == 'NodeConfig' for n in ast.walk(tree))
+    assert not any(isinstance(n, ast.Constant) and n.value in ('default', '/imu/data') for n in ast.walk(tree))
     # The parameters file it loads is the one shipped and installed by setup.py.
     assert any(isinstance(n, ast.Constant) and n.value == 'vift.yaml' for n in ast.walk(tree))
     assert (repo_root / 'config' / 'vift.yaml').is_file()
     assert "glob('config/*.yaml')" in (repo_root / 'setup.py').read_text()
 
+
+def test_params_yaml_and_the_docs_table_are_generated_from_node_config(repo_root, tmp_path) -> None:
+    """config/vift.yaml and docs/node.md's parameter table equal what tools/node_params.py writes from NodeConfig
+    (and --check notices a stale copy)."""
+    check = [sys.executable, str(repo_root / 'tools' / 'node_params.py'), '--check']
+    result = subprocess.run(check, capture_output=True, text=True, timeout=120, cwd=repo_root)
+    assert result.returncode == 0, result.stdout + result.stderr
+    shipped = yaml.safe_load((repo_root / 'config' / 'vift.yaml').read_text())['vift_node']['ros__parameters']
+    assert shipped == {name: default for name, default, _ in parameter_table()}
+    copy = tmp_path / 'repo'
+    for part in ('tools', 'config', 'docs'):
+        shutil.copytree(repo_root / part, copy / part)
+    (copy / 'config' / 'vift.yaml').write_text((copy / 'config' / 'vift.yaml').read_text().replace('max_queue: 5',
+                                                                                                   'max_queue: 6'))
+    stale = subprocess.run([sys.executable, str(copy / 'tools' / 'node_params.py'), '--check'], capture_output=True,
+                           text=True, timeout=120, cwd=copy)
+    assert stale.returncode == 1 and 'stale: config/vift.yaml' in stale.stdout
 
 
 def test_node_docs_document_every_parameter(repo_root) -> None:

@@ -199,7 +199,7 @@ def test_clear_errors_and_nothing_left_behind(kitti_root, tmp_path, capsys) -> N
     base = ['--kitti-root', str(kitti_root), '--out', str(out), '--quiet']
     assert 'no calibration shipped for sequence \'11\'' in _error([*base, '--sequences', '11'], capsys)
     assert f'times file not found: {kitti_root / "sequences/03/times.txt"}' in _error([*base, '--sequences', '03'],
-                                                                                     capsys)
+                                                                                      capsys)
     assert 'inside the 271 frames of sequence 04' in _error([*base, '--sequences', '04', '--frames', '5:3'], capsys)
     assert '0 <= START < STOP <= 271' in _error([*base, '--sequences', '04', '--frames', '0:272'], capsys)
     partial = tmp_path / 'partial'

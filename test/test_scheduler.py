@@ -263,7 +263,8 @@ def test_interval_above_max_frame_gap_restarts_the_window() -> None:
 
 def test_frame_lost_upstream_is_detected_from_the_usual_interval() -> None:
     s = make()
-    out = live(s, [0, 100, 200, 300, 400, 600, 700], imu_stop_ms=700)  # 500 lost: 0.2 s < max_frame_gap, but twice the usual 0.1 s
+    # 500 lost: 0.2 s < max_frame_gap, but twice the usual 0.1 s
+    out = live(s, [0, 100, 200, 300, 400, 600, 700], imu_stop_ms=700)
     assert [st.imu is None for st in out] == [True, False, False, False, False, True, False]
     assert out[5].restart.reason == 'frame skipped' and 'usual interval 0.100 s' in out[5].restart.message
     assert s.counts.resets == {'frame skipped': 1} and s.counts.drops == {}
@@ -462,7 +463,7 @@ def test_imu_gap_while_bridging_stops_bridging_and_restarts_the_window() -> None
 
 # -------------------------------------------------------------------------------------------- inertial
 def inertial(**overrides) -> FrameScheduler:
-    return make(inertial_step_samples=10, **overrides)
+    return make(inertial_step_ns=100 * MS, **overrides)
 
 
 def test_inertial_model_steps_every_ten_imu_periods() -> None:
@@ -503,6 +504,21 @@ def test_inertial_steps_follow_irregular_sample_stamps() -> None:
     assert [st.frame.stamp_ns for st in steps(s)] == frames.tolist()
 
 
+def test_inertial_steps_keep_ten_periods_through_kittis_jitter_and_follow_a_faster_imu() -> None:
+    """KITTI's .mat rows: frame intervals of 0.101 to 0.1065 s (9.4 to 9.9 IMU periods in 0.1 s), the longest first:
+    every step still spans 10 periods. A 200 Hz IMU steps every 20 periods at the same 10 Hz."""
+    intervals = np.array([106_500_000, 106_400_000, 101_100_000, 104_000_000, 106_500_000, 101_000_000])
+    frames = T0 + np.concatenate([[0], np.cumsum(intervals)])
+    imu = np.concatenate([frames[:-1, None] + (intervals[:, None] * np.arange(10)) // 10, frames[-1:, None]],
+                         axis=None)
+    s = inertial()
+    feed_imu(s, imu)
+    assert [st.frame.stamp_ns for st in steps(s)] == frames.tolist()
+    fast = inertial()
+    feed_imu(fast, T0 + np.arange(0, 301 * MS, 5 * MS))
+    assert stamps_ms(steps(fast)) == [0, 100, 200, 300]
+
+
 def test_inertial_imu_gap_restarts_the_step_count_and_the_window() -> None:
     s = inertial(imu=ImuBufferConfig(max_gap_ns=50 * MS))
     feed_imu(s, np.concatenate([imu_grid(0, 150), imu_grid(400, 600)]))  # 250 ms without IMU
@@ -537,9 +553,9 @@ def test_inertial_reset_keeps_the_step_phase() -> None:
 def test_config_is_checked() -> None:
     with pytest.raises(ValueError, match='max_queue must be >= 1, got 0'):
         SchedulerConfig(max_queue=0)
-    with pytest.raises(ValueError, match='inertial_step_samples must be >= 1 or None, got 0'):
-        SchedulerConfig(inertial_step_samples=0)
+    with pytest.raises(ValueError, match='inertial_step_ns must be >= 1 or None, got 0'):
+        SchedulerConfig(inertial_step_ns=0)
     with pytest.raises(ValueError, match='bridge is for image frames'):
-        SchedulerConfig(bridge=True, inertial_step_samples=10)
+        SchedulerConfig(bridge=True, inertial_step_ns=100 * MS)
     with pytest.raises(ValueError, match='frame_interval_ns must be positive and for image frames'):
-        SchedulerConfig(frame_interval_ns=100 * MS, inertial_step_samples=10)
+        SchedulerConfig(frame_interval_ns=100 * MS, inertial_step_ns=100 * MS)

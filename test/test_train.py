@@ -100,7 +100,7 @@ def test_resume_equals_uninterrupted_run(tmp_path, kitti_root):
     for key, value in a['model'].items():
         torch.testing.assert_close(b['model'][key], value, atol=1e-6, rtol=0)
     assert [r['train_loss'] for r in resumed.history] == pytest.approx([r['train_loss'] for r in full.history],
-                                                                      abs=1e-6)
+                                                                       abs=1e-6)
     changed = inertial_config(tmp_path, kitti_root, 'cut', chunk=4, epochs=3, lr=1e-2)
     with pytest.raises(ValueError, match="differs from the saved run in \\['lr'\\]"):
         train(changed, resume=True, progress=False)
@@ -447,7 +447,7 @@ def test_latent_validation_streams_the_cached_latents_as_the_node_streams_images
     data = build_data(config, latent_model=model)
     seq = data.val_sequences[0]
     reader = KittiSequence(gray51_root, '06', camera='image_0', frames=(seq.first_frame,
-                                                                          seq.first_frame + seq.num_frames))
+                                                                        seq.first_frame + seq.num_frames))
     frames = [reader.load_image(i) for i in range(reader.num_frames)]
     np.testing.assert_allclose(val_trajectory(model, WindowModel(model, 'latent'), data, seq, 'latent'),
                                run_streaming(model, frames, reader.imu), atol=1e-5)

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""The README's fusion table from vift_eval runs: ``tools/fusion_table.py VIO=out/eval_vio inertial=out/eval_default``."""
+"""The README's fusion table from vift_eval runs:
+``tools/fusion_table.py VIO=out/eval_vio inertial=out/eval_default``."""
 import sys
 from pathlib import Path
 

@@ -2,7 +2,7 @@
 """Inertial odometry study: train the learned cues, tune / calibrate the EKF, run the variants on KITTI sequences,
 package the filter as vift_ros/checkpoints/packaged/inertial.pt.
 
-    tools/inertial_study.py train --work /tmp/cuenet --out out/inertial/cues.json      # 00 01 02 08 09, val 04 06
+    tools/inertial_study.py train --work out/inertial/cuenet --out out/inertial/cues.json    # 00 01 02 08 09, val 04 06
     tools/inertial_study.py calibrate --config out/inertial/ekf.json --cues out/inertial/cues.json   # on 04 06
     tools/inertial_study.py package --config out/inertial/ekf.json --cues out/inertial/cues.json --variant fixed
     tools/inertial_study.py run --sequences 05 07 10 --variants fixed fixed_v0 noise   # the packaged filter's
@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from analysis import inertial_study as study  # noqa: E402
 from vift_ros.checkpoints import default_model_path, load_model  # noqa: E402
-from vift_ros.checkpoints.inertial import save_filter  # noqa: E402
 from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S  # noqa: E402
 from vift_ros.filter.config import EKFConfig  # noqa: E402
 from vift_ros.filter.cues import sequence_features, sequence_labels, train, train_stop  # noqa: E402
+from vift_ros.train.package import package_filter  # noqa: E402
 
 WORK = Path('out') / 'inertial'
 
@@ -116,14 +116,15 @@ def cmd_package(args) -> None:
     data, applied by whoever runs it on KITTI)."""
     values = json.loads(Path(args.config).read_text())
     scales = values.pop('cue_scales', {})
-    config = EKFConfig.from_dict({**values, 'imu_time_offset': 0.0})
+    config = EKFConfig.from_dict(values)
     params = json.loads(Path(args.cues).read_text()) if study.VARIANTS[args.variant] else None
     train_seqs = (params or {}).get('train_sequences', list(study.TRAIN_SEQUENCES))
     metadata = {
         'source': 'inertial_ekf',
         'description': 'error-state EKF inertial odometry: strapdown with estimated gyro/accelerometer biases, '
                        'IMU-car misalignment and lever arm, non-holonomic constraints, zero-velocity updates; '
-                       f'learned cues of variant {args.variant!r} ({", ".join(study.VARIANTS[args.variant]) or "none"})',
+                       f'learned cues of variant {args.variant!r} '
+                       f'({", ".join(study.VARIANTS[args.variant]) or "none"})',
         'variant': args.variant,
         'cue_train_sequences': train_seqs,
         'cue_val_sequences': (params or {}).get('val_sequences', list(study.VALIDATION_SEQUENCES)),
@@ -136,7 +137,7 @@ def cmd_package(args) -> None:
                            'note': 'the KITTI .mat IMU is late by 58 ms against the ground truth '
                                    '(analysis.alignment); vift_eval and the demo apply it on KITTI data'},
     }
-    save_filter(args.out, config, args.variant, params, metadata, scales)
+    package_filter(args.out, config, args.variant, params, scales, metadata)
     print('wrote', args.out)
 
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
-"""Package a vift_train run as vift_ros/checkpoints/packaged/vio_rendered.pt (compact storage, what it was trained on), or with
---speed-noise a visual-only run as the speed sensor of the inertial filter: vift_ros/checkpoints/packaged/vio_ekf_rendered.pt
-(--refit: a packaged fused VIO, its filter and network as stored, with new noise)."""
+"""Package a vift_train run as vift_ros/checkpoints/packaged/vio_rendered.pt (compact storage, what it was trained
+on), or with --speed-noise a visual-only run as the speed sensor of the inertial filter:
+vift_ros/checkpoints/packaged/vio_ekf_rendered.pt (--refit: a packaged fused VIO, its filter and network as stored,
+with new noise)."""
 import argparse
 import sys
 from pathlib import Path
@@ -22,7 +23,8 @@ def main() -> int:
     parser.add_argument('run', type=Path, nargs='?', help='vift_train --out folder')
     parser.add_argument('--refit', metavar='CHECKPOINT',
                         help='instead of a run: a packaged fused VIO (name or path) given the new --speed-noise')
-    parser.add_argument('--out', type=Path, help='default: vift_ros/checkpoints/packaged/vio_rendered.pt, with --speed-noise '
+    parser.add_argument('--out', type=Path,
+                        help='default: vift_ros/checkpoints/packaged/vio_rendered.pt, with --speed-noise '
                         'vift_ros/checkpoints/packaged/vio_ekf_rendered.pt')
     parser.add_argument('--seed', type=int, nargs='+', help='world seed(s) of the rendered training images')
     parser.add_argument('--storage', default='int4', choices=STORAGES)

@@ -170,6 +170,25 @@ def quaternion_to_matrix(quat: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(q.reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
 
 
+def extrinsic_to_matrix(values) -> np.ndarray:
+    """``[x, y, z, qx, qy, qz, qw]`` (pose of a child frame in its parent) to a 4x4 transform; ValueError unless 7
+    finite numbers with a non-zero quaternion (normalised here)."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
+        raise ValueError(f'extrinsic must be 7 finite numbers [x, y, z, qx, qy, qz, qw] with a non-zero '
+                         f'quaternion, got {list(np.asarray(values).reshape(-1))}')
+    out = np.eye(4)
+    out[:3, :3] = quaternion_to_matrix(v[3:])
+    out[:3, 3] = v[:3]
+    return out
+
+
+def matrix_to_extrinsic(transform: np.ndarray) -> tuple[float, ...]:
+    """A 4x4 transform as ``(x, y, z, qx, qy, qz, qw)`` floats (``w >= 0``): what a Pose or Transform message
+    carries, whichever message library builds it."""
+    return (*(float(v) for v in transform[:3, 3]), *(float(v) for v in matrix_to_quaternion(transform[:3, :3])))
+
+
 def camera_to_base(camera_poses: np.ndarray, t_base_camera: np.ndarray = T_BASE_CAMERA_KITTI) -> np.ndarray:
     """Re-express camera-frame poses (N, 4, 4) (KITTI ``T_cam0_camk``) as ``odom -> base_link`` poses.
 

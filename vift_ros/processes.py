@@ -27,7 +27,6 @@ DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vift_ros-domain-locks'
 PACKAGE = 'vift_ros'
 
 
-
 class DomainClaim:
     """An exclusive claim on ``domain``; released by :meth:`release`, at the end of a ``with`` block, or at exit."""
 

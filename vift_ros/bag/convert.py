@@ -32,7 +32,7 @@ from vift_ros.bag.compressed import CompressedImageError, encode_image
 from vift_ros.bag.topics import FrameNames, TopicNames
 from vift_ros.data import raw_oxts
 from vift_ros.data.kitti import CAMERAS, KittiDataError, KittiSequence, imu_row_times, parse_frame_range, read_times
-from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_quaternion
+from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3, matrix_to_extrinsic
 
 DEFAULT_START_TIME_NS = 1_317_380_000 * 10**9
 STORAGES = {'sqlite3': StoragePlugin.SQLITE3, 'mcap': StoragePlugin.MCAP}
@@ -371,17 +371,17 @@ def _header(stamp_ns: int, frame_id: str):
     return Header(stamp=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9), frame_id=frame_id)
 
 
-def _quaternion(rot: np.ndarray):
-    x, y, z, w = matrix_to_quaternion(rot).tolist()
-    return Quaternion(x=x, y=y, z=z, w=w)
+def _pose(transform: np.ndarray):
+    x, y, z, qx, qy, qz, qw = matrix_to_extrinsic(transform)
+    return Pose(position=Point(x=x, y=y, z=z), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
 def _tf_static(stamp_ns: int, frames: FrameNames):
     def make(child: str, t_parent_child: np.ndarray):
-        x, y, z = t_parent_child[:3, 3].tolist()
+        x, y, z, qx, qy, qz, qw = matrix_to_extrinsic(t_parent_child)
         return TransformStamped(header=_header(stamp_ns, frames.base), child_frame_id=child,
                                 transform=Transform(translation=Vector3(x=x, y=y, z=z),
-                                                    rotation=_quaternion(t_parent_child[:3, :3])))
+                                                    rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)))
 
     return _types[topics.TF_TYPE](transforms=[make(frames.camera, T_BASE_CAMERA_KITTI), make(frames.imu, np.eye(4))])
 
@@ -432,11 +432,9 @@ def _camera_info_msg(stamp_ns: int, projection: np.ndarray, image: np.ndarray, f
 
 
 def _odometry_msg(stamp_ns: int, pose: np.ndarray, twist: np.ndarray, frames: FrameNames):
-    x, y, z = pose[:3, 3].tolist()
     vx, vy, vz, wx, wy, wz = twist.tolist()
     return _types[topics.ODOMETRY_TYPE](
         header=_header(stamp_ns, frames.odom), child_frame_id=frames.base,
-        pose=PoseWithCovariance(pose=Pose(position=Point(x=x, y=y, z=z), orientation=_quaternion(pose[:3, :3])),
-                                covariance=np.zeros(36)),
+        pose=PoseWithCovariance(pose=_pose(pose), covariance=np.zeros(36)),
         twist=TwistWithCovariance(twist=Twist(linear=Vector3(x=vx, y=vy, z=vz), angular=Vector3(x=wx, y=wy, z=wz)),
                                   covariance=np.zeros(36)))

@@ -1,6 +1,6 @@
 """``vift_bench``'s library (no rclpy: the node runs as child processes): machine facts and the GEMM peak
-(``machine``), the models and engine timings (``engine``), the node end to end over DDS (``node``), the image encoder
-forms tried (``variants``), one run (``run.run_bench``) and its Markdown (``report``).
+(``machine``), the models and engine timings (``timing``), the node end to end over DDS (``node``), the image encoder
+forms tried (``variants``), one run (``suite.run_bench``) and its Markdown (``report``).
 
 JSON layout: ``{"machine": {"cpu", "flags": {avx2, avx512f, avx512_bf16, amx_bf16}, "threads", "torch",
 "gemm_gflops": {"fp32", "bf16"}, ...}, "models": {"<model>": {"<precision>": {"encoder_ms": {"median", "p95"},

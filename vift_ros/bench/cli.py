@@ -1,6 +1,6 @@
 """``vift_bench``: one benchmark run, every figure set against the machine's own limit (measured in the same run).
 
-Prints the README-ready table and writes ``--json OUT`` (and the table next to it, ``OUT`` with ``.md``).
+Prints the Markdown table and writes ``--json OUT`` (and the table next to it, ``OUT`` with ``.md``).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__.split('\n\n')[0],
         epilog='Examples:\n'
-               '  vift_bench --json out/bench.json          # the full run of the README (about 15 min on 2 cores)\n'
+               '  vift_bench --json out/bench.json          # the full run (about 15 min on 2 cores)\n'
                '  vift_bench --quick --json out/quick.json  # every key, fewer repeats, no long runs (< 3 min)\n'
                '  vift_bench --models random --precision bf16 --no-node\n'
                'Exit status: 0 on success, 1 when a measurement failed, 2 for bad options.')

@@ -34,8 +34,6 @@ RUN_RETRIES = 2
 RETRY_SHIFT_NS = -1000 * 10**9  # each repeat plays this much earlier than the one before
 
 
-
-
 def rss_mb(pid: int) -> float | None:
     """Resident set size of process ``pid`` in MiB (``None`` where /proc is not readable)."""
     try:

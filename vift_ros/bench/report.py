@@ -77,7 +77,8 @@ def format_report(doc: dict) -> str:
     flight = 'each frame waits for the odometry of the one before' if depth == 1 else f'{depth} frames in flight'
     lines += ['', 'encoder vs peak: the encoder\'s achieved GFLOP/s (its FLOPs over its median time) over the GEMM '
                   f'peak of the same precision; node vs engine: node frames/s (lockstep over DDS, {flight}) over '
-                  '1 / median push (the pushes timed before and after the node run, pooled).' + (f' FLOPs per frame: {counted}.' if counted else '')]
+                  '1 / median push (the pushes timed before and after the node run, pooled).'
+                  + (f' FLOPs per frame: {counted}.' if counted else '')]
     if doc.get('variants'):
         lines += ['', *variants_table(doc['variants'])]
     if doc.get('pose_variants'):

@@ -87,6 +87,14 @@ def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict,
     return entry
 
 
+def _shown(path: Path) -> str:
+    """A path as the JSON records it: relative to the repository when inside it (no machine paths in results)."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def run_bench(options: BenchOptions) -> dict:
     """Measure (module docstring of ``vift_ros.bench``); returns the JSON document."""
     opts = options.resolved()
@@ -96,7 +104,7 @@ def run_bench(options: BenchOptions) -> dict:
     device = resolve_device(opts.device)
     log(f'machine: GEMM peaks at {opts.gemm_size}^2 ...')
     doc: dict = {'machine': machine_info(device, opts.gemm_size, 3 if opts.quick else 5), 'models': {},
-                 'skipped': {}, 'options': {k: (str(v) if isinstance(v, Path) else v)
+                 'skipped': {}, 'options': {k: (_shown(v) if isinstance(v, Path) else v)
                                             for k, v in vars(opts).items()}}
     peaks = doc['machine']['gemm_gflops']
     log(f"machine: {doc['machine']['cpu']}, GEMM fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 "

@@ -3,9 +3,9 @@
 
 Model names: ``random`` (paper-size VIFT, seeded random weights), the packaged ``inertial`` (alias ``default``: the
 inertial filter, float64, not a network), ``vift-inertial`` and ``vio-rendered`` (skipped with a message while its
-file does not exist), ``vio-ekf-rendered`` (the inertial filter with the visual-only network's speed, timed as that network and the
-fused push), ``random-lite`` (``VIFTConfig.lite()`` with seeded random weights: the lite model's cost before its trained
-file exists, and the tiny configuration of the tests), or a checkpoint path.
+file does not exist), ``vio-ekf-rendered`` (the inertial filter with the visual-only network's speed, timed as that
+network and the fused push), ``random-lite`` (``VIFTConfig.lite()`` with seeded random weights: the lite model's cost
+before its trained file exists, and the tiny configuration of the tests), or a checkpoint path.
 """
 from __future__ import annotations
 

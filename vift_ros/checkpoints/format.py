@@ -179,7 +179,7 @@ def load_official(encoder_path: str | os.PathLike, pose_path: str | os.PathLike 
     else:
         hint = ' (pass config=VIFTConfig.paper(...) with the dimensions it was trained with)'
         check_and_load(model.pose_net, _pose_state(pose_raw, str(pose_path)), POSE_PREFIX,
-                        f'VIFT checkpoint {pose_path}', hint)
+                       f'VIFT checkpoint {pose_path}', hint)
         metadata['pose'] = str(pose_path)
         if isinstance(pose_raw, Mapping):
             metadata.update({key: pose_raw[key] for key in ('epoch', 'global_step')
@@ -341,5 +341,3 @@ def vift_from_payload(raw: Mapping[str, Any], path: str | os.PathLike, device: s
     check_and_load(model, _restored(raw['state_dict'], scales, int4, path), '', f'checkpoint {path}')
     model.metadata = {**raw['metadata'], 'checkpoint': str(path)}
     return model.to(device).eval()
-
-

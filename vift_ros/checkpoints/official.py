@@ -83,9 +83,9 @@ def _is_vift_ros_checkpoint(path: Path) -> bool:
 
 def load_encoder(path: str | os.PathLike, config: VIFTConfig) -> VIFT:
     """VIFT of ``config`` in eval mode with the encoders of ``path`` and the seeded random pose network of
-    :func:`~vift_ros.checkpoints.load_official` without a pose checkpoint: ``path`` is Visual-Selective-VIO's encoder file
-    or a vift_ros checkpoint (its ``feature_net``, e.g. ``vift_import_official``'s output). Both give the same model
-    from the same encoder weights. Used by ``vift_train --encoder``."""
+    :func:`~vift_ros.checkpoints.load_official` without a pose checkpoint: ``path`` is Visual-Selective-VIO's encoder
+    file or a vift_ros checkpoint (its ``feature_net``, e.g. ``vift_import_official``'s output). Both give the same
+    model from the same encoder weights. Used by ``vift_train --encoder``."""
     path = Path(path)
     if not _is_vift_ros_checkpoint(path):
         return load_official(path, None, config=config)
@@ -94,7 +94,7 @@ def load_encoder(path: str | os.PathLike, config: VIFTConfig) -> VIFT:
         raise CheckpointError(f'{path} is a {type(source).__name__} checkpoint: it has no VIFT image encoder to load')
     model = unmaterialised(config)
     check_and_load(model.feature_net, source.feature_net.state_dict(), 'feature_net.', f'checkpoint {path}',
-                    ' (its encoder does not fit the configured image size or latent dimensions)')
+                   ' (its encoder does not fit the configured image size or latent dimensions)')
     model.pose_net = seeded(lambda: build_pose_net(config))
     model.metadata = {'source': 'checkpoint_encoder', 'encoder': str(path), 'random': False, 'random_pose_net': True,
                       'encoder_metadata': {k: v for k, v in source.metadata.items() if k != 'checkpoint'}}

@@ -23,6 +23,8 @@ import cv2
 import numpy as np
 import scipy.io
 
+from vift_ros.data import trajectory
+from vift_ros.data.trajectory import TrajectoryError
 from vift_ros.geometry import matrix_to_pose6, relative_poses
 
 IMU_KEY = 'imu_data_interp'
@@ -77,24 +79,21 @@ def _floats(path: Path, number: int, fields: list[str], expected: int, what: str
 
 
 def read_times(path: str | Path) -> np.ndarray:
-    """Frame times (N,) float64 seconds from a KITTI ``times.txt`` (one strictly increasing value per line)."""
-    path = Path(path)
-    times = np.array([_floats(path, n, f, 1, 'times')[0] for n, f in _data_lines(path, 'times')])
-    steps = np.diff(times)
-    if np.any(steps <= 0):
-        bad = int(np.argmax(steps <= 0)) + 2
-        raise KittiDataError(f'{path}:{bad}: times must increase strictly ({times[bad - 2]} then {times[bad - 1]})')
-    return times
+    """Frame times (N,) float64 seconds from a KITTI ``times.txt`` (one strictly increasing value per line), read
+    by :func:`vift_ros.data.trajectory.read_times`; its errors as :class:`KittiDataError`."""
+    try:
+        return trajectory.read_times(path)
+    except TrajectoryError as err:
+        raise KittiDataError(str(err)) from None
 
 
 def read_poses(path: str | Path) -> np.ndarray:
-    """Absolute camera-0 poses (N, 4, 4) float64 from a KITTI ``poses/XX.txt`` (12 row-major values per line)."""
-    path = Path(path)
-    rows = [_floats(path, n, f, 12, 'poses') for n, f in _data_lines(path, 'poses')]
-    poses = np.zeros((len(rows), 4, 4))
-    poses[:, :3, :] = np.asarray(rows).reshape(-1, 3, 4)
-    poses[:, 3, 3] = 1.0
-    return poses
+    """Absolute camera-0 poses (N, 4, 4) float64 from a KITTI ``poses/XX.txt`` (12 row-major values per line), read
+    by :func:`vift_ros.data.trajectory.read_trajectory`; its errors as :class:`KittiDataError`."""
+    try:
+        return trajectory.read_trajectory(path, 'kitti').poses
+    except TrajectoryError as err:
+        raise KittiDataError(str(err)) from None
 
 
 def read_calib(path: str | Path) -> dict[str, np.ndarray]:
@@ -208,17 +207,23 @@ def parse_frame_range(text: str) -> tuple[int | None, int | None]:
         raise ValueError(f'--frames must be START:STOP (e.g. 0:100, 100:, :50), got {text!r}') from None
 
 
-def _parse_frames(frames: slice | tuple[int, int] | None, count: int) -> range:
+def select_frames(frames: slice | tuple[int | None, int | None] | None, count: int, sequence: str) -> range:
+    """The frames ``start .. stop-1`` of a sequence of ``count`` (``None``: all; a slice or ``(start, stop)``,
+    either end ``None`` for the sequence's): the one rule of every ``--frames``. Anything outside
+    ``0 <= start < stop <= count``, empty, or with a step is refused (KittiDataError), never clipped."""
     if frames is None:
         return range(count)
-    if isinstance(frames, tuple):
-        frames = slice(*frames)
-    if not isinstance(frames, slice) or frames.step not in (None, 1):
+    if isinstance(frames, slice):
+        if frames.step not in (None, 1):
+            raise KittiDataError(f'frames must be a contiguous slice or (start, stop), got {frames!r}')
+        frames = (frames.start, frames.stop)
+    if not isinstance(frames, tuple) or len(frames) != 2:
         raise KittiDataError(f'frames must be a contiguous slice or (start, stop), got {frames!r}')
-    selected = range(count)[frames]
-    if len(selected) < 1:
-        raise KittiDataError(f'frames {frames.start}:{frames.stop} select no frame of the {count} in the sequence')
-    return selected
+    start, stop = 0 if frames[0] is None else int(frames[0]), count if frames[1] is None else int(frames[1])
+    if not 0 <= start < stop <= count:
+        raise KittiDataError(f'frames {start}:{stop} is not a non-empty range inside the {count} frames of '
+                             f'sequence {sequence} (0 <= START < STOP <= {count})')
+    return range(start, stop)
 
 
 class KittiSequence:
@@ -251,7 +256,7 @@ class KittiSequence:
 
         times = read_times(self.times_path)
         count = len(times)
-        selected = _parse_frames(frames, count)
+        selected = select_frames(frames, count, self.sequence)
         part = selected if frames is not None else None
         self.calib: dict[str, np.ndarray] = read_calib(self.calib_path) if self.calib_path.is_file() else {}
         self.camera, image_paths = self._list_images(camera, part)

@@ -83,7 +83,8 @@ def window_starts(num_frames: int, latents: int, stride: int = 1) -> np.ndarray:
 
 def window_rotation(poses: np.ndarray, start: int | np.ndarray, latents: int) -> np.ndarray:
     """Geodesic angle (radians) between absolute poses ``start`` and ``start + latents``, as upstream computes it
-    (``arccos`` of ``inv(T_first) @ T_last``, with the general inverse: KITTI's rotations are not exactly orthonormal)."""
+    (``arccos`` of ``inv(T_first) @ T_last``, with the general inverse: KITTI's rotations are not exactly
+    orthonormal)."""
     return rotation_angle(poses[start], poses[np.asarray(start) + latents])
 
 
@@ -166,7 +167,6 @@ class WindowDataset(Dataset):
         if self.latent_cache is not None:
             out['latents'] = torch.cat(lat)[inverse]
         return out
-
 
     def chunk_starts(self, chunk: int) -> np.ndarray:
         """Indices of the windows that begin a run of ``chunk`` consecutive windows of one sequence."""

@@ -46,7 +46,7 @@ _CAM6[:3, :3] = R_CAM_IMU
 _CAM6[3:, 3:] = R_CAM_IMU
 
 
-MetricSpeed = Callable[[np.ndarray, float], 'RoadPlaneSpeed | None']
+MetricSpeed = Callable[[np.ndarray, float], RoadPlaneSpeed | None]
 
 
 @dataclass(frozen=True)

@@ -202,6 +202,6 @@ def filter_precision(requested: str) -> Precision:
     return Precision(FILTER_PRECISION, requested, f'the inertial filter is not a network: it runs in float64{note}')
 
 
-__all__ = ['BF16_CPU_FLAGS', 'FILTER_PRECISION', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder', 'Precision',
-           'check_precision', 'cpu_info', 'engine_image_encoder', 'filter_precision', 'fold_conv_bn',
+__all__ = ['BF16_CPU_FLAGS', 'FILTER_PRECISION', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder',
+           'Precision', 'check_precision', 'cpu_info', 'engine_image_encoder', 'filter_precision', 'fold_conv_bn',
            'resolve_precision']

@@ -68,7 +68,8 @@ def known_gravity(imu: np.ndarray, times: np.ndarray, poses: np.ndarray) -> np.n
     """The gravity vector in the ground-truth world frame, least-squares fitted to the ground truth.
 
     ``a_world = R_world_imu f + g``: with ``a_world`` from second differences of the ground-truth positions and
-    ``R_world_imu`` from the ground-truth orientations, ``g`` is the mean of ``a_world - R_world_imu f`` over the frames.
+    ``R_world_imu`` from the ground-truth orientations, ``g`` is the mean of ``a_world - R_world_imu f`` over the
+    frames.
     """
     imu, times = _check(imu, times, poses)
     pos, rot = poses[:, :3, 3], poses[:, :3, :3] @ R_CAM_IMU

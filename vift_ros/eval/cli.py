@@ -160,8 +160,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--plot', metavar='PNG', help='write the top view and height plot')
     parser.add_argument('--title', help='plot title (default: the file names)')
     model = parser.add_argument_group('checkpoint mode (instead of --gt/--est): run a model over whole sequences')
-    model.add_argument('--checkpoint', metavar='C', help="a vift_ros checkpoint, 'default' (the packaged inertial "
-                                                         "filter) or 'vift-inertial' (the packaged VIFT inertial branch)")
+    model.add_argument('--checkpoint', metavar='C', help="a vift_ros checkpoint file or a packaged model: 'inertial' "
+                                                         "(alias 'default'), 'vift-inertial', 'vio-ekf-rendered', "
+                                                         "'vio-rendered'")
     model.add_argument('--kitti-root', metavar='R', help='KITTI root: poses/, imus/, sequences/XX/times.txt '
                                                          '(+ image_2/ for a visual-inertial checkpoint)')
     model.add_argument('--sequences', nargs='+', default=['05', '07', '10'], metavar='XX',

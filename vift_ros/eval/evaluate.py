@@ -1,10 +1,10 @@
 """Run a checkpoint over whole KITTI sequences in both protocols, with the inertial baselines, and report.
 
-- ``sequences``: the streaming protocol of the node: for VIFT :func:`vift_ros.engines.offline.run_streaming` (one frame at
-  a time, rolling window, newest output); for the inertial filter its engine, one push per frame, with the IMU time
+- ``sequences``: the streaming protocol of the node: for VIFT :func:`vift_ros.engines.offline.run_streaming` (one frame
+  at a time, rolling window, newest output); for the inertial filter its engine, one push per frame, with the IMU time
   offset ``imu_time_offset`` (default: the KITTI ``.mat`` offset, ``KITTI_MAT_IMU_TIME_OFFSET_S``).
-- ``offline_sequences``: VIFT's test protocol (:func:`vift_ros.engines.offline.run_vift_protocol`); the filter has no other
-  protocol, so there it holds the streaming run's metrics (``offline_is_streaming``).
+- ``offline_sequences``: VIFT's test protocol (:func:`vift_ros.engines.offline.run_vift_protocol`); the filter has no
+  other protocol, so there it holds the streaming run's metrics (``offline_is_streaming``).
 - ``baselines``: :mod:`vift_ros.eval.baselines` on the same sequences (they need the IMU and the ground truth); for
   the filter also the packaged VIFT inertial branch (``vift-inertial``, streaming).
 

@@ -1,1 +1,4 @@
-"""The error-state EKF (``ekf``) and the learned inertial cues it is updated with (``cues``)."""
+"""The error-state EKF, split by role: its configuration (``config``), state and covariance (``state``), the
+strapdown propagation (``propagator``), the one update every measurement goes through (``update``), one module per
+measurement (``updaters``) and the learned inertial cues (``cues``). The step per frame that decides which updates
+run is :meth:`vift_ros.engines.inertial.InertialOdometry.push`."""

@@ -15,8 +15,9 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
 - An image interval above ``max_frame_gap_ns`` or 1.6 times the usual one (a frame lost upstream), an IMU gap above
   ``imu.max_gap_ns`` or missing IMU inside an interval, and a frame whose IMU does not arrive within
   ``max_imu_wait_s`` (on the injected clock; the frame is dropped) restart the window.
-- Inertial-only models step every ``inertial_step_samples`` IMU sample periods, counted on the IMU stamps: a lost
-  sample still counts, so it shifts no later step. After an IMU gap the count starts again at the next sample.
+- Inertial-only models step every ``inertial_step_ns`` on the IMU stamps, as a whole number of IMU sample periods
+  (the usual period measured on the stamps; 100 ms at 100 Hz: every 10th), counted on the stamps: a lost sample
+  still counts, so it shifts no later step. After an IMU gap the count starts again at the next sample.
 - Camera drop-out bridging (``bridge``, visual-inertial models): once the usual frame interval is known, when no
   image has come for ``BRIDGE_RATIO`` (1.5) times it while the IMU has advanced that far (plus the most the IMU was
   ahead of an arriving image among the recent ones: late images are not taken for lost), :meth:`FrameScheduler.next`
@@ -48,13 +49,14 @@ from vift_ros.pipeline.imu import NS_PER_S, SAMPLES_PER_INTERVAL, ImuBuffer, Imu
 SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a frame was lost upstream
 HISTORY = 20  # recent intervals kept to estimate the usual frame interval and IMU sample period
 MIN_HISTORY = 3  # intervals needed before the estimate is used
+STEP_HYSTERESIS = 0.75  # IMU periods: how far the step ratio must move before the periods per step change
 BRIDGE_RATIO = 1.5  # no image for this many usual intervals (on the IMU clock): bridge the camera drop-out
 TRAINED_FRAME_INTERVAL_NS = NS_PER_S // 10  # VIFT and every packaged model were trained on KITTI's 10 Hz frames
 
 
 @dataclass(frozen=True)
 class SchedulerConfig:
-    """Limits of a :class:`FrameScheduler`; ``inertial_step_samples`` None: frames are images."""
+    """Limits of a :class:`FrameScheduler`; ``inertial_step_ns`` None: frames are images."""
 
     max_queue: int = 5
     max_frame_gap_ns: int = NS_PER_S // 2
@@ -62,7 +64,7 @@ class SchedulerConfig:
     max_imu_wait_s: float = 0.5
     imu: ImuBufferConfig = field(default_factory=ImuBufferConfig)
     imu_len: int = SAMPLES_PER_INTERVAL
-    inertial_step_samples: int | None = None
+    inertial_step_ns: int | None = None  # inertial-only models: one step per this interval of IMU stamps
     imu_time_offset_ns: int = 0  # added to every IMU stamp (negative: the IMU stamps are late)
     bridge: bool = False  # bridge camera drop-outs with inertial steps (visual-inertial models)
     frame_interval_ns: int | None = None  # thin faster images to this interval (the model's); None: every image
@@ -70,14 +72,13 @@ class SchedulerConfig:
     def __post_init__(self) -> None:
         if self.max_queue < 1:
             raise ValueError(f'SchedulerConfig.max_queue must be >= 1, got {self.max_queue}')
-        if self.bridge and self.inertial_step_samples is not None:
+        if self.bridge and self.inertial_step_ns is not None:
             raise ValueError('SchedulerConfig.bridge is for image frames; an inertial-only scheduler has no drop-outs')
-        if self.frame_interval_ns is not None and (self.frame_interval_ns <= 0 or self.inertial_step_samples):
+        if self.frame_interval_ns is not None and (self.frame_interval_ns <= 0 or self.inertial_step_ns):
             raise ValueError(f'SchedulerConfig.frame_interval_ns must be positive and for image frames, got '
                              f'{self.frame_interval_ns}')
-        if self.inertial_step_samples is not None and self.inertial_step_samples < 1:
-            raise ValueError(f'SchedulerConfig.inertial_step_samples must be >= 1 or None, '
-                             f'got {self.inertial_step_samples}')
+        if self.inertial_step_ns is not None and self.inertial_step_ns < 1:
+            raise ValueError(f'SchedulerConfig.inertial_step_ns must be >= 1 or None, got {self.inertial_step_ns}')
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,6 +160,7 @@ class FrameScheduler:
         self._trajectory_reset: str | None = None
         self._sample_index = 0  # IMU sample periods counted since the step count started (inertial only)
         self._sample_periods: deque[float] = deque(maxlen=HISTORY)
+        self._step_periods: int | None = None  # IMU sample periods per inertial step, once chosen
         self._prev_ns: int | None = None  # last frame handed out in the current window
         self._intervals: deque[int] = deque(maxlen=HISTORY)
         self._bridge_ns: int | None = None  # stamp of the last bridge step while the camera is out
@@ -178,7 +180,7 @@ class FrameScheduler:
 
     @property
     def inertial(self) -> bool:
-        return self.config.inertial_step_samples is not None
+        return self.config.inertial_step_ns is not None
 
     @property
     def bridging(self) -> bool:
@@ -198,7 +200,8 @@ class FrameScheduler:
 
     # ------------------------------------------------------------------------------------------------ inputs
     def add_imu(self, stamp_ns: int, acc: np.ndarray, gyro: np.ndarray) -> list[Event]:
-        """Buffer one IMU sample (vehicle frame, sensor stamp); for inertial-only models queue the steps it completes."""
+        """Buffer one IMU sample (vehicle frame, sensor stamp); for inertial-only models queue the steps it
+        completes."""
         stamp_ns += self.config.imu_time_offset_ns
         events = []
         last = self.imu.last_stamp
@@ -374,8 +377,10 @@ class FrameScheduler:
         return self._hand_out(None, interval, fallback_imu=rows)
 
     def _inertial_steps(self, stamp_ns: int, previous_ns: int | None) -> list[int]:
-        """Stamps of the steps up to the new sample: every ``inertial_step_samples``-th IMU sample period."""
-        every = self.config.inertial_step_samples
+        """Stamps of the steps up to the new sample: every n-th IMU sample period, n the whole number of periods
+        in ``inertial_step_ns`` rounded up from a quarter period (9.3 -> 10, 10.2 -> 10), changed only when the
+        ratio moves STEP_HYSTERESIS beyond it. KITTI's .mat rows (96 Hz, 9.4 to 9.9 periods in 0.1 s with the
+        jitter of its frame intervals) keep 10 periods per step, as the models were trained."""
         dt = None if previous_ns is None else stamp_ns - previous_ns
         if dt is None or dt > self.config.imu.max_gap_ns:  # first sample, or after a gap: count from here
             self._sample_index = 0
@@ -383,6 +388,10 @@ class FrameScheduler:
         period = float(np.median(self._sample_periods)) if len(self._sample_periods) >= MIN_HISTORY else dt
         periods = max(1, round(dt / period))  # > 1: samples were lost, they still count
         self._sample_periods.append(dt / periods)
+        ratio = self.config.inertial_step_ns / period
+        if self._step_periods is None or abs(ratio - self._step_periods) > STEP_HYSTERESIS:
+            self._step_periods = max(1, math.ceil(ratio - 0.25))
+        every = self._step_periods
         start, self._sample_index = self._sample_index, self._sample_index + periods
         return [previous_ns + (i - start) * dt // periods for i in range(start + 1, self._sample_index + 1)
                 if i % every == 0]
@@ -405,7 +414,7 @@ class FrameScheduler:
             use = 'every image' if every == 1 else f'one image in {every}'
             events.append(Event('frame rate', f'images every {usual / NS_PER_S:.3f} s ({NS_PER_S / usual:.1f} Hz): '
                                               f'using {use}, for the {target / NS_PER_S:.3f} s frame interval the '
-                                              'model was trained on (match_frame_interval)'))
+                                              'model was trained on (min_frame_interval 0)'))
         return (every - 0.5) * usual if every > 1 else 0, events
 
     def _frame_gap(self, stamp_ns: int, interval: int) -> Event | None:

@@ -36,8 +36,8 @@ def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', 
     try:
         model = load_model(model_path, device=device)
     except Exception as err:  # noqa: BLE001 - any loader failure is fatal, with the loader's own message
-        raise EngineSetupError(f'cannot load model_path={model_path!r}: {err}. Set model_path:=/path/to/checkpoint.pt, '
-                               f'or model_path:=random for a smoke test with random weights') from None
+        raise EngineSetupError(f'cannot load model_path={model_path!r}: {err}. Set model_path:=default (the packaged '
+                               f'model) or model_path:=/path/to/checkpoint.pt') from None
     try:
         engine = make_engine(model, window=window_size or None, device=device, imu_time_offset=imu_time_offset,
                              precision=precision)
@@ -66,8 +66,8 @@ def _load_fallback(spec: str):
     try:
         engine = make_engine(load_model(spec), imu_time_offset=0.0)
     except Exception as err:  # noqa: BLE001 - as for model_path
-        raise EngineSetupError(f'cannot load fallback_model_path={spec!r}: {err}. Set fallback_model_path:=default '
-                               f'(the packaged inertial filter), or fallback:=none') from None
+        raise EngineSetupError(f'cannot load fallback_model_path={spec!r}: {err}. Set fallback_model_path:=inertial '
+                               f'(the packaged inertial filter), or fallback_model_path:=none (no bridging)') from None
     if engine.modality != 'inertial':
         raise EngineSetupError(f'fallback_model_path={spec!r} is a {engine.modality} model; the fallback needs an '
                                f'inertial one (default: the packaged inertial filter)')

@@ -31,6 +31,7 @@ from vift_ros.data.kitti import (
     KittiSequence,
     parse_frame_range,
     read_calib,
+    select_frames,
 )
 from vift_ros.render.gl import Renderer, create_context
 from vift_ros.render.world import generate_world
@@ -80,16 +81,6 @@ def parse_frames(text: str) -> tuple[int | None, int | None]:
         return parse_frame_range(text)
     except ValueError as err:
         raise RenderError(str(err)) from None
-
-
-def select(frames: tuple[int | None, int | None] | None, count: int, sequence: str) -> range:
-    """The frames ``start .. stop-1`` of a sequence of ``count``, refusing anything outside it or empty."""
-    start, stop = frames or (None, None)
-    start, stop = 0 if start is None else start, count if stop is None else stop
-    if not 0 <= start < stop <= count:
-        raise RenderError(f'--frames {start}:{stop} is not a non-empty range inside the {count} frames of '
-                          f'sequence {sequence} (0 <= START < STOP <= {count})')
-    return range(start, stop)
 
 
 def shipped_calib(sequence: str) -> Path:
@@ -166,7 +157,11 @@ def _load(root: Path, sequence: str, frames: tuple[int | None, int | None] | Non
         seq = KittiSequence(root, sequence, camera=None, imu_path=imu)
     except KittiDataError as err:
         raise RenderError(str(err)) from None
-    return _Input(sequence, seq, times, poses, select(frames, seq.num_frames, sequence), calib)
+    try:
+        selected = select_frames(frames, seq.num_frames, sequence)
+    except KittiDataError as err:
+        raise RenderError(f'--{err}') from None
+    return _Input(sequence, seq, times, poses, selected, calib)
 
 
 def _render_sequence(ctx: moderngl.Context, item: _Input, root: Path, seed: int, size: tuple[int, int] | None,

@@ -39,6 +39,7 @@ TEXTURE_SIZE = 512
 
 class Material(IntEnum):
     """Shader material ids (``attr[0]``); the fragment shader of :mod:`vift_ros.render.gl` switches on them."""
+
     ROAD = 0
     KERB = 1
     SIDEWALK = 2
@@ -56,6 +57,7 @@ class Material(IntEnum):
 @dataclass(frozen=True)
 class Style:
     """Seed-dependent look: shader uniforms (colours are display-space RGB in 0..1) and the noise texture."""
+
     uniforms: dict[str, tuple[float, ...] | float]
     noise: np.ndarray  # (TEXTURE_SIZE, TEXTURE_SIZE, 4) uint8, tileable
 
@@ -64,6 +66,7 @@ class Style:
 class RoadPath:
     """The road centre line: arc length ``s`` (M,), points, unit tangent / right / up (M, 3), in world metres;
     ``frame_s`` (N,) the arc length of each pose."""
+
     s: np.ndarray
     points: np.ndarray
     tangent: np.ndarray
@@ -79,6 +82,7 @@ class World:
     (K, 4) = chunk bounding spheres (centre relative to origin, radius); ``up`` / ``e1`` / ``e2`` the vertical and
     two horizontal unit axes; ``half_width`` the road's; ``chunk_ids`` (K,) the chunks' numbers along the path;
     ``hidden`` (N, K) per pose, the chunks whose ground is not drawn (``_Street.hidden_ribbons``), or None."""
+
     vertices: np.ndarray
     ranges: np.ndarray
     spheres: np.ndarray
@@ -95,6 +99,7 @@ class World:
 @dataclass
 class MeshBuilder:
     """Collects triangle blocks with their chunk ids; :meth:`build` sorts them into a :class:`World`."""
+
     blocks: list[np.ndarray] = field(default_factory=list)
     chunk_ids: list[np.ndarray] = field(default_factory=list)  # one per triangle
 
@@ -229,7 +234,7 @@ def make_style(rng: np.random.Generator, up: np.ndarray, e1: np.ndarray, e2: np.
         'sun_dir': tuple(sun), 'sun_col': tuple(np.array([1.0 + warm, 0.97, 0.92 - warm]) * u(0.65, 0.85)),
         'amb_col': tuple(np.array([0.50, 0.54, 0.62]) * u(0.5, 0.7)),
         'sky_zenith': tuple(np.clip(zenith, 0, 1)), 'sky_horizon': tuple(np.clip(u(0.75, 0.92) + u(-0.04, 0.04, 3),
-                                                                                   0, 1)),
+                                                                                 0, 1)),
         'fog_density': u(0.0025, 0.006), 'cloud_cover': u(0.2, 0.7), 'gain': tuple(u(0.85, 1.15) * np.array(
             [1 + u(-0.07, 0.07), 1.0, 1 + u(-0.07, 0.07)])),
         'asphalt': tuple(asphalt), 'paint': tuple(np.full(3, u(0.80, 0.95))),
@@ -247,6 +252,7 @@ def make_style(rng: np.random.Generator, up: np.ndarray, e1: np.ndarray, e2: np.
 @dataclass(frozen=True)
 class _Layout:
     """Per-seed road cross-section."""
+
     half_width: float
     sidewalk: float
 

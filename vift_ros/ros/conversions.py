@@ -11,7 +11,7 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CompressedImage, Image, Imu
 
 from vift_ros.bag.compressed import decode_image
-from vift_ros.geometry import matrix_to_quaternion, quaternion_to_matrix
+from vift_ros.geometry import extrinsic_to_matrix, matrix_to_extrinsic
 
 NS_PER_S = 1_000_000_000
 
@@ -93,31 +93,15 @@ def numpy_to_imu(stamp_ns: int, acc, gyro, frame_id: str = 'imu_link') -> Imu:
 def matrix_to_pose(transform: np.ndarray) -> Pose:
     """4x4 transform to geometry_msgs/Pose."""
     pose = Pose()
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in transform[:3, 3])
-    q = matrix_to_quaternion(transform[:3, :3])
-    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+    (pose.position.x, pose.position.y, pose.position.z, pose.orientation.x, pose.orientation.y, pose.orientation.z,
+     pose.orientation.w) = matrix_to_extrinsic(transform)
     return pose
 
 
 def pose_to_matrix(pose: Pose) -> np.ndarray:
     """geometry_msgs/Pose to a 4x4 transform."""
-    out = np.eye(4)
-    o = pose.orientation
-    out[:3, :3] = quaternion_to_matrix(np.array([o.x, o.y, o.z, o.w]))
-    out[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
-    return out
-
-
-def extrinsic_to_matrix(values) -> np.ndarray:
-    """``[x, y, z, qx, qy, qz, qw]`` (pose of a child frame in its parent) to a 4x4 transform."""
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.shape != (7,) or not np.all(np.isfinite(v)) or np.linalg.norm(v[3:]) < 1e-9:
-        raise ValueError(f'extrinsic must be 7 finite numbers [x, y, z, qx, qy, qz, qw] with a non-zero '
-                         f'quaternion, got {list(np.asarray(values).reshape(-1))}')
-    out = np.eye(4)
-    out[:3, :3] = quaternion_to_matrix(v[3:])
-    out[:3, 3] = v[:3]
-    return out
+    p, o = pose.position, pose.orientation
+    return extrinsic_to_matrix([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
 
 
 def odometry_message(stamp_ns: int, odom_frame: str, base_frame: str, t_odom_base: np.ndarray,
@@ -155,9 +139,6 @@ def transform_stamped(stamp_ns: int, parent: str, child: str, transform: np.ndar
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = parent
     msg.child_frame_id = child
-    t = msg.transform.translation
-    t.x, t.y, t.z = (float(v) for v in transform[:3, 3])
-    q = matrix_to_quaternion(transform[:3, :3])
-    r = msg.transform.rotation
-    r.x, r.y, r.z, r.w = (float(v) for v in q)
+    t, r = msg.transform.translation, msg.transform.rotation
+    t.x, t.y, t.z, r.x, r.y, r.z, r.w = matrix_to_extrinsic(transform)
     return msg

@@ -2,8 +2,9 @@
 
 Level and message: WARN ``waiting for data: nothing on TOPIC`` while a needed input has been silent for the
 node's ``stale_input_timeout`` (the IMU; an image topic only while no camera drop-out is bridged); WARN ``inertial
-fallback: ...`` while a camera drop-out is bridged by the inertial engine; WARN ``degraded: REASON xN, ...`` when frames were dropped or the window restarted since the last
-message; else OK ``warming up`` (window filling) or ``tracking``.
+fallback: ...`` while a camera drop-out is bridged by the inertial engine; WARN ``degraded: REASON xN, ...`` when
+frames were dropped or the window restarted since the last message; else OK ``warming up`` (window filling) or
+``tracking``.
 """
 from __future__ import annotations
 

@@ -28,6 +28,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
 from std_srvs.srv import Trigger
 
+from vift_ros.checkpoints import kind_of
 from vift_ros.engines.vift import resolve_device
 from vift_ros.geometry import quaternion_to_matrix
 from vift_ros.pipeline.odometry import CovariancePriors, FrameOdometry, OdometryPipeline, in_base_frame
@@ -50,6 +51,7 @@ from vift_ros.ros.params import (
     NodeConfig,
     NodeSetupError,
     declare_parameters,
+    ignored_parameters,
     parameter_log,
     parameter_table,
     parse_command_line,
@@ -83,8 +85,11 @@ class VIFTNode(Node):
 
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
-        self.config = cfg = declare_parameters(self)
+        self.config, warnings = declare_parameters(self)
+        cfg = self.config
         self.get_logger().info(parameter_log(cfg, self.get_parameter('use_sim_time').value))
+        for line in warnings:
+            self.get_logger().warning(line)
         try:
             device = str(resolve_device(cfg.device))
         except ValueError as err:
@@ -95,6 +100,9 @@ class VIFTNode(Node):
         self.model, self.engine, self._fallback = loaded.model, loaded.engine, loaded.fallback
         bridges = loaded.bridges
         self.inertial = self.engine.modality == 'inertial'
+        for line in ignored_parameters(self, self.engine.modality, self.engine.network_engine is not None,
+                                       kind_of(self.model).is_filter, self.engine.bridges_dropouts):
+            self.get_logger().warning(line)
         if not cfg.num_threads and self.engine.default_threads:  # 1 for an inertial-only VIFT network
             torch.set_num_threads(self.engine.default_threads)
         self._model_camera = model_camera(self.model.metadata)
@@ -142,7 +150,7 @@ class VIFTNode(Node):
         try:
             loaded = load_engines(cfg.model_path, window_size=cfg.window_size, device=device,
                                   imu_time_offset=cfg.imu_time_offset, precision=cfg.precision,
-                                  fallback_model_path=cfg.fallback_model_path if cfg.fallback != 'none' else None)
+                                  fallback_model_path=cfg.fallback)
         except EngineSetupError as err:
             raise NodeSetupError(str(err)) from None
         for line in loaded.warnings:
@@ -168,8 +176,8 @@ class VIFTNode(Node):
             Imu, cfg.imu_topic, self._on_imu, qos_profile(cfg.imu_qos, cfg.imu_queue_depth),
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=qos_warning(self, cfg.imu_topic, 'imu_qos')))
         if self.inertial:
-            self.get_logger().info(f'inertial-only model: images are not used; one step per '
-                                   f'{cfg.inertial_step_samples} IMU sample periods on {cfg.imu_topic}')
+            self.get_logger().info(f'inertial-only model: images are not used; {cfg.inertial_rate:g} steps per '
+                                   f'second on the stamps of {cfg.imu_topic}')
             return
         compressed = cfg.image_transport == 'compressed'
         self.create_subscription(

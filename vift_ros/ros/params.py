@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
+import textwrap
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,15 +16,14 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
 from vift_ros.engines.precision import PRECISIONS
-from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI
+from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, extrinsic_to_matrix
 from vift_ros.pipeline.imu import NS_PER_S, ImuBufferConfig
 from vift_ros.pipeline.scheduler import TRAINED_FRAME_INTERVAL_NS, SchedulerConfig
-from vift_ros.ros.conversions import extrinsic_to_matrix
 
 QOS_CHOICES = ('sensor_data', 'reliable')
 IMAGE_TRANSPORTS = ('raw', 'compressed')
 DEVICES = ('auto', 'cpu', 'cuda')
-FALLBACKS = ('inertial', 'none')
+NO_FALLBACK = 'none'  # fallback_model_path: no bridging
 
 
 class NodeSetupError(RuntimeError):
@@ -38,9 +40,9 @@ def _param(default: Any, description: str) -> Any:
 class NodeConfig:
     """Every ROS parameter of vift_node (name, default, description); declared and logged at start-up."""
 
-    model_path: str = _param('default', "checkpoint: 'default' (the packaged inertial filter), another packaged "
-                                        "model ('vio-ekf-rendered', 'vio-rendered', 'vift-inertial'), a file path, or "
-                                        "'random' (seeded random paper-size weights: tests and benchmarks only)")
+    model_path: str = _param('default', "checkpoint: 'default' (the packaged model the node runs by default: today "
+                                        "'inertial', the inertial filter), another packaged model ('inertial', "
+                                        "'vio-ekf-rendered', 'vio-rendered', 'vift-inertial') or a file path")
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
     num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores), 1 for '
                                  'inertial-only VIFT networks (too small a frame to split)')
@@ -62,17 +64,16 @@ class NodeConfig:
                                    'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
                                    'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
     imu_time_offset: float = _param(0.0, 'added to every IMU stamp before use [s]; negative when the IMU stamps are '
-                                          'late against the camera (KITTI .mat IMU: -0.058; docs/node.md: how to '
-                                          'measure). The inertial filter applies it itself (poses at the step stamps)')
+                                         'late against the camera (KITTI .mat IMU: -0.058; docs/node.md: how to '
+                                         'measure). The inertial filter applies it itself (poses at the step stamps)')
     camera_info_topic: str = _param('/camera/camera_info', 'sensor_msgs/CameraInfo input, optional (visual-inertial '
                                     "models; '' = off): warns once when the size or fx differs by more than 10 % from "
                                     "the checkpoint's training camera (metadata 'camera'), both in /diagnostics")
-    fallback: str = _param('inertial', "camera drop-out with a visual-inertial model: 'inertial' (publish the inertial "
-                                       "engine of fallback_model_path on the IMU at the usual frame rate, chained onto "
-                                       "the last pose) or 'none' (no odometry until images return)")
-    fallback_model_path: str = _param('default', "the inertial engine of fallback:=inertial, run beside the model: "
-                                                 "'default' (the packaged inertial filter) or a checkpoint path; "
-                                                 "unused for a model that is itself a filter (vio-ekf-rendered)")
+    fallback_model_path: str = _param('inertial', "camera drop-outs with a model that sees images: the inertial "
+                                                  "engine run beside it that publishes on the IMU at the usual frame "
+                                                  "rate, chained onto the last pose: 'inertial' (the packaged filter), "
+                                                  "a checkpoint path, or 'none' (no odometry until images return); "
+                                                  "unused for a model that is itself a filter (vio-ekf-rendered)")
     image_qos: str = _param('sensor_data', "image subscription reliability: 'sensor_data' (best effort, receives "
                                            "from any publisher) or 'reliable'")
     image_queue_depth: int = _param(5, 'image subscription KEEP_LAST depth')
@@ -87,15 +88,13 @@ class NodeConfig:
                                       'restart the window')
     max_frame_gap: float = _param(0.5, 'frame interval above which the window restarts, and backwards time jump '
                                        'above which the trajectory restarts [s]')
-    inertial_step_samples: int = _param(10, 'inertial-only models: one step per this many IMU sample periods, '
-                                            'counted on the IMU stamps so that a lost message shifts no later step '
-                                            '(10 = 10 Hz frames from a 100 Hz IMU, as trained)')
-    min_frame_interval: float = _param(0.0, 'images closer than this to the last used one are skipped [s]; 0: '
-                                            'match_frame_interval decides')
-    match_frame_interval: bool = _param(True, 'models that see images: a camera faster than the 0.1 s frame '
-                                              'interval they were trained on (KITTI, 10 Hz) is thinned to one image '
-                                              'in n, n the ratio rounded (30 Hz: one in 3); off when '
-                                              'min_frame_interval is set')
+    inertial_rate: float = _param(10.0, 'inertial-only models: steps per second [Hz], each a whole number of IMU '
+                                        'sample periods counted on the IMU stamps, so that a lost message shifts no '
+                                        'later step (10: the 10 Hz frames they were trained on)')
+    min_frame_interval: float = _param(0.0, "models that see images: 0 matches the 0.1 s frame interval they were "
+                                            "trained on (a faster camera is thinned to one image in n, n the ratio "
+                                            "rounded: 30 Hz, one in 3); > 0: images closer than this to the last "
+                                            "used one are skipped [s] (0.001 keeps every image)")
     max_queue: int = _param(5, 'frames waiting for inference; beyond it the oldest are dropped and the window restarts')
     pose_covariance_diagonal: list = _param([1e-3, 1e-3, 1e-3, 1e-5, 1e-5, 1e-5],
                                             'pose variance added per frame [m^2 x3, rad^2 x3] (x y z roll pitch yaw)')
@@ -116,14 +115,12 @@ class NodeConfig:
             raise bad('device', ' | '.join(DEVICES))
         if self.precision not in PRECISIONS:
             raise bad('precision', ' | '.join(PRECISIONS))
-        if self.fallback not in FALLBACKS:
-            raise bad('fallback', ' | '.join(FALLBACKS))
         if self.image_transport not in IMAGE_TRANSPORTS:
             raise bad('image_transport', ' | '.join(IMAGE_TRANSPORTS))
         for name in ('image_qos', 'imu_qos'):
             if getattr(self, name) not in QOS_CHOICES:
                 raise bad(name, ' | '.join(QOS_CHOICES))
-        for name in ('image_queue_depth', 'imu_queue_depth', 'max_queue', 'path_max_size', 'inertial_step_samples'):
+        for name in ('image_queue_depth', 'imu_queue_depth', 'max_queue', 'path_max_size'):
             if getattr(self, name) < 1:
                 raise bad(name, 'an integer >= 1')
         if self.num_threads < 0:
@@ -137,8 +134,8 @@ class NodeConfig:
             raise bad('imu_orientation', '4 finite numbers [qx, qy, qz, qw], not all zero')
         if not np.isfinite(self.imu_time_offset):
             raise bad('imu_time_offset', 'a finite number [s]')
-        for name in ('imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap', 'diagnostics_period',
-                     'stale_input_timeout', 'warmup_covariance_scale'):
+        for name in ('inertial_rate', 'imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap',
+                     'diagnostics_period', 'stale_input_timeout', 'warmup_covariance_scale'):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise bad(name, 'a positive number')
@@ -155,6 +152,11 @@ class NodeConfig:
             raise ValueError(f'parameter camera_extrinsic: {err}') from None
 
     @property
+    def fallback(self) -> str | None:
+        """The fallback engine's checkpoint, None for ``fallback_model_path:=none`` (no bridging)."""
+        return None if self.fallback_model_path == NO_FALLBACK else self.fallback_model_path
+
+    @property
     def image_input(self) -> str:
         """The topic images are subscribed on: ``image_topic``, or ``image_topic/compressed`` (image_transport)."""
         return self.image_topic if self.image_transport == 'raw' else self.image_topic.rstrip('/') + '/compressed'
@@ -168,16 +170,49 @@ class NodeConfig:
             max_queue=self.max_queue, max_frame_gap_ns=ns(self.max_frame_gap),
             min_frame_interval_ns=ns(self.min_frame_interval), max_imu_wait_s=self.max_imu_wait,
             imu=ImuBufferConfig(horizon_ns=ns(self.imu_buffer_sec), max_gap_ns=ns(self.max_imu_gap)),
-            imu_len=imu_len, inertial_step_samples=self.inertial_step_samples if inertial else None,
+            imu_len=imu_len, inertial_step_ns=ns(1.0 / self.inertial_rate) if inertial else None,
             imu_time_offset_ns=ns(self.imu_time_offset) if shift_imu else 0, bridge=bridge,
-            frame_interval_ns=(TRAINED_FRAME_INTERVAL_NS if self.match_frame_interval and not inertial
-                               and self.min_frame_interval == 0 else None))
+            frame_interval_ns=TRAINED_FRAME_INTERVAL_NS if not inertial and self.min_frame_interval == 0 else None)
 
 
 def parameter_table() -> list[tuple[str, Any, str]]:
     """``(name, default, description)`` of every parameter, in declaration order."""
     defaults = NodeConfig()
     return [(f.name, getattr(defaults, f.name), f.metadata['description']) for f in dataclasses.fields(NodeConfig)]
+
+
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        return "''" if not value else value if value.replace('/', '').replace('_', '').replace('-', '').isalnum() \
+            else repr(value)
+    if isinstance(value, list):
+        return '[' + ', '.join(_yaml_value(v) for v in value) + ']'
+    if isinstance(value, float) and 'e' in repr(value) and '.' not in repr(value):
+        mantissa, exponent = repr(value).split('e')
+        return f'{mantissa}.0e{exponent}'  # YAML 1.1 reads 1e-05 as a string
+    return repr(value)
+
+
+def params_yaml() -> str:
+    """``config/vift.yaml``: every parameter at its default, its description as the comment above it."""
+    lines = ['# vift_node parameters at their defaults, generated from vift_ros/ros/params.py (NodeConfig) by',
+             '# tools/node_params.py; a test keeps it equal. Use: vift_node --ros-args --params-file config/vift.yaml',
+             'vift_node:', '  ros__parameters:']
+    for name, default, description in parameter_table():
+        lines += ['    # ' + line for line in textwrap.wrap(description, 112)]
+        lines.append(f'    {name}: {_yaml_value(default)}')
+    return '\n'.join(lines) + '\n'
+
+
+def params_markdown() -> str:
+    """The parameter table of docs/node.md (between its ``generated:parameters`` markers)."""
+    rows = ['| parameter | default | meaning |', '|---|---|---|']
+    rows += [f'| `{name}` | `{default!r}` | {description} |' for name, default, description in parameter_table()]
+    rows.append("| `use_sim_time` | `False` | (rclpy) stamps of `/diagnostics` from `/clock`; "
+                'odometry stamps always come from the images |')
+    return '\n'.join(rows) + '\n'
 
 
 def _type_name(default: Any) -> str:
@@ -225,9 +260,35 @@ def parameter_log(config: NodeConfig, use_sim_time: bool) -> str:
     return 'parameters:\n' + '\n'.join([*lines, f'  use_sim_time: {use_sim_time!r}'])
 
 
-def declare_parameters(node: Node) -> NodeConfig:
-    """Declare every parameter on ``node`` (read-only, with its description) and return the checked values."""
-    values = {}
+@dataclass(frozen=True)
+class Deprecated:
+    """A parameter name of earlier releases: still read, with one warning, as ``convert(old value, values)``, the
+    parameters it sets."""
+
+    replacement: str
+    convert: Callable[[Any, dict[str, Any]], dict[str, Any]]
+
+
+DEPRECATED = {
+    'fallback': Deprecated('fallback_model_path', lambda value, values: (
+        {'fallback_model_path': NO_FALLBACK} if value == 'none' else {})),
+    'match_frame_interval': Deprecated('min_frame_interval', lambda value, values: (
+        {} if value or values['min_frame_interval'] > 0 else {'min_frame_interval': 0.001})),
+    'inertial_step_samples': Deprecated('inertial_rate', lambda value, values: (  # read for a 100 Hz IMU
+        {'inertial_rate': 100.0 / value} if isinstance(value, int) and value >= 1 else {'inertial_rate': -1.0})),
+}
+
+
+def _overrides(node: Node) -> dict[str, Any]:
+    """The parameter values given on the command line and in params files, declared or not (rclpy keeps them)."""
+    return {name: parameter.value for name, parameter in node._parameter_overrides.items()}
+
+
+def declare_parameters(node: Node) -> tuple[NodeConfig, list[str]]:
+    """Declare every parameter on ``node`` (read-only, with its description); return the checked values and the
+    warnings to log: a deprecated name (read as its replacement), an override of a parameter the node does not
+    declare (a typo, or a name of an earlier release)."""
+    values, warnings = {}, []
     for name, default, description in parameter_table():
         # Dynamic typing so that `max_imu_wait: 1` or `-p max_imu_wait:=1` (integers) work for float parameters;
         # values are checked and converted against the default's type here instead.
@@ -237,12 +298,53 @@ def declare_parameters(node: Node) -> NodeConfig:
             values[name] = _coerce(value, default)
         except TypeError:
             raise NodeSetupError(f'parameter {name}={value!r}: expected {_type_name(default)}') from None
+    known = {*values, 'use_sim_time', 'start_type_description_service'}
+    for name, value in _overrides(node).items():
+        if name in DEPRECATED:
+            old = DEPRECATED[name]
+            updates = old.convert(value, values)
+            values.update(updates)
+            read = ', '.join(f'{key}:={val!r}' for key, val in updates.items()) or 'nothing to change'
+            warnings.append(f'parameter {name} is deprecated: use {old.replacement} ({name}:={value!r} read as '
+                            f'{read})')
+        elif name not in known:
+            close = difflib.get_close_matches(name, sorted(known), n=1)
+            hint = f'; did you mean {close[0]}?' if close else ''
+            warnings.append(f'parameter {name}:={value!r} is not a vift_node parameter and is ignored{hint} '
+                            '(vift_node --help lists them)')
     config = NodeConfig(**values)
     try:
         config.validate()
     except ValueError as err:
         raise NodeSetupError(str(err)) from None
-    return config
+    return config, warnings
+
+
+IMAGE_PARAMETERS = ('image_topic', 'image_transport', 'image_qos', 'image_queue_depth', 'camera_info_topic',
+                    'min_frame_interval', 'fallback_model_path')
+NETWORK_PARAMETERS = ('device', 'precision', 'num_threads')
+PRIOR_PARAMETERS = ('pose_covariance_diagonal', 'twist_covariance_diagonal', 'warmup_covariance_scale')
+
+
+def ignored_parameters(node: Node, modality: str, has_network: bool, own_covariance: bool,
+                       bridges_itself: bool) -> list[str]:
+    """One warning per parameter set on ``node`` (command line or params file) that the loaded model does not use:
+    the image parameters for an inertial-only model, ``inertial_rate`` for one that sees images, the network's
+    (device, precision, threads) for the filter, the covariance priors for an engine with its own covariance, the
+    fallback for an engine that bridges drop-outs itself."""
+    why = {}
+    if modality == 'inertial':
+        why.update(dict.fromkeys(IMAGE_PARAMETERS, 'the model is inertial-only'))
+    else:
+        why['inertial_rate'] = 'the model steps on images'
+    if not has_network:
+        why.update(dict.fromkeys(NETWORK_PARAMETERS, 'the model is a filter, not a network: it runs in float64 on '
+                                                     'the CPU'))
+    if own_covariance:
+        why.update(dict.fromkeys(PRIOR_PARAMETERS, 'the model publishes its own covariance'))
+    if bridges_itself:
+        why['fallback_model_path'] = "the model's own inertial filter bridges camera drop-outs"
+    return [f'parameter {name} is set but ignored: {why[name]}' for name in _overrides(node) if name in why]
 
 
 def parse_command_line(prog: str, argv: list[str]) -> None:

@@ -27,8 +27,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from vift_ros.data.trajectory import write_kitti, write_tum
-from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, base_to_camera
-from vift_ros.ros.conversions import NS_PER_S, extrinsic_to_matrix, odometry_to_matrix
+from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, base_to_camera, extrinsic_to_matrix
+from vift_ros.ros.conversions import NS_PER_S, odometry_to_matrix
 
 
 @dataclass
@@ -110,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
 
     reliability = ReliabilityPolicy.BEST_EFFORT if args.qos == 'sensor_data' else ReliabilityPolicy.RELIABLE
+
     def on_matched(info) -> None:
         if info.current_count_change > 0:
             print(f'vift_record: matched a publisher on {args.topic} ({info.current_count} in all)', flush=True)

@@ -116,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--select', choices=SELECT, default=d.select, help='model selection on the validation split')
     p.add_argument('--init', metavar='CHECKPOINT', help='start from the weights of this vift_ros checkpoint (same '
                    'dimensions): fine-tuning, e.g. with --qat')
-    p.add_argument('--qat', choices=[f for f in QAT_FORMATS if f], help='latent: quantisation-aware training, train and '
+    p.add_argument('--qat', choices=[f for f in QAT_FORMATS if f],
+                   help='latent: quantisation-aware training, train and '
                    'validate through the rounding of this storage (package the run with the same --storage)')
     p.add_argument('--seed', type=int, default=d.seed)
     p.add_argument('--device', default=d.device, help='cpu or cuda (default: %(default)s)')

@@ -25,8 +25,9 @@ class TrainConfig:
 
     mode: str = 'latent'
     kitti_root: str = 'data/kitti'
-    more_roots: tuple[str, ...] = ()    # more KITTI roots (e.g. other rendered worlds) whose train_sequences are
-                                        # added; root k's sequence XX is named 'XX-wk' (not in the paper)
+    # more KITTI roots (e.g. other rendered worlds) whose train_sequences are added; root k's sequence XX is named
+    # 'XX-wk' (not in the paper)
+    more_roots: tuple[str, ...] = ()
     out: str = 'runs/vift'
     train_sequences: tuple[str, ...] = TRAIN_SEQUENCES
     val_fraction: float = 0.1          # the last fraction of every training sequence is held out for validation
@@ -34,8 +35,8 @@ class TrainConfig:
     camera: str = 'image_2'
     window: int = 10                    # latents per training window (11 images)
     epoch_fraction: float = 1.0         # share of the training windows drawn (without replacement) each epoch
-    chunk: int = 1                      # inertial/end2end: runs of this many consecutive windows share their encoder
-                                        # pass
+    # inertial/end2end: runs of this many consecutive windows share their encoder pass
+    chunk: int = 1
     epochs: int = 200
     batch_size: int = 128
     lr: float = 1e-4
@@ -58,18 +59,20 @@ class TrainConfig:
     encoder_width: float = 1.0          # image encoder channel multiplier (VIFTConfig.lite: 0.25 at 64 x 208)
     use_imu: bool = True                # False: the visual-only ablation (no inertial encoder)
     augment: bool = False               # end2end, pairs: photometric jitter (gain, bias per channel) per window
-    drop_imu: float = 0.0               # image modes with IMU: each training latent's inertial half is zeroed with
-                                        # this probability (modality dropout; not in the paper)
-    standstills: float = 0.0            # visual-only image modes: this fraction of extra training frames are
-                                        # synthetic stops (a frame repeated 1-20 times; not in the paper)
+    # image modes with IMU: each training latent's inertial half is zeroed with this probability (modality dropout; not
+    # in the paper)
+    drop_imu: float = 0.0
+    # visual-only image modes: this fraction of extra training frames are synthetic stops (a frame repeated 1-20 times;
+    # not in the paper)
+    standstills: float = 0.0
     dropout: float = 0.0
     data_init: bool = False             # standardise the IMU input in the first conv's init, mean pose as bias
     head_init: bool = False             # with data_init: last layer rows scaled by the pose components' std
-    encoder: str | None = None          # latent / end2end: Visual-Selective-VIO encoder file, a vift_ros
-                                        # checkpoint (vift_import_official), or 'random'
+    # latent / end2end: Visual-Selective-VIO encoder file, a vift_ros checkpoint (vift_import_official), or 'random'
+    encoder: str | None = None
     select: str = 'val_loss'
-    init: str | None = None             # a vift_ros checkpoint of the same dimensions whose weights the run starts
-                                        # from (fine-tuning)
+    # a vift_ros checkpoint of the same dimensions whose weights the run starts from (fine-tuning)
+    init: str | None = None
     qat: str | None = None              # latent mode: train through this storage's rounding (vift_ros.train.qat)
     seed: int = 42
     device: str = 'cpu'

@@ -193,7 +193,7 @@ def build_data(config: TrainConfig, latent_model: VIFT | None = None,
         heads = tuple(h for h, _ in stopped)
         shown = {part_key(h): frames for h, frames in stopped}
         described['standstill_frames'] = int(sum(h.num_frames for h in heads)
-                                              - sum(e - b for b, e in described['train'].values()))
+                                             - sum(e - b for b, e in described['train'].values()))
     latent_cache = loader = None
     if config.mode == 'latent':
         load = image_loader(readers, (config.img_h, config.img_w))

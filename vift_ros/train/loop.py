@@ -201,7 +201,8 @@ def streaming_poses(model: VIFT, imu: np.ndarray, window: int | None = None, chu
     ``imu`` has ``imu_len - 1`` rows per frame interval; ``images`` (N, 3, H, W) preprocessed, for models that use
     them. The latents are encoded ``pairs`` frame pairs at a time, then
     :func:`vift_ros.engines.vift.rolling_poses` runs ``chunk`` windows at a time: the numbers of
-    :func:`vift_ros.engines.offline.run_streaming` (a test checks it), on the model's device, leaving its train/eval mode.
+    :func:`vift_ros.engines.offline.run_streaming` (a test checks it), on the model's device, leaving its train/eval
+    mode.
     """
     was_training = model.training
     model.eval()
@@ -253,7 +254,7 @@ def val_trajectory(model: VIFT, wrapped: WindowModel, data: TrainData, seq: Sequ
         model.train(was_training)
         return poses.double().cpu().numpy()
     images = None if data.images is None else data.images.clip(seq.name, seq.first_frame,
-                                                                 seq.first_frame + seq.num_frames)
+                                                               seq.first_frame + seq.num_frames)
     if mode == 'pairs':
         return pair_poses(model, wrapped.head, seq.imu, images)
     return streaming_poses(model, seq.imu, images=images)
@@ -444,4 +445,3 @@ def _metadata(config: TrainConfig, data: TrainData, history: list[dict[str, floa
             'epochs_trained': len(history), 'best_epoch': best['epoch'], 'selected_by': config.select,
             'val': {k: v for k, v in best.items() if k.startswith('val_')},
             'last_val': {k: v for k, v in history[-1].items() if k.startswith('val_')}, 'data_init': init_stats}
-

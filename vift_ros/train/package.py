@@ -1,4 +1,7 @@
-"""Ship a training run's selected checkpoint as a packaged model: compact storage plus what it was trained on."""
+"""Every packager of the shipped checkpoints, in one place: a training run's selected network (:func:`package_run`),
+the fused VIO (:func:`package_fused`, :func:`refit_fused`) and the inertial filter (:func:`package_filter`), each
+with what it was trained or tuned on in its metadata. The tools (``tools/package_vio.py``,
+``tools/inertial_study.py package``) only parse their command lines."""
 from __future__ import annotations
 
 import os
@@ -7,7 +10,9 @@ from typing import Any
 
 from vift_ros.checkpoints import kind_of, load_checkpoint, load_model, save_checkpoint
 from vift_ros.checkpoints.fused import save_fused
+from vift_ros.checkpoints.inertial import save_filter
 from vift_ros.engines.fused import SpeedNoise
+from vift_ros.filter.config import EKFConfig
 
 
 def _best(run: str | os.PathLike):
@@ -56,3 +61,11 @@ def refit_fused(checkpoint: str | os.PathLike, out: str | os.PathLike, noise: Sp
     metadata = {key: value for key, value in model.metadata.items() if key != 'checkpoint'}
     model.filter.metadata.pop('checkpoint', None)
     return save_fused(out, model.filter, model.visual, noise, {**metadata, 'noise_tuned_on': tuned_on}, storage)
+
+
+def package_filter(out: str | os.PathLike, config: EKFConfig, variant: str, cues: dict | None,
+                   cue_scales: dict | None, metadata: dict[str, Any]) -> Path:
+    """The inertial filter checkpoint: ``config`` with its IMU time offset set to 0 (a property of the data, applied
+    by whoever runs the filter on it), the learned ``cues`` of ``variant`` (None: fixed noise) and ``metadata``."""
+    config = EKFConfig.from_dict({**config.to_dict(), 'imu_time_offset': 0.0})
+    return save_filter(out, config, variant, cues, metadata, cue_scales or {})

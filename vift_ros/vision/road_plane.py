@@ -231,7 +231,7 @@ class GroundSpeed:
         """A new frame (half-size grey; ``None``: missing, so that no step spans the gap)."""
         self._previous = self._current
         self._current = None if grey is None else (_level(grey, *self._intrinsics[0], self.config.stride),
-                                                    _level(cv2.pyrDown(grey), *self._intrinsics[1]))
+                                                   _level(cv2.pyrDown(grey), *self._intrinsics[1]))
 
     def step(self, rotation: np.ndarray, dt: float, predicted_speed: float, turn_rate: float = 0.0
              ) -> GroundStep | None:
