@@ -26,6 +26,7 @@ from typing import Any
 from vift_ros.bench.report import machine_line, models_table
 from vift_ros.eval.evaluate import HEADERS, METHOD_NAMES, format_tables
 from vift_ros.eval.fusion import fusion_table
+from vift_ros.eval.snippets import format_report as snippet_table
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = Path('docs') / 'results'  # relative to the repository root
@@ -121,6 +122,11 @@ def _checkpoints(data: Loaded) -> str:
     return _table(head, rows)
 
 
+def _real_snippets(data: Loaded) -> str:
+    """What ``vift_eval --real-snippets`` prints."""
+    return snippet_table(data['real_snippets.json'])
+
+
 def _speed(data: Loaded) -> str:
     """The machine line and the per-model table that ``vift_bench`` prints."""
     doc = data['bench_quick.json']
@@ -209,6 +215,8 @@ TABLES = {t.name: t for t in (
           'speed --json docs/results/inertial_variants.json` (30 s; baselines from `docs/results/metrics.json`)'),
     Table('vio-summary', tuple(VIO_RUNS.values()), _vio_summary, _VIO),
     Table('vio-test', tuple(VIO_RUNS.values()), _vio_test, _VIO),
+    Table('real-snippets', ('real_snippets.json',), _real_snippets,
+          '`vift_eval --real-snippets --json docs/results/real_snippets.json` (10 s)'),
     Table('speed', ('bench_quick.json',), _speed,
           '`vift_bench --quick --json docs/results/bench_quick.json` (about 3 min on 2 cores)'),
     Table('speed-targets', ('bench_quick.json',), _speed_targets,

@@ -36,6 +36,14 @@ vift_node:
     # added to every IMU stamp before use [s]; negative when the IMU stamps are late against the camera (KITTI .mat
     # IMU: -0.058; docs/node.md: how to measure). The inertial filter applies it itself (poses at the step stamps)
     imu_time_offset: 0.0
+    # the IMU's accelerometer white noise [m/s^2/sqrt(Hz)] (Kalibr imu.yaml); 0: the checkpoint's filter value
+    accelerometer_noise_density: 0.0
+    # accelerometer bias random walk [m/s^3/sqrt(Hz)]; 0: the checkpoint's
+    accelerometer_random_walk: 0.0
+    # gyroscope white noise [rad/s/sqrt(Hz)]; 0: the checkpoint's
+    gyroscope_noise_density: 0.0
+    # gyroscope bias random walk [rad/s^2/sqrt(Hz)]; 0: the checkpoint's
+    gyroscope_random_walk: 0.0
     # sensor_msgs/CameraInfo input, optional (visual-inertial models; '' = off): warns once when the size or fx
     # differs by more than 10 % from the checkpoint's training camera (metadata 'camera'), both in /diagnostics
     camera_info_topic: /camera/camera_info

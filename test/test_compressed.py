@@ -10,7 +10,7 @@ import pytest
 from ros_harness import DEADLINE_S, console_script
 from rosbags.rosbag2 import Writer
 from sensor_msgs.msg import CompressedImage
-from test_kitti_data import COLOUR4, partial_colour_root
+from test_kitti_data import COLOUR10, partial_colour_root
 
 from vift_ros.bag import cli
 from vift_ros.bag.compressed import CompressedImageError, compressed_format, decode_image, encode_image
@@ -29,7 +29,7 @@ def _grey(gray51_root, k: int) -> np.ndarray:
 
 
 def _colour(k: int) -> np.ndarray:
-    bgr = cv2.imread(str(COLOUR4 / 'sequences' / '00' / 'image_2' / f'{k:06d}.png'), cv2.IMREAD_COLOR)
+    bgr = cv2.imread(str(COLOUR10 / 'sequences' / '00' / 'image_2' / f'{k:06d}.png'), cv2.IMREAD_COLOR)
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 

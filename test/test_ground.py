@@ -151,11 +151,13 @@ def _drive(metric_speed, frames: int = 56, yaw_rate: float = 0.0) -> tuple[float
 def test_the_filter_takes_the_metric_speed_and_its_gate_rejects_outliers() -> None:
     speed, rotations = _drive(lambda k, rotation, filter_speed: (10.0, 0.2, None))
     assert abs(speed - 10.0) < 0.1 and all(np.allclose(r, np.eye(3), atol=1e-6) for r in rotations)
-    # every 5th frame reads 30 m/s (the last one too): without a gate it drags the speed up, with one it is rejected
+    # every 5th frame reads 30 m/s (the last one too): without a gate (inf) it drags the speed up; the measurement's
+    # own gate and the filter's default chi-square test (None) reject it
     outliers = lambda gate: lambda k, rotation, filter_speed: (30.0 if k % 5 == 0 else 10.0, 0.2, gate)  # noqa: E731
-    ungated, _ = _drive(outliers(None))
+    ungated, _ = _drive(outliers(float('inf')))
     gated, _ = _drive(outliers(9.0))
-    assert ungated > 13.0 and abs(gated - 10.0) < 0.1
+    default, _ = _drive(outliers(None))
+    assert ungated > 13.0 and abs(gated - 10.0) < 0.1 and abs(default - 10.0) < 0.1
 
 
 def test_the_metric_speed_gets_the_camera_rotation_of_the_interval() -> None:

@@ -204,3 +204,40 @@ def test_packaged_filter_engine_matches_batch_run():
     assert np.all(np.isfinite(step.pose)) and np.all(np.linalg.eigvalsh(step.rel_cov) > 0)
     assert np.all(np.linalg.eigvalsh(step.pose_cov) > 0)
     np.testing.assert_allclose(step.pose_cov[3:, 3:], step.position_cov)
+
+
+def test_every_update_is_gated_and_counted_and_a_speed_never_rotates_the_car() -> None:
+    """A speed observes the forward velocity only: its gain leaves attitude, gyro bias and misalignment alone even
+    where the covariance couples them; a measurement far outside the filter's prediction is rejected, counted."""
+    from vift_ros.filter.propagator import propagate
+    from vift_ros.filter.updaters.speed import update_speed
+
+    state = FilterState(EKFConfig())
+    state.initialise(np.eye(3), speed=10.0, speed_sigma=2.0)
+    w, f = np.array([0.0, 0.02, 0.3]), np.array([0.5, 3.0, 9.81])  # turning, accelerating: couples TH and VE
+    for _ in range(50):
+        propagate(state, w, w, f, f, 0.01)
+    attitude, gyro_bias, misalignment = state.R.copy(), state.bg.copy(), state.C.copy()
+    assert np.abs(state.P[0:3, 3:6]).max() > 1e-6  # attitude and velocity errors are correlated now
+    speed = state.forward_speed
+    update_speed(state, speed + 1.0, 0.5)
+    assert state.counts['speed'] == [1, 0] and abs(state.forward_speed - speed) > 0.1
+    np.testing.assert_allclose(state.R, attitude, atol=1e-12)  # to rounding of the re-orthonormalisation
+    np.testing.assert_array_equal(state.bg, gyro_bias)
+    np.testing.assert_allclose(state.C, misalignment, atol=1e-12)
+    before = state.v.copy()
+    update_speed(state, speed + 50.0, 0.5, cue='visual_speed')  # 50 m/s off: an outlier
+    assert state.counts['visual_speed'] == [0, 1]
+    np.testing.assert_array_equal(state.v, before)
+
+
+def test_imu_noise_by_kalibr_names_replaces_the_configs_and_is_checked() -> None:
+    config = EKFConfig()
+    noisy = config.with_imu_noise({'gyroscope_noise_density': 0.02, 'accelerometer_noise_density': 0.4,
+                                   'gyroscope_random_walk': 1e-4, 'accelerometer_random_walk': 2e-3})
+    assert (noisy.gyro_noise, noisy.accel_noise, noisy.gyro_bias_walk, noisy.accel_bias_walk) == (0.02, 0.4, 1e-4, 2e-3)
+    assert noisy.nhc_lat == config.nhc_lat and config.with_imu_noise({}) == config
+    with pytest.raises(ValueError, match="unknown IMU noise 'gyro_noise'"):
+        config.with_imu_noise({'gyro_noise': 0.1})
+    with pytest.raises(ValueError, match='gyroscope_noise_density must be a positive number, got 0.0'):
+        config.with_imu_noise({'gyroscope_noise_density': 0.0})

@@ -14,13 +14,13 @@ from vift_ros.geometry import invert_se3, matrix_to_pose6
 
 FULL_FRAMES = {'00': 4541, '01': 1101, '02': 4661, '04': 271, '05': 2761, '06': 1101, '07': 1101, '08': 4071,
                '09': 1591, '10': 1201}
-COLOUR4 = Path(__file__).resolve().parents[1] / 'data' / 'kitti_colour4'  # frames 0-3 of 00, the full times.txt
+COLOUR10 = Path(__file__).resolve().parents[1] / 'data' / 'kitti_colour10'  # frames 0-9 of 00 (and 08), full times.txt
 
 
 def partial_colour_root(kitti_root: Path, dest: Path, images: range = range(4)) -> Path:
-    """A partial download of 00: the real colour frames ``images`` (of 0-3), calib and the full times.txt of
-    data/kitti_colour4, beside the full ground truth and IMU of data/kitti (all linked, nothing copied)."""
-    src, seq = COLOUR4 / 'sequences' / '00', dest / 'sequences' / '00'
+    """A partial download of 00: the real colour frames ``images`` (of 0-9), calib and the full times.txt of
+    data/kitti_colour10, beside the full ground truth and IMU of data/kitti (all linked, nothing copied)."""
+    src, seq = COLOUR10 / 'sequences' / '00', dest / 'sequences' / '00'
     (seq / 'image_2').mkdir(parents=True)
     for index in images:
         (seq / 'image_2' / f'{index:06d}.png').symlink_to(src / 'image_2' / f'{index:06d}.png')
@@ -132,7 +132,7 @@ def test_partial_download_opens_the_frames_it_has(kitti_root: Path, tmp_path: Pa
     assert part.image_size == (1241, 376) and part.projection is part.calib['P2']
     assert np.array_equal(part.times, full.times[1:4]) and np.array_equal(part.poses, full.poses[1:4])
     assert np.array_equal(part.imu, full.imu[10:31])
-    bgr = cv2.imread(str(COLOUR4 / 'sequences' / '00' / 'image_2' / '000003.png'), cv2.IMREAD_COLOR)
+    bgr = cv2.imread(str(COLOUR10 / 'sequences' / '00' / 'image_2' / '000003.png'), cv2.IMREAD_COLOR)
     assert np.array_equal(part.load_image(2), bgr[:, :, ::-1])
     with pytest.raises(KittiDataError, match=r'4 images in .*image_2 but 4541 times in .*times\.txt; for part of a '
                                              r'sequence .*frames=\(start, stop\), vift_kitti_to_bag --frames'):

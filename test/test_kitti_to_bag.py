@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import re
+import signal
 import struct
 import subprocess
+import time
 import zlib
 from pathlib import Path
 
@@ -13,7 +15,7 @@ import pytest
 import scipy.io
 from bag_fixtures import kitti_copy, write_raw_drive
 from ruamel.yaml import YAML
-from test_kitti_data import COLOUR4, partial_colour_root
+from test_kitti_data import COLOUR10, partial_colour_root
 
 from vift_ros.bag import cli, convert
 from vift_ros.bag.convert import DEFAULT_START_TIME_NS, ConversionError, ConversionOptions, convert_kitti
@@ -21,6 +23,7 @@ from vift_ros.bag.reader import iter_messages, read_bag, topic_infos
 from vift_ros.bag.topics import TopicNames
 from vift_ros.data.kitti import read_calib, read_imu_mat, read_poses, read_times
 from vift_ros.geometry import T_BASE_CAMERA_KITTI, camera_to_base, invert_se3
+from vift_ros.processes import console_script
 
 CONFIGS = {  # name: (sequence, storage, compress)
     '06-sqlite3': ('06', 'sqlite3', None),
@@ -204,7 +207,7 @@ def test_partial_download_converts_the_frames_it_has(tmp_path, kitti_root, capsy
     np.testing.assert_array_equal(data.image_stamps, DEFAULT_START_TIME_NS + np.rint(times[1:4] * 1e9).astype(np.int64))
     assert data.image_encodings == ['rgb8'] * 3 and data.image_size == (1241, 376)
     for k, image in enumerate(data.images, start=1):
-        bgr = cv2.imread(str(COLOUR4 / 'sequences' / '00' / 'image_2' / f'{k:06d}.png'), cv2.IMREAD_COLOR)
+        bgr = cv2.imread(str(COLOUR10 / 'sequences' / '00' / 'image_2' / f'{k:06d}.png'), cv2.IMREAD_COLOR)
         np.testing.assert_array_equal(image, bgr[:, :, ::-1])
     np.testing.assert_array_equal(data.imu, imu[10:31])
     np.testing.assert_array_equal(data.P, calib['P2'])
@@ -355,3 +358,22 @@ def test_options_that_would_be_ignored_are_refused(tmp_path, gray51_root, capsys
                      '--gyro-std', '0.005', '--image-topic', '/cam/image', '--odom-frame', 'world']) == 0
     data = read_bag(tmp_path / 'bag', TopicNames(image='/cam/image'))
     assert len(data.images) == 2 and data.imu.shape == (0, 6) and data.gt_frames[0] == 'world'
+
+
+def test_sigterm_leaves_nothing_beside_the_output_and_the_next_run_succeeds(tmp_path, gray51_root) -> None:
+    """A real vift_kitti_to_bag process, terminated while it writes: exit 143, no bag and no .partial folder, and
+    the same command then converts."""
+    out = tmp_path / 'bags' / 'kitti_06'
+    command = [console_script('vift_kitti_to_bag'), '--kitti-root', str(gray51_root), '--sequence', '06', '--out',
+               str(out), '--image-format', 'png', '--quiet']
+    proc = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not any(p.name.endswith('.partial') for p in out.parent.glob('.*')) and proc.poll() is None:
+        assert time.monotonic() < deadline, 'the conversion never started writing'
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60) == 143, proc.stderr.read()
+    assert 'terminated (SIGTERM), no bag written' in proc.stderr.read()
+    assert list(out.parent.iterdir()) == []
+    assert subprocess.run(command, capture_output=True, timeout=120).returncode == 0
+    assert read_bag(out, load_images=False).image_stamps.size == 51

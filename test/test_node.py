@@ -560,6 +560,33 @@ def test_deprecated_undeclared_and_ignored_parameters_each_get_one_warning(ros_d
     assert '20 steps per second' in text
 
 
+def test_the_imu_noise_parameters_replace_the_checkpoints_in_every_filter(ros_domain, tmp_path) -> None:
+    """Kalibr's names: the filter of the default model takes them (logged); a VIFT network without a fallback runs
+    no filter and names them as ignored; a bad value stops the node with the parameter named."""
+    log = tmp_path / 'filter.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'gyroscope_noise_density:=0.01',
+                         '-p', 'accelerometer_random_walk:=0.002', log=log)
+    try:
+        text = wait_for_log(log, NODE_READY, proc)
+    finally:
+        assert stop_process(proc) == 0
+    assert ('IMU noise from the parameters (the checkpoint\'s elsewhere): accelerometer_random_walk 0.002, '
+            'gyroscope_noise_density 0.01') in text and 'is set but ignored' not in text
+    log = tmp_path / 'vift.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'model_path:=vift-inertial', '-p',
+                         'gyroscope_noise_density:=0.01', log=log)
+    try:
+        text = wait_for_log(log, NODE_READY, proc)
+    finally:
+        assert stop_process(proc) == 0
+    assert 'parameter gyroscope_noise_density is set but ignored: no filter runs' in text
+    log = tmp_path / 'bad.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'gyroscope_random_walk:=-1.0', log=log)
+    assert proc.wait(60) == 1
+    assert "parameter gyroscope_random_walk=-1.0: expected 0 (the checkpoint's value) or a positive number" in \
+        log.read_text()
+
+
 def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, tmp_path) -> None:
     log = tmp_path / 'missing.log'
     proc = start_process('vift_node', '--ros-args', '-p', 'model_path:=/nonexistent/vift.pt', log=log)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
@@ -110,6 +111,14 @@ def _unused_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     return [flag for dest, flag, unused in checks if unused and getattr(args, dest) != parser.get_default(dest)]
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM during a conversion: unwinds like Ctrl-C, so nothing is left at or beside the output."""
+
+
+def _terminate(signum: int, frame) -> None:
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -126,14 +135,20 @@ def main(argv: list[str] | None = None) -> int:
         topics=TopicNames(**{f: getattr(args, f'topic_{f}') for f in vars(TopicNames())}),
         frame_ids=FrameNames(**{f: getattr(args, f'frame_{f}') for f in vars(FrameNames())}))
     out = args.out or Path('bags') / f'kitti_{args.sequence}'
+    previous = signal.signal(signal.SIGTERM, _terminate)  # as Ctrl-C: the staging folder is removed on the way out
     try:
         summary = convert_kitti(args.kitti_root, args.sequence, out, options, progress=not args.quiet)
     except ConversionError as err:
         print(f'{PROG}: error: {err}', file=sys.stderr)
         return 2
+    except Terminated:
+        print(f'{PROG}: terminated (SIGTERM), no bag written to {out}', file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f'{PROG}: interrupted, no bag written to {out}', file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if not args.quiet:
         print(summary.format())
     return 0

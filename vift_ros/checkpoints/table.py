@@ -54,7 +54,7 @@ def default_model_path(name: str = 'default') -> Path:
 
 
 def _vift_engine(model: VIFT, window: int | None, device: str | torch.device, imu_time_offset: float,
-                 precision: str) -> StreamingVIO:
+                 precision: str, imu_noise: Mapping[str, float] | None) -> StreamingVIO:
     return StreamingVIO(model, window, device, precision)
 
 
@@ -64,17 +64,17 @@ def _no_window(kind: str, window: int | None) -> None:
 
 
 def _filter_engine(model: InertialFilter, window: int | None, device: str | torch.device, imu_time_offset: float,
-                   precision: str):
+                   precision: str, imu_noise: Mapping[str, float] | None):
     _no_window('inertial filter', window)
-    engine = model.engine(imu_time_offset)
+    engine = model.engine(imu_time_offset, imu_noise)
     engine.precision = filter_precision(precision)
     return engine
 
 
 def _fused_engine(model: VisualInertialFilter, window: int | None, device: str | torch.device,
-                  imu_time_offset: float, precision: str):
+                  imu_time_offset: float, precision: str, imu_noise: Mapping[str, float] | None):
     _no_window('fused VIO (its visual network keeps its own window)', window)
-    return model.engine(imu_time_offset, device, precision)
+    return model.engine(imu_time_offset, device, precision, imu_noise)
 
 
 def _save_vift(path: str | os.PathLike, model: VIFT) -> Path:
@@ -164,13 +164,14 @@ def load_model(spec: str | os.PathLike, device: str | torch.device = 'cpu'):
 
 
 def make_engine(model: Any, window: int | None = None, device: str | torch.device = 'cpu',
-                imu_time_offset: float = 0.0, precision: str = 'fp32'):
+                imu_time_offset: float = 0.0, precision: str = 'fp32', imu_noise: Mapping[str, float] | None = None):
     """The streaming engine of a loaded model (:class:`~vift_ros.engines.base.OdometryEngine`): ``StreamingVIO``
     for VIFT (``window`` None: the model's), ``InertialOdometry`` for an ``InertialFilter`` and ``FusedOdometry``
     for a ``VisualInertialFilter`` (both on the CPU, no window: ``window`` must be None). ``imu_time_offset`` reaches
     only the engines whose ``applies_time_offset`` is True; for VIFT the caller shifts the IMU stamps. ValueError for
-    a bad ``window`` or ``precision``."""
-    return kind_of(model).engine(model, window, device, imu_time_offset, precision)
+    a bad ``window`` or ``precision``. ``imu_noise`` (:data:`vift_ros.filter.config.IMU_NOISE` names) replaces a
+    filter's IMU noise; a VIFT network learnt its own and takes none."""
+    return kind_of(model).engine(model, window, device, imu_time_offset, precision, imu_noise)
 
 
 __all__ = ['ALIASES', 'KINDS', 'PACKAGED', 'PACKAGED_DIR', 'Kind', 'default_model_path', 'kind_of', 'load_checkpoint',

@@ -12,6 +12,8 @@ waits for IMU stamped after it; for the others (VIFT) the caller shifts the IMU 
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -40,7 +42,9 @@ class OdometryEngine(Protocol):
     ``window``: latents (``None`` for the filter); ``precision``: what it runs in and why; ``default_threads``:
     torch threads when the user sets none (``None``: torch's default); ``bridges_dropouts``: :meth:`bridge` steps on
     the IMU alone through a camera drop-out; ``camera_note``: why the last frame had no image measurement (``None``:
-    nothing to say); ``network_engine``: the StreamingVIO that runs its network (``None``: none)."""
+    nothing to say); ``network_engine``: the StreamingVIO that runs its network (``None``: none);
+    ``update_counts``: per measurement cue ``[accepted, rejected]`` filter updates since construction (empty for an
+    engine that is not a filter)."""
 
     modality: str
     imu_len: int
@@ -51,6 +55,7 @@ class OdometryEngine(Protocol):
     default_threads: int | None
     camera_note: str | None
     network_engine: Any
+    update_counts: dict[str, list[int]]
 
     @property
     def last_stamp(self) -> float | None: ...
@@ -78,6 +83,7 @@ class EngineDefaults:
     default_threads: int | None = None
     camera_note: str | None = None
     network_engine = None
+    update_counts: Mapping[str, list[int]] = MappingProxyType({})  # not a filter: no updates to count
 
     def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> Any:
         return image

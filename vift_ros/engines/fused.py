@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -74,10 +74,10 @@ def visual_cues(speed: float, noise: SpeedNoise, disparity: float | None = None)
     measurement with its standard deviation and a stop flag where ``noise.stop_below`` is set; a standstill (the
     speed measured 0) where ``noise.still_below`` is set and the disparity is below it."""
     if noise.still_below > 0 and disparity is not None and disparity < noise.still_below:
-        return Cues(speed=0.0, speed_sigma=STILL_SIGMA, speed_update=True)
-    return Cues(speed=speed, speed_sigma=noise.base + noise.per_speed * speed, speed_update=True,
-                p_stop=float(speed < noise.stop_below) if noise.stop_below > 0 else None,
-                speed_scaled=noise.scale_sigma > 0)
+        return Cues(speed=0.0, speed_sigma=STILL_SIGMA, speed_update=True, source='standstill')
+    return Cues(speed=speed, speed_sigma=noise.base + noise.per_speed * abs(speed), speed_update=True,
+                p_stop=float(abs(speed) < noise.stop_below) if noise.stop_below > 0 else None,
+                speed_scaled=noise.scale_sigma > 0, source='visual_speed')
 
 
 def ground_measurement(step: GroundStep, noise: SpeedNoise) -> tuple[float, float, float | None]:
@@ -195,6 +195,10 @@ class FusedOdometry(EngineDefaults):
     def network_engine(self) -> StreamingVIO:
         return self.visual
 
+    @property
+    def update_counts(self) -> dict[str, list[int]]:
+        return self.inertial.update_counts
+
     def push(self, stamp: float, imu=None, image=None, encoding: str | None = None) -> InertialStepResult | None:
         """Add one frame (its image, and the IMU of the interval since the previous frame); ``None`` for the
         first frame after construction / reset; after :meth:`bridge` the filter takes the frame alone (the network
@@ -218,12 +222,13 @@ class FusedOdometry(EngineDefaults):
             result = self.inertial.push(stamp, imu)
             return None if result is None else dataclasses.replace(result, latency_s=time.perf_counter() - started)
         dt = stamp - previous
-        speed = float(np.linalg.norm(seen.rel_pose[3:])) / dt
+        # signed: a camera that moves backwards (z, the optical axis, decreasing) reads a negative speed
+        speed = float(np.copysign(np.linalg.norm(seen.rel_pose[3:]), seen.rel_pose[5])) / dt
         self.last_speed, self.last_disparity, self.last_ground = speed, disparity, None
         cues = visual_cues(speed, self.noise, disparity)
 
         def road_speed(rotation: np.ndarray, filter_speed: float) -> tuple[float, float, float | None] | None:
-            step = ground.step(rotation, dt, max(speed, filter_speed), float(so3_log(rotation)[1]) / dt)
+            step = ground.step(rotation, dt, max(abs(speed), abs(filter_speed)), float(so3_log(rotation)[1]) / dt)
             self.last_ground = step
             return None if step is None else ground_measurement(step, self.noise)
 
@@ -268,10 +273,11 @@ class VisualInertialFilter:
     modality = 'visual_inertial'
 
     def engine(self, imu_time_offset: float | None = None, device: str | torch.device = 'cpu',
-               precision: str = 'fp32') -> FusedOdometry:
-        """A fresh :class:`FusedOdometry`; ``imu_time_offset`` (s) as :meth:`InertialFilter.engine`."""
-        return FusedOdometry(self.filter.engine(imu_time_offset), StreamingVIO(self.visual, None, device, precision),
-                             self.noise)
+               precision: str = 'fp32', imu_noise: Mapping[str, float] | None = None) -> FusedOdometry:
+        """A fresh :class:`FusedOdometry`; ``imu_time_offset`` (s) and ``imu_noise`` as
+        :meth:`InertialFilter.engine`."""
+        return FusedOdometry(self.filter.engine(imu_time_offset, imu_noise),
+                             StreamingVIO(self.visual, None, device, precision), self.noise)
 
 
 def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: np.ndarray, stamps: np.ndarray,

@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -90,10 +90,11 @@ class InertialOdometry(EngineDefaults):
         self.cues = cues
         self.history = int(history)
         self.imu_len = ROWS_PER_INTERVAL
+        self.update_counts: dict[str, list[int]] = {}  # cue -> [accepted, rejected], over resets
         self.reset()
 
     def reset(self) -> None:
-        self.state = FilterState(self.config)
+        self.state = FilterState(self.config, self.update_counts)
         self._rows: deque[np.ndarray] = deque(maxlen=self.history)
         self._last_stamp: float | None = None
         self._initialised = False
@@ -226,7 +227,7 @@ class InertialOdometry(EngineDefaults):
             # the learned initial speed, once the cue has a full window (its features are padded before)
             self._late_speed_done = True
             if not stopped:
-                update_speed(e, cues.speed, cues.speed_sigma)
+                update_speed(e, cues.speed, cues.speed_sigma, cue=cues.source)
         if self._prev_T is None:  # the first frame's pose, now that its IMU time is covered
             first = self._camera_pose(t0 - c.imu_time_offset)
             self._ref_inv = np.linalg.inv(first)
@@ -235,7 +236,7 @@ class InertialOdometry(EngineDefaults):
         updated = False
         if (cues.speed is not None and cues.speed_sigma is not None and cues.speed_update and not stopped
                 and (not c.speed_gate or speed_variance(e) > cues.speed_sigma ** 2)):
-            update_speed(e, cues.speed, cues.speed_sigma, cues.speed_scaled)
+            update_speed(e, cues.speed, cues.speed_sigma, cues.speed_scaled, cue=cues.source)
             updated = True
         measured = None
         if metric_speed is not None and not stopped:
@@ -274,6 +275,7 @@ def _merged(learned: Cues, given: Cues) -> Cues:
               if getattr(given, f) is not None}
     if given.speed is not None:
         values['speed_update'], values['speed_scaled'] = given.speed_update, given.speed_scaled
+        values['source'] = given.source
     return replace(learned, **values)
 
 
@@ -300,13 +302,16 @@ class InertialFilter:
     metadata: dict = field(default_factory=dict)
     modality = 'inertial'
 
-    def engine(self, imu_time_offset: float | None = None) -> InertialOdometry:
+    def engine(self, imu_time_offset: float | None = None,
+               imu_noise: Mapping[str, float] | None = None) -> InertialOdometry:
         """An :class:`InertialOdometry`; ``imu_time_offset`` (s) replaces the config's (e.g. the KITTI ``.mat``
-        offset, :data:`vift_ros.data.kitti.KITTI_MAT_IMU_TIME_OFFSET_S`)."""
+        offset, :data:`vift_ros.data.kitti.KITTI_MAT_IMU_TIME_OFFSET_S`), ``imu_noise`` (the names of
+        :data:`vift_ros.filter.config.IMU_NOISE`) the checkpoint's IMU noise."""
         from vift_ros.filter.cues import make_cues
 
         config = self.config if imu_time_offset is None else replace(
             self.config, imu_time_offset=float(imu_time_offset))
+        config = config.with_imu_noise(imu_noise or {})
         return InertialOdometry(config, make_cues(self.variant, self.cues, None, self.cue_scales or None))
 
 

@@ -25,6 +25,9 @@ FILE_ONLY = (('gt', '--gt'), ('est', '--est'), ('gt_format', '--gt-format'), ('e
 CHECKPOINT_ONLY = (('kitti_root', '--kitti-root'), ('sequences', '--sequences'), ('out', '--out'),
                    ('no_baselines', '--no-baselines'), ('device', '--device'), ('precision', '--precision'),
                    ('imu_time_offset', '--imu-time-offset'))
+SNIPPET_ONLY = (('models', '--models'), ('data_root', '--data-root'))
+SNIPPET_MODELS = ('inertial', 'vio-ekf-rendered', 'vio-rendered')  # vift_ros.eval.snippets.MODELS
+DATA_ROOT = Path(__file__).resolve().parents[2] / 'data'
 COLUMN_TITLES = {'t_rel': 't_rel', 'r_rel': 'r_rel', 't_rmse': 't_rmse', 'r_rmse': 'r_rmse', 'ate': 'ATE',
                  'rpe_t': 'RPE_t', 'rpe_r': 'RPE_r'}
 
@@ -178,6 +181,16 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument('--imu-time-offset', type=float, metavar='S', default=KITTI_MAT_IMU_TIME_OFFSET_S,
                        help='IMU time offset of the data given to the inertial filter (s; default '
                             f'{KITTI_MAT_IMU_TIME_OFFSET_S}: the KITTI .mat IMU is late against the ground truth)')
+    snippets = parser.add_argument_group('real-snippet report (instead of --gt/--est or --checkpoint)')
+    snippets.add_argument('--real-snippets', action='store_true',
+                          help='every --models on the real KITTI frames of --data-root (06 and 01 grey, 00 and 08 '
+                               'colour): ATE, end error, path-length ratio, worst per-frame rotation error, NEES and '
+                               'the filter updates accepted / rejected per cue; --json writes the report')
+    snippets.add_argument('--models', nargs='+', metavar='M', default=list(SNIPPET_MODELS),
+                          help=f'packaged models or checkpoint paths (default: {" ".join(SNIPPET_MODELS)})')
+    snippets.add_argument('--data-root', metavar='DIR', default=str(DATA_ROOT),
+                          help='the folder holding kitti/, kitti_gray51/ and kitti_colour10/ (default: the '
+                               "repository's data/)")
     return parser
 
 
@@ -185,6 +198,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``vift_eval``; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.real_snippets:
+        return _snippets_main(parser, args)
+    given = _given(parser, args, SNIPPET_ONLY)
+    if given:
+        parser.error(f'{", ".join(given)} {_apply(given)} to --real-snippets only')
     if args.checkpoint:
         return _checkpoint_main(parser, args)
     given = _given(parser, args, CHECKPOINT_ONLY)
@@ -252,6 +270,27 @@ def _checkpoint_main(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     for label, path in report.files.items():
         if label.startswith('plot/') or label in ('json', 'table'):
             print(f'{label}: {path}')
+    if args.json:
+        print(f'--json: {args.json}')
+    return 0
+
+
+def _snippets_main(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """``--real-snippets [--models ...] [--data-root DIR] [--out DIR] [--json FILE]``: the report's table."""
+    others = [*FILE_ONLY, *(option for option in CHECKPOINT_ONLY if option[0] != 'out'), ('checkpoint', '--checkpoint')]
+    given = _given(parser, args, others)
+    if given:
+        parser.error(f'{", ".join(given)} {_apply(given)} to the other modes, not to --real-snippets')
+    from vift_ros.checkpoints import CheckpointError
+    from vift_ros.eval.snippets import format_report, real_snippets
+    try:
+        report = real_snippets(args.data_root, Path(args.out) / 'snippets', args.models)
+        if args.json:
+            write_json(args.json, report)
+    except (CheckpointError, TrajectoryError, ValueError, OSError) as exc:
+        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        return 1
+    print(format_report(report), end='')
     if args.json:
         print(f'--json: {args.json}')
     return 0

@@ -168,9 +168,10 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
             if images is not None:
                 engine.set_camera(seq.projection[:, :3])  # the road-plane speed, where the engine uses it
             run = run_engine(engine, seq.times, seq.imu, images)
+            counts = {cue: {'accepted': a, 'rejected': r} for cue, (a, r) in engine.update_counts.items()}
             streamed = chain_poses(run['rel'], start=gt[0])
-            metrics['sequences'][name] = metrics['offline_sequences'][name] = _score(gt, streamed, run['rel_cov'],
-                                                                                     run['pos_cov'])
+            metrics['sequences'][name] = metrics['offline_sequences'][name] = {
+                **_score(gt, streamed, run['rel_cov'], run['pos_cov']), 'update_counts': counts}
             chained = {'sequences': streamed, 'offline_sequences': streamed}
         else:
             images = seq if model.config.modality != 'inertial' else None

@@ -1,9 +1,18 @@
 """EKFConfig: the noise, start-up uncertainty, update schedule and output calibration of the inertial filter."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
+
+
+# The IMU's noise by its Kalibr / OpenVINS imu.yaml names (continuous time, SI units) -> the EKFConfig fields
+IMU_NOISE = {'accelerometer_noise_density': 'accel_noise',   # m/s^2/sqrt(Hz)
+             'accelerometer_random_walk': 'accel_bias_walk',  # m/s^3/sqrt(Hz)
+             'gyroscope_noise_density': 'gyro_noise',         # rad/s/sqrt(Hz)
+             'gyroscope_random_walk': 'gyro_bias_walk'}       # rad/s^2/sqrt(Hz)
 
 
 @dataclass
@@ -47,10 +56,23 @@ class EKFConfig:
     cov_scale_pos: float = 1.0  # absolute position covariance x this
     visual_scale_sigma: float = 0.0  # initial std of the speed sensor's scale (0: the scale stays 1)
     visual_scale_walk: float = 0.0  # its random walk (1/sqrt(s))
+    gate_probability: float = 0.99  # every update's innovation test: rejected above this chi-square quantile (0: off)
     extras: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def with_imu_noise(self, values: Mapping[str, float]) -> EKFConfig:
+        """This configuration with the IMU noise of ``values`` (names of :data:`IMU_NOISE`) in place of its own;
+        ValueError for an unknown name or a value that is not a positive finite number."""
+        updates = {}
+        for name, value in values.items():
+            if name not in IMU_NOISE:
+                raise ValueError(f'unknown IMU noise {name!r}; one of {", ".join(IMU_NOISE)}')
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f'{name} must be a positive number, got {value!r}')
+            updates[IMU_NOISE[name]] = float(value)
+        return replace(self, **updates)
 
     @classmethod
     def from_dict(cls, values: dict) -> EKFConfig:
@@ -61,4 +83,4 @@ class EKFConfig:
         return cls(**values)
 
 
-__all__ = ['EKFConfig']
+__all__ = ['IMU_NOISE', 'EKFConfig']

@@ -39,6 +39,7 @@ class Cues:
     p_stop: float | None = None
     speed_update: bool = True  # False: the speed only initialises the filter
     speed_scaled: bool = False  # True: a sensor with its own scale measured it (the filter estimates the scale)
+    source: str = 'learned_speed'  # what measured the speed: its name in the filter's update counts
 
 
 WINDOW = 10  # intervals

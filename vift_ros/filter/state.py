@@ -31,8 +31,9 @@ TH, VE, PO, BG, BA, MI, LA, SC, CT, CP = (slice(0, 3), slice(3, 6), slice(6, 9),
 class FilterState:
     """Nominal state, covariance ``P`` (``N_AUG`` square) and the clone of the last frame's pose."""
 
-    def __init__(self, config: EKFConfig | None = None) -> None:
+    def __init__(self, config: EKFConfig | None = None, counts: dict[str, list[int]] | None = None) -> None:
         self.config = config or EKFConfig()
+        self.counts = {} if counts is None else counts  # cue -> [accepted, rejected] updates (ekf_update)
         self.R = np.eye(3)
         self.v = np.zeros(3)
         self.p = np.zeros(3)

@@ -3,6 +3,7 @@ that sees images, the inertial fallback that bridges camera drop-outs; every err
 The engines' interface is :mod:`vift_ros.engines.base`."""
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,11 +28,13 @@ class LoadedEngines:
 
 
 def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', imu_time_offset: float = 0.0,
-                 precision: str = 'fp32', fallback_model_path: str | None = None) -> LoadedEngines:
+                 precision: str = 'fp32', fallback_model_path: str | None = None,
+                 imu_noise: Mapping[str, float] | None = None) -> LoadedEngines:
     """The node's engines: ``make_engine`` of ``load_model(model_path)`` (``window_size`` 0: the model's window) and,
     for a model that sees images, the inertial engine of ``fallback_model_path`` that bridges camera drop-outs
     (None: no bridging; an engine with its own ``bridge``, the fused VIO, needs none). The fallback gets the IMU
-    already shifted by ``imu_time_offset``, so it applies none.
+    already shifted by ``imu_time_offset``, so it applies none. ``imu_noise`` (Kalibr names,
+    :data:`vift_ros.filter.config.IMU_NOISE`) replaces the checkpoint's IMU noise in every filter that runs.
     :class:`EngineSetupError` names the parameter that is wrong and how to fix it."""
     try:
         model = load_model(model_path, device=device)
@@ -40,13 +43,16 @@ def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', 
                                f'model) or model_path:=/path/to/checkpoint.pt') from None
     try:
         engine = make_engine(model, window=window_size or None, device=device, imu_time_offset=imu_time_offset,
-                             precision=precision)
+                             precision=precision, imu_noise=imu_noise)
     except ValueError as err:
         raise EngineSetupError(f'parameter window_size={window_size} with model_path={model_path!r}: {err}') from None
     loaded = LoadedEngines(model, engine, None)
     if model_path == 'random':
         loaded.warnings.append('model_path=random: RANDOM WEIGHTS (seeded, paper size). The odometry is meaningless; '
                                'use this only for tests and benchmarks.')
+    if imu_noise:
+        loaded.notes.append('IMU noise from the parameters (the checkpoint\'s elsewhere): '
+                            + ', '.join(f'{name} {value:g}' for name, value in imu_noise.items()))
     window = f'{engine.window} latents' if engine.window else 'none (filter)'
     loaded.notes += [f'model {model_path!r}: modality={engine.modality}, window={window}, device={device}, '
                      f'metadata={model.metadata}',
@@ -57,14 +63,14 @@ def load_engines(model_path: str, *, window_size: int = 0, device: str = 'cpu', 
             loaded.notes.append('fallback: camera drop-outs are bridged by the model\'s own inertial filter '
                                 f'(fallback_model_path={fallback_model_path!r} not loaded)')
         else:
-            loaded.fallback = _load_fallback(fallback_model_path)
+            loaded.fallback = _load_fallback(fallback_model_path, imu_noise)
             loaded.notes.append(f'fallback: camera drop-outs are bridged by {fallback_model_path!r}')
     return loaded
 
 
-def _load_fallback(spec: str):
+def _load_fallback(spec: str, imu_noise: Mapping[str, float] | None):
     try:
-        engine = make_engine(load_model(spec), imu_time_offset=0.0)
+        engine = make_engine(load_model(spec), imu_time_offset=0.0, imu_noise=imu_noise)
     except Exception as err:  # noqa: BLE001 - as for model_path
         raise EngineSetupError(f'cannot load fallback_model_path={spec!r}: {err}. Set fallback_model_path:=inertial '
                                f'(the packaged inertial filter), or fallback_model_path:=none (no bridging)') from None

@@ -100,8 +100,9 @@ class VIFTNode(Node):
         self.model, self.engine, self._fallback = loaded.model, loaded.engine, loaded.fallback
         bridges = loaded.bridges
         self.inertial = self.engine.modality == 'inertial'
+        runs_a_filter = kind_of(self.model).is_filter or self._fallback is not None
         for line in ignored_parameters(self, self.engine.modality, self.engine.network_engine is not None,
-                                       kind_of(self.model).is_filter, self.engine.bridges_dropouts):
+                                       kind_of(self.model).is_filter, self.engine.bridges_dropouts, runs_a_filter):
             self.get_logger().warning(line)
         if not cfg.num_threads and self.engine.default_threads:  # 1 for an inertial-only VIFT network
             torch.set_num_threads(self.engine.default_threads)
@@ -150,7 +151,7 @@ class VIFTNode(Node):
         try:
             loaded = load_engines(cfg.model_path, window_size=cfg.window_size, device=device,
                                   imu_time_offset=cfg.imu_time_offset, precision=cfg.precision,
-                                  fallback_model_path=cfg.fallback)
+                                  fallback_model_path=cfg.fallback, imu_noise=cfg.imu_noise)
         except EngineSetupError as err:
             raise NodeSetupError(str(err)) from None
         for line in loaded.warnings:
@@ -312,6 +313,11 @@ class VIFTNode(Node):
             self._tf.sendTransform(transform_stamped(stamp_ns, cfg.odom_frame, cfg.base_frame, base_pose))
 
     def _publish_diagnostics(self) -> None:
+        counts = dict(self.engine.update_counts)  # a filter's measurement updates, per cue
+        if counts:
+            self._diagnostics.info['filter_updates'] = ', '.join(
+                f'{cue}: {accepted} accepted, {rejected} rejected'
+                for cue, (accepted, rejected) in sorted(counts.items()))
         with self._cond:
             array = self._diagnostics.report(time.monotonic(), self._scheduler)
         array.header.stamp = self.get_clock().now().to_msg()

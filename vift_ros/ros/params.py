@@ -16,6 +16,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
 from vift_ros.engines.precision import PRECISIONS
+from vift_ros.filter.config import IMU_NOISE
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, extrinsic_to_matrix
 from vift_ros.pipeline.imu import NS_PER_S, ImuBufferConfig
 from vift_ros.pipeline.scheduler import TRAINED_FRAME_INTERVAL_NS, SchedulerConfig
@@ -66,6 +67,12 @@ class NodeConfig:
     imu_time_offset: float = _param(0.0, 'added to every IMU stamp before use [s]; negative when the IMU stamps are '
                                          'late against the camera (KITTI .mat IMU: -0.058; docs/node.md: how to '
                                          'measure). The inertial filter applies it itself (poses at the step stamps)')
+    accelerometer_noise_density: float = _param(0.0, "the IMU's accelerometer white noise [m/s^2/sqrt(Hz)] "
+                                                     "(Kalibr imu.yaml); 0: the checkpoint's filter value")
+    accelerometer_random_walk: float = _param(0.0, "accelerometer bias random walk [m/s^3/sqrt(Hz)]; 0: the "
+                                                   "checkpoint's")
+    gyroscope_noise_density: float = _param(0.0, "gyroscope white noise [rad/s/sqrt(Hz)]; 0: the checkpoint's")
+    gyroscope_random_walk: float = _param(0.0, "gyroscope bias random walk [rad/s^2/sqrt(Hz)]; 0: the checkpoint's")
     camera_info_topic: str = _param('/camera/camera_info', 'sensor_msgs/CameraInfo input, optional (visual-inertial '
                                     "models; '' = off): warns once when the size or fx differs by more than 10 % from "
                                     "the checkpoint's training camera (metadata 'camera'), both in /diagnostics")
@@ -132,6 +139,9 @@ class NodeConfig:
         quat = np.asarray(self.imu_orientation, dtype=np.float64)
         if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
             raise bad('imu_orientation', '4 finite numbers [qx, qy, qz, qw], not all zero')
+        for name in IMU_NOISE:
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise bad(name, "0 (the checkpoint's value) or a positive number")
         if not np.isfinite(self.imu_time_offset):
             raise bad('imu_time_offset', 'a finite number [s]')
         for name in ('inertial_rate', 'imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap',
@@ -150,6 +160,11 @@ class NodeConfig:
             extrinsic_to_matrix(self.camera_extrinsic)
         except ValueError as err:
             raise ValueError(f'parameter camera_extrinsic: {err}') from None
+
+    @property
+    def imu_noise(self) -> dict[str, float]:
+        """The IMU noise parameters that were set (> 0), by their Kalibr names."""
+        return {name: getattr(self, name) for name in IMU_NOISE if getattr(self, name) > 0}
 
     @property
     def fallback(self) -> str | None:
@@ -327,7 +342,7 @@ PRIOR_PARAMETERS = ('pose_covariance_diagonal', 'twist_covariance_diagonal', 'wa
 
 
 def ignored_parameters(node: Node, modality: str, has_network: bool, own_covariance: bool,
-                       bridges_itself: bool) -> list[str]:
+                       bridges_itself: bool, runs_a_filter: bool = True) -> list[str]:
     """One warning per parameter set on ``node`` (command line or params file) that the loaded model does not use:
     the image parameters for an inertial-only model, ``inertial_rate`` for one that sees images, the network's
     (device, precision, threads) for the filter, the covariance priors for an engine with its own covariance, the
@@ -344,6 +359,8 @@ def ignored_parameters(node: Node, modality: str, has_network: bool, own_covaria
         why.update(dict.fromkeys(PRIOR_PARAMETERS, 'the model publishes its own covariance'))
     if bridges_itself:
         why['fallback_model_path'] = "the model's own inertial filter bridges camera drop-outs"
+    if not runs_a_filter:
+        why.update(dict.fromkeys(IMU_NOISE, 'no filter runs (a VIFT network without a fallback learnt its own noise)'))
     return [f'parameter {name} is set but ignored: {why[name]}' for name in _overrides(node) if name in why]
 
 

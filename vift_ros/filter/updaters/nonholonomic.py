@@ -26,7 +26,7 @@ def car_velocity(state: FilterState) -> tuple[np.ndarray, np.ndarray]:
 def update_nhc(state: FilterState, sigma_lat: float, sigma_up: float) -> float:
     """Zero lateral and vertical car velocity; returns the NIS."""
     vc, H = car_velocity(state)
-    return ekf_update(state, -vc[1:], H[1:], np.array([sigma_lat ** 2, sigma_up ** 2]))
+    return ekf_update(state, -vc[1:], H[1:], np.array([sigma_lat ** 2, sigma_up ** 2]), 'nonholonomic')
 
 
 __all__ = ['car_velocity', 'update_nhc']

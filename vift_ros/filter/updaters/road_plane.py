@@ -11,7 +11,7 @@ RoadPlaneSpeed = tuple[float, float, 'float | None']  # (speed m/s, std m/s, NIS
 def update_road_plane(state: FilterState, measured: RoadPlaneSpeed) -> float:
     """Apply ``(speed, std, gate)`` as a metric (unscaled) forward speed; returns the NIS."""
     speed, sigma, gate = measured
-    return update_speed(state, speed, sigma, gate=gate)
+    return update_speed(state, speed, sigma, gate=gate, cue='road_plane')
 
 
 __all__ = ['RoadPlaneSpeed', 'update_road_plane']

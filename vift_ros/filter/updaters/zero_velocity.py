@@ -14,12 +14,13 @@ def update_zero_velocity(state: FilterState, gyro: np.ndarray | None = None) -> 
     if gyro is None:
         H = np.zeros((3, N_AUG))
         H[:, VE] = np.eye(3)
-        return ekf_update(state, -state.v, H, np.full(3, c.zupt_vel ** 2))
+        return ekf_update(state, -state.v, H, np.full(3, c.zupt_vel ** 2), 'zero_velocity')
     H = np.zeros((6, N_AUG))
     H[0:3, VE] = np.eye(3)
     H[3:6, BG] = np.eye(3)
     residual = np.concatenate([-state.v, np.asarray(gyro) - state.bg])
-    return ekf_update(state, residual, H, np.concatenate([np.full(3, c.zupt_vel ** 2), np.full(3, c.zupt_gyro ** 2)]))
+    return ekf_update(state, residual, H, np.concatenate([np.full(3, c.zupt_vel ** 2), np.full(3, c.zupt_gyro ** 2)]),
+                      'zero_velocity')
 
 
 __all__ = ['update_zero_velocity']

@@ -1,0 +1,150 @@
+"""The real-snippet report (``vift_eval --real-snippets``): every model on the real KITTI frames that ship with
+vift_ros, scored against the ground truth.
+
+Snippets (:data:`SNIPPETS`): 06 and 01 grey (frames 0-50 of ``data/kitti_gray51``, ``image_0`` copied to three
+channels and ``P2 := P0``, as a colour model sees a grey camera), 00 and 08 colour (frames 0-9 of
+``data/kitti_colour10``, ``image_2`` as is), each with the real ``.mat`` IMU and ground truth of ``data/kitti``.
+:func:`build_snippet` lays each out as a KITTI root; :func:`score_snippet` streams a model through its engine from
+frame 0 as the node does (the filters with the ``.mat`` data's IMU time offset, VIFT networks with none) and
+reports ATE, end error, path-length ratio, the worst per-frame rotation error, NEES (``None`` without covariances)
+and the filter's accepted / rejected updates per cue.
+"""
+from __future__ import annotations
+
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import scipy.io
+from tqdm import tqdm
+
+from vift_ros.checkpoints import kind_of, load_model, make_engine
+from vift_ros.data import KittiSequence, read_calib, read_poses, read_times
+from vift_ros.data.kitti import IMU_KEY, IMU_ROWS_PER_FRAME, KITTI_MAT_IMU_TIME_OFFSET_S, read_imu_mat
+from vift_ros.engines.offline import run_engine
+from vift_ros.eval.metrics import ate, nees
+from vift_ros.geometry import chain_poses, relative_poses, rotation_angle
+
+MODELS = ('inertial', 'vio-ekf-rendered', 'vio-rendered')
+
+
+@dataclass(frozen=True)
+class Snippet:
+    """Frames ``0 .. frames-1`` of ``sequence`` from the image folder ``camera`` of ``data/<images>``."""
+
+    sequence: str
+    images: str
+    camera: str
+    frames: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.sequence} {'grey' if self.camera in ('image_0', 'image_1') else 'colour'}"
+
+
+SNIPPETS = (Snippet('06', 'kitti_gray51', 'image_0', 51), Snippet('01', 'kitti_gray51', 'image_0', 51),
+            Snippet('00', 'kitti_colour10', 'image_2', 10), Snippet('08', 'kitti_colour10', 'image_2', 10))
+
+
+def build_snippet(data: Path, snippet: Snippet, out: Path) -> Path:
+    """A KITTI root under ``out`` with the snippet's frames as ``image_2`` (grey copied to three channels,
+    ``P2 := P0``), its times, ground truth and IMU rows; returns the root."""
+    seq, n = snippet.sequence, snippet.frames
+    source = data / snippet.images / 'sequences' / seq
+    root = out / f'{seq}_{snippet.camera}'
+    if root.exists():
+        shutil.rmtree(root)
+    target = root / 'sequences' / seq
+    (target / 'image_2').mkdir(parents=True)
+    for k in range(n):
+        png = source / snippet.camera / f'{k:06d}.png'
+        if snippet.camera == 'image_2':
+            shutil.copyfile(png, target / 'image_2' / png.name)
+        else:
+            grey = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+            if grey is None:
+                raise ValueError(f'cannot read {png}')
+            cv2.imwrite(str(target / 'image_2' / png.name), cv2.merge([grey, grey, grey]))
+    calib = read_calib(source / 'calib.txt')
+    if snippet.camera != 'image_2':
+        calib['P2'] = calib[f'P{snippet.camera[-1]}']
+    (target / 'calib.txt').write_text(''.join(f'{key}: ' + ' '.join(f'{v:.12e}' for v in matrix.ravel()) + '\n'
+                                              for key, matrix in calib.items()))
+    times = read_times(source / 'times.txt')[:n]
+    (target / 'times.txt').write_text(''.join(f'{t:.6e}\n' for t in times))
+    poses = read_poses(data / 'kitti' / 'poses' / f'{seq}.txt')[:n]
+    (root / 'poses').mkdir()
+    (root / 'poses' / f'{seq}.txt').write_text(''.join(' '.join(f'{v:.9e}' for v in pose[:3].ravel()) + '\n'
+                                                       for pose in poses))
+    imu = read_imu_mat(data / 'kitti' / 'imus' / f'{seq}.mat')[:IMU_ROWS_PER_FRAME * (n - 1) + 1]
+    (root / 'imus').mkdir()
+    scipy.io.savemat(root / 'imus' / f'{seq}.mat', {IMU_KEY: imu})
+    return root
+
+
+def _path_length(poses: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
+
+
+def score_snippet(model: Any, root: Path, sequence: str) -> dict[str, Any]:
+    """One model streamed over one snippet root (module docstring): the metrics of the report."""
+    uses_images = model.modality != 'inertial'
+    seq = KittiSequence(root, sequence, camera='image_2' if uses_images else None)
+    is_filter = kind_of(model).is_filter
+    engine = make_engine(model, imu_time_offset=KITTI_MAT_IMU_TIME_OFFSET_S if is_filter else 0.0)
+    if uses_images:
+        width, height = seq.image_size
+        engine.set_camera(seq.projection[:, :3], (width, height))
+    run = run_engine(engine, seq.times, seq.imu, seq.load_image if uses_images else None)
+    gt = seq.poses
+    est = chain_poses(run['rel'], start=gt[0])
+    rotation_error = np.degrees(rotation_angle(relative_poses(gt), relative_poses(est)))
+    nees_rel, nees_pose = (None, None) if run['rel_cov'] is None else nees(gt, est, run['rel_cov'], run['pos_cov'])
+    length = _path_length(gt)
+    return {'frames': len(gt), 'path_m': length, 'ate_m': ate(gt, est),
+            'end_error_m': float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3])),
+            'length_ratio': _path_length(est) / length if length > 0 else None,
+            'ate_pct_of_path': 100.0 * ate(gt, est) / length if length > 0 else None,
+            'max_rotation_error_deg': float(rotation_error.max()), 'nees': nees_rel, 'nees_pose': nees_pose,
+            'update_counts': {cue: {'accepted': a, 'rejected': r} for cue, (a, r) in engine.update_counts.items()}}
+
+
+def real_snippets(data: str | Path, out: str | Path, models: Sequence[str] = MODELS,
+                  progress: bool = True) -> dict[str, Any]:
+    """The report: ``{'snippets': {name: {'sequence', 'camera', 'frames', 'path_m', 'models': {model: metrics}}}}``
+    for every snippet of :data:`SNIPPETS` under ``data`` (the repository's ``data/``) and every model of
+    ``models`` (packaged names or checkpoint paths); the snippet roots are built under ``out``."""
+    data, out = Path(data), Path(out)
+    loaded = {name: load_model(name) for name in models}
+    report: dict[str, Any] = {'models': list(models), 'snippets': {}}
+    for snippet in tqdm(SNIPPETS, desc='snippets', unit='snippet', disable=not progress):
+        root = build_snippet(data, snippet, out)
+        entry = {'sequence': snippet.sequence, 'camera': snippet.camera, 'frames': snippet.frames, 'models': {}}
+        for name, model in loaded.items():
+            entry['models'][name] = score_snippet(model, root, snippet.sequence)
+        entry['path_m'] = next(iter(entry['models'].values()))['path_m']
+        report['snippets'][snippet.name] = entry
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """Markdown: one row per snippet and model."""
+    def cell(value: Any, digits: int = 2) -> str:
+        return 'n/a' if value is None else f'{value:.{digits}f}'
+
+    lines = ['| snippet | path (m) | model | ATE (m) | ATE (% of path) | end error (m) | length ratio | worst frame '
+             'rotation error (°) | NEES | updates rejected / accepted |', '|' + '---|' * 10]
+    for name, entry in report['snippets'].items():
+        for model, m in entry['models'].items():
+            counts = ', '.join(f"{cue} {c['rejected']}/{c['accepted']}" for cue, c in m['update_counts'].items())
+            lines.append(f"| {name} | {cell(entry['path_m'], 1)} | {model} | {cell(m['ate_m'])} | "
+                         f"{cell(m['ate_pct_of_path'], 1)} | {cell(m['end_error_m'])} | {cell(m['length_ratio'])} | "
+                         f"{cell(m['max_rotation_error_deg'])} | {cell(m['nees'])} | {counts or 'n/a'} |")
+    return '\n'.join(lines) + '\n'
+
+
+__all__ = ['MODELS', 'SNIPPETS', 'Snippet', 'build_snippet', 'format_report', 'real_snippets', 'score_snippet']
