@@ -226,6 +226,8 @@ def test_record_kitti_camera_and_tum_base(ros, tmp_path) -> None:
         while pub.get_subscription_count() < 3:
             assert time.monotonic() < deadline, 'recorders did not subscribe'
             time.sleep(0.05)
+        for k, proc in enumerate(procs, start=1):  # both ends matched: each recorder has seen the publisher too
+            wait_for_log(tmp_path / f'r{k}.log', 'matched a publisher', proc)
         for stamp, pose in zip(stamps[:2], camera_poses[:2]):
             pub.publish(_odometry(stamp, pose))
         wait_for_log(tmp_path / 'r3.log', 'message 2 on /odom', procs[2])
