@@ -15,6 +15,8 @@ from ros_harness import DEADLINE_S, SLOW_MACHINE_IMU_WAIT, console_script, start
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, Imu
 
+from bag_fixtures import kitti_copy
+
 from vift_ros.bag import ConversionOptions, convert_kitti, iter_messages, read_bag, topic_infos
 from vift_ros.checkpoints import load_model, save_checkpoint
 from vift_ros.data.trajectory import read_trajectory
@@ -51,6 +53,31 @@ def inertial_ckpt(tmp_path_factory):
 
 def _run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
     return subprocess.run([console_script(args[0]), *args[1:]], capture_output=True, text=True, timeout=timeout)
+
+
+def test_lockstep_of_a_faster_camera_follows_the_images_the_node_takes(gray51_root, ros_domain, tmp_path) -> None:
+    """A 20 Hz camera (the real frames of 06 at half their interval): the node thins it to its trained 0.1 s and says
+    which images it skips (~/skipped_images), so vift_replay --lockstep waits only for the odometry that comes."""
+    root = kitti_copy(gray51_root, tmp_path / 'kitti', '06', 21)
+    times = root / 'sequences' / '06' / 'times.txt'
+    times.write_text(''.join(f'{float(t) / 2:.6e}\n' for t in times.read_text().split()))
+    bag = convert_kitti(root, '06', tmp_path / 'bag20hz', ConversionOptions(camera='image_0')).path
+    node = start_process('vift_node', '--ros-args', '-p', 'model_path:=random', '-p', 'device:=cpu',
+                         '-p', 'num_threads:=1', '-p', 'image_qos:=reliable',
+                         '-p', f'max_imu_wait:={SLOW_MACHINE_IMU_WAIT}', log=tmp_path / 'node.log')
+    try:
+        wait_for_log(tmp_path / 'node.log', 'RANDOM WEIGHTS', node)
+        started = time.monotonic()
+        replay = _run('vift_replay', str(bag), '--lockstep', '--lockstep-timeout', '20', '--quiet',
+                      '--summary-json', str(tmp_path / 's.json'), '--wait-for-subscribers', '60', timeout=300)
+        took = time.monotonic() - started
+        assert replay.returncode == 0, replay.stdout + replay.stderr
+    finally:
+        assert stop_process(node) == 0, (tmp_path / 'node.log').read_text()
+    summary = json.loads((tmp_path / 's.json').read_text())
+    assert summary['frames'] == 21 and summary['lockstep_timeouts'] == 0, summary
+    assert summary['frames_answered'] + summary['frames_skipped'] == 20 and summary['frames_skipped'] >= 8, summary
+    assert took < 120, f'{took:.0f} s: skipped images were waited out'
 
 
 @pytest.mark.parametrize('depth', [1, 2])

@@ -26,6 +26,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, Imu
+from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from vift_ros.checkpoints import kind_of
@@ -134,6 +135,7 @@ class VIFTNode(Node):
         self._path: deque = deque(maxlen=cfg.path_max_size)  # worker only
 
         self._odom_pub = self.create_publisher(Odometry, cfg.odom_topic, 10)
+        self._skipped_pub = self.create_publisher(Header, '~/skipped_images', 100)  # images with no odometry
         self._path_pub = self.create_publisher(Path, '~/path', 1)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._tf = self._make_tf_broadcaster()
@@ -214,13 +216,20 @@ class VIFTNode(Node):
             reason = 'undecodable image' if isinstance(msg, CompressedImage) else 'unsupported image'
             with self._cond:
                 self._scheduler.counts.drop(reason)
+            self._skipped_pub.publish(Header(stamp=msg.header.stamp, frame_id=f'dropped: {reason}'))
             self.get_logger().error(f'{self.config.image_input}: {err}; image dropped',
                                     throttle_duration_sec=LOG_THROTTLE_S)
             return
         with self._cond:
             self._diagnostics.received('image', received)
+            counts = self._scheduler.counts
+            skipped, dropped = counts.skipped, sum(counts.drops.values())
             self._log(self._scheduler.add_image(stamp_to_ns(msg.header.stamp), pixels, encoding))
+            untaken = ('skipped: frame interval' if counts.skipped > skipped
+                       else 'dropped' if sum(counts.drops.values()) > dropped else None)
             self._cond.notify_all()
+        if untaken is not None:  # it will have no odometry: say so (vift_replay --lockstep waits on it)
+            self._skipped_pub.publish(Header(stamp=msg.header.stamp, frame_id=untaken))
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         roi = msg.roi

@@ -43,6 +43,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
 from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Header
 from tqdm import tqdm
 
 from vift_ros.bag.reader import BagMessage, BagReadError, iter_messages, topic_infos
@@ -76,6 +77,7 @@ class ReplayOptions:
     wait_for_subscribers: float = 10.0
     wait_topics: list[str] | None = None
     odom_topic: str = '/odom'
+    skipped_topic: str = '/vift_node/skipped_images'  # images the node will not answer (std_msgs/Header)
     lockstep_topic: str | None = None
     lockstep_timeout: float = 30.0
     lockstep_depth: int = 1
@@ -94,6 +96,7 @@ class ReplaySummary:
     play_s: float = 0.0
     frames: int = 0
     frames_answered: int = 0
+    frames_skipped: int = 0  # lockstep: images the node said it would not answer (~/skipped_images)
     lockstep_timeouts: int = 0
     latencies_s: list[float] = field(default_factory=list)
 
@@ -106,6 +109,7 @@ class ReplaySummary:
             lines.append(f'  no subscriber matched in time: {", ".join(self.unmatched_topics)}')
         if self.frames:
             lines.append(f'  lockstep: {self.frames} frames, {self.frames_answered} answered, '
+                         f'{self.frames_skipped} skipped by the node, '
                          f'{self.lockstep_timeouts} timed out')
         if self.latencies_s:
             lat = np.asarray(self.latencies_s) * 1e3
@@ -168,26 +172,38 @@ def qos_from_bag(offered: list[Qos], msgtype: str) -> QoSProfile:
 
 
 class _OdomWaiter:
-    """Records the receipt time of every Odometry stamp on a topic. :meth:`wait` spins ``executor`` in the calling
-    thread until one stamp has come: the odometry is taken where it is waited for, with no hand-over to another
-    thread (which would wait for the GIL) on the latency path."""
+    """Records the receipt time of every Odometry stamp on a topic, and the stamps of the images the node says it
+    will not answer (``skipped_topic``: ``std_msgs/Header``, e.g. thinned to its frame interval). :meth:`wait` spins
+    ``executor`` in the calling thread until one stamp has come: the odometry is taken where it is waited for, with no
+    hand-over to another thread (which would wait for the GIL) on the latency path."""
 
-    def __init__(self, node: Node, topic: str, executor: Executor) -> None:
+    def __init__(self, node: Node, topic: str, executor: Executor, skipped_topic: str | None = None) -> None:
         self._executor = executor
         self._seen: dict[int, float] = {}
+        self._skipped: set[int] = set()
         self.subscription = node.create_subscription(Odometry, topic, self._on_odom, QoSProfile(depth=100))
+        self.skipped_subscription = None if not skipped_topic else node.create_subscription(
+            Header, skipped_topic, self._on_skipped, QoSProfile(depth=100))
 
     def _on_odom(self, msg: Odometry) -> None:
         self._seen[stamp_to_ns(msg.header.stamp)] = time.monotonic()
 
-    def wait(self, stamp_ns: int, timeout_s: float) -> float | None:
-        """Receipt time (monotonic) of the odometry with ``stamp_ns``, or None after ``timeout_s``."""
+    def _on_skipped(self, msg: Header) -> None:
+        self._skipped.add(stamp_to_ns(msg.stamp))
+
+    def wait(self, stamp_ns: int, timeout_s: float) -> float | bool | None:
+        """Receipt time (monotonic) of the odometry with ``stamp_ns``, False when the node said it skips that image,
+        or None after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         while stamp_ns not in self._seen:
+            if stamp_ns in self._skipped:
+                self._skipped.discard(stamp_ns)
+                return False
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
             self._executor.spin_once(timeout_sec=left)
+        self._skipped.discard(stamp_ns)
         return self._seen.pop(stamp_ns)
 
 
@@ -237,7 +253,7 @@ class BagReplayer:
         if options.lockstep:
             if executor is None:
                 raise ReplayError('lockstep needs the executor of the replay node to spin while it waits')
-            self.odom = _OdomWaiter(node, options.odom_topic, executor)
+            self.odom = _OdomWaiter(node, options.odom_topic, executor, options.skipped_topic)
 
     def _frame_topic(self) -> str:
         if self.options.lockstep_topic:
@@ -342,6 +358,9 @@ class BagReplayer:
 
     def _await_odometry(self, stamp: int, published: float) -> None:
         answered = self.odom.wait(stamp, self.options.lockstep_timeout)
+        if answered is False:  # the node skipped this image (its frame interval): nothing to wait for
+            self.summary.frames_skipped += 1
+            return
         if answered is None:
             self.summary.lockstep_timeouts += 1
             self.node.get_logger().warning(f'lockstep: no {self.options.odom_topic} for frame stamp {stamp} ns within '
@@ -371,6 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='topics that must have a subscriber (default: the Image, CompressedImage and Imu '
                              'topics played)')
     parser.add_argument('--odom-topic', default='/odom', help='odometry topic waited for in lockstep')
+    parser.add_argument('--skipped-topic', default='/vift_node/skipped_images',
+                        help="lockstep: the node's std_msgs/Header notices of images it will not answer (thinned to "
+                             "its frame interval, dropped); such a frame is not waited for (default: "
+                             "/vift_node/skipped_images)")
     parser.add_argument('--lockstep-topic',
                         help='frame topic of lockstep (default: the Image, else CompressedImage, else Odometry topic)')
     parser.add_argument('--lockstep-timeout', type=float, default=30.0, metavar='S',
@@ -384,7 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-LOCKSTEP_ONLY = (('odom_topic', '--odom-topic'), ('lockstep_topic', '--lockstep-topic'),
+LOCKSTEP_ONLY = (('odom_topic', '--odom-topic'), ('skipped_topic', '--skipped-topic'),
+                 ('lockstep_topic', '--lockstep-topic'),
                  ('lockstep_timeout', '--lockstep-timeout'), ('lockstep_depth', '--lockstep-depth'))
 
 
@@ -401,7 +425,8 @@ def main(argv: list[str] | None = None) -> int:
     options = ReplayOptions(
         bag=args.bag, rate=args.rate, lockstep=args.lockstep, clock=args.clock, topics=args.topics, start=args.start,
         duration=args.duration, wait_for_subscribers=args.wait_for_subscribers, wait_topics=args.wait_topics,
-        odom_topic=args.odom_topic, lockstep_topic=args.lockstep_topic, lockstep_timeout=args.lockstep_timeout,
+        odom_topic=args.odom_topic, skipped_topic=args.skipped_topic, lockstep_topic=args.lockstep_topic,
+        lockstep_timeout=args.lockstep_timeout,
         lockstep_depth=args.lockstep_depth, progress=not args.quiet)
     rclpy.init(args=['vift_replay'])
     node = Node('vift_replay')
