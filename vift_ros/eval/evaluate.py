@@ -39,7 +39,7 @@ from vift_ros.data.trajectory import write_kitti
 from vift_ros.engines.offline import run_engine, run_streaming, run_vift_protocol
 from vift_ros.engines.precision import check_precision
 from vift_ros.eval.baselines import BASELINES
-from vift_ros.eval.metrics import METRIC_KEYS, evaluate, nees, standstill_drift
+from vift_ros.eval.metrics import METRIC_KEYS, evaluate, nees, standstill_drift, update_counts
 from vift_ros.eval.plot import plot_trajectories
 from vift_ros.geometry import chain_poses
 
@@ -168,10 +168,9 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, kitti_root: str | os.Path
             if images is not None:
                 engine.set_camera(seq.projection[:, :3])  # the road-plane speed, where the engine uses it
             run = run_engine(engine, seq.times, seq.imu, images)
-            counts = {cue: {'accepted': a, 'rejected': r} for cue, (a, r) in engine.update_counts.items()}
             streamed = chain_poses(run['rel'], start=gt[0])
             metrics['sequences'][name] = metrics['offline_sequences'][name] = {
-                **_score(gt, streamed, run['rel_cov'], run['pos_cov']), 'update_counts': counts}
+                **_score(gt, streamed, run['rel_cov'], run['pos_cov']), 'update_counts': update_counts(engine)}
             chained = {'sequences': streamed, 'offline_sequences': streamed}
         else:
             images = seq if model.config.modality != 'inertial' else None

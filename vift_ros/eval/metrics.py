@@ -281,6 +281,11 @@ def nees(gt: np.ndarray, est: np.ndarray, rel_cov: np.ndarray, pos_cov: np.ndarr
     return float(np.mean(rel_terms) / 6.0), float(np.mean(pos_terms) / 3.0)
 
 
+def update_counts(engine) -> dict[str, dict[str, int]]:
+    """A filter engine's measurement updates as the metrics report them: ``{cue: {'accepted', 'rejected'}}``."""
+    return {cue: {'accepted': a, 'rejected': r} for cue, (a, r) in engine.update_counts.items()}
+
+
 def standstill_drift(gt: np.ndarray, est: np.ndarray, threshold: float = STANDSTILL_M) -> tuple[float, int]:
     """``(metres, frames)``: the distance the estimate travels over the frame intervals where the ground truth moves
     less than ``threshold`` metres, and how many such intervals there are."""

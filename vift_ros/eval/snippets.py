@@ -26,7 +26,7 @@ from vift_ros.checkpoints import kind_of, load_model, make_engine
 from vift_ros.data import KittiSequence, read_calib, read_poses, read_times
 from vift_ros.data.kitti import IMU_KEY, IMU_ROWS_PER_FRAME, KITTI_MAT_IMU_TIME_OFFSET_S, read_imu_mat
 from vift_ros.engines.offline import run_engine
-from vift_ros.eval.metrics import ate, nees
+from vift_ros.eval.metrics import ate, nees, update_counts
 from vift_ros.geometry import chain_poses, relative_poses, rotation_angle
 
 MODELS = ('inertial', 'vio-ekf-rendered', 'vio-rendered')
@@ -110,7 +110,7 @@ def score_snippet(model: Any, root: Path, sequence: str) -> dict[str, Any]:
             'length_ratio': _path_length(est) / length if length > 0 else None,
             'ate_pct_of_path': 100.0 * ate(gt, est) / length if length > 0 else None,
             'max_rotation_error_deg': float(rotation_error.max()), 'nees': nees_rel, 'nees_pose': nees_pose,
-            'update_counts': {cue: {'accepted': a, 'rejected': r} for cue, (a, r) in engine.update_counts.items()}}
+            'update_counts': update_counts(engine)}
 
 
 def real_snippets(data: str | Path, out: str | Path, models: Sequence[str] = MODELS,
