@@ -15,8 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from analysis.inertial_study import SequenceData, calibrate_scales, nees_parts
 from vift_ros.data import KittiSequence
-from vift_ros.engines.fused import FusedOdometry, SpeedNoise, run_fused
+from vift_ros.engines.fused import FusedOdometry, SpeedNoise, VisualInertialFilter, run_fused
 from vift_ros.engines.inertial import InertialFilter
 from vift_ros.engines.offline import run_streaming
 from vift_ros.engines.precision import Precision
@@ -186,5 +187,21 @@ def study(inertial: InertialFilter, sequences: Sequence[tuple], noises: Sequence
     return rows
 
 
-__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedGround', 'ReplayedVisual', 'disparities', 'disparity_table',
-           'ground_steps', 'noise_grid', 'score', 'study', 'visual_steps']
+def covariance_scales(model: VisualInertialFilter, sequences: Sequence[KittiSequence],
+                      imu_time_offset: float) -> dict:
+    """The output covariance scales (``cov_scale_rot`` / ``_trans`` / ``_pos`` of the filter's configuration) that
+    bring the mean per-dof NEES of the real fused engine on ``sequences`` (rendered validation worlds) to 1:
+    ``{'scales': {...}, 'sequences': {name: NEES parts before}}``."""
+    parts = {}
+    for seq in sequences:
+        engine = model.engine(imu_time_offset)
+        engine.set_camera(seq.projection[:, :3])
+        run = run_fused(engine, seq.load_image, seq.imu, seq.times)
+        parts[str(seq.root)] = nees_parts(SequenceData(seq.sequence, seq.imu, seq.times, seq.poses), run)
+    config = model.filter.config
+    current = {key: getattr(config, key) for key in ('cov_scale_rot', 'cov_scale_trans', 'cov_scale_pos')}
+    return {'scales': calibrate_scales(list(parts.values()), current), 'sequences': parts}
+
+
+__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedGround', 'ReplayedVisual', 'covariance_scales', 'disparities',
+           'disparity_table', 'ground_steps', 'noise_grid', 'score', 'study', 'visual_steps']

@@ -44,6 +44,9 @@ vift_node:
     gyroscope_noise_density: 0.0
     # gyroscope bias random walk [rad/s^2/sqrt(Hz)]; 0: the checkpoint's
     gyroscope_random_walk: 0.0
+    # height of the camera over the road [m] for the road-plane speed of visual-inertial filters (vio-ekf-rendered);
+    # 0: the checkpoint's (KITTI's 1.65)
+    camera_height: 0.0
     # sensor_msgs/CameraInfo input, optional (visual-inertial models; '' = off): warns once when the size or fx
     # differs by more than 10 % from the checkpoint's training camera (metadata 'camera'), both in /diagnostics
     camera_info_topic: /camera/camera_info

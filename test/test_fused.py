@@ -308,3 +308,23 @@ def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rende
     table = disparity_table([(seq, disparity)])
     assert sum(row['frames'] for row in table) == np.count_nonzero(~np.isnan(disparity[1:])) > 0
     assert all(np.all(np.diff(row['percentiles']) >= 0) and row['speed'][0] >= 5 for row in table)  # 05: driving
+
+
+def test_the_camera_height_comes_from_the_checkpoint_or_set_camera_and_scales_the_road_speed(rendered) -> None:
+    """The road plane's scale is the camera's height: KITTI's by default (checkpoint metadata), set_camera's where
+    given (the node's camera_height); the same frames read 10 % faster from a camera said to be 10 % higher."""
+    seq = KittiSequence(rendered, '05')
+    model = load_model('vio-ekf-rendered')
+    assert model.camera_height == 1.65 and model.engine(0.0).camera_height == 1.65
+    speeds = {}
+    for height in (None, 1.65 * 1.1):
+        engine = model.engine(0.0)
+        assert engine.set_camera(seq.projection[:, :3], seq.image_size, height)
+        speeds[height] = run_fused(engine, seq.load_image, seq.imu, seq.times)['ground_speed']
+        assert engine.ground.config.height == pytest.approx(height or 1.65)
+    ratio = np.nanmedian(speeds[1.65 * 1.1] / speeds[None])
+    assert abs(ratio - 1.1) < 0.03
+    for bad in (0.0, -1.0, float('nan'), 50.0):
+        with pytest.raises(ValueError, match='camera height'):
+            model.engine(0.0).set_camera(seq.projection[:, :3], None, bad)
+    assert fused(SpeedNoise()).engine(0.0).camera_height is None  # no road plane: nothing to set

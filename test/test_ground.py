@@ -43,7 +43,7 @@ def _speeds(seq: KittiSequence, predicted: float, config: GroundConfig | None = 
     return np.array(measured), np.array(true)
 
 
-@pytest.mark.parametrize('predicted', [0.6, 1.0, 1.5])
+@pytest.mark.parametrize('predicted', [0.25, 0.6, 1.0, 1.5, 3.0])
 def test_the_road_plane_gives_the_metric_speed_whatever_the_prediction(road, predicted) -> None:
     measured, true = _speeds(road, predicted)
     assert true.min() > 5.0 and not np.isnan(measured).any()

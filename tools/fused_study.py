@@ -5,6 +5,7 @@ setting of the grid replays its steps through the fused filter; prints t_rel / r
     tools/fused_study.py --visual runs/vis_stop_pq/best.pt --data R7/s7_tails_08:08 R7/s7_tails_00:00 \
         --base 0.3 1 2 --per-speed 0 0.05 0.1 --stop-below 0 1 --still-below 0 0.5 --json out/fused_study.json
     tools/fused_study.py --disparity-table --data R1:00 R1:08    # to choose --still-below
+    tools/fused_study.py --calibrate-covariance vio-ekf-rendered --data V7/00:00 ...   # output covariance scales
     ... --ground-scale 3 --ground-floor 1 2 --ground-gate 0 9    # with the road-plane speed
 """
 from __future__ import annotations
@@ -64,11 +65,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--disparity-table', action='store_true',
                         help="only print how the standstill detector's disparity follows the true speed on --data "
                              '(to choose --still-below) and exit')
+    parser.add_argument('--calibrate-covariance', metavar='CHECKPOINT',
+                        help='only print (and --json) the output covariance scales that bring the mean NEES of this '
+                             'fused VIO on --data (validation worlds) to 1, and exit')
     parser.add_argument('--imu-time-offset', type=float, default=KITTI_MAT_IMU_TIME_OFFSET_S)
     parser.add_argument('--json', type=Path, help='write every row here')
     args = parser.parse_args(argv)
     if args.disparity_table:
         return print_disparity_table(parser, args.data)
+    if args.calibrate_covariance:
+        model = load_model(args.calibrate_covariance)
+        if not isinstance(model, VisualInertialFilter):
+            parser.error(f'--calibrate-covariance {args.calibrate_covariance}: not a fused VIO checkpoint')
+        sequences = [open_sequence(parser, item, 'image_2') for item in args.data]
+        result = fused_study.covariance_scales(model, tqdm(sequences, desc='fused VIO', unit='seq'),
+                                               args.imu_time_offset)
+        print(json.dumps(result, indent=2))
+        if args.json:
+            args.json.write_text(json.dumps(result, indent=2) + '\n')
+        return 0
     if not args.visual:
         parser.error('--visual is required (but for --disparity-table)')
     visual, inertial = load_model(args.visual), load_model(args.inertial)

@@ -42,6 +42,10 @@ def main() -> int:
     parser.add_argument('--ground', nargs=3, type=float, default=(0.0, 0.0, 0.0), metavar=('SCALE', 'FLOOR', 'GATE'),
                         help="with --speed-noise: the road-plane speed measured too, std FLOOR m/s + SCALE x its "
                              "fit's, rejected above NIS GATE (0: never); default 0 0 0: off")
+    parser.add_argument('--covariance', nargs=3, type=float, metavar=('ROT', 'TRANS', 'POS'),
+                        help='with --refit: new output covariance scales (tools/fused_study.py '
+                             '--calibrate-covariance); needs --covariance-on')
+    parser.add_argument('--covariance-on', metavar='TEXT', help='with --covariance: the data they were calibrated on')
     parser.add_argument('--tuned-on', metavar='TEXT', help='with --speed-noise: where the noise was chosen (metadata)')
     args = parser.parse_args()
     if (args.run is None) == (args.refit is None):
@@ -52,8 +56,10 @@ def main() -> int:
         try:
             noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below,
                                ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2])
+            covariance = (None if args.covariance is None else
+                          dict(zip(('cov_scale_rot', 'cov_scale_trans', 'cov_scale_pos'), args.covariance)))
             path = refit_fused(args.refit, args.out or Path('vift_ros/checkpoints/packaged/vio_ekf_rendered.pt'), noise,
-                               args.tuned_on, args.storage)
+                               args.tuned_on, args.storage, covariance, args.covariance_on)
         except (FileNotFoundError, ValueError) as exc:
             parser.error(str(exc))
         print(f'wrote {path} ({path.stat().st_size / 2 ** 20:.1f} MiB)')

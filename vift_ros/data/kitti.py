@@ -35,6 +35,7 @@ IMU_ROWS_PER_FRAME = 10
 # and validation sequences 00 01 02 04 06 08 09 (spread over all sequences -0.53 .. -0.59 frame). A property of
 # this data, not of any model: engines take it as imu_time_offset (vift_eval, the demo on KITTI bags).
 KITTI_MAT_IMU_TIME_OFFSET_S = -0.058
+KITTI_CAMERA_HEIGHT = 1.65  # m: KITTI's cameras over the road (the rendered worlds' too)
 CAMERAS = ('image_0', 'image_1', 'image_2', 'image_3')
 _PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 _IMAGE_NAME = re.compile(r'^\d+\.png$')

@@ -42,7 +42,8 @@ class OdometryEngine(Protocol):
     ``window``: latents (``None`` for the filter); ``precision``: what it runs in and why; ``default_threads``:
     torch threads when the user sets none (``None``: torch's default); ``bridges_dropouts``: :meth:`bridge` steps on
     the IMU alone through a camera drop-out; ``camera_note``: why the last frame had no image measurement (``None``:
-    nothing to say); ``network_engine``: the StreamingVIO that runs its network (``None``: none);
+    nothing to say); ``camera_height``: the road plane's camera height over the road (m; ``None``: the engine
+    measures no road plane); ``network_engine``: the StreamingVIO that runs its network (``None``: none);
     ``update_counts``: per measurement cue ``[accepted, rejected]`` filter updates since construction (empty for an
     engine that is not a filter)."""
 
@@ -54,6 +55,7 @@ class OdometryEngine(Protocol):
     bridges_dropouts: bool
     default_threads: int | None
     camera_note: str | None
+    camera_height: float | None
     network_engine: Any
     update_counts: dict[str, list[int]]
 
@@ -69,8 +71,10 @@ class OdometryEngine(Protocol):
         """The frame as :meth:`push` takes it, made without touching the engine's state (the node prepares the next
         frame while a push runs); ValueError for a bad image or encoding."""
 
-    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None) -> bool:
-        """The intrinsics of the input images; False (nothing changes) where the engine has no use for them."""
+    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None,
+                   height: float | None = None) -> bool:
+        """The intrinsics of the input images and the camera's ``height`` over the road (m; None: the model's);
+        False (nothing changes) where the engine has no use for them."""
 
     def bridge(self, stamp: float, imu: Any) -> EngineResult:
         """A frame without an image; only where ``bridges_dropouts``."""
@@ -82,13 +86,15 @@ class EngineDefaults:
     bridges_dropouts = False
     default_threads: int | None = None
     camera_note: str | None = None
+    camera_height: float | None = None  # the road plane's camera height over the road (m); None: no road plane
     network_engine = None
     update_counts: Mapping[str, list[int]] = MappingProxyType({})  # not a filter: no updates to count
 
     def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> Any:
         return image
 
-    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None) -> bool:
+    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None,
+                   height: float | None = None) -> bool:
         return False
 
     def bridge(self, stamp: float, imu: Any) -> EngineResult:

@@ -18,6 +18,7 @@ engine, with the interface of the other engines (:mod:`vift_ros.engines.base`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -26,13 +27,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from vift_ros.data.kitti import KITTI_CAMERA_HEIGHT
 from vift_ros.engines.base import EngineDefaults
 from vift_ros.engines.inertial import InertialFilter, InertialOdometry, InertialStepResult
 from vift_ros.engines.vift import StreamingVIO, check_stamp
 from vift_ros.filter.cues import Cues
 from vift_ros.geometry import so3_log
 from vift_ros.vision.preprocess import infer_encoding
-from vift_ros.vision.road_plane import GroundSpeed, GroundStep, half_intrinsics
+from vift_ros.vision.road_plane import GroundConfig, GroundSpeed, GroundStep, half_intrinsics
 from vift_ros.vision.standstill import Disparity, grey_half
 
 
@@ -85,6 +87,12 @@ def ground_measurement(step: GroundStep, noise: SpeedNoise) -> tuple[float, floa
     return step.speed, noise.ground_floor + noise.ground_scale * step.sigma, noise.ground_gate or None
 
 
+def _checked_height(height: float) -> float:
+    if not (isinstance(height, (int, float)) and math.isfinite(height) and 0.1 <= height <= 10.0):
+        raise ValueError(f'camera height over the road must be 0.1-10 m, got {height!r}')
+    return float(height)
+
+
 def _size(image) -> tuple[int, int] | None:
     """``(width, height)`` of a raw frame (an array), None for anything else."""
     return (int(image.shape[1]), int(image.shape[0])) if isinstance(image, np.ndarray) and image.ndim >= 2 else None
@@ -113,7 +121,8 @@ class FusedOdometry(EngineDefaults):
     bridges_dropouts = True  # bridge(): the filter steps on the IMU alone, its state carries over
 
     def __init__(self, inertial: InertialOdometry, visual: StreamingVIO, noise: SpeedNoise,
-                 disparity: Disparity | None = None, ground: GroundSpeed | None = None) -> None:
+                 disparity: Disparity | None = None, ground: GroundSpeed | None = None,
+                 camera_height: float = KITTI_CAMERA_HEIGHT) -> None:
         if visual.modality != 'visual':
             raise ValueError(f'the speed network must be visual-only, got modality {visual.modality!r}')
         inertial.config = dataclasses.replace(inertial.config, speed_gate=False, visual_scale_sigma=noise.scale_sigma,
@@ -123,12 +132,13 @@ class FusedOdometry(EngineDefaults):
         self.disparity = disparity if disparity is not None else (Disparity() if noise.still_below > 0 else None)
         self.ground = ground if noise.ground_scale > 0 else None
         self.imu_len, self.window = inertial.imu_len, visual.window
+        self.camera_height = _checked_height(camera_height) if noise.ground_scale > 0 else None  # no road plane
         self.precision = visual.precision
         self.last_speed: float | None = None
         self.last_disparity: float | None = None
         self.last_ground: GroundStep | None = None
         self.camera_note: str | None = None  # why the last frame had no road plane, where its camera matrix is wrong
-        self._camera: tuple[np.ndarray, tuple[int, int] | None] | None = None  # set by set_camera, taken by push
+        self._camera: tuple[np.ndarray, tuple[int, int] | None, float] | None = None  # set_camera's, taken by push
         self._image_size: tuple[int, int] | None = None  # (width, height) the road plane's camera matrix is for
         self._last_grey: np.ndarray | None = None
 
@@ -140,28 +150,31 @@ class FusedOdometry(EngineDefaults):
                 part.reset()
         self.last_speed = self.last_disparity = self.last_ground = self._last_grey = self.camera_note = None
 
-    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None) -> bool:
+    def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None,
+                   height: float | None = None) -> bool:
         """The intrinsics (3, 3) of the full-size input images (``P2[:, :3]`` of KITTI's ``calib.txt``; of a
-        ``sensor_msgs/CameraInfo``: :func:`vift_ros.vision.camera.image_intrinsics`), and the ``(width,
-        height)`` they are for (None: any): the road-plane speed starts with the next push (from the last frame on;
-        a new matrix restarts it) and skips frames of another size (:attr:`camera_note` says so). Safe to call while
+        ``sensor_msgs/CameraInfo``: :func:`vift_ros.vision.camera.image_intrinsics`), the ``(width, height)``
+        they are for (None: any) and the camera's ``height`` over the road (m; None: :attr:`camera_height`, the
+        checkpoint's): the road-plane speed starts with the next push (from the last frame on; a new matrix or
+        height restarts it) and skips frames of another size (:attr:`camera_note` says so). Safe to call while
         another thread pushes. False (nothing changes) where the checkpoint does not use the road plane; ValueError
-        for a bad matrix or size."""
+        for a bad matrix, size or height."""
         if self.noise.ground_scale <= 0:
             return False
         if image_size is not None and not (len(image_size) == 2 and min(image_size) > 0):
             raise ValueError(f'image size must be (width, height) > 0, got {image_size}')
+        height = self.camera_height if height is None else _checked_height(height)
         K = GroundSpeed(half_intrinsics(camera_matrix)).K  # validates
-        self._camera = K, None if image_size is None else (int(image_size[0]), int(image_size[1]))
+        self._camera = K, None if image_size is None else (int(image_size[0]), int(image_size[1])), height
         return True
 
     def _take_camera(self) -> None:
         camera, self._camera = self._camera, None
         if camera is None:
             return
-        K, self._image_size = camera
-        if self.ground is None or not np.array_equal(K, self.ground.K):
-            self.ground = GroundSpeed(K)
+        K, self._image_size, height = camera
+        if self.ground is None or not np.array_equal(K, self.ground.K) or self.ground.config.height != height:
+            self.ground = GroundSpeed(K, GroundConfig(height=height))
             self.ground.push(self._last_grey)
 
     def _road_grey(self, grey: np.ndarray | None, size: tuple[int, int] | None) -> np.ndarray | None:
@@ -228,7 +241,7 @@ class FusedOdometry(EngineDefaults):
         cues = visual_cues(speed, self.noise, disparity)
 
         def road_speed(rotation: np.ndarray, filter_speed: float) -> tuple[float, float, float | None] | None:
-            step = ground.step(rotation, dt, max(abs(speed), abs(filter_speed)), float(so3_log(rotation)[1]) / dt)
+            step = ground.step(rotation, dt, abs(filter_speed), float(so3_log(rotation)[1]) / dt)
             self.last_ground = step
             return None if step is None else ground_measurement(step, self.noise)
 
@@ -272,12 +285,19 @@ class VisualInertialFilter:
     metadata: dict = dataclasses.field(default_factory=dict)
     modality = 'visual_inertial'
 
+    @property
+    def camera_height(self) -> float:
+        """The camera's height over the road (m) the road plane assumes: the checkpoint's ``camera_height``
+        (metadata), else KITTI's (where every packaged VIO was trained)."""
+        return float(self.metadata.get('camera_height', KITTI_CAMERA_HEIGHT))
+
     def engine(self, imu_time_offset: float | None = None, device: str | torch.device = 'cpu',
                precision: str = 'fp32', imu_noise: Mapping[str, float] | None = None) -> FusedOdometry:
         """A fresh :class:`FusedOdometry`; ``imu_time_offset`` (s) and ``imu_noise`` as
         :meth:`InertialFilter.engine`."""
         return FusedOdometry(self.filter.engine(imu_time_offset, imu_noise),
-                             StreamingVIO(self.visual, None, device, precision), self.noise)
+                             StreamingVIO(self.visual, None, device, precision), self.noise,
+                             camera_height=self.camera_height)
 
 
 def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: np.ndarray, stamps: np.ndarray,

@@ -18,7 +18,9 @@ import numpy as np
 from scipy.ndimage import gaussian_filter, gaussian_filter1d
 from scipy.spatial import cKDTree
 
-CAMERA_HEIGHT = 1.65   # m, KITTI camera 0 above the road
+from vift_ros.data.kitti import KITTI_CAMERA_HEIGHT
+
+CAMERA_HEIGHT = KITTI_CAMERA_HEIGHT  # m, KITTI camera 0 above the road
 STEP = 1.0             # m, path resampling (upper bound)
 EXTEND = 200.0         # m of straight road before the first and after the last pose
 KERB = 0.15            # m, sidewalk height above the road

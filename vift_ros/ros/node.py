@@ -103,7 +103,8 @@ class VIFTNode(Node):
         self.inertial = self.engine.modality == 'inertial'
         runs_a_filter = kind_of(self.model).is_filter or self._fallback is not None
         for line in ignored_parameters(self, self.engine.modality, self.engine.network_engine is not None,
-                                       kind_of(self.model).is_filter, self.engine.bridges_dropouts, runs_a_filter):
+                                       kind_of(self.model).is_filter, self.engine.bridges_dropouts, runs_a_filter,
+                                       self.engine.camera_height is not None):
             self.get_logger().warning(line)
         if not cfg.num_threads and self.engine.default_threads:  # 1 for an inertial-only VIFT network
             torch.set_num_threads(self.engine.default_threads)
@@ -244,13 +245,15 @@ class VIFTNode(Node):
             self._diagnostics.info['camera_info'] = camera.describe()
         if not self._camera_set:  # the fused VIO's road-plane speed needs K; the other engines return False
             try:
-                self._camera_set = self.engine.set_camera(k, size)
+                self._camera_set = self.engine.set_camera(k, size, self.config.camera_height or None)
             except ValueError as err:
                 self.get_logger().error(f'{self.config.camera_info_topic}: {err}', throttle_duration_sec=LOG_THROTTLE_S)
             else:
                 if self._camera_set:
                     self.get_logger().info(f'{self.config.camera_info_topic}: road-plane speed on '
-                                           f'({camera.describe()})')
+                                           f'({camera.describe()}, camera '
+                                           f'{self.config.camera_height or self.engine.camera_height:.2f} m over '
+                                           'the road)')
         mismatch = camera_mismatch(camera, self._model_camera)
         if mismatch and not self._camera_warned:
             self._camera_warned = True

@@ -73,6 +73,8 @@ class NodeConfig:
                                                    "checkpoint's")
     gyroscope_noise_density: float = _param(0.0, "gyroscope white noise [rad/s/sqrt(Hz)]; 0: the checkpoint's")
     gyroscope_random_walk: float = _param(0.0, "gyroscope bias random walk [rad/s^2/sqrt(Hz)]; 0: the checkpoint's")
+    camera_height: float = _param(0.0, 'height of the camera over the road [m] for the road-plane speed of '
+                                       "visual-inertial filters (vio-ekf-rendered); 0: the checkpoint's (KITTI's 1.65)")
     camera_info_topic: str = _param('/camera/camera_info', 'sensor_msgs/CameraInfo input, optional (visual-inertial '
                                     "models; '' = off): warns once when the size or fx differs by more than 10 % from "
                                     "the checkpoint's training camera (metadata 'camera'), both in /diagnostics")
@@ -149,6 +151,8 @@ class NodeConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise bad(name, 'a positive number')
+        if self.camera_height != 0 and not (np.isfinite(self.camera_height) and 0.1 <= self.camera_height <= 10.0):
+            raise bad('camera_height', '0 (the checkpoint\'s) or 0.1-10 m')
         for name in ('pose_covariance_diagonal', 'twist_covariance_diagonal'):
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != (6,) or not np.all(np.isfinite(value)) or np.any(value <= 0):
@@ -342,11 +346,11 @@ PRIOR_PARAMETERS = ('pose_covariance_diagonal', 'twist_covariance_diagonal', 'wa
 
 
 def ignored_parameters(node: Node, modality: str, has_network: bool, own_covariance: bool,
-                       bridges_itself: bool, runs_a_filter: bool = True) -> list[str]:
+                       bridges_itself: bool, runs_a_filter: bool = True, road_plane: bool = False) -> list[str]:
     """One warning per parameter set on ``node`` (command line or params file) that the loaded model does not use:
     the image parameters for an inertial-only model, ``inertial_rate`` for one that sees images, the network's
     (device, precision, threads) for the filter, the covariance priors for an engine with its own covariance, the
-    fallback for an engine that bridges drop-outs itself."""
+    fallback for an engine that bridges drop-outs itself, the camera height without a road plane."""
     why = {}
     if modality == 'inertial':
         why.update(dict.fromkeys(IMAGE_PARAMETERS, 'the model is inertial-only'))
@@ -359,6 +363,8 @@ def ignored_parameters(node: Node, modality: str, has_network: bool, own_covaria
         why.update(dict.fromkeys(PRIOR_PARAMETERS, 'the model publishes its own covariance'))
     if bridges_itself:
         why['fallback_model_path'] = "the model's own inertial filter bridges camera drop-outs"
+    if not road_plane:
+        why['camera_height'] = 'the model measures no road-plane speed'
     if not runs_a_filter:
         why.update(dict.fromkeys(IMU_NOISE, 'no filter runs (a VIFT network without a fallback learnt its own noise)'))
     return [f'parameter {name} is set but ignored: {why[name]}' for name in _overrides(node) if name in why]

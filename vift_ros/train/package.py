@@ -4,7 +4,9 @@ with what it was trained or tuned on in its metadata. The tools (``tools/package
 ``tools/inertial_study.py package``) only parse their command lines."""
 from __future__ import annotations
 
+import dataclasses
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -52,14 +54,25 @@ def package_fused(run: str | os.PathLike, out: str | os.PathLike, trained_on: st
 
 
 def refit_fused(checkpoint: str | os.PathLike, out: str | os.PathLike, noise: SpeedNoise, tuned_on: str,
-                storage: str = 'int4') -> Path:
+                storage: str = 'int4', covariance: Mapping[str, float] | None = None,
+                covariance_on: str | None = None) -> Path:
     """A packaged fused VIO (a ``load_model`` name or path) with new measurement ``noise`` (chosen on
-    ``tuned_on``): the same filter and network as stored, written to ``out``."""
+    ``tuned_on``) and, where given, new output ``covariance`` scales (``cov_scale_rot`` / ``_trans`` / ``_pos``,
+    calibrated on ``covariance_on``): the same network as stored, written to ``out``."""
     model = load_model(checkpoint)
     if kind_of(model).key != 'visual_ekf':
         raise ValueError(f'{checkpoint!r} is not a fused VIO checkpoint')
     metadata = {key: value for key, value in model.metadata.items() if key != 'checkpoint'}
     model.filter.metadata.pop('checkpoint', None)
+    model.visual.metadata.pop('checkpoint', None)
+    if covariance:
+        if not covariance_on:
+            raise ValueError('new covariance scales need the data they were calibrated on (covariance_on)')
+        unknown = set(covariance) - {'cov_scale_rot', 'cov_scale_trans', 'cov_scale_pos'}
+        if unknown or not all(value > 0 for value in covariance.values()):
+            raise ValueError(f'covariance scales are cov_scale_rot / _trans / _pos > 0, got {dict(covariance)}')
+        model.filter.config = dataclasses.replace(model.filter.config, **covariance)
+        metadata['covariance_calibrated_on'] = covariance_on
     return save_fused(out, model.filter, model.visual, noise, {**metadata, 'noise_tuned_on': tuned_on}, storage)
 
 

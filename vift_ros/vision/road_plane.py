@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vift_ros.data.kitti import KITTI_CAMERA_HEIGHT
 from vift_ros.vision.camera import binned_intrinsics
 
 
@@ -29,10 +30,11 @@ class GroundConfig:
     """``height`` (m) of the camera over the road; the road region ``near``..``far`` m ahead and ``half_width`` m
     either side of the turning arc; ``tilt_prior``: weight of the prior that holds the normal's tilt at its running
     mean (``tilt_memory``: that mean's weight of the past, per frame, updated while faster than ``tilt_min_speed``
-    m/s); ``search``: the candidate speeds, as factors of the predicted one, tried on the coarse level; ``stride``:
+    m/s); ``search``: the candidate speeds, as factors of the predicted one, and ``search_speeds`` (m/s) whatever the
+    prediction (a wrong one cannot trap the fit), tried on the coarse level; ``stride``:
     the spacing of the road pixels aligned on the fine level; ``iterations``: the most Gauss-Newton steps a level."""
 
-    height: float = 1.65
+    height: float = KITTI_CAMERA_HEIGHT
     near: float = 4.0
     far: float = 20.0
     half_width: float = 2.5
@@ -42,6 +44,7 @@ class GroundConfig:
     iterations: int = 6
     stride: int = 2
     search: tuple[float, ...] = tuple(np.round(np.linspace(0.4, 1.8, 15), 3))
+    search_speeds: tuple[float, ...] = tuple(np.round(np.geomspace(1.0, 40.0, 24), 3))
     min_pixels: int = 500
 
     def __post_init__(self) -> None:
@@ -189,8 +192,11 @@ class GroundSpeed:
         """The candidate start (``start`` with its forward motion scaled by each ``search`` factor) whose warp
         leaves the smallest median absolute photometric error."""
         x, y, rays = region
-        candidates = np.repeat(start[None], len(self.config.search), axis=0)
-        candidates[:, 2] *= self.config.search
+        factors = np.asarray(self.config.search)
+        if self.config.search_speeds and start[2] != 0:
+            factors = np.concatenate([factors, np.asarray(self.config.search_speeds) * self._dt / -start[2]])
+        candidates = np.repeat(start[None], len(factors), axis=0)
+        candidates[:, 2] *= factors
         warps = [_warp(p, R, prev.K, rays, self.config.height) for p in candidates]
         u, v = np.stack([w.u for w in warps]), np.stack([w.v for w in warps])
         inside = self._inside(u, v, cur)
@@ -246,6 +252,7 @@ class GroundSpeed:
         if not (dt > 0 and predicted_speed >= 0.5):
             return None
         R = np.asarray(rotation, dtype=np.float64).T
+        self._dt = dt
         curvature = turn_rate / max(predicted_speed, 1.0)
         start = np.array([0.0, 0.0, -predicted_speed * dt, *self.tilt])
         coarse = self._region(previous[1], curvature)
