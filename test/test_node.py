@@ -539,7 +539,7 @@ def test_deprecated_undeclared_and_ignored_parameters_each_get_one_warning(ros_d
     proc = start_process('vift_node', '--ros-args', '-p', 'fallback:=none', '-p', 'inertial_step_samples:=5',
                          '-p', 'imu_samples_per_step:=10', '-p', 'max_imu_wiat:=1.0', '-p', 'precision:=bf16',
                          '-p', 'pose_covariance_diagonal:=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0]',
-                         '-p', 'image_topic:=/cam', log=log)
+                         '-p', 'image_topic:=/cam', '-p', 'camera_height:=1.8', log=log)
     try:
         text = wait_for_log(log, NODE_READY, proc)
     finally:
@@ -553,7 +553,8 @@ def test_deprecated_undeclared_and_ignored_parameters_each_get_one_warning(ros_d
                 'parameter max_imu_wiat:=1.0 is not a vift_node parameter and is ignored; did you mean max_imu_wait?',
                 'parameter precision is set but ignored: the model is a filter, not a network',
                 'parameter pose_covariance_diagonal is set but ignored: the model publishes its own covariance',
-                'parameter image_topic is set but ignored: the model is inertial-only']
+                'parameter image_topic is set but ignored: the model is inertial-only',
+                'parameter camera_height is set but ignored: the model measures no road-plane speed']
     for line in expected:
         assert sum(line in w for w in warnings) == 1, (line, warnings)
     assert "fallback_model_path: 'none'" in text and 'inertial_rate: 20.0' in text
@@ -597,6 +598,10 @@ def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, 
     proc = start_process('vift_node', '--ros-args', '-p', 'device:=tpu', log=log)
     assert proc.wait(60) == 1
     assert "parameter device='tpu': expected auto | cpu | cuda" in log.read_text()
+    log = tmp_path / 'height.log'
+    proc = start_process('vift_node', '--ros-args', '-p', 'camera_height:=-1.0', log=log)
+    assert proc.wait(60) == 1
+    assert "parameter camera_height=-1.0: expected 0 (the checkpoint's) or 0.1-10 m" in log.read_text()
     log = tmp_path / 'window.log'  # the default inertial filter has no window of latents
     proc = start_process('vift_node', '--ros-args', '-p', 'window_size:=5', log=log)
     assert proc.wait(60) == 1
