@@ -6,7 +6,8 @@
   <description>
     VIFT (Causal Transformer for Fusion and Pose Estimation in Deep Visual Inertial Odometry) as a ROS 2 odometry node,
     with KITTI to rosbag2 conversion, replay, record, training and evaluation tools.
-    PyTorch (torch==2.13.0), rosbags, evo and moderngl (vift_render_kitti) are required at run time; they have no
+    PyTorch (torch==2.13.0), rosbags, evo, moderngl (vift_render_kitti) and openvino with nncf (precision int8) are
+    required at run time; they have no
     rosdep keys and are installed with pip from requirements-pip.txt into a venv created with --system-site-packages
     (see README, "Install"), as is import-linter, which the tests run on the layer contract.
   </description>

@@ -11,8 +11,9 @@ vift_node:
     # frame to split)
     num_threads: 0
     # numeric precision of a VIFT network: 'fp32', 'bf16' (the image encoder in bfloat16, poses still float64; fast on
-    # CPUs with AMX or AVX512-BF16 and on CUDA, emulated and slow elsewhere) or 'auto' (bf16 where the hardware has
-    # it, else fp32; the choice and why are logged). The inertial filter always runs in float64
+    # CPUs with AMX or AVX512-BF16 and on CUDA, emulated and slow elsewhere), 'int8' (the image encoder quantized by
+    # NNCF on rendered frames and run by OpenVINO on the CPU; seconds to build at start) or 'auto' (bf16 where the
+    # hardware has it, else fp32; the choice and why are logged). The inertial filter always runs in float64
     precision: fp32
     # sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)
     image_topic: /camera/image_raw

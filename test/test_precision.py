@@ -47,12 +47,10 @@ def one_torch_thread() -> Iterator[None]:
 
 
 def test_precision_parsing_and_the_hardware_fallback() -> None:
-    assert PRECISIONS == ('fp32', 'bf16', 'auto')
-    for bad in ('fp16', 'BF16', '', 'float32'):
-        with pytest.raises(ValueError, match=r"precision .*: expected one of fp32 \| bf16 \| auto"):
+    assert PRECISIONS == ('fp32', 'bf16', 'int8', 'auto')
+    for bad in ('fp16', 'BF16', '', 'float32', 'INT8'):
+        with pytest.raises(ValueError, match=r"precision .*: expected one of fp32 \| bf16 \| int8 \| auto"):
             check_precision(bad)
-    with pytest.raises(ValueError, match='expected one of'):
-        resolve_precision('int8', 'cpu', AMX)
     assert resolve_precision('auto', 'cpu', AMX).name == 'bf16'
     assert 'amx_bf16' in resolve_precision('auto', 'cpu', AMX).reason
     assert resolve_precision('auto', 'cpu', AVX512_BF16).name == 'bf16'
@@ -232,7 +230,7 @@ def test_node_precision_parameter(ros, tmp_path: Path) -> None:
     from vift_ros.checkpoints import save_checkpoint
     from vift_ros.ros.params import NodeConfig, NodeSetupError
 
-    with pytest.raises(ValueError, match=r"parameter precision='fp16': expected fp32 \| bf16 \| auto"):
+    with pytest.raises(ValueError, match=r"parameter precision='fp16': expected fp32 \| bf16 \| int8 \| auto"):
         NodeConfig(precision='fp16').validate()
     with pytest.raises(NodeSetupError, match='precision'):
         ros.start_vift(model_path='default', precision='half')
@@ -242,6 +240,8 @@ def test_node_precision_parameter(ros, tmp_path: Path) -> None:
     expected = resolve_precision('auto', 'cpu')
     assert node.engine.precision == expected and node._diagnostics.info['precision'] == expected.name
     assert node._fallback.precision.name == 'fp64'
+    node = ros.start_vift(model_path=str(checkpoint), device='cpu', num_threads=1, precision='int8')
+    assert node.engine.precision.name == 'int8' and node._diagnostics.info['precision'] == 'int8'
 
 
 def test_node_runs_inertial_only_networks_on_one_thread(ros) -> None:
@@ -253,3 +253,49 @@ def test_node_runs_inertial_only_networks_on_one_thread(ros) -> None:
         assert node.engine.window is not None and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)
+
+
+def test_int8_runs_where_openvino_can_and_says_why_not_elsewhere(monkeypatch) -> None:
+    import vift_ros.engines.int8 as int8
+
+    assert int8.int8_missing() == []  # requirements-pip.txt installs both
+    chosen = resolve_precision('int8', 'cpu')
+    assert (chosen.name, chosen.requested, chosen.dtype) == ('int8', 'int8', torch.float32)
+    assert 'OpenVINO' in chosen.reason
+    on_gpu = resolve_precision('int8', 'cuda')
+    assert on_gpu.name == 'fp32' and 'CPU only' in on_gpu.reason
+    monkeypatch.setattr(int8, 'int8_missing', lambda: ['openvino'])
+    missing = resolve_precision('int8', 'cpu')
+    assert missing.name == 'fp32' and 'needs openvino' in missing.reason
+    monkeypatch.undo()
+    inertial_only = StreamingVIO(VIFT(VIFTConfig.lite(modality='inertial')).eval(), precision='int8')
+    assert inertial_only.precision.name == 'fp32' and 'no image encoder' in inertial_only.precision.reason
+
+
+INT8_TRANS_ATOL = 0.05  # m per frame interval: 4 % of the 1.15 m a frame the car moves here (measured 0.022)
+INT8_ROT_ATOL = 0.02  # degrees per frame interval
+
+
+def test_int8_and_fp32_agree_on_the_real_frames_with_a_trained_network(gray51_root: Path) -> None:
+    """The trained lite VIFT (vio-rendered) on real grey frames of 06: the int8 encoder (calibrated on rendered
+    frames of its own world) gives the fp32 engine's relative poses within INT8_TRANS_ATOL / INT8_ROT_ATOL, and the
+    first convolution and the head stay in float."""
+    from vift_ros.engines.int8 import calibration_frames
+
+    seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 13))
+    images = [seq.load_image(i) for i in range(seq.num_frames)]
+    model = load_model('vio-rendered')
+    fp32, rel32, _ = _run(model, 'fp32', images, seq)
+    int8, rel8, _ = _run(model, 'int8', images, seq, prepared=True)
+    assert (fp32.precision.name, int8.precision.name) == ('fp32', 'int8')
+    encoder = int8._image_encoder
+    assert len(encoder.kept_in_float) == 2 and 'convs.0' in encoder.kept_in_float[0]
+    rot = np.degrees(np.abs(rel8[:, :3] - rel32[:, :3])).max()
+    trans = np.abs(rel8[:, 3:] - rel32[:, 3:]).max()
+    print(f'int8 vs fp32 on real frames of 06: rotation {rot:.4f} deg, translation {trans:.4f} m per frame at most')
+    assert 0 < trans < INT8_TRANS_ATOL and rot < INT8_ROT_ATOL  # int8 does differ, by little
+    frames = calibration_frames((64, 208), 3)  # rendered, deterministic
+    assert all(np.array_equal(a, b) for a, b in zip(frames, calibration_frames((64, 208), 3)))
+    assert len({float(f.float().std()) for f in frames}) == 3  # the camera moves: three different frames
+    with pytest.raises(ValueError, match='pairs of shape'):
+        encoder(torch.zeros(1, 6, 8, 8))

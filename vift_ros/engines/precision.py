@@ -1,4 +1,6 @@
-"""Numeric precision of the VIFT engine (``fp32`` | ``bf16`` | ``auto``) and the bf16 form of the image encoder.
+"""Numeric precision of the VIFT engine (``fp32`` | ``bf16`` | ``int8`` | ``auto``) and the bf16 form of the image
+encoder. ``int8``: the image encoder quantized and run by OpenVINO (:mod:`vift_ros.engines.int8`) where OpenVINO
+and NNCF are installed and the device is the CPU, else fp32 with the reason; ``auto`` never picks it.
 
 ``auto`` picks bf16 where the hardware computes it natively: a CPU with AMX-BF16 or AVX512-BF16 (``/proc/cpuinfo``
 flags ``amx_bf16`` / ``avx512_bf16``), or a CUDA device that supports it; anywhere else fp32, and
@@ -30,7 +32,7 @@ from torch import nn
 
 from vift_ros.engines.onednn import PrepackedEncoder, prepack_supported
 
-PRECISIONS = ('fp32', 'bf16', 'auto')
+PRECISIONS = ('fp32', 'bf16', 'int8', 'auto')
 BF16_CPU_FLAGS = ('amx_bf16', 'avx512_bf16')  # native bf16 dot products (AMX tiles, AVX512 VDPBF16PS)
 REPORTED_FLAGS = ('avx2', 'avx512f', 'avx512_bf16', 'amx_bf16')
 CPUINFO = Path('/proc/cpuinfo')
@@ -83,8 +85,8 @@ def cpu_info(path: str | os.PathLike = CPUINFO) -> CpuInfo:
 
 @dataclass(frozen=True)
 class Precision:
-    """A resolved precision: ``name`` 'fp32' or 'bf16', what was ``requested`` and the ``reason`` (logged by the node
-    and printed by ``vift_bench``)."""
+    """A resolved precision: ``name`` 'fp32', 'bf16' or 'int8' (the image encoder's), what was ``requested`` and the
+    ``reason`` (logged by the node and printed by ``vift_bench``)."""
 
     name: str
     requested: str
@@ -111,6 +113,8 @@ def resolve_precision(requested: str | Precision, device: str | torch.device = '
         return requested
     check_precision(requested)
     device = torch.device(device)
+    if requested == 'int8':
+        return _int8(device)
     if device.type == 'cuda':
         supported = torch.cuda.is_available() and torch.cuda.is_bf16_supported()
         where = f'CUDA device {torch.cuda.get_device_name(device) if torch.cuda.is_available() else "(none)"}'
@@ -136,6 +140,20 @@ def resolve_precision(requested: str | Precision, device: str | torch.device = '
         return Precision('bf16', requested, f'auto -> bf16: the CPU has {", ".join(native)}')
     return Precision('fp32', requested, f'auto -> fp32: the CPU has neither {" nor ".join(BF16_CPU_FLAGS)} (torch CPU '
                                         f'capability {cpu.capability}), so bf16 would be emulated and slower than fp32')
+
+
+def _int8(device: torch.device) -> Precision:
+    """int8 where it can run (OpenVINO and NNCF installed, a CPU device), else fp32 and why."""
+    from vift_ros.engines.int8 import int8_missing
+
+    if device.type != 'cpu':
+        return Precision('fp32', 'int8', f'int8 runs on the CPU only (OpenVINO), not on {device}: fp32')
+    missing = int8_missing()
+    if missing:
+        return Precision('fp32', 'int8', f'int8 needs {" and ".join(missing)} (pip install -r requirements-pip.txt): '
+                                         'fp32')
+    return Precision('int8', 'int8', 'int8 as requested (the image encoder quantized by NNCF on rendered frames, '
+                                     'run by OpenVINO)')
 
 
 def fold_conv_bn(block: nn.Sequential) -> nn.Sequential:
@@ -182,10 +200,16 @@ class FoldedImageEncoder(nn.Module):
         return self.head(self.convs(pair).flatten(1)).float()
 
 
-def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device) -> FoldedImageEncoder | None:
+def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device):
     """The image encoder the engine runs for ``precision``: the BatchNorm-folded copy of the model's (its
     ``feature_net``) in bf16, or in fp32 (the same within 1e-7, and faster: ``vift_bench``'s encoder forms), on
-    prepacked oneDNN primitives where they run; for fp32 where they do not, ``None``: the model's own modules."""
+    prepacked oneDNN primitives where they run; for fp32 where they do not, ``None``: the model's own modules; for
+    int8 that copy quantized and run by OpenVINO (:class:`vift_ros.engines.int8.Int8ImageEncoder`)."""
+    if precision.name == 'int8':
+        from vift_ros.engines.int8 import Int8ImageEncoder
+
+        folded = FoldedImageEncoder(model.feature_net, torch.float32, channels_last=False)
+        return Int8ImageEncoder(folded, model.config.img_h, model.config.img_w, torch.get_num_threads())
     if precision.dtype == torch.float32 and not prepack_supported(torch.float32, device):
         return None
     encoder = FoldedImageEncoder(model.feature_net, precision.dtype, channels_last=True).to(device)

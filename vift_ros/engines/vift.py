@@ -84,9 +84,9 @@ def model_precision(config, precision: str | Precision, device: str | torch.devi
     """The precision a VIFT model of ``config`` runs in for ``precision`` (``resolve_precision``): bf16 applies to
     the image encoder only, so a model without one (the inertial modality) runs in fp32, and the reason says so."""
     resolved = resolve_precision(precision, device)
-    if resolved.name == 'bf16' and not config.uses_images:
+    if resolved.name in ('bf16', 'int8') and not config.uses_images:
         return Precision('fp32', resolved.requested, f'{resolved.requested} -> fp32: the {config.modality} model has '
-                                                     'no image encoder, the only part that runs in bf16')
+                                                     f'no image encoder, the only part that runs in {resolved.name}')
     return resolved
 
 

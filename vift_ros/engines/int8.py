@@ -1,0 +1,114 @@
+"""The int8 image encoder: VIFT's image encoder quantized by NNCF and run by OpenVINO on the CPU.
+
+OpenVINO's CPU plugin runs int8 convolutions on VNNI / AMX where the CPU has them and on AVX2's 8-bit multiplies
+(``vpmaddubsw``) elsewhere; NNCF's post-training quantization (``nncf.quantize``, the mixed preset: symmetric weights,
+asymmetric activations) chooses the scales from calibration pairs. The calibration pairs are rendered, never taken
+from evaluation data: :func:`calibration_pairs` renders a procedural street world (:mod:`vift_ros.render`, seed
+:data:`CALIBRATION_SEED`) along a synthetic 10 m/s arc with KITTI 05's camera and prepares each frame as the engine
+does. Building the encoder (render, convert, quantize, compile) takes seconds; it happens once per engine.
+
+Kept in float: the first convolution (6 input channels, a tenth of the FLOPs, where the pixel scale is set) and the
+visual head (a fully connected layer whose output is the latent), as quantization recipes usually do.
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import warnings
+
+import numpy as np
+import torch
+from torch import nn
+
+CALIBRATION_SEED = (2027, 5)
+CALIBRATION_PAIRS = 32
+INT8_PACKAGES = ('openvino', 'nncf')
+
+
+def int8_missing() -> list[str]:
+    """The packages of :data:`INT8_PACKAGES` that are not installed."""
+    return [name for name in INT8_PACKAGES if importlib.util.find_spec(name) is None]
+
+
+def calibration_frames(size: tuple[int, int], count: int = CALIBRATION_PAIRS + 1) -> list[torch.Tensor]:
+    """``count`` rendered frames, uint8 (3, H, W) at the model's input ``size`` (H, W), consecutive along a 10 m/s arc
+    (0.1 s apart) through the world of :data:`CALIBRATION_SEED`. RuntimeError where no OpenGL context opens."""
+    from vift_ros.data import read_calib
+    from vift_ros.render.gl import ContextError, Renderer, create_context
+    from vift_ros.render.root import NATIVE_SIZES, shipped_calib
+    from vift_ros.render.world import generate_world
+    from vift_ros.vision.preprocess import resize_image
+
+    poses = np.tile(np.eye(4), (count, 1, 1))
+    position, yaw = np.zeros(3), 0.0
+    for k in range(count):  # KITTI camera-0 axes: x right, y down, z forward; a gentle left-hand arc
+        c, s = np.cos(yaw), np.sin(yaw)
+        poses[k, :3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+        poses[k, :3, 3] = position
+        position = position + 1.0 * poses[k, :3, 2]
+        yaw += 0.008
+    width, height = NATIVE_SIZES['05']
+    try:
+        ctx = create_context()
+    except ContextError as err:
+        raise RuntimeError(f'int8 calibration renders its frames and needs OpenGL: {err}') from None
+    world = generate_world(poses, seed=CALIBRATION_SEED)
+    renderer = Renderer(ctx, world, read_calib(shipped_calib('05'))['P2'], width, height)
+    frame, frames = np.empty((height, width, 3), np.uint8), []
+    try:
+        for k in range(count):
+            renderer.render(poses[k], world.hidden[k])
+            renderer.read_into(frame)
+            frames.append(resize_image(frame, 'rgb8', size))
+    finally:
+        renderer.release()
+        ctx.release()
+    return frames
+
+
+def calibration_pairs(size: tuple[int, int], count: int = CALIBRATION_PAIRS) -> list[np.ndarray]:
+    """``count`` encoder inputs (1, 6, H, W) float32 of consecutive rendered frames, scaled as the engine scales
+    them (uint8 / 255 - 0.5)."""
+    frames = [frame.float().div(255.0).sub(0.5) for frame in calibration_frames(size, count + 1)]
+    return [torch.cat([a, b])[None].numpy() for a, b in zip(frames[:-1], frames[1:])]
+
+
+class Int8ImageEncoder:
+    """The BatchNorm-folded image encoder (:class:`~vift_ros.engines.precision.FoldedImageEncoder` in float32)
+    quantized to int8 (module docstring) for (1, 6, ``height``, ``width``) pairs, compiled for ``threads`` CPU threads
+    (latency hint: one request at a time). Called like the other encoders: ``encoder(pair)`` -> latent (1, visual_dim)
+    float32."""
+
+    dtype = torch.float32
+
+    def __init__(self, folded: nn.Module, height: int, width: int, threads: int,
+                 calibration: list[np.ndarray] | None = None) -> None:
+        import nncf
+        import openvino as ov
+
+        nncf.set_log_level(logging.ERROR)  # its per-layer notes and progress bars: once per engine, not for users
+
+        calibration = calibration if calibration is not None else calibration_pairs((height, width))
+        with torch.inference_mode(), warnings.catch_warnings():
+            warnings.simplefilter('ignore', DeprecationWarning)  # OpenVINO's converter traces with torch.jit
+            model = ov.convert_model(folded.eval(), example_input=torch.from_numpy(calibration[0]))
+        convolutions = [op.get_friendly_name() for op in model.get_ordered_ops() if op.get_type_name() == 'Convolution']
+        matmuls = [op.get_friendly_name() for op in model.get_ordered_ops() if op.get_type_name() == 'MatMul']
+        kept = convolutions[:1] + matmuls  # the first convolution and the head stay in float
+        self.kept_in_float = kept
+        quantized = nncf.quantize(model, nncf.Dataset(calibration), preset=nncf.QuantizationPreset.MIXED,
+                                  subset_size=len(calibration), ignored_scope=nncf.IgnoredScope(names=kept))
+        settings = {'PERFORMANCE_HINT': 'LATENCY', 'INFERENCE_NUM_THREADS': int(threads)}
+        self.compiled = ov.Core().compile_model(quantized, 'CPU', settings)
+        self._request = self.compiled.create_infer_request()
+        self.shape = (1, 6, height, width)
+
+    def __call__(self, pair: torch.Tensor) -> torch.Tensor:
+        if tuple(pair.shape) != self.shape:
+            raise ValueError(f'the int8 encoder takes pairs of shape {self.shape}, got {tuple(pair.shape)}')
+        self._request.infer({0: pair.detach().float().contiguous().numpy()})
+        return torch.from_numpy(self._request.get_output_tensor(0).data.copy())
+
+
+__all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEED', 'INT8_PACKAGES', 'Int8ImageEncoder', 'calibration_frames',
+           'calibration_pairs', 'int8_missing']
