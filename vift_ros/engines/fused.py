@@ -18,7 +18,6 @@ engine, with the interface of the other engines (:mod:`vift_ros.engines.base`).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -34,7 +33,7 @@ from vift_ros.engines.vift import StreamingVIO, check_stamp
 from vift_ros.filter.cues import Cues
 from vift_ros.geometry import so3_log
 from vift_ros.vision.preprocess import infer_encoding
-from vift_ros.vision.road_plane import GroundConfig, GroundSpeed, GroundStep, half_intrinsics
+from vift_ros.vision.road_plane import GroundConfig, GroundSpeed, GroundStep, check_camera_height, half_intrinsics
 from vift_ros.vision.standstill import Disparity, grey_half
 
 
@@ -87,12 +86,6 @@ def ground_measurement(step: GroundStep, noise: SpeedNoise) -> tuple[float, floa
     return step.speed, noise.ground_floor + noise.ground_scale * step.sigma, noise.ground_gate or None
 
 
-def _checked_height(height: float) -> float:
-    if not (isinstance(height, (int, float)) and math.isfinite(height) and 0.1 <= height <= 10.0):
-        raise ValueError(f'camera height over the road must be 0.1-10 m, got {height!r}')
-    return float(height)
-
-
 def _size(image) -> tuple[int, int] | None:
     """``(width, height)`` of a raw frame (an array), None for anything else."""
     return (int(image.shape[1]), int(image.shape[0])) if isinstance(image, np.ndarray) and image.ndim >= 2 else None
@@ -132,7 +125,7 @@ class FusedOdometry(EngineDefaults):
         self.disparity = disparity if disparity is not None else (Disparity() if noise.still_below > 0 else None)
         self.ground = ground if noise.ground_scale > 0 else None
         self.imu_len, self.window = inertial.imu_len, visual.window
-        self.camera_height = _checked_height(camera_height) if noise.ground_scale > 0 else None  # no road plane
+        self.camera_height = check_camera_height(camera_height) if noise.ground_scale > 0 else None  # no road plane
         self.precision = visual.precision
         self.last_speed: float | None = None
         self.last_disparity: float | None = None
@@ -163,7 +156,7 @@ class FusedOdometry(EngineDefaults):
             return False
         if image_size is not None and not (len(image_size) == 2 and min(image_size) > 0):
             raise ValueError(f'image size must be (width, height) > 0, got {image_size}')
-        height = self.camera_height if height is None else _checked_height(height)
+        height = self.camera_height if height is None else check_camera_height(height)
         K = GroundSpeed(half_intrinsics(camera_matrix)).K  # validates
         self._camera = K, None if image_size is None else (int(image_size[0]), int(image_size[1])), height
         return True

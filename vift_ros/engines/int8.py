@@ -80,15 +80,15 @@ class Int8ImageEncoder:
     float32."""
 
     dtype = torch.float32
+    memory_format = torch.contiguous_format  # OpenVINO takes NCHW: the engine writes its pairs so, no copy a frame
 
-    def __init__(self, folded: nn.Module, height: int, width: int, threads: int,
-                 calibration: list[np.ndarray] | None = None) -> None:
+    def __init__(self, folded: nn.Module, height: int, width: int, threads: int) -> None:
         import nncf
         import openvino as ov
 
         nncf.set_log_level(logging.ERROR)  # its per-layer notes and progress bars: once per engine, not for users
 
-        calibration = calibration if calibration is not None else calibration_pairs((height, width))
+        calibration = calibration_pairs((height, width))
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter('ignore', DeprecationWarning)  # OpenVINO's converter traces with torch.jit
             model = ov.convert_model(folded.eval(), example_input=torch.from_numpy(calibration[0]))
@@ -106,7 +106,7 @@ class Int8ImageEncoder:
     def __call__(self, pair: torch.Tensor) -> torch.Tensor:
         if tuple(pair.shape) != self.shape:
             raise ValueError(f'the int8 encoder takes pairs of shape {self.shape}, got {tuple(pair.shape)}')
-        self._request.infer({0: pair.detach().float().contiguous().numpy()})
+        self._request.infer({0: pair.contiguous().numpy()})  # contiguous already where the engine wrote it
         return torch.from_numpy(self._request.get_output_tensor(0).data.copy())
 
 

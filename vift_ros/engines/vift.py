@@ -156,10 +156,10 @@ class StreamingVIO(EngineDefaults):
         if self.visual:
             height, width = self.image_size
             self._image_encoder = engine_image_encoder(model, self.precision, self.device)
-            if self._image_encoder is not None:  # channels_last in the encoder's dtype
+            if self._image_encoder is not None:  # the encoder's dtype and memory format (channels_last for oneDNN)
                 dtype = self._image_encoder.dtype
                 self._pair = torch.empty(1, 6, height, width, dtype=dtype, device=self.device,
-                                         memory_format=torch.channels_last).zero_()
+                                         memory_format=self._image_encoder.memory_format).zero_()
                 self._scratch = (None if dtype == torch.float32
                                  else torch.zeros(3, height, width, dtype=torch.float32, device=self.device))
             else:  # the model's own modules, on exactly the input encode_sequence builds

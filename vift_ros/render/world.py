@@ -20,7 +20,6 @@ from scipy.spatial import cKDTree
 
 from vift_ros.data.kitti import KITTI_CAMERA_HEIGHT
 
-CAMERA_HEIGHT = KITTI_CAMERA_HEIGHT  # m, KITTI camera 0 above the road
 STEP = 1.0             # m, path resampling (upper bound)
 EXTEND = 200.0         # m of straight road before the first and after the last pose
 KERB = 0.15            # m, sidewalk height above the road
@@ -175,7 +174,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def road_path(poses: np.ndarray, step: float = STEP, extend: float = EXTEND) -> RoadPath:
     """Road centre line of camera-0 poses (N, 4, 4): camera centre + 1.65 m along the camera's down axis, resampled
     by arc length (standstill frames add nothing), lightly smoothed, extended ``extend`` m straight at both ends."""
-    centres = poses[:, :3, 3] + CAMERA_HEIGHT * poses[:, :3, 1]
+    centres = poses[:, :3, 3] + KITTI_CAMERA_HEIGHT * poses[:, :3, 1]
     steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
     frame_s = np.concatenate([[0.0], np.cumsum(np.where(steps > 1e-6, steps, 0.0))])
     moved = np.concatenate([[True], steps > 1e-6])

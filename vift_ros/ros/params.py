@@ -20,6 +20,7 @@ from vift_ros.filter.config import IMU_NOISE
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, extrinsic_to_matrix
 from vift_ros.pipeline.imu import NS_PER_S, ImuBufferConfig
 from vift_ros.pipeline.scheduler import TRAINED_FRAME_INTERVAL_NS, SchedulerConfig
+from vift_ros.vision.road_plane import CAMERA_HEIGHTS, check_camera_height
 
 QOS_CHOICES = ('sensor_data', 'reliable')
 IMAGE_TRANSPORTS = ('raw', 'compressed')
@@ -153,8 +154,12 @@ class NodeConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise bad(name, 'a positive number')
-        if self.camera_height != 0 and not (np.isfinite(self.camera_height) and 0.1 <= self.camera_height <= 10.0):
-            raise bad('camera_height', '0 (the checkpoint\'s) or 0.1-10 m')
+        if self.camera_height != 0:
+            try:
+                check_camera_height(self.camera_height)
+            except ValueError:
+                low, high = CAMERA_HEIGHTS
+                raise bad('camera_height', f"0 (the checkpoint's) or {low:g}-{high:g} m") from None
         for name in ('pose_covariance_diagonal', 'twist_covariance_diagonal'):
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != (6,) or not np.all(np.isfinite(value)) or np.any(value <= 0):

@@ -16,6 +16,7 @@ by 0.5-1.2 pixels of 5-13). Ground-plane scale is the usual cure for monocular c
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -23,6 +24,17 @@ import numpy as np
 
 from vift_ros.data.kitti import KITTI_CAMERA_HEIGHT
 from vift_ros.vision.camera import binned_intrinsics
+
+
+CAMERA_HEIGHTS = (0.1, 10.0)  # m: the camera heights over the road the road plane accepts
+
+
+def check_camera_height(height: float) -> float:
+    """``height`` (m) as a float if it lies in :data:`CAMERA_HEIGHTS`, else ValueError naming the range."""
+    low, high = CAMERA_HEIGHTS
+    if not (isinstance(height, (int, float)) and math.isfinite(height) and low <= height <= high):
+        raise ValueError(f'camera height over the road must be {low:g}-{high:g} m, got {height!r}')
+    return float(height)
 
 
 @dataclass(frozen=True)
@@ -273,4 +285,4 @@ class GroundSpeed:
         return GroundStep(-R.T @ t, speed, float(np.sqrt(direction @ cov @ direction)) / dt, pixels)
 
 
-__all__ = ['GroundConfig', 'GroundSpeed', 'GroundStep', 'half_intrinsics']
+__all__ = ['CAMERA_HEIGHTS', 'GroundConfig', 'GroundSpeed', 'GroundStep', 'check_camera_height', 'half_intrinsics']
