@@ -34,11 +34,11 @@ def ekf_update(state: FilterState, residual: np.ndarray, H: np.ndarray, noise_va
     S_inv = np.linalg.inv(S)
     nis = float(residual @ S_inv @ residual)
     limit = chi2_gate(state.config.gate_probability, len(residual)) if gate is None else gate
-    accepted, rejected = state.counts.setdefault(cue, [0, 0])
-    if nis > limit:
-        state.counts[cue][1] = rejected + 1
+    counts = state.counts.setdefault(cue, [0, 0])  # [accepted, rejected]
+    rejected = nis > limit
+    counts[1 if rejected else 0] += 1
+    if rejected:
         return nis
-    state.counts[cue][0] = accepted + 1
     K = PHt @ S_inv
     if corrects is not None:
         keep = np.zeros(N_AUG, dtype=bool)
