@@ -34,6 +34,10 @@ vift_node:
     # rotation of the IMU frame in the body frame VIFT was trained in (x forward, y left, z up, as KITTI OXTS), [qx,
     # qy, qz, qw]; applied to every IMU sample
     imu_orientation: [0.0, 0.0, 0.0, 1.0]
+    # pose of base_frame in odom_frame at the first frame of every trajectory (start, ~/reset, a time jump back), [x,
+    # y, z, yaw] [m, rad]; roll and pitch come from gravity where the model estimates it (the filters). All zero: odom
+    # is the base frame at the first frame. ~/set_pose moves the pose later (docs/node.md#setting-the-pose)
+    initial_pose: [0.0, 0.0, 0.0, 0.0]
     # added to every IMU stamp before use [s]; negative when the IMU stamps are late against the camera (KITTI .mat
     # IMU: -0.058; docs/node.md: how to measure). The inertial filter applies it itself (poses at the step stamps)
     imu_time_offset: 0.0

@@ -21,6 +21,17 @@ def test_gimbal_lock_round_trip():
                                atol=1e-9)
 
 
+def test_level_pose_puts_the_bodys_up_on_z_at_the_asked_heading():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        up = rng.normal(size=3) * [0.2, 0.2, 1.0] + [0.0, 0.0, 2.0]  # any length, tilted up to ~25 deg
+        yaw = rng.uniform(-np.pi, np.pi)
+        pose = g.level_pose([1.0, 2.0, 3.0], yaw, up)
+        np.testing.assert_allclose(pose[:3, :3] @ (up / np.linalg.norm(up)), [0.0, 0.0, 1.0], atol=1e-12)
+        assert abs(g.matrix_to_euler(pose[:3, :3])[2] - yaw) < 1e-12
+        np.testing.assert_array_equal(pose[:3, 3], [1.0, 2.0, 3.0])
+
+
 def test_torch_matches_numpy_and_has_gradients():
     e = torch.tensor([[0.1, -0.4, 0.7], [1.0, 0.2, -0.3]], dtype=torch.float64, requires_grad=True)
     rot = g.euler_to_matrix_torch(e)

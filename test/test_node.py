@@ -14,6 +14,7 @@ import pytest
 import torch
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
 from PIL import Image as PILImage
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -39,12 +40,20 @@ from vift_ros.geometry import (
     T_BASE_CAMERA_KITTI,
     base_to_camera,
     chain_poses,
+    level_pose,
     pose_covariance_to_base,
     twist_covariance_to_base,
 )
 from vift_ros.model import VIFT, VIFTConfig
 from vift_ros.pipeline.setup import make_engine
-from vift_ros.ros.conversions import ns_to_stamp, numpy_to_image, numpy_to_imu, odometry_to_matrix, stamp_to_ns
+from vift_ros.ros.conversions import (
+    matrix_to_pose,
+    ns_to_stamp,
+    numpy_to_image,
+    numpy_to_imu,
+    odometry_to_matrix,
+    stamp_to_ns,
+)
 from vift_ros.ros.log_lines import NODE_READY
 from vift_ros.ros.node import NodeConfig, parameter_table
 
@@ -431,6 +440,71 @@ def test_default_filter_model_equals_the_offline_engine_with_its_covariances(ros
     last = np.reshape(msgs[-1].pose.covariance, (6, 6))
     assert last[0, 0] == pytest.approx(result.pose_cov[5, 5]) and last[0, 0] > np.reshape(msgs[0].pose.covariance,
                                                                                           (6, 6))[0, 0]
+
+
+def _wait_for_log(capfd, text: str, seen: list[str]) -> str:
+    """The captured stderr so far (appended to ``seen``) once ``text`` is in it."""
+    deadline = time.monotonic() + DEADLINE_S
+    while not any(text in chunk for chunk in seen):
+        assert time.monotonic() < deadline, f'no log line with {text!r}'
+        seen.append(capfd.readouterr().err)
+        time.sleep(0.02)
+    return ''.join(seen)
+
+
+def _pose_message(frame_id: str, position, yaw: float, roll: float = 0.0) -> PoseWithCovarianceStamped:
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = frame_id
+    msg.pose.pose = matrix_to_pose(level_pose(np.asarray(position, dtype=np.float64), yaw,
+                                              [-0.0, np.sin(roll), np.cos(roll)]))
+    return msg
+
+
+def test_initial_pose_and_set_pose_move_the_odometry(ros, kitti_root, capfd) -> None:
+    """The default filter on 30 real frame intervals of KITTI 07: initial_pose places the first frame, a ~/set_pose
+    in another frame is refused with the reason, a valid one puts the next odometry at its position and yaw, with
+    roll and pitch from the filter's gravity (a disagreeing roll is named); the motion between frames is the
+    filter's throughout."""
+    frames, request_at = 31, 15
+    seq = KittiSequence(kitti_root, '07')
+    frame_ns = T0_NS + np.round(seq.times[:frames] * 1e5).astype(np.int64) * 10_000
+    imu_ns, imu = imu_row_times(frame_ns), seq.imu[:10 * (frames - 1) + 1]
+    ros.start_vift(model_path='default', initial_pose=[10.0, -5.0, 2.0, 0.5])
+    odom = ros.subscribe(Odometry, '/odom')
+    sensors = Sensors(ros)
+    set_pose = ros.node.create_publisher(PoseWithCovarianceStamped, '/vift_node/set_pose', 10)
+    ros.wait_matched(sensors.imu)
+    ros.wait_matched(set_pose)
+    sensors.imu_samples(imu_ns[:1], imu[:1])
+    logs: list[str] = []
+    for k in range(1, frames):
+        if k == request_at:
+            set_pose.publish(_pose_message('map', [0.0, 0.0, 0.0], 0.0))
+            _wait_for_log(capfd, "header.frame_id 'map'", logs)
+            set_pose.publish(_pose_message('odom', [1.0, 2.0, 3.0], -1.0, roll=np.radians(8.0)))
+            _wait_for_log(capfd, 'request taken', logs)
+        sensors.imu_samples(imu_ns[10 * k - 9:10 * k + 1], imu[10 * k - 9:10 * k + 1])
+        odom.wait_for(k, what=f'odometry of frame {k}')
+    log = _wait_for_log(capfd, '~/set_pose: frame', logs)
+    assert "the pose must be in 'odom'" in log and 'request ignored' in log
+    assert 'initial_pose: the trajectory\'s first frame set to x 10.000, y -5.000, z 2.000 m, yaw 28.65 deg' in log
+    assert 'the request said roll 8.00' in log
+    poses = [odometry_to_matrix(m)[1] for m in odom.messages]
+    engine = make_engine(load_model('default'))
+    stamps_s = [int(ns) / 1_000_000_000 for ns in frame_ns]
+    engine.push(stamps_s[0])
+    plain = [T_BASE_CAMERA_KITTI @ engine.push(stamps_s[k], imu=imu[10 * (k - 1):10 * k + 1]).pose
+             @ np.linalg.inv(T_BASE_CAMERA_KITTI) for k in range(1, frames)]
+    # frame 1 is one interval on from the initial pose: as far from it as the filter moved from the identity
+    assert np.linalg.norm(poses[0][:3, 3] - [10.0, -5.0, 2.0]) == pytest.approx(np.linalg.norm(plain[0][:3, 3]),
+                                                                                abs=1e-6)
+    at_request = poses[request_at - 1]
+    np.testing.assert_allclose(at_request[:3, 3], [1.0, 2.0, 3.0], atol=1e-6)
+    assert np.arctan2(at_request[1, 0], at_request[0, 0]) == pytest.approx(-1.0, abs=1e-6)
+    for k in range(1, frames - 1):
+        if k != request_at - 1:
+            np.testing.assert_allclose(np.linalg.inv(poses[k - 1]) @ poses[k], np.linalg.inv(plain[k - 1]) @ plain[k],
+                                       atol=1e-6)
 
 
 def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> None:

@@ -26,6 +26,7 @@ from vift_ros.pipeline.odometry import (
     CovariancePriors,
     FrameOdometry,
     OdometryPipeline,
+    PoseRequest,
     in_base_frame,
 )
 from vift_ros.pipeline.scheduler import FrameScheduler, SchedulerConfig, Step
@@ -167,3 +168,76 @@ def test_twist_of_a_known_motion_is_in_base_axes() -> None:
     base_pose, twist, _, _ = in_base_frame(out, T_BC, PRIORS)
     np.testing.assert_allclose(twist, [10.0, 0, 0, 0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(base_pose[:3, 3], [1.0, 0, 0], atol=1e-9)
+
+
+def _run_with_requests(kitti06, engine, requests: dict[int, PoseRequest], initial: PoseRequest | None = None,
+                       images: bool = False) -> list[FrameOdometry]:
+    """Every step of frames 0-10 through a pipeline; ``requests[k]`` is made before step k."""
+    seq, stamps, imu_stamps = kitti06
+    config = SchedulerConfig(max_queue=100) if images else SchedulerConfig(max_queue=100, inertial_step_ns=NS // 10)
+    scheduler = FrameScheduler(config)
+    pipeline = OdometryPipeline(engine, scheduler, threading.Condition(), t_base_camera=T_BC, initial_pose=initial)
+    outputs, rows = [], iter(zip(imu_stamps, seq.imu))
+    for k, stamp in enumerate(stamps):
+        for imu_stamp, row in rows:
+            scheduler.add_imu(int(imu_stamp), row[:3], row[3:])
+            if imu_stamp >= stamp:
+                break
+        if images:
+            scheduler.add_image(int(stamp), seq.load_image(k), 'mono8')
+        while isinstance(step := scheduler.next(), Step):
+            if len(outputs) in requests:
+                pipeline.request_pose(requests[len(outputs)])
+            outputs.append(pipeline.infer(step))
+            pipeline.finish(step)
+    return outputs
+
+
+def _base(out: FrameOdometry) -> np.ndarray:
+    return T_BC @ out.camera_pose @ np.linalg.inv(T_BC)
+
+
+def test_a_pose_request_moves_the_trajectory_levelled_on_the_filters_gravity(kitti06) -> None:
+    """initial_pose places the first frame, ~/set_pose a later one: at the requested position and yaw, with roll and
+    pitch from the filter's gravity (its up is odom's z), the motion between frames unchanged."""
+    plain = _run_with_requests(kitti06, make_engine(load_model('default')), {})
+    initial = PoseRequest(np.array([10.0, -5.0, 2.0]), np.radians(30.0), 'initial_pose')
+    asked = PoseRequest(np.array([1.0, 2.0, 3.0]), np.radians(-100.0), '~/set_pose', (np.radians(10.0), 0.0))
+    moved = _run_with_requests(kitti06, make_engine(load_model('default')), {6: asked}, initial)
+    assert plain[0] is None and moved[0] is None and len(moved) == len(plain) == 11
+    assert moved[1].anchored is not None and not moved[1].anchored[1] and 'initial_pose' in moved[1].anchored[0]
+    line, disagrees = moved[6].anchored
+    assert disagrees and 'roll 10.00' in line and all(o.anchored is None for o in moved[2:6] + moved[7:])
+    # the first frame (identity before) is where initial_pose says; the frames before the request follow it
+    first = moved[1].camera_pose @ np.linalg.inv(plain[1].camera_pose)
+    first_base = T_BC @ first @ np.linalg.inv(T_BC)
+    np.testing.assert_allclose(first_base[:3, 3], initial.position, atol=1e-9)
+    for k in range(1, 11):
+        up_odom = T_BC[:3, :3] @ moved[k].up
+        np.testing.assert_allclose(up_odom, [0.0, 0.0, 1.0], atol=1e-9)  # odom is level on the filter's gravity
+        if k not in (1, 6):
+            np.testing.assert_allclose(np.linalg.inv(moved[k - 1].camera_pose) @ moved[k].camera_pose,
+                                       np.linalg.inv(plain[k - 1].camera_pose) @ plain[k].camera_pose, atol=1e-9)
+        np.testing.assert_allclose(moved[k].result.pose_cov, plain[k].result.pose_cov)
+    heading = _base(moved[1])[:3, 0]
+    assert np.degrees(np.arctan2(heading[1], heading[0])) == pytest.approx(30.0, abs=3.0)  # roughly straight ahead
+    at_request = _base(moved[6])
+    np.testing.assert_allclose(at_request[:3, 3], asked.position, atol=1e-9)
+    assert np.arctan2(at_request[1, 0], at_request[0, 0]) == pytest.approx(asked.yaw, abs=1e-9)
+    assert np.linalg.norm(_base(moved[10])[:3, 3] - asked.position) == pytest.approx(  # the way on from there
+        np.linalg.norm(_base(plain[10])[:3, 3] - _base(plain[6])[:3, 3]), abs=1e-9)
+    assert np.linalg.norm(asked.position - _base(plain[6])[:3, 3]) > 1.0  # it did move the car
+
+
+def test_a_pose_request_to_a_network_keeps_the_estimated_roll_and_pitch(kitti06, lite_model) -> None:
+    plain = _run_with_requests(kitti06, make_engine(lite_model), {}, images=True)
+    asked = PoseRequest(np.array([4.0, 0.0, 0.0]), np.radians(45.0), '~/set_pose', (0.0, 0.0))
+    moved = _run_with_requests(kitti06, make_engine(lite_model), {3: asked}, images=True)
+    assert moved[3].up is None and 'the estimate in odom' in moved[3].anchored[0]
+    before, after = _base(plain[3]), _base(moved[3])
+    np.testing.assert_allclose(after[:3, 3], asked.position, atol=1e-9)
+    np.testing.assert_allclose(after[2, :3], before[2, :3], atol=1e-9)  # odom's up in the base axes: unchanged
+    assert np.arctan2(after[1, 0], after[0, 0]) == pytest.approx(asked.yaw, abs=1e-9)
+    for k in range(4, len(plain)):
+        np.testing.assert_allclose(np.linalg.inv(moved[k - 1].camera_pose) @ moved[k].camera_pose,
+                                   np.linalg.inv(plain[k - 1].camera_pose) @ plain[k].camera_pose, atol=1e-9)

@@ -109,6 +109,17 @@ def matrix_to_euler(rot: np.ndarray) -> np.ndarray:
     return np.stack([rx, ry, rz], axis=-1)
 
 
+def level_pose(position: np.ndarray, yaw: float, up_body: np.ndarray) -> np.ndarray:
+    """The pose (4, 4) at ``position`` (3,) heading ``yaw`` (rad) whose roll and pitch put ``up_body`` (the up
+    direction in the body's axes, any length) on the world z axis: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
+    up = np.asarray(up_body, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    pose = np.eye(4)
+    pose[:3, :3] = euler_to_matrix(np.array([math.atan2(up[1], up[2]), -math.asin(np.clip(up[0], -1.0, 1.0)), yaw]))
+    pose[:3, 3] = position
+    return pose
+
+
 def pose6_to_matrix(pose: np.ndarray) -> np.ndarray:
     """``[rx, ry, rz, tx, ty, tz]`` (..., 6) to homogeneous transforms (..., 4, 4)."""
     p = np.asarray(pose, dtype=np.float64)

@@ -45,7 +45,8 @@ class OdometryEngine(Protocol):
     nothing to say); ``camera_height``: the road plane's camera height over the road (m; ``None``: the engine
     measures no road plane); ``network_engine``: the StreamingVIO that runs its network (``None``: none);
     ``update_counts``: per measurement cue ``[accepted, rejected]`` filter updates since construction (empty for an
-    engine that is not a filter)."""
+    engine that is not a filter); ``start_up``: the up direction (unit, against gravity) in the first frame's camera
+    axes as the engine estimates it (``None``: it does not know gravity, or no frame yet)."""
 
     modality: str
     imu_len: int
@@ -58,6 +59,7 @@ class OdometryEngine(Protocol):
     camera_height: float | None
     network_engine: Any
     update_counts: dict[str, list[int]]
+    start_up: np.ndarray | None
 
     @property
     def last_stamp(self) -> float | None: ...
@@ -89,6 +91,7 @@ class EngineDefaults:
     camera_height: float | None = None  # the road plane's camera height over the road (m); None: no road plane
     network_engine = None
     update_counts: Mapping[str, list[int]] = MappingProxyType({})  # not a filter: no updates to count
+    start_up: np.ndarray | None = None  # gravity unknown (a network)
 
     def prepare_image(self, image: np.ndarray, encoding: str | None = None) -> Any:
         return image

@@ -202,6 +202,10 @@ class FusedOdometry(EngineDefaults):
         return self.visual
 
     @property
+    def start_up(self) -> np.ndarray | None:
+        return self.inertial.start_up
+
+    @property
     def update_counts(self) -> dict[str, list[int]]:
         return self.inertial.update_counts
 

@@ -111,6 +111,11 @@ class InertialOdometry(EngineDefaults):
     def last_stamp(self) -> float | None:
         return self._last_stamp
 
+    @property
+    def start_up(self) -> np.ndarray | None:
+        """Up (against gravity) in the first frame's camera axes: the filter's world is local-level."""
+        return None if self._ref_rot_cam is None else self._ref_rot_cam[2].copy()
+
     # ------------------------------------------------------------------------------------------------ helpers
     def _record(self, tau: float, w: np.ndarray, f: np.ndarray) -> None:
         e = self.state

@@ -16,19 +16,28 @@ uncertainty (the inertial filter): its pose covariance in ``odom`` axes and its 
 VIFT gives none, so the documented priors (:class:`CovariancePriors`). The first output after a window or trajectory
 restart carries ``RESTART_VARIANCE`` on both diagonals: it rests on one frame interval of a fresh window (not so
 after an engine bridged itself: its filter carried on, and its own covariance stands).
+
+A :class:`PoseRequest` moves the trajectory (``~/set_pose``: the next output is at the requested position and yaw;
+``initial_pose``: the first frame of every trajectory is): the base frame's roll and pitch are levelled on the
+engine's gravity where it knows it (the filters: :attr:`~vift_ros.engines.base.OdometryEngine.start_up`), else kept
+as estimated in ``odom``; the motion between frames and the covariances are unchanged.
 """
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from vift_ros.geometry import (
+    base_to_camera,
     body_twist,
     camera_to_base,
     invert_se3,
+    level_pose,
+    matrix_to_euler,
     pose6_to_matrix,
     pose_covariance_to_base,
     twist_covariance_to_base,
@@ -37,6 +46,7 @@ from vift_ros.pipeline.imu import NS_PER_S
 from vift_ros.pipeline.scheduler import FrameScheduler, Step
 
 RESTART_VARIANCE = 1e6  # diagonal of both covariances of the first odometry after a window or trajectory restart
+ROLL_PITCH_TOLERANCE = math.radians(2.0)  # a requested roll or pitch further than this from gravity's is named
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,11 +60,24 @@ class CovariancePriors:
 
 
 @dataclass(frozen=True, eq=False)
+class PoseRequest:
+    """A pose for ``base_frame`` in ``odom``: ``position`` (3,) [m] and ``yaw`` [rad]; ``roll_pitch`` [rad] what
+    the request said of them (None: nothing), only compared with gravity's; ``source`` names it in the log."""
+
+    position: np.ndarray
+    yaw: float
+    source: str
+    roll_pitch: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True, eq=False)
 class FrameOdometry:
     """One output: ``camera_pose`` (4, 4) in the trajectory's first camera frame at ``stamp_ns``; ``result`` the
     engine's step result (``rel_pose``, ``pose_cov``, ``rel_cov``, ``warming_up``, ``latency_s``); ``r_origin``
     (3, 3) the engine's start axes in the trajectory's; ``frames`` in the trajectory so far; ``restarted``: the first
-    output after a window or trajectory restart; ``bridged``: the fallback's motion."""
+    output after a window or trajectory restart; ``bridged``: the fallback's motion; ``up`` (3,) the up direction in
+    the trajectory's axes as the engine estimates it (None: unknown); ``anchored``: the log line of a
+    :class:`PoseRequest` applied at this output, and whether the request's roll or pitch disagreed with gravity."""
 
     stamp_ns: int
     camera_pose: np.ndarray
@@ -64,23 +87,75 @@ class FrameOdometry:
     frames: int
     restarted: bool
     bridged: bool
+    up: np.ndarray | None = None
+    anchored: tuple[str, bool] | None = None
 
 
 class OdometryPipeline:
     """``infer(step)`` -> :class:`FrameOdometry` or None, then ``finish(step)``, for each step the scheduler hands
-    out."""
+    out. ``t_base_camera`` (4, 4): the camera's extrinsic, for :class:`PoseRequest` (given in the base frame);
+    ``initial_pose``: the pose of the first frame of every trajectory (None: identity)."""
 
     def __init__(self, engine, scheduler: FrameScheduler, lock: threading.Condition | threading.Lock,
-                 fallback=None) -> None:
+                 fallback=None, t_base_camera: np.ndarray | None = None,
+                 initial_pose: PoseRequest | None = None) -> None:
         self.engine, self.fallback = engine, fallback
         self._scheduler, self._lock = scheduler, lock
         self._fallback_stepped = False
         self._bridges_itself = engine.bridges_dropouts
         self._engine_origin: np.ndarray | None = None  # such an engine's pose where its poses are chained from
+        self._t_base_camera = np.eye(4) if t_base_camera is None else np.asarray(t_base_camera, dtype=np.float64)
+        self._initial_pose = initial_pose
+        self._requested: PoseRequest | None = None  # ~/set_pose, applied at the next output
+
+    def request_pose(self, request: PoseRequest) -> None:
+        """Put the next output at ``request`` (a later request replaces one not yet applied); call under the lock."""
+        self._requested = request
 
     def infer(self, step: Step) -> FrameOdometry | None:
         """The model's odometry of ``step``; on a bridge step, or where the model gives none after bridging, the
-        fallback's."""
+        fallback's; moved where a :class:`PoseRequest` says."""
+        odometry = self._infer(step)
+        if odometry is None:
+            return None
+        with self._lock:
+            requested, self._requested = self._requested, None
+            if requested is not None:
+                return self._re_anchor(odometry, requested, at_start=False)
+            if self._initial_pose is not None and odometry.frames == 1:
+                return self._re_anchor(odometry, self._initial_pose, at_start=True)
+        return odometry
+
+    def _re_anchor(self, odometry: FrameOdometry, request: PoseRequest, at_start: bool) -> FrameOdometry:
+        """Move the trajectory so that the output (``at_start``: the trajectory's first frame, at identity) has the
+        requested position and yaw, levelled on gravity (module docstring). Under the lock."""
+        camera = np.eye(4) if at_start else odometry.camera_pose
+        r_base_camera = self._t_base_camera[:3, :3]
+        if odometry.up is not None:
+            up_base, levelled = r_base_camera @ camera[:3, :3].T @ odometry.up, 'gravity'
+        else:  # as estimated in odom (at the start: odom is level by definition)
+            base = camera_to_base(camera[None], self._t_base_camera)[0]
+            up_base, levelled = base[2, :3].copy(), 'the estimate in odom'
+        target = level_pose(request.position, request.yaw, up_base)
+        transform = base_to_camera(target[None], self._t_base_camera)[0] @ invert_se3(camera)
+        self._scheduler.re_anchor(transform)
+        roll, pitch, _ = matrix_to_euler(target[:3, :3])
+        disagrees = request.roll_pitch is not None and max(
+            abs(math.remainder(asked - got, math.tau)) for asked, got in zip(request.roll_pitch, (roll, pitch))
+        ) > ROLL_PITCH_TOLERANCE
+        where = "the trajectory's first frame" if at_start else f'frame {odometry.stamp_ns} ns'
+        line = (f'{request.source}: {where} set to x {request.position[0]:.3f}, y {request.position[1]:.3f}, '
+                f'z {request.position[2]:.3f} m, yaw {math.degrees(request.yaw):.2f} deg; roll '
+                f'{math.degrees(roll):.2f}, pitch {math.degrees(pitch):.2f} deg from {levelled}')
+        if disagrees:
+            line += (f' (the request said roll {math.degrees(request.roll_pitch[0]):.2f}, pitch '
+                     f'{math.degrees(request.roll_pitch[1]):.2f} deg: not used)')
+        return replace(odometry, camera_pose=transform @ odometry.camera_pose,
+                       r_origin=transform[:3, :3] @ odometry.r_origin,
+                       up=None if odometry.up is None else transform[:3, :3] @ odometry.up,
+                       anchored=(line, disagrees))
+
+    def _infer(self, step: Step) -> FrameOdometry | None:
         frame, result = step.frame, None
         self._fallback_stepped = False
         if self._bridges_itself and (step.bridged or (step.imu is None and step.fallback_imu is not None)):
@@ -101,7 +176,7 @@ class OdometryPipeline:
                 camera_pose = self._scheduler.chain(pose, result.warming_up)
                 frames, restarted = self._scheduler.frames_in_trajectory, self._scheduler.after_restart
             return self._odometry(step, camera_pose, result, r_origin, frames, restarted and not carried,
-                                  bridged=False)
+                                  bridged=False, start_up=self.engine.start_up)
         fallback = self._step_fallback(step)
         if fallback is None:
             return None
@@ -109,7 +184,8 @@ class OdometryPipeline:
             camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(fallback.rel_pose, dtype=np.float64)))
             frames = self._scheduler.frames_in_trajectory
         r_origin = camera_pose[:3, :3] @ fallback.pose[:3, :3].T  # the fallback's start axes in the trajectory's
-        return self._odometry(step, camera_pose, fallback, r_origin, frames, restarted=False, bridged=True)
+        return self._odometry(step, camera_pose, fallback, r_origin, frames, restarted=False, bridged=True,
+                              start_up=self.fallback.start_up)
 
     def _bridge_by_engine(self, step: Step) -> FrameOdometry | None:
         """A bridge step, or the first image after bridge steps, through an engine that bridges itself: its motion
@@ -124,7 +200,8 @@ class OdometryPipeline:
             frames = self._scheduler.frames_in_trajectory
         self._engine_origin = np.asarray(result.pose, dtype=np.float64)
         r_origin = camera_pose[:3, :3] @ self._engine_origin[:3, :3].T
-        return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=True)
+        return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=True,
+                              start_up=self.engine.start_up)
 
     def finish(self, step: Step) -> None:
         """Step the fallback on ``step`` where :meth:`infer` has not (after the model's odometry is out)."""
@@ -142,9 +219,10 @@ class OdometryPipeline:
 
     @staticmethod
     def _odometry(step: Step, camera_pose: np.ndarray, result, r_origin: np.ndarray, frames: int, restarted: bool,
-                  bridged: bool) -> FrameOdometry:
+                  bridged: bool, start_up: np.ndarray | None) -> FrameOdometry:
+        """``start_up``: the up direction in the answering engine's start axes (None: unknown)."""
         return FrameOdometry(step.frame.stamp_ns, camera_pose, result, r_origin, step.interval_ns / NS_PER_S,
-                             frames, restarted, bridged)
+                             frames, restarted, bridged, None if start_up is None else r_origin @ start_up)
 
 
 def in_base_frame(odometry: FrameOdometry, t_base_camera: np.ndarray,
@@ -166,5 +244,5 @@ def in_base_frame(odometry: FrameOdometry, t_base_camera: np.ndarray,
     return base_pose, twist, pose_cov, twist_cov
 
 
-__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline',
+__all__ = ['RESTART_VARIANCE', 'CovariancePriors', 'FrameOdometry', 'OdometryPipeline', 'PoseRequest',
            'in_base_frame']

@@ -28,7 +28,8 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
   last bridge step in ``Step.fallback_imu`` (the inertial engine runs on: ``fallback_imu`` is ``imu`` for every other
   frame, and None when the inertial engine must restart too).
 - A window restart continues the pose from the last one (``odom`` stays continuous); a trajectory restart
-  (:meth:`FrameScheduler.reset` or a backwards time jump) starts again at identity. The first pose chained after
+  (:meth:`FrameScheduler.reset` or a backwards time jump) starts again at identity. :meth:`FrameScheduler.re_anchor`
+  moves the trajectory (a requested pose). The first pose chained after
   either (not after the very first window) is flagged: :attr:`FrameScheduler.after_restart`.
 
 Drops and restarts are counted in :attr:`FrameScheduler.counts` under stable reason keys and returned as
@@ -313,6 +314,17 @@ class FrameScheduler:
         self.warming_up = bool(warming_up)
         self.after_restart, self._restarted = self._restarted, False
         return self._last_pose
+
+    @property
+    def last_pose(self) -> np.ndarray:
+        """Camera pose (4, 4) of the last chained or bridged frame, in the trajectory's first camera frame."""
+        return self._last_pose
+
+    def re_anchor(self, transform: np.ndarray) -> None:
+        """Move the whole trajectory by ``transform`` (4, 4), left-multiplied: the last pose and the window origin
+        (so the poses to come) with it; the motion between frames is unchanged."""
+        transform = np.asarray(transform, dtype=np.float64)
+        self._origin, self._last_pose = transform @ self._origin, transform @ self._last_pose
 
     def bridge(self, rel_pose: np.ndarray) -> np.ndarray:
         """Camera pose of a bridged frame: the inertial engine's relative pose (4, 4) chained onto the last pose; the

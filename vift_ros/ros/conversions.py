@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Pose, PoseStamped, TransformStamped
+from geometry_msgs.msg import Pose, PoseStamped, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CompressedImage, Image, Imu
 
 from vift_ros.bag.compressed import decode_image
-from vift_ros.geometry import extrinsic_to_matrix, matrix_to_extrinsic
+from vift_ros.geometry import extrinsic_to_matrix, matrix_to_euler, matrix_to_extrinsic
+from vift_ros.pipeline.odometry import PoseRequest
 
 NS_PER_S = 1_000_000_000
 
@@ -102,6 +103,24 @@ def pose_to_matrix(pose: Pose) -> np.ndarray:
     """geometry_msgs/Pose to a 4x4 transform."""
     p, o = pose.position, pose.orientation
     return extrinsic_to_matrix([p.x, p.y, p.z, o.x, o.y, o.z, o.w])
+
+
+def pose_request(msg: PoseWithCovarianceStamped, odom_frame: str, source: str) -> PoseRequest:
+    """A ``~/set_pose`` message as a :class:`PoseRequest` (its covariance is not used); ValueError naming what is
+    wrong: a frame other than ``odom_frame``, a non-finite value, a zero quaternion."""
+    frame = msg.header.frame_id
+    if frame not in ('', odom_frame):
+        raise ValueError(f"header.frame_id '{frame}': the pose must be in '{odom_frame}' (odom_frame) or have an "
+                         'empty frame_id')
+    p, o = msg.pose.pose.position, msg.pose.pose.orientation
+    values = [p.x, p.y, p.z, o.x, o.y, o.z, o.w]
+    try:
+        transform = extrinsic_to_matrix(values)
+    except ValueError:
+        raise ValueError(f'pose [x, y, z, qx, qy, qz, qw] = {values}: expected finite numbers and a non-zero '
+                         'quaternion') from None
+    roll, pitch, yaw = matrix_to_euler(transform[:3, :3])
+    return PoseRequest(transform[:3, 3].copy(), float(yaw), source, (float(roll), float(pitch)))
 
 
 def odometry_message(stamp_ns: int, odom_frame: str, base_frame: str, t_odom_base: np.ndarray,

@@ -20,6 +20,7 @@ import numpy as np
 import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -42,6 +43,7 @@ from vift_ros.ros.conversions import (
     imu_to_numpy,
     ns_to_stamp,
     odometry_message,
+    pose_request,
     pose_stamped,
     stamp_to_ns,
     transform_stamped,
@@ -122,7 +124,8 @@ class VIFTNode(Node):
         self._scheduler = FrameScheduler(cfg.scheduler(self.engine.imu_len, self.inertial,
                                                        shift_imu=not self.engine.applies_time_offset,
                                                        bridge=bridges), time.monotonic)
-        self._pipeline = OdometryPipeline(self.engine, self._scheduler, self._cond, self._fallback)
+        self._pipeline = OdometryPipeline(self.engine, self._scheduler, self._cond, self._fallback,
+                                          self._t_base_camera, cfg.initial_request)
         topics = {'imu': cfg.imu_topic} if self.inertial else {'image': cfg.image_input, 'imu': cfg.imu_topic}
         self._diagnostics = NodeDiagnostics(self.get_name(), topics, cfg.model_path, self.engine.modality,
                                             time.monotonic(), cfg.stale_input_timeout)
@@ -141,6 +144,7 @@ class VIFTNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._tf = self._make_tf_broadcaster()
         self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_subscription(PoseWithCovarianceStamped, '~/set_pose', self._on_set_pose, 10)
         self._subscribe()
         self.create_timer(cfg.diagnostics_period, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -267,6 +271,16 @@ class VIFTNode(Node):
         response.success, response.message = True, 'window and trajectory cleared'
         return response
 
+    def _on_set_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        try:
+            request = pose_request(msg, self.config.odom_frame, '~/set_pose')
+        except ValueError as err:
+            self.get_logger().error(f'~/set_pose: {err}; request ignored')
+            return
+        with self._cond:
+            self._pipeline.request_pose(request)
+        self.get_logger().info('~/set_pose: request taken; the next odometry is moved to it')
+
     def _log(self, events: list[Event]) -> None:
         now = time.monotonic()
         for event in events:
@@ -302,6 +316,12 @@ class VIFTNode(Node):
         if step.new_trajectory:
             self._path.clear()
         odometry = self._pipeline.infer(step)
+        if odometry is not None and odometry.anchored is not None:
+            line, disagrees = odometry.anchored
+            if disagrees:
+                self.get_logger().warning(line)
+            else:
+                self.get_logger().info(line)
         note = self.engine.camera_note  # the fused VIO: frames its camera matrix is not for
         if note is not None:
             self.get_logger().warning(f'{self.config.camera_info_topic}: {note}', throttle_duration_sec=LOG_THROTTLE_S)

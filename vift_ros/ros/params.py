@@ -19,6 +19,7 @@ from vift_ros.engines.precision import PRECISIONS
 from vift_ros.filter.config import IMU_NOISE
 from vift_ros.geometry import EXTRINSIC_BASE_CAMERA_KITTI, extrinsic_to_matrix
 from vift_ros.pipeline.imu import NS_PER_S, ImuBufferConfig
+from vift_ros.pipeline.odometry import PoseRequest
 from vift_ros.pipeline.scheduler import TRAINED_FRAME_INTERVAL_NS, SchedulerConfig
 from vift_ros.vision.road_plane import CAMERA_HEIGHTS, check_camera_height
 
@@ -67,6 +68,11 @@ class NodeConfig:
     imu_orientation: list = _param([0.0, 0.0, 0.0, 1.0],
                                    'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
                                    'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
+    initial_pose: list = _param([0.0, 0.0, 0.0, 0.0],
+                                'pose of base_frame in odom_frame at the first frame of every trajectory (start, '
+                                '~/reset, a time jump back), [x, y, z, yaw] [m, rad]; roll and pitch come from '
+                                'gravity where the model estimates it (the filters). All zero: odom is the base frame '
+                                'at the first frame. ~/set_pose moves the pose later (docs/node.md#setting-the-pose)')
     imu_time_offset: float = _param(0.0, 'added to every IMU stamp before use [s]; negative when the IMU stamps are '
                                          'late against the camera (KITTI .mat IMU: -0.058; docs/node.md: how to '
                                          'measure). The inertial filter applies it itself (poses at the step stamps)')
@@ -147,6 +153,8 @@ class NodeConfig:
         for name in IMU_NOISE:
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise bad(name, "0 (the checkpoint's value) or a positive number")
+        if not np.all(np.isfinite(self.initial_pose)):
+            raise bad('initial_pose', '4 finite numbers [x, y, z, yaw]')
         if not np.isfinite(self.imu_time_offset):
             raise bad('imu_time_offset', 'a finite number [s]')
         for name in ('inertial_rate', 'imu_buffer_sec', 'max_imu_wait', 'max_imu_gap', 'max_frame_gap',
@@ -176,6 +184,14 @@ class NodeConfig:
     def imu_noise(self) -> dict[str, float]:
         """The IMU noise parameters that were set (> 0), by their Kalibr names."""
         return {name: getattr(self, name) for name in IMU_NOISE if getattr(self, name) > 0}
+
+    @property
+    def initial_request(self) -> PoseRequest | None:
+        """``initial_pose`` as a :class:`PoseRequest`; None when all zero (odom is the first frame's base)."""
+        if not any(self.initial_pose):
+            return None
+        x, y, z, yaw = self.initial_pose
+        return PoseRequest(np.array([x, y, z]), yaw, 'initial_pose')
 
     @property
     def fallback(self) -> str | None:
@@ -396,5 +412,6 @@ def help_epilog() -> str:
     return ('ROS parameters (set with --ros-args -p name:=value or --params-file config/vift.yaml):\n'
             + '\n'.join(rows)
             + '\n\nTopics: subscribes image_topic (or image_topic/compressed), imu_topic, camera_info_topic; publishes '
-              'odom_topic (nav_msgs/Odometry), ~/path, /diagnostics, /tf (publish_tf). '
+              'odom_topic (nav_msgs/Odometry), ~/path, ~/skipped_images, /diagnostics, /tf (publish_tf); subscribes '
+              '~/set_pose (geometry_msgs/PoseWithCovarianceStamped: position and yaw in odom_frame). '
               'Service: ~/reset (std_srvs/Trigger).')
