@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from PIL import Image as PILImage
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from scipy.io import loadmat
@@ -73,7 +73,7 @@ class Harness:
     def __init__(self) -> None:
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
-        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
         self.node = Node('harness', context=self.context)
         self.executor.add_node(self.node)
         self._nodes: list[Node] = []

@@ -331,6 +331,66 @@ def test_backwards_time_jump_restarts_the_trajectory(ros, visual_ckpt, stream) -
     assert 'image time jumped back: ' in _diag_values(status)['resets']
 
 
+JUMP_NS = 7 * 1_000_000_000  # a forward clock jump of both streams (a driver restart, a spliced bag)
+
+
+def _check_resumed_after_jump(odom_msgs: list[Odometry], jump_from_ns: int) -> None:
+    """Stamps strictly increase, every value is finite, and the odometry resumes within 1 s of the new stamps."""
+    stamps = [stamp_to_ns(m.header.stamp) for m in odom_msgs]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
+    after = [s for s in stamps if s >= jump_from_ns]
+    assert after and after[0] - jump_from_ns <= 1_000_000_000
+    for msg in odom_msgs:
+        pose, twist = odometry_to_matrix(msg)[1], msg.twist.twist
+        values = [*pose.ravel(), *msg.pose.covariance, *msg.twist.covariance, twist.linear.x, twist.linear.y,
+                  twist.linear.z, twist.angular.x, twist.angular.y, twist.angular.z]
+        assert np.all(np.isfinite(values))
+
+
+def test_a_forward_clock_jump_restarts_the_filters_window_once(ros, kitti_root) -> None:
+    """The default filter, lockstep on 40 real IMU intervals of KITTI 07 whose stamps jump 7 s ahead after 20."""
+    frames, jump_at = 41, 21
+    seq = KittiSequence(kitti_root, '07')
+    frame_ns = T0_NS + np.round(seq.times[:frames] * 1e5).astype(np.int64) * 10_000
+    imu_ns, imu = imu_row_times(frame_ns), seq.imu[:10 * (frames - 1) + 1]
+    imu_ns = np.where(np.arange(len(imu_ns)) >= 10 * jump_at - 9, imu_ns + JUMP_NS, imu_ns)
+    ros.start_vift(model_path='default', diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros)
+    ros.wait_matched(sensors.imu)
+    sensors.imu_samples(imu_ns[:1], imu[:1])
+    for k in range(1, frames):
+        sensors.imu_samples(imu_ns[10 * k - 9:10 * k + 1], imu[10 * k - 9:10 * k + 1])
+        if k != jump_at:  # the step at the first sample after the jump starts the new window: no odometry
+            odom.wait_for(k - (k > jump_at), what=f'odometry of step {k}')
+    _check_resumed_after_jump(odom.messages, int(imu_ns[10 * jump_at - 9]))
+    assert len(odom.messages) == frames - 2
+    status = diag.wait_until(lambda a: _diag_values(a)['frames_published'] == str(frames - 2), what='final counts')
+    assert _diag_values(status)['resets'] == 'IMU gap: 1'
+
+
+def test_a_forward_clock_jump_restarts_the_vio_window_once(ros, visual_ckpt, stream) -> None:
+    """A visual model with the inertial fallback: images and IMU both jump 7 s ahead after frame 3; the IMU that
+    runs ahead is not taken for a camera drop-out."""
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
+    for k in range(8):
+        sensors.frame(stream, k, stamp_offset_ns=JUMP_NS if k >= 4 else 0)
+        if k not in (0, 4):
+            odom.wait_for(k - (k > 4), what=f'odometry of frame {k}')
+    _check_resumed_after_jump(odom.messages, int(stream.frame_ns[4]) + JUMP_NS)
+    assert [stamp_to_ns(m.header.stamp) for m in odom.messages] == [
+        *stream.frame_ns[1:4], *(stream.frame_ns[5:8] + JUMP_NS)]
+    status = diag.wait_until(lambda a: _diag_values(a)['frames_published'] == '6', what='final counts')
+    resets = _diag_values(status)['resets']
+    assert resets in ('frame gap: 1', 'IMU gap: 1') and _diag_values(status)['bridged_frames'] == '0', resets
+
+
 def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> None:
     # fallback_model_path:=none: no bridging (test_bridge.py), the lost frame only restarts the window
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2,
@@ -391,7 +451,10 @@ def test_inertial_model_steps_on_the_imu_and_reports_diagnostics(ros, inertial_c
     assert ros.node.count_subscribers('/camera/image_raw') == 0  # images are not used
     sensors = Sensors(ros)
     ros.wait_matched(sensors.imu)
-    sensors.imu_samples(stream.imu_ns[:61], stream.imu[:61])
+    sensors.imu_samples(stream.imu_ns[:1], stream.imu[:1])
+    for k in range(1, 7):  # lockstep: a burst of steps faster than inference would overflow the frame queue
+        sensors.imu_samples(stream.imu_ns[10 * k - 9:10 * k + 1], stream.imu[10 * k - 9:10 * k + 1])
+        odom.wait_for(k, what=f'odometry of step {k}')
     msgs = odom.wait_for(6)
     assert [stamp_to_ns(m.header.stamp) for m in msgs] == stream.imu_ns[10:61:10].tolist()
     warm = [np.asarray(m.pose.covariance)[0] / (n + 1) for n, m in enumerate(msgs)]

@@ -6,6 +6,8 @@
   node's RSS (``/proc/<pid>/status`` VmRSS) after the warm-up and after the run.
 - :func:`long_run`: the same on a long continuous bag cut in two (frames 0..100, then 100..N): RSS at frame 100 and
   at frame N (memory must stay flat).
+- :func:`soak_run`: one lockstep replay of one long bag, the node's RSS sampled every second while it plays; frames
+  answered, window restarts and drops (the node's final counts), RSS growth after the warm-up.
 - :func:`realtime_run`: a bag replayed at its own rate (10 Hz camera + 100 Hz IMU, ``vift_replay --rate 1``) into
   the node, ``vift_record`` counting the odometry: the fraction of frames that got one.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 import json
 import re
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -168,6 +171,46 @@ def long_run(model_path: str, precision: str, bags: list[tuple[int, Path]], env:
             'node_precision': precision_line}
 
 
+SOAK_SAMPLE_S = 1.0  # RSS sampling period of a soak
+SOAK_WARMUP = 0.1  # a soak's RSS growth is measured from this fraction of its play time on
+
+
+def soak_run(model_path: str, bag: Path, env: dict, tmp: Path, precision: str = 'fp32', device: str = 'cpu',
+             threads: int = 0) -> dict:
+    """``bag`` replayed once in lockstep into one node (module docstring): ``frames``, ``answered``, ``timeouts``,
+    ``node_counts`` (published, drops, resets), ``window_restarts``, ``rss_mb`` samples ``[s, MiB]``, RSS at the end
+    of the warm-up (``SOAK_WARMUP`` of the play time) and at the end, its growth (%), throughput and latency."""
+    samples: list[tuple[float, float]] = []
+    done = threading.Event()
+    with Node(model_path, precision, env, tmp / 'node_soak.log', device, threads) as node:
+        def sample() -> None:
+            start = time.monotonic()
+            while not done.wait(SOAK_SAMPLE_S):
+                value = node.rss_mb
+                if value is not None:
+                    samples.append((time.monotonic() - start, value))
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        try:
+            run = replay(bag, env, tmp / 'soak.json', timeout=7200.0)
+        finally:
+            done.set()
+            sampler.join()
+        end_rss = node.rss_mb
+        precision_line = node.precision_line
+    counts = final_counts(tmp / 'node_soak.log')
+    play_s = samples[-1][0] if samples else 0.0
+    warm = next((v for t, v in samples if t >= SOAK_WARMUP * play_s), None)
+    return {'frames': run['frames'], 'answered': run['frames_answered'], 'timeouts': run['lockstep_timeouts'],
+            'node_fps': run['frames'] / run['play_s'] if run['play_s'] else None,
+            'node_latency_ms': latency_summary(run['latencies_s']), 'node_counts': counts,
+            'window_restarts': sum((counts or {}).get('resets', {}).values()) if counts else None,
+            'rss_mb': [[round(t, 1), round(v, 1)] for t, v in samples],
+            'rss_warm_mb': warm, 'rss_end_mb': end_rss,
+            'rss_growth_pct': (end_rss - warm) / warm * 100.0 if warm and end_rss else None,
+            'rss_growth_from': f'{SOAK_WARMUP:.0%} of the play time', 'node_precision': precision_line}
+
+
 def realtime_run(model_path: str, precision: str, bags: list[Path], env: dict, tmp: Path, device: str = 'cpu',
                  threads: int = 0) -> dict:
     """``bags`` replayed at rate 1 into one node (its default QoS, ``max_imu_wait`` and ``max_queue``), ``vift_record``
@@ -213,4 +256,4 @@ def final_counts(log: Path) -> dict | None:
 
 
 __all__ = ['RETRY_SHIFT_NS', 'WARMUP_SHIFT_NS', 'Node', 'final_counts',
-           'latency_summary', 'lockstep_run', 'long_run', 'make_bag', 'realtime_run', 'replay', 'rss_mb']
+           'latency_summary', 'lockstep_run', 'long_run', 'make_bag', 'realtime_run', 'replay', 'rss_mb', 'soak_run']
