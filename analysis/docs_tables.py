@@ -133,6 +133,20 @@ def _speed(data: Loaded) -> str:
     return f"Machine: {machine_line(doc['machine'])}.\n\n" + '\n'.join(models_table(doc['models'])) + '\n'
 
 
+def _soak(data: Loaded) -> str:
+    """One row per ``tools/soak.py`` run."""
+    head = ['model', 'stream', 'frames', 'answered', 'window restarts', 'drops', 'RSS after warm-up (MiB)',
+            'RSS at the end (MiB)', 'RSS growth (%)', 'growth over the second half (%)', 'node frames/s', 'CPU']
+    rows = []
+    for doc in data.values():
+        drops = sum((doc['node_counts'] or {}).get('drops', {}).values()) if doc['node_counts'] else None
+        flags = ', '.join(name for name, present in doc['machine']['flags'].items() if present)
+        rows.append([f"`{doc['model']}` {doc['precision']}", doc['stream'], doc['frames'], doc['answered'],
+                     doc['window_restarts'], drops, doc['rss_warm_mb'], doc['rss_end_mb'], doc['rss_growth_pct'],
+                     doc['rss_growth_second_half_pct'], doc['node_fps'], f"{doc['machine']['cpu']} ({flags}), {doc['machine']['cpu_count']} cores"])
+    return _table(head, rows)
+
+
 def _measured(doc: dict, model: str, precision: str) -> dict | None:
     entry = doc['models'].get(model, {}).get(precision)
     return None if entry is None or 'skipped' in entry else entry
@@ -222,6 +236,11 @@ TABLES = {t.name: t for t in (
     Table('speed-targets', ('bench_quick.json',), _speed_targets,
           '`vift_bench --quick --json docs/results/bench_quick.json` (no long or real-time run: those targets say '
           '"not measured"; `vift_bench --json` runs them)'),
+    Table('soak', ('soak.json', 'soak_vio.json'), _soak,
+          '`tools/soak.py --json docs/results/soak.json` (20 s) and `vift_render_kitti --kitti-root data/kitti '
+          '--sequences 05 --frames 1000:2000 --seed 11 --out out/render_05_s11`, then `tools/soak.py --model '
+          'vio-ekf-rendered --kitti-root out/render_05_s11 --camera image_2 --work out/soak_vio --json '
+          'docs/results/soak_vio.json` (3 min)'),
     Table('checkpoints', ('checkpoints.json',), _checkpoints,
           '`tools/docs_tables.py --export-checkpoints` (from the packaged checkpoints\' metadata)'),
 )}

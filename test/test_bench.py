@@ -157,3 +157,18 @@ def test_bench_library_imports_no_rclpy() -> None:
             'print(sorted(m for m in sys.modules if m.split(".")[0] in ("rclpy", "rosidl_runtime_py")))\n')
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == '[]', out.stdout
+
+
+def test_soak_answers_every_frame_of_a_real_imu_stream_without_restart(tmp_path, repo_root) -> None:
+    """tools/soak.py on 150 frames of KITTI 05's real IMU: the node answers every frame after the first, restarts
+    nothing, and the result names the RSS it sampled."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location('soak', repo_root / 'tools' / 'soak.py')
+    soak = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(soak)
+    out = tmp_path / 'soak.json'
+    assert soak.main(['--frames', '0:150', '--work', str(tmp_path / 'work'), '--json', str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert (doc['frames'], doc['answered'], doc['timeouts'], doc['window_restarts']) == (150, 149, 0, 0)
+    assert doc['node_counts']['published'] == 149 and doc['rss_end_mb'] > 0 and doc['rss_mb']
+    assert doc['stream'] == 'kitti 05, frames 0-149, IMU (no images)'

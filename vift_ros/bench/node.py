@@ -179,7 +179,8 @@ def soak_run(model_path: str, bag: Path, env: dict, tmp: Path, precision: str = 
              threads: int = 0) -> dict:
     """``bag`` replayed once in lockstep into one node (module docstring): ``frames``, ``answered``, ``timeouts``,
     ``node_counts`` (published, drops, resets), ``window_restarts``, ``rss_mb`` samples ``[s, MiB]``, RSS at the end
-    of the warm-up (``SOAK_WARMUP`` of the play time) and at the end, its growth (%), throughput and latency."""
+    of the warm-up (``SOAK_WARMUP`` of the play time) and at the end, its growth (%) and that over the second half of
+    the play time (a leak grows in both; a one-off allocation in the first only), throughput and latency."""
     samples: list[tuple[float, float]] = []
     done = threading.Event()
     with Node(model_path, precision, env, tmp / 'node_soak.log', device, threads) as node:
@@ -201,6 +202,7 @@ def soak_run(model_path: str, bag: Path, env: dict, tmp: Path, precision: str = 
     counts = final_counts(tmp / 'node_soak.log')
     play_s = samples[-1][0] if samples else 0.0
     warm = next((v for t, v in samples if t >= SOAK_WARMUP * play_s), None)
+    half = next((v for t, v in samples if t >= 0.5 * play_s), None)
     return {'frames': run['frames'], 'answered': run['frames_answered'], 'timeouts': run['lockstep_timeouts'],
             'node_fps': run['frames'] / run['play_s'] if run['play_s'] else None,
             'node_latency_ms': latency_summary(run['latencies_s']), 'node_counts': counts,
@@ -208,7 +210,9 @@ def soak_run(model_path: str, bag: Path, env: dict, tmp: Path, precision: str = 
             'rss_mb': [[round(t, 1), round(v, 1)] for t, v in samples],
             'rss_warm_mb': warm, 'rss_end_mb': end_rss,
             'rss_growth_pct': (end_rss - warm) / warm * 100.0 if warm and end_rss else None,
-            'rss_growth_from': f'{SOAK_WARMUP:.0%} of the play time', 'node_precision': precision_line}
+            'rss_growth_from': f'{SOAK_WARMUP:.0%} of the play time',
+            'rss_growth_second_half_pct': (end_rss - half) / half * 100.0 if half and end_rss else None,
+            'node_precision': precision_line}
 
 
 def realtime_run(model_path: str, precision: str, bags: list[Path], env: dict, tmp: Path, device: str = 'cpu',
