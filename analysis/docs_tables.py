@@ -143,7 +143,8 @@ def _soak(data: Loaded) -> str:
         flags = ', '.join(name for name, present in doc['machine']['flags'].items() if present)
         rows.append([f"`{doc['model']}` {doc['precision']}", doc['stream'], doc['frames'], doc['answered'],
                      doc['window_restarts'], drops, doc['rss_warm_mb'], doc['rss_end_mb'], doc['rss_growth_pct'],
-                     doc['rss_growth_second_half_pct'], doc['node_fps'], f"{doc['machine']['cpu']} ({flags}), {doc['machine']['cpu_count']} cores"])
+                     doc['rss_growth_second_half_pct'], doc['node_fps'],
+                     f"{doc['machine']['cpu']} ({flags}), {doc['machine']['cpu_count']} cores"])
     return _table(head, rows)
 
 
