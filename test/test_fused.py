@@ -120,7 +120,7 @@ def test_bad_inputs_are_refused_and_change_nothing() -> None:
     with pytest.raises(ValueError, match='stamps must increase'):  # a drop-out step is checked as a frame
         engine.bridge(stamps[0], imu[:11])
     with pytest.raises(ValueError, match='imu'):
-        engine.bridge(stamps[1], imu[:5])
+        engine.bridge(stamps[1], imu[:5, :4])
     with pytest.raises(ValueError, match='nothing to bridge'):
         fused().engine(0.0).bridge(stamps[0], imu[:11])
     reference = fused().engine(0.0)

@@ -138,10 +138,12 @@ def test_push_api_and_errors():
     assert step.rel_cov.shape == (6, 6) and step.position_cov.shape == (3, 3)
     with pytest.raises(ValueError):
         engine.push(0.1, rows)  # stamp not increasing
-    with pytest.raises(ValueError):
-        engine.push(0.2, rows[:10])
+    for bad in (rows[:1], rows[:, :5], np.zeros((202, 6)), np.full((11, 6), np.nan)):  # any 2-201 rows of 6
+        with pytest.raises(ValueError, match='imu'):
+            engine.push(0.2, bad)
     with pytest.raises(ValueError):
         engine.push(0.2)
+    assert engine.push(0.2, np.repeat(rows, 4, axis=0)[:41]).rel_pose.shape == (6,)  # a 400 Hz interval
 
 
 @pytest.mark.skipif(not (KITTI / 'imus' / '07.mat').is_file(), reason='KITTI data not present')

@@ -195,11 +195,21 @@ def test_200hz_imu_is_resampled_to_the_frame_interval(ros, visual_ckpt, stream) 
     assert pushed[0][1] is None and len(pushed) == 4
     for k in range(1, 4):
         t0, t1 = int(stream.frame_ns[k - 1]), int(stream.frame_ns[k])
-        query = np.array([j * (t1 - t0) / 10 for j in range(11)])  # ns after t0 (absolute ns overflow float64)
-        by_hand = np.stack([np.interp(query, (imu_ns - t0).astype(float), rows[:, c]) for c in range(6)], axis=1)
+        # Each of the 11 rows is the mean of the signal over its tenth of the interval (half a tenth at the ends):
+        # a box filter, so that a faster IMU does not alias; exact for sin, up to the linear interpolation between
+        # the 5 ms samples (~3e-5 here).
+        centre = (t0 - imu_ns[0]) / 1e9 + np.arange(11) * (t1 - t0) / 10 / 1e9
+        half = (t1 - t0) / 20 / 1e9
+        lo = np.maximum(centre - half, (t0 - imu_ns[0]) / 1e9)[:, None]
+        hi = np.minimum(centre + half, (t1 - imu_ns[0]) / 1e9)[:, None]
+        phase = np.arange(6)[None, :]
+        by_hand = (np.cos(3 * lo + phase) - np.cos(3 * hi + phase)) / (3 * (hi - lo)) + phase
         by_hand = by_hand[:, [1, 0, 2, 4, 3, 5]] * [-1, 1, 1, -1, 1, 1]  # rotated into the body frame
         assert pushed[k][0] == pytest.approx(t1 / 1e9, abs=1e-6)  # float64 ulp at 1.3e9 s is 2.4e-7
-        np.testing.assert_allclose(pushed[k][1], by_hand, atol=1e-12)
+        np.testing.assert_allclose(pushed[k][1], by_hand, atol=1e-4)
+        point = np.stack([np.sin(3 * ((t0 - imu_ns[0]) / 1e9 + j * (t1 - t0) / 10 / 1e9) + np.arange(6))
+                          + np.arange(6) for j in range(11)])[:, [1, 0, 2, 4, 3, 5]] * [-1, 1, 1, -1, 1, 1]
+        assert np.abs(pushed[k][1] - point).max() > 1e-4  # not the point samples
 
 
 @pytest.mark.parametrize('offset', [-0.2, 0.0])

@@ -12,7 +12,8 @@ import pytest
 
 from vift_ros.checkpoints import load_model
 from vift_ros.data import KittiSequence
-from vift_ros.data.kitti import imu_row_times
+from vift_ros.data.kitti import KITTI_MAT_IMU_TIME_OFFSET_S, imu_row_times
+from vift_ros.eval.metrics import evaluate
 from vift_ros.geometry import (
     EXTRINSIC_BASE_CAMERA_KITTI,
     extrinsic_to_matrix,
@@ -241,3 +242,54 @@ def test_a_pose_request_to_a_network_keeps_the_estimated_roll_and_pitch(kitti06,
     for k in range(4, len(plain)):
         np.testing.assert_allclose(np.linalg.inv(moved[k - 1].camera_pose) @ moved[k].camera_pose,
                                    np.linalg.inv(plain[k - 1].camera_pose) @ plain[k].camera_pose, atol=1e-9)
+
+
+def _odometry_at_rate(seq: KittiSequence, per_row: int, own_rate: bool = True) -> tuple[np.ndarray, set[int]]:
+    """The default filter through the scheduler and pipeline on ``seq``'s real IMU, upsampled ``per_row`` times
+    (real rows and linear interpolation between them), with each frame's image after its IMU: the camera poses and
+    the row counts the engine was given."""
+    stamps = T0_NS + np.round(np.asarray(seq.times) * 1e5).astype(np.int64) * 10_000
+    real = imu_row_times(stamps)
+    imu_ns = np.append((real[:-1, None] + (np.diff(real)[:, None] * np.arange(per_row)) // per_row).ravel(), real[-1])
+    x, query = (real - real[0]).astype(np.float64), (imu_ns - real[0]).astype(np.float64)
+    rows = np.stack([np.interp(query, x, np.asarray(seq.imu)[:len(real), c]) for c in range(6)], axis=1)
+    scheduler = FrameScheduler(SchedulerConfig(max_queue=10 ** 6, imu_own_rate=own_rate))
+    pipeline = OdometryPipeline(make_engine(load_model('default'), imu_time_offset=KITTI_MAT_IMU_TIME_OFFSET_S),
+                                scheduler, threading.Condition())
+    poses, lengths, i, pixels = [np.eye(4)], set(), 0, np.zeros((2, 2), np.uint8)
+    for stamp in stamps:
+        while i < len(imu_ns) and imu_ns[i] <= stamp:
+            scheduler.add_imu(int(imu_ns[i]), rows[i, :3], rows[i, 3:])
+            i += 1
+        scheduler.add_image(int(stamp), pixels, 'mono8')
+        while isinstance(step := scheduler.next(), Step):
+            lengths |= {len(step.imu)} if step.imu is not None else set()
+            out = pipeline.infer(step)
+            pipeline.finish(step)
+            poses.append(out.camera_pose) if out is not None else None
+    assert scheduler.counts.resets == {} and len(poses) == len(stamps)
+    return np.stack(poses), lengths
+
+
+def test_the_filter_integrates_every_sample_of_a_200_and_400_hz_imu(kitti_root) -> None:
+    """KITTI 10 (1201 frames, real IMU): at 200 and 400 Hz the filter gets one row per IMU sample period (21, 41 a
+    frame interval) and its t_rel / r_rel stay within 0.1 % / 0.05 deg/100 m of the 100 Hz figures, which equal
+    the offline engine's."""
+    seq = KittiSequence(kitti_root, '10')
+    gt = np.asarray(seq.poses)
+    base, lengths = _odometry_at_rate(seq, 1)
+    assert lengths == {11}
+    reference = evaluate(gt, base)
+    engine = make_engine(load_model('default'), imu_time_offset=KITTI_MAT_IMU_TIME_OFFSET_S)
+    stamps_s = (T0_NS + np.round(np.asarray(seq.times) * 1e5).astype(np.int64) * 10_000) / NS
+    engine.push(stamps_s[0])
+    for k in range(1, len(stamps_s), 100):  # the offline engine on the 100 Hz rows: the same poses
+        for j in range(k, min(k + 100, len(stamps_s))):
+            pose = engine.push(stamps_s[j], imu=np.asarray(seq.imu)[10 * (j - 1):10 * j + 1]).pose
+        np.testing.assert_allclose(base[j], pose, atol=1e-4)  # metres after hundreds of metres
+    for per_row, rows in ((2, 21), (4, 41)):
+        poses, lengths = _odometry_at_rate(seq, per_row)
+        assert lengths == {rows}
+        metrics = evaluate(gt, poses)
+        assert abs(metrics['t_rel'] - reference['t_rel']) <= 0.1
+        assert abs(metrics['r_rel'] - reference['r_rel']) <= 0.05

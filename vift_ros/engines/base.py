@@ -2,9 +2,10 @@
 :class:`OdometryEngine` members only, never asks which engine it has.
 
 ``push(stamp, imu=None, image=None, encoding=None)`` adds one frame (``imu`` (``imu_len``, 6): the interval since
-the previous frame; ``image`` a raw frame or what :meth:`~OdometryEngine.prepare_image` made of it) and returns an
-:class:`EngineResult`, or ``None`` for the first frame after construction / :meth:`~OdometryEngine.reset`; a
-``ValueError`` changes nothing.
+the previous frame, evenly spaced, both ends included; an engine whose ``imu_own_rate`` is True takes any number of
+rows instead, as many as the IMU's own rate gives, and integrates every one; ``image`` a raw frame or what
+:meth:`~OdometryEngine.prepare_image` made of it) and returns an :class:`EngineResult`, or ``None`` for the first
+frame after construction / :meth:`~OdometryEngine.reset`; a ``ValueError`` changes nothing.
 
 IMU time offset (s added to IMU stamps, negative when they are late): an engine whose ``applies_time_offset`` is
 True applies it itself (the filters report poses at the frame stamps by extrapolating their state), so a frame never
@@ -50,6 +51,7 @@ class OdometryEngine(Protocol):
 
     modality: str
     imu_len: int
+    imu_own_rate: bool
     window: int | None
     precision: Precision
     applies_time_offset: bool
@@ -86,6 +88,7 @@ class EngineDefaults:
     """The members an engine without the matching ability shares: no bridging, no camera, torch's threads."""
 
     bridges_dropouts = False
+    imu_own_rate = False  # takes exactly imu_len rows per interval (a network)
     default_threads: int | None = None
     camera_note: str | None = None
     camera_height: float | None = None  # the road plane's camera height over the road (m); None: no road plane

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from vift_ros.data.kitti import KITTI_CAMERA_HEIGHT
 from vift_ros.engines.base import EngineDefaults
-from vift_ros.engines.inertial import InertialFilter, InertialOdometry, InertialStepResult
+from vift_ros.engines.inertial import InertialFilter, InertialOdometry, InertialStepResult, network_rows
 from vift_ros.engines.vift import StreamingVIO, check_stamp
 from vift_ros.filter.cues import Cues
 from vift_ros.geometry import so3_log
@@ -125,6 +125,7 @@ class FusedOdometry(EngineDefaults):
         self.disparity = disparity if disparity is not None else (Disparity() if noise.still_below > 0 else None)
         self.ground = ground if noise.ground_scale > 0 else None
         self.imu_len, self.window = inertial.imu_len, visual.window
+        self.imu_own_rate = inertial.imu_own_rate  # the filter integrates every row; the network gets network_rows
         self.camera_height = check_camera_height(camera_height) if noise.ground_scale > 0 else None  # no road plane
         self.precision = visual.precision
         self.last_speed: float | None = None
@@ -220,7 +221,7 @@ class FusedOdometry(EngineDefaults):
             image, grey, size = image.visual, image.grey, image.size
         else:
             grey, size = self._grey(image, encoding), _size(image)
-        seen = self.visual.push(stamp, imu=imu, image=image, encoding=encoding)
+        seen = self.visual.push(stamp, imu=None if imu is None else network_rows(imu), image=image, encoding=encoding)
         disparity = self.disparity.push(grey) if self.disparity is not None else None
         self._take_camera()
         ground = self.ground
@@ -253,11 +254,11 @@ class FusedOdometry(EngineDefaults):
         if previous is None:
             return stamp, imu
         if imu is None:
-            raise ValueError('imu (11, 6) of the interval since the previous frame is required')
+            raise ValueError('imu (n, 6) of the interval since the previous frame is required')
         return stamp, self.inertial.check_rows(imu)
 
     def bridge(self, stamp: float, imu) -> InertialStepResult:
-        """A frame without an image (a camera drop-out; ``imu`` (11, 6) of the interval since the previous frame):
+        """A frame without an image (a camera drop-out; ``imu`` (n, 6) of the interval since the previous frame):
         the filter steps on the IMU alone, and the network, the standstill detector and the road plane start again
         at the next image. ValueError (nothing changes) before a first frame, for a bad stamp or bad rows."""
         started = time.perf_counter()

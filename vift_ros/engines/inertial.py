@@ -1,7 +1,9 @@
 """InertialOdometry: the streaming inertial engine, one frame interval at a time (beside StreamingVIO).
 
-``push(stamp, imu)`` takes the frame stamp and the IMU rows of the interval since the previous frame (11 rows
-``[ax, ay, az, wx, wy, wz]``, both ends included, vehicle axes) and returns an :class:`InertialStepResult`: the
+``push(stamp, imu)`` takes the frame stamp and the IMU rows of the interval since the previous frame (``n`` rows
+``[ax, ay, az, wx, wy, wz]`` evenly spaced, both ends included, vehicle axes: 11 at KITTI's 100 Hz, or as many as
+the IMU's own rate gives, 2 to ``MAX_ROWS_PER_INTERVAL``; the filter integrates every one, and its learned cues see
+the 11 rows they were trained on, resampled by :func:`network_rows`) and returns an :class:`InertialStepResult`: the
 relative pose ``[rx, ry, rz, tx, ty, tz]`` of the new camera frame in the previous one (KITTI camera axes, as
 StreamingVIO), the absolute camera pose in the first frame's camera axes, and covariances.
 
@@ -40,10 +42,35 @@ from vift_ros.filter.updaters.speed import speed_variance, update_speed
 from vift_ros.filter.updaters.zero_velocity import update_zero_velocity
 from vift_ros.geometry import R_CAM_IMU, matrix_to_pose6, so3_exp, so3_log
 
-ROWS_PER_INTERVAL = 11
+ROWS_PER_INTERVAL = 11  # rows of a 0.1 s interval at KITTI's 100 Hz: what the learned cues and VIFT were trained on
+MAX_ROWS_PER_INTERVAL = 201  # a 2 kHz IMU at 10 Hz frames
+CUE_TICKS = ROWS_PER_INTERVAL - 1  # updates tied to IMU samples (zero velocity, non-holonomic) run at the 100 Hz pace
 _CAM6 = np.zeros((6, 6))
 _CAM6[:3, :3] = R_CAM_IMU
 _CAM6[3:, 3:] = R_CAM_IMU
+
+
+def network_rows(rows: np.ndarray, n: int = ROWS_PER_INTERVAL) -> np.ndarray:
+    """``rows`` (m, 6), evenly spaced over an interval, as ``n`` evenly spaced rows for a network trained on them:
+    ``rows`` itself when m == n; else row k is the mean of the piecewise-linear signal over the 1/(n - 1) of the
+    interval centred on it (half of it at the ends), a box filter, so that a faster IMU does not alias."""
+    rows = np.asarray(rows, dtype=np.float64)
+    m = len(rows)
+    if m == n:
+        return rows
+    dx = 1.0 / (m - 1)
+    slope = np.diff(rows, axis=0) / dx
+    area = np.concatenate([np.zeros((1, 6)), np.cumsum(0.5 * (rows[1:] + rows[:-1]) * dx, axis=0)])
+
+    def integral(t: np.ndarray) -> np.ndarray:  # of the signal from 0 to t (each in [0, 1])
+        idx = np.clip((t / dx).astype(np.int64), 0, m - 2)
+        local = (t - idx * dx)[:, None]
+        return area[idx] + rows[idx] * local + 0.5 * slope[idx] * local ** 2
+
+    centres = np.linspace(0.0, 1.0, n)
+    half = 0.5 / (n - 1)
+    lo, hi = np.clip(centres - half, 0.0, 1.0), np.clip(centres + half, 0.0, 1.0)
+    return (integral(hi) - integral(lo)) / (hi - lo)[:, None]
 
 
 MetricSpeed = Callable[[np.ndarray, float], RoadPlaneSpeed | None]
@@ -90,6 +117,7 @@ class InertialOdometry(EngineDefaults):
         self.cues = cues
         self.history = int(history)
         self.imu_len = ROWS_PER_INTERVAL
+        self.imu_own_rate = True  # any number of evenly spaced rows per interval: every IMU sample integrated
         self.update_counts: dict[str, list[int]] = {}  # cue -> [accepted, rejected], over resets
         self.reset()
 
@@ -99,7 +127,7 @@ class InertialOdometry(EngineDefaults):
         self._last_stamp: float | None = None
         self._initialised = False
         self._late_speed_done = False
-        self._samples: deque[tuple] = deque(maxlen=2 * ROWS_PER_INTERVAL + 2)  # (tau, R, p, v, w, a)
+        self._samples: deque[tuple] = deque(maxlen=2 * MAX_ROWS_PER_INTERVAL + 2)  # (tau, R, p, v, w, a)
         self._pending_stamps: list[float] = []  # frame stamps whose pose is not out yet (positive offsets)
         self._prev_T: np.ndarray | None = None
         self._ref_inv: np.ndarray | None = None
@@ -149,10 +177,12 @@ class InertialOdometry(EngineDefaults):
         return T
 
     def check_rows(self, imu) -> np.ndarray:
-        """``imu`` as a float64 (11, 6) array; ValueError for another shape or a non-finite value."""
+        """``imu`` as a float64 (n, 6) array; ValueError for another shape or a non-finite value."""
         rows = np.asarray(imu, dtype=np.float64)
-        if rows.shape != (ROWS_PER_INTERVAL, 6):
-            raise ValueError(f'imu must have shape ({ROWS_PER_INTERVAL}, 6) [ax, ay, az, wx, wy, wz], got {rows.shape}')
+        if rows.ndim != 2 or rows.shape[1] != 6 or not 2 <= len(rows) <= MAX_ROWS_PER_INTERVAL:
+            raise ValueError(f'imu must have shape (n, 6) [ax, ay, az, wx, wy, wz], n evenly spaced rows over the '
+                             f'interval with 2 <= n <= {MAX_ROWS_PER_INTERVAL} ({ROWS_PER_INTERVAL} at 100 Hz), '
+                             f'got {rows.shape}')
         if not np.all(np.isfinite(rows)):
             raise ValueError('imu has a non-finite value')
         return rows
@@ -196,16 +226,18 @@ class InertialOdometry(EngineDefaults):
             self.frames = 1
             return None
         if imu is None:
-            raise ValueError('imu (11, 6) of the interval since the previous frame is required')
+            raise ValueError('imu (n, 6) of the interval since the previous frame is required')
         rows = self.check_rows(imu)
         c, e = self.config, self.state
         t0 = self._last_stamp
-        self._rows.append(rows[:-1] if len(self._rows) else rows[:-1])
-        dt = (stamp - t0) / (ROWS_PER_INTERVAL - 1)
+        cue_rows = network_rows(rows)
+        self._rows.append(cue_rows[:-1])
+        steps = len(rows) - 1
+        dt = (stamp - t0) / steps
 
         given, cues = cues, Cues()
         if self.cues is not None:
-            cues = self.cues.predict(np.concatenate([*self._rows, rows[-1:]]), dt)
+            cues = self.cues.predict(np.concatenate([*self._rows, cue_rows[-1:]]), (stamp - t0) / CUE_TICKS)
         if given is not None:
             cues = _merged(cues, given)
         self.last_cues = cues
@@ -220,12 +252,14 @@ class InertialOdometry(EngineDefaults):
         still_gyro = float(np.max(np.linalg.norm(rows[:, 3:], axis=1))) < c.zupt_gyro_max
         sig_lat = c.nhc_lat if cues.sigma_lat is None else cues.sigma_lat
         sig_up = c.nhc_up if cues.sigma_up is None else cues.sigma_up
-        for j in range(ROWS_PER_INTERVAL - 1):
+        for j in range(steps):
             propagate(e, rows[j, 3:], rows[j + 1, 3:], rows[j, :3], rows[j + 1, :3], dt)
-            if stopped:
-                update_zero_velocity(e, rows[j + 1, 3:] if still_gyro else None)
-            elif (j + 1) % c.nhc_every == 0:
-                update_nhc(e, sig_lat, sig_up)
+            tick = (j + 1) * CUE_TICKS // steps  # 100 Hz sample periods ended so far: the pace of these updates
+            if tick > j * CUE_TICKS // steps:
+                if stopped:
+                    update_zero_velocity(e, rows[j + 1, 3:] if still_gyro else None)
+                elif tick % c.nhc_every == 0:
+                    update_nhc(e, sig_lat, sig_up)
             self._record(t0 + (j + 1) * dt, rows[j + 1, 3:], rows[j + 1, :3])
         if (c.speed_init_late and cues.speed is not None and cues.speed_sigma is not None and not cues.speed_update
                 and len(self._rows) == self.history and not self._late_speed_done):

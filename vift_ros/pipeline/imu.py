@@ -1,10 +1,11 @@
-"""Time-indexed IMU buffer that resamples any IMU stream to the 11 samples per frame interval VIFT expects.
+"""Time-indexed IMU buffer that resamples any IMU stream to evenly spaced rows per frame interval.
 
 VIFT was trained on 10 IMU samples per 0.1 s frame interval plus the shared endpoint (11 rows, both ends included),
 rows ``[ax, ay, az, wx, wy, wz]``. :class:`ImuBuffer` stores samples under integer-nanosecond stamps, bounded by age,
 and interpolates linearly at evenly spaced times over ``[t0, t1]``, whatever the input rate (100, 200, 400 Hz or
-irregular stamps). A hole in the data wider than ``max_gap_ns`` inside an interval raises :class:`ImuGapError` instead
-of being interpolated across.
+irregular stamps): ``n`` rows, or (``n`` None, for the filters that integrate every sample) as many as the IMU's own
+rate gives over the interval. A hole in the data wider than ``max_gap_ns`` inside an interval raises
+:class:`ImuGapError` instead of being interpolated across.
 """
 from __future__ import annotations
 
@@ -100,15 +101,18 @@ class ImuBuffer:
         """True when samples exist at or before and at or after ``t_ns``, so it can be interpolated."""
         return len(self) > 0 and self._stamps[self._start] <= t_ns <= self._stamps[self._end - 1]
 
-    def interval_samples(self, t0_ns: int, t1_ns: int, n: int = SAMPLES_PER_INTERVAL) -> np.ndarray:
-        """Rows (n, 6) linearly interpolated at ``n`` evenly spaced times from ``t0_ns`` to ``t1_ns`` inclusive.
+    def interval_samples(self, t0_ns: int, t1_ns: int, n: int | None = SAMPLES_PER_INTERVAL,
+                         max_rows: int = 1001) -> np.ndarray:
+        """Rows (n, 6) linearly interpolated at ``n`` evenly spaced times from ``t0_ns`` to ``t1_ns`` inclusive;
+        ``n`` None: the IMU's own rate, one row per median sample period of the samples used (at least 2, at most
+        ``max_rows``).
 
         Raises :class:`ImuCoverageError` when the buffer does not reach both ends, :class:`ImuGapError` when two
         consecutive samples used for the interval are more than ``max_gap_ns`` apart.
         """
         if t1_ns <= t0_ns:
             raise ValueError(f'IMU interval must have t1 > t0, got t0={t0_ns} ns, t1={t1_ns} ns')
-        if n < 2:
+        if n is not None and n < 2:
             raise ValueError(f'need at least 2 samples per interval, got n={n}')
         for name, t in (('start', t0_ns), ('end', t1_ns)):
             if not self.covers(t):
@@ -126,6 +130,9 @@ class ImuBuffer:
                 raise ImuGapError(
                     f'IMU gap of {gaps[worst] / 1e6:.1f} ms between {int(used[worst])} and {int(used[worst + 1])} ns '
                     f'inside [{t0_ns}, {t1_ns}] ns exceeds max_gap {self.config.max_gap_ns / 1e6:.1f} ms')
+        if n is None:
+            period = float(np.median(np.diff(used))) if len(used) > 1 else float(t1_ns - t0_ns)
+            n = int(min(max(2, round((t1_ns - t0_ns) / period) + 1), max_rows))
         # Offsets from t0 in int64 first: absolute ns stamps (~1.7e18) exceed float64's 2^53 exact range.
         x = (used - t0_ns).astype(np.float64)
         query = np.linspace(0.0, float(t1_ns - t0_ns), n)

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vift_ros.engines.inertial import MAX_ROWS_PER_INTERVAL, network_rows
 from vift_ros.pipeline.imu import NS_PER_S, SAMPLES_PER_INTERVAL, ImuBuffer, ImuBufferConfig, ImuCoverageError, ImuError
 
 SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a frame was lost upstream
@@ -65,6 +66,7 @@ class SchedulerConfig:
     max_imu_wait_s: float = 0.5
     imu: ImuBufferConfig = field(default_factory=ImuBufferConfig)
     imu_len: int = SAMPLES_PER_INTERVAL
+    imu_own_rate: bool = False  # rows at the IMU's own rate instead of imu_len (an engine that integrates them all)
     inertial_step_ns: int | None = None  # inertial-only models: one step per this interval of IMU stamps
     imu_time_offset_ns: int = 0  # added to every IMU stamp (negative: the IMU stamps are late)
     bridge: bool = False  # bridge camera drop-outs with inertial steps (visual-inertial models)
@@ -102,7 +104,8 @@ class Event:
 
 @dataclass(frozen=True, eq=False)
 class Step:
-    """Process ``frame``: ``imu`` (imu_len, 6) covers the ``interval_ns`` since the previous frame; ``imu`` None: the
+    """Process ``frame``: ``imu`` (imu_len, 6) (``imu_own_rate``: one row per IMU sample period) covers the
+    ``interval_ns`` since the previous frame; ``imu`` None: the
     frame starts a new window (reset the model first). ``new_trajectory``: the first frame since a trajectory
     (re)start; ``restart``: the rule (frame gap, IMU gap or missing) that restarts the window at this frame, if any.
     ``fallback_imu``: the rows for an inertial engine run alongside (None: restart it); ``bridged``: a bridge step of
@@ -283,7 +286,7 @@ class FrameScheduler:
         last_imu = self.imu.last_stamp
         if last_imu is not None and last_imu >= frame.stamp_ns:
             try:
-                rows = self.imu.interval_samples(self._prev_ns, frame.stamp_ns, self.config.imu_len)
+                rows = self._interval_rows(self._prev_ns, frame.stamp_ns)
             except ImuError as err:
                 reason = 'IMU missing' if isinstance(err, ImuCoverageError) else 'IMU gap'
                 self._restart_window(reason)
@@ -336,6 +339,16 @@ class FrameScheduler:
         return self._last_pose
 
     # ------------------------------------------------------------------------------------------------ rules
+    def _interval_rows(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """The IMU rows of an interval: at the IMU's own rate (``imu_own_rate``), else ``imu_len`` of them, box
+        filtered from the own-rate rows where the IMU is faster (:func:`network_rows`: no aliasing)."""
+        own = self.imu.interval_samples(t0_ns, t1_ns, None, MAX_ROWS_PER_INTERVAL)
+        if self.config.imu_own_rate or len(own) == self.config.imu_len:
+            return own
+        if len(own) > self.config.imu_len:
+            return network_rows(own, self.config.imu_len)
+        return self.imu.interval_samples(t0_ns, t1_ns, self.config.imu_len)
+
     def _nominal_ns(self) -> int | None:
         return round(float(np.median(self._intervals))) if len(self._intervals) >= MIN_HISTORY else None
 
@@ -352,7 +365,7 @@ class FrameScheduler:
         if last_imu < due or (self._pending and self._pending[0].stamp_ns <= due):
             return None
         try:
-            rows = self.imu.interval_samples(anchor, stamp_ns, self.config.imu_len)
+            rows = self._interval_rows(anchor, stamp_ns)
         except ImuError as err:
             self._restart_window('IMU gap')
             return Event('IMU gap', f'camera drop-out at {stamp_ns} ns: {err}; bridging stops, the window restarts')
@@ -382,7 +395,7 @@ class FrameScheduler:
             rows = None
         else:
             try:
-                rows = self.imu.interval_samples(self._bridge_ns, frame.stamp_ns, self.config.imu_len)
+                rows = self._interval_rows(self._bridge_ns, frame.stamp_ns)
             except ImuError:
                 rows = None
         interval, self._bridge_ns = frame.stamp_ns - self._bridge_ns, None
