@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vift_ros.bench import timing as engines
@@ -124,6 +125,7 @@ def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
     assert MACHINE_KEYS <= set(doc['machine'])
     assert set(doc['machine']['flags']) == {'avx2', 'avx512f', 'avx512_bf16', 'amx_bf16'}
     assert doc['machine']['gemm_gflops']['fp32'] > 0 and 'bf16' in doc['machine']['gemm_gflops']
+    assert doc['machine']['gemm_gflops']['int8'] > 0  # OpenVINO's int8 matrix product
     peaks = doc['machine']['gemm_gflops']
     assert peaks['fp32'] == max(doc['machine'][f'gemm_gflops_{when}']['fp32'] for when in ('start', 'end'))
     assert doc['machine']['auto_precision']['reason']
@@ -137,10 +139,14 @@ def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
         for key in ('engine_fps', 'node_fps', 'flops_per_frame', 'node_vs_engine'):
             assert entry[key] > 0, key
         assert entry['node_latency_ms']['p50'] > 0 and entry['node_rss_mb']['after_run'] > 0
-        assert entry['node_frames'] == 4 and entry['node_answered'] + entry['node_timeouts'] == 3  # DDS may lose one
-        before, after = entry['push_ms_before_node']['median'], entry['push_ms_after_node']['median']
-        assert min(before, after) <= entry['push_ms']['median'] <= max(before, after)  # pooled
-        assert entry['engine_frames'] == 2 * 3 and 'push_samples_s' not in entry
+        rounds = len(entry['node_fps_rounds'])  # node and engine interleaved: node_vs_engine their median
+        assert rounds == 3 and len(entry['node_vs_engine_rounds']) == 3 and len(entry['push_ms_rounds']) == 3
+        assert entry['node_vs_engine'] == pytest.approx(float(np.median(entry['node_vs_engine_rounds'])))
+        assert entry['node_frames'] == 4 * rounds
+        assert entry['node_answered'] + entry['node_timeouts'] == 3 * rounds  # DDS may lose one
+        medians = [entry['push_ms_before_node']['median'], *(r['median'] for r in entry['push_ms_rounds'])]
+        assert min(medians) <= entry['push_ms']['median'] <= max(medians)  # pooled
+        assert entry['engine_frames'] == 3 * (1 + rounds) and 'push_samples_s' not in entry  # 3 pushes a run
         assert entry['precision'] in entry['node_precision']
         if doc['machine']['gemm_gflops'].get(entry['precision']):
             assert entry['encoder_vs_peak'] > 0

@@ -1,7 +1,8 @@
 """Machine facts of a benchmark run: CPU model and the flags that matter, threads, torch, and the GEMM peak.
 
 Every figure of ``vift_bench`` is set against the peak measured in the same run (``gemm_gflops``): a square matrix
-product in fp32 and, where the CPU computes bf16 natively (AMX / AVX512-BF16) or on CUDA, in bf16. On a 2-core
+product in fp32, in bf16 where the CPU computes it natively (AMX / AVX512-BF16) or on CUDA, and in int8 through
+OpenVINO (the int8 encoder's runtime) where it is installed. On a 2-core
 machine shared with other jobs the absolute numbers move from run to run; the ratios measured in one run move less.
 """
 from __future__ import annotations
@@ -67,10 +68,16 @@ def bf16_measurable(device: torch.device) -> bool:
 
 
 def gemm_peaks(device: torch.device, gemm_size: int = 4096, repeats: int = 5) -> dict:
-    """``{'fp32': GFLOP/s, 'bf16': GFLOP/s or None (no native bf16)}`` of :func:`gemm_gflops`, measured now."""
+    """``{'fp32': GFLOP/s, 'bf16': GFLOP/s or None (no native bf16), 'int8': GOP/s or None}`` measured now: torch
+    matrix products (:func:`gemm_gflops`) and the int8 encoder's runtime's
+    (:func:`~vift_ros.engines.int8.int8_gemm_gops`; None on CUDA or without OpenVINO / NNCF)."""
+    from vift_ros.engines.int8 import int8_gemm_gops, int8_missing
+
+    int8 = device.type == 'cpu' and not int8_missing()
     return {'fp32': in_worker_thread(gemm_gflops, torch.float32, gemm_size, repeats, device),
             'bf16': in_worker_thread(gemm_gflops, torch.bfloat16, gemm_size, repeats, device)
-            if bf16_measurable(device) else None}
+            if bf16_measurable(device) else None,
+            'int8': in_worker_thread(int8_gemm_gops, gemm_size, repeats) if int8 else None}
 
 
 def machine_info(device: torch.device | str = 'cpu', gemm_size: int = 4096, repeats: int = 5) -> dict:

@@ -1,9 +1,10 @@
 """``vift_node`` end to end over real DDS, as child processes in a DDS domain of their own (``claim_domain``).
 
-- :func:`lockstep_run`: one node (a model, a precision), ``vift_replay --lockstep`` of a warm-up bag, then of the
-  measured bag (a looping bag: the node restarts its trajectory at the second replay's first frame). Throughput =
-  frames / play time of the measured replay; latency = image publish -> its ``/odom`` receipt (replay's clock); the
-  node's RSS (``/proc/<pid>/status`` VmRSS) after the warm-up and after the run.
+- :func:`lockstep_run`: one node (a model, a precision), ``vift_replay --lockstep`` of a warm-up bag, then rounds of
+  the measured bag (each earlier than the last: the node restarts its trajectory at each replay's first frame), the
+  caller's engine timing before each. Throughput = frames / play time of a measured replay, the median of the
+  rounds; latency = image publish -> its ``/odom`` receipt (replay's clock), pooled; the node's RSS
+  (``/proc/<pid>/status`` VmRSS) after the warm-up and after the last round.
 - :func:`long_run`: the same on a long continuous bag cut in two (frames 0..100, then 100..N): RSS at frame 100 and
   at frame N (memory must stay flat).
 - :func:`soak_run`: one lockstep replay of one long bag, the node's RSS sampled every second while it plays; frames
@@ -125,27 +126,39 @@ def latency_summary(latencies_s: list[float]) -> dict:
 
 def lockstep_run(model_path: str, precision: str, run_bag: Callable[[int], Path], warmup_bag: Path, env: dict,
                  tmp: Path, device: str = 'cpu', threads: int = 0,
-                 lockstep_timeout: float = LOCKSTEP_TIMEOUT_S, depth: int = 1) -> dict:
-    """Node throughput, latency and RSS for one model and precision (module docstring). ``run_bag(k)`` is the
-    measured bag of attempt k (k > 0: a repeat, ``RETRY_SHIFT_NS`` earlier again, so that it too jumps back)."""
+                 lockstep_timeout: float = LOCKSTEP_TIMEOUT_S, depth: int = 1, rounds: int = 1,
+                 before_round: Callable[[int], None] | None = None) -> dict:
+    """Node throughput, latency and RSS for one model and precision (module docstring): one node, a warm-up replay,
+    then ``rounds`` measured replays, ``before_round(k)`` called before each (the caller times its engine there, so
+    that node and engine are measured interleaved). ``run_bag(k)`` is the bag of attempt k (each a new trajectory,
+    ``RETRY_SHIFT_NS`` earlier again; a replay with unanswered frames is repeated at most ``RUN_RETRIES`` times).
+    ``node_fps`` is the median of the rounds, ``node_fps_rounds`` each; latencies are pooled."""
     name = re.sub(r'\W+', '_', f'{Path(model_path).stem}_{precision}')
     with Node(model_path, precision, env, tmp / f'node_{name}.log', device, threads) as node:
         replay(warmup_bag, env, tmp / f'warmup_{name}.json', lockstep_timeout=lockstep_timeout, depth=depth)
         rss_warm = node.rss_mb
-        lost = []
-        for attempt in range(1 + RUN_RETRIES):
-            run = replay(run_bag(attempt), env, tmp / f'run_{name}.json', lockstep_timeout=lockstep_timeout,
-                         depth=depth)
-            if not run['lockstep_timeouts']:
-                break
-            lost.append(run['lockstep_timeouts'])  # the next replay jumps back again: a new trajectory
+        lost, runs, attempt = [], [], 0
+        for k in range(rounds):
+            if before_round is not None:
+                before_round(k)
+            for _ in range(1 + RUN_RETRIES):
+                run = replay(run_bag(attempt), env, tmp / f'run_{name}.json', lockstep_timeout=lockstep_timeout,
+                             depth=depth)
+                attempt += 1
+                if not run['lockstep_timeouts']:
+                    break
+                lost.append(run['lockstep_timeouts'])  # the next replay jumps back again: a new trajectory
+            runs.append(run)
         rss_run = node.rss_mb
-    fps = run['frames'] / run['play_s'] if run['play_s'] > 0 else None
-    return {'node_fps': fps, 'node_latency_ms': latency_summary(run['latencies_s']),
+    fps = [run['frames'] / run['play_s'] if run['play_s'] > 0 else None for run in runs]
+    measured = [f for f in fps if f is not None]
+    return {'node_fps': float(np.median(measured)) if measured else None, 'node_fps_rounds': fps,
+            'node_latency_ms': latency_summary([s for run in runs for s in run['latencies_s']]),
             'node_rss_mb': {'after_warmup': rss_warm, 'after_run': rss_run},
-            'node_frames': run['frames'], 'node_answered': run['frames_answered'],
-            'node_timeouts': run['lockstep_timeouts'], 'node_replays_repeated': lost, 'node_lockstep_depth': depth,
-            'node_precision': node.precision_line}
+            'node_frames': sum(run['frames'] for run in runs),
+            'node_answered': sum(run['frames_answered'] for run in runs),
+            'node_timeouts': sum(run['lockstep_timeouts'] for run in runs), 'node_replays_repeated': lost,
+            'node_lockstep_depth': depth, 'node_precision': node.precision_line}
 
 
 def long_run(model_path: str, precision: str, bags: list[tuple[int, Path]], env: dict, tmp: Path,

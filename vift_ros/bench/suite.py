@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import statistics
 import sys
 import time
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ from vift_ros.engines.vift import resolve_device
 REPO = Path(__file__).resolve().parents[2]
 REAL_ROOT = REPO / 'data' / 'kitti_gray51'
 KITTI_ROOT = REPO / 'data' / 'kitti'
+NODE_ROUNDS = 3  # node runs per model and precision, each after an engine timing: node_vs_engine is their median
 
 
 @dataclass
@@ -72,9 +74,11 @@ def ratio(numerator: float | None, denominator: float | None) -> float | None:
     return numerator / denominator if numerator is not None and denominator else None
 
 
-def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict, node: dict | None) -> dict:
+def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict, node: dict | None,
+           engine_rounds: list[dict] | None = None) -> dict:
     """One model at one precision; its ``encoder_vs_peak`` is set once the run's peaks are known
-    (:func:`_take_higher_peaks`)."""
+    (:func:`_take_higher_peaks`); ``node_vs_engine`` the median over the node's rounds of its frames/s over the
+    engine's measured just before (``node_vs_engine_rounds``)."""
     entry = {**flops, **{key: value for key, value in timing.items() if key != 'push_samples_s'}}
     encoder_ms = timing['encoder_ms']['median']
     achieved = flops['encoder_flops'] / (encoder_ms / 1e3) / 1e9 if flops['encoder_flops'] and encoder_ms else None
@@ -82,7 +86,12 @@ def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict,
     node = node or {'node_fps': None, 'node_latency_ms': {'p50': None, 'p95': None, 'max': None},
                     'node_rss_mb': {'after_warmup': None, 'after_run': None}}
     entry.update(node)
-    entry['node_vs_engine'] = ratio(node['node_fps'], timing['engine_fps'])
+    pairs = zip(node.get('node_fps_rounds', []), engine_rounds or [])
+    rounds = [ratio(fps, again['engine_fps']) for fps, again in pairs]
+    rounds = [r for r in rounds if r is not None]
+    entry['node_vs_engine_rounds'] = rounds
+    entry['node_vs_engine'] = (float(statistics.median(rounds)) if rounds
+                               else ratio(node['node_fps'], timing['engine_fps']))
     entry['requested'] = requested
     return entry
 
@@ -192,16 +201,18 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, tmp: Path, env
         log(f'{name} {requested}: engine ({measured[requested].reason}) ...')
         timing = engines.time_engine(bench, requested, frames, device, opts.encoder_repeats,
                                      opts.threads or None)
-        node = None
+        node, engine_rounds = None, []
         if opts.node:
-            log(f'{name} {requested}: node, lockstep over DDS ...')
+            log(f'{name} {requested}: node, lockstep over DDS, {NODE_ROUNDS} rounds interleaved with the engine ...')
             run_bag, warm_bag = bags['visual' if bench.visual else 'inertial']
+
+            def time_engine_again(_round: int) -> None:  # the engine alone, just before each node round
+                engine_rounds.append(engines.time_engine(bench, requested, frames, device, 0, opts.threads or None))
             node = nodes.lockstep_run(bench.node_model_path, requested, run_bag, warm_bag, env, tmp, opts.device,
-                                      opts.threads, opts.lockstep_timeout, opts.lockstep_depth)
-            log(f'{name} {requested}: engine again, after the node ...')
-            timing = engines.pooled_timing(timing, engines.time_engine(bench, requested, frames, device, 0,
-                                                                       opts.threads or None))
-        results[requested] = entry = _entry(bench, requested, timing, flops, node)
+                                      opts.threads, opts.lockstep_timeout, opts.lockstep_depth, NODE_ROUNDS,
+                                      time_engine_again)
+            timing = engines.pooled_timing(timing, *engine_rounds)
+        results[requested] = entry = _entry(bench, requested, timing, flops, node, engine_rounds)
         log(f"{name} {requested}: push {entry['push_ms']['median']:.1f} ms ({entry['engine_fps']:.1f} frames/s)"
             + (f", node {entry['node_fps']:.2f} frames/s" if entry['node_fps'] else ''))
     return results

@@ -191,15 +191,17 @@ def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_re
             'engine_frames': len(pushes), 'push_samples_s': pushes[1:] if len(pushes) > 2 else pushes}
 
 
-def pooled_timing(before: dict, after: dict) -> dict:
-    """``before`` (:func:`time_engine`) with the push figures of both runs pooled: the engine timed before and
-    after the node run, so that a machine whose speed drifts in between (shared hosts drift by 20-30 % within
-    minutes) moves the engine figure with the node's. Both runs' own medians are kept."""
-    pushes = before['push_samples_s'] + after['push_samples_s']
+def pooled_timing(before: dict, *rounds: dict) -> dict:
+    """``before`` (:func:`time_engine`) with the push figures of every run pooled: the engine timed before the node
+    and again before each of its rounds, so that a machine whose speed drifts meanwhile (shared hosts drift by
+    20-30 % within minutes) moves the engine figure with the node's. Each run's own median is kept
+    (``push_ms_before_node``, ``push_ms_rounds``)."""
+    runs = (before, *rounds)
+    pushes = [sample for run in runs for sample in run['push_samples_s']]
     push = summary_ms(pushes)
     return {**before, 'push_ms': push, 'engine_fps': 1e3 / push['median'] if push['median'] else None,
-            'engine_frames': before['engine_frames'] + after['engine_frames'], 'push_samples_s': pushes,
-            'push_ms_before_node': before['push_ms'], 'push_ms_after_node': after['push_ms']}
+            'engine_frames': sum(run['engine_frames'] for run in runs), 'push_samples_s': pushes,
+            'push_ms_before_node': before['push_ms'], 'push_ms_rounds': [run['push_ms'] for run in rounds]}
 
 
 def workdir(parent: str | os.PathLike | None = None) -> tempfile.TemporaryDirectory:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import statistics
+import time
 import warnings
 
 import numpy as np
@@ -110,5 +112,32 @@ class Int8ImageEncoder:
         return torch.from_numpy(self._request.get_output_tensor(0).data.copy())
 
 
+def int8_gemm_gops(size: int = 2048, repeats: int = 5, threads: int | None = None) -> float:
+    """GOP/s of an int8 matrix product on this CPU through the runtime the int8 encoder uses: a ``size`` x
+    ``size`` linear layer on ``size`` rows, quantized by NNCF (weights and activations int8) and compiled by
+    OpenVINO with the encoder's settings; 2 size^3 operations, the median of ``repeats`` timed calls after one."""
+    import nncf
+    import openvino as ov
+
+    nncf.set_log_level(logging.ERROR)
+    generator = torch.Generator().manual_seed(0)
+    layer = nn.Linear(size, size, bias=False)
+    example = torch.rand(size, size, generator=generator)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter('ignore', DeprecationWarning)
+        model = ov.convert_model(layer.eval(), example_input=example)
+    quantized = nncf.quantize(model, nncf.Dataset([example.numpy()]), subset_size=1)
+    settings = {'PERFORMANCE_HINT': 'LATENCY', 'INFERENCE_NUM_THREADS': int(threads or torch.get_num_threads())}
+    request = ov.Core().compile_model(quantized, 'CPU', settings).create_infer_request()
+    data = {0: example.numpy()}
+    request.infer(data)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        request.infer(data)
+        times.append(time.perf_counter() - start)
+    return 2.0 * size ** 3 / statistics.median(times) / 1e9
+
+
 __all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEED', 'INT8_PACKAGES', 'Int8ImageEncoder', 'calibration_frames',
-           'calibration_pairs', 'int8_missing']
+           'calibration_pairs', 'int8_gemm_gops', 'int8_missing']
