@@ -174,18 +174,32 @@ def _speed_targets(data: Loaded) -> str:
         rows += [['paper size: bf16 encoder time <= 0.4 x fp32', 'n/a: this CPU has no native bf16', 'n/a'],
                  ['paper size: bf16 encoder >= 50 % of the bf16 GEMM peak', 'n/a: this CPU has no native bf16',
                   'n/a']]
+    int8 = _measured(doc, 'random', 'int8')
+    if fp32 and int8 and int8['precision'] == 'int8':
+        ratio = int8['encoder_ms']['median'] / fp32['encoder_ms']['median']
+        rows.append(['paper size: int8 encoder time <= 0.5 x fp32', *_verdict(ratio, ratio <= 0.5, f'{ratio:.2f}')])
+    else:
+        rows.append(['paper size: int8 encoder time <= 0.5 x fp32', 'not measured', 'n/a'])
     fps = None if auto is None else auto.get('node_fps')
     rows.append([f"paper size, precision auto ({auto['precision'] if auto else 'n/a'}): >= 20 frames/s through "
                  'the node', *_verdict(fps, fps is not None and fps >= 20, f'{fps:.2f}' if fps else '')])
-    for precision, entry in (('fp32', fp32), ('bf16', bf16)):
+    for precision, entry in (('fp32', fp32), ('bf16', bf16), ('int8', int8)):
         ratio = None if entry is None else entry.get('node_vs_engine')
         rows.append([f'paper size, {precision}: node vs engine >= 0.90',
                      *_verdict(ratio, ratio is not None and ratio >= 0.9, f'{ratio:.2f}' if ratio else '')])
+    vio = _measured(doc, 'vio-ekf-rendered', 'fp32')
+    p95 = None if vio is None else vio['push_ms']['p95']
+    rows.append(['vio-ekf-rendered (the VIO meant as default), fp32: push p95 <= 35 ms',
+                 *_verdict(p95, p95 is not None and p95 <= 35, f'{p95:.1f} ms' if p95 else '')])
+    ratio = None if vio is None else vio.get('node_vs_engine')
+    rows.append(['vio-ekf-rendered, fp32: node vs engine >= 0.90',
+                 *_verdict(ratio, ratio is not None and ratio >= 0.9, f'{ratio:.2f}' if ratio else '')])
     for model in ('vio-rendered', 'vio-ekf-rendered'):
         entry = _measured(doc, model, 'fp32')
         fps = None if entry is None else entry.get('node_fps')
-        rows.append([f'{model}, fp32: > 10 frames/s through the node',
-                     *_verdict(fps, fps is not None and fps > 10, f'{fps:.2f}' if fps else '')])
+        least = 30 if model == 'vio-ekf-rendered' else 10
+        rows.append([f'{model}, fp32: >= {least} frames/s through the node',
+                     *_verdict(fps, fps is not None and fps >= least, f'{fps:.2f}' if fps else '')])
     long_run = doc.get('long_run')
     growth = None if not long_run else long_run.get('rss_growth_pct')
     rows.append(['node RSS growth from frame 100 to the last < 5 %',

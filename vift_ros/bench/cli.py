@@ -31,8 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="random, default, vift-inertial, vio-rendered, random-lite or a checkpoint path "
                              f"(default: {' '.join(DEFAULT_MODELS)}; a packaged model whose file is missing is "
                              'skipped with a message)')
-    parser.add_argument('--precision', nargs='+', default=['fp32', 'bf16'], choices=PRECISIONS, metavar='P',
-                        help='fp32, bf16, int8, auto (default: fp32 bf16)')
+    parser.add_argument('--precision', nargs='+', default=['fp32', 'bf16', 'int8'], choices=PRECISIONS, metavar='P',
+                        help='fp32, bf16, int8, auto (default: fp32 bf16 int8)')
     parser.add_argument('--quick', action='store_true',
                         help='21 frames, 5 encoder repeats, GEMM 2048², no variants, no long or real-time run')
     parser.add_argument('--json', type=Path, metavar='OUT', help='write the JSON document (and OUT.md: the table)')

@@ -78,8 +78,9 @@ def format_report(doc: dict) -> str:
     depth = doc['options'].get('lockstep_depth', 1)
     flight = 'each frame waits for the odometry of the one before' if depth == 1 else f'{depth} frames in flight'
     lines += ['', 'encoder vs peak: the encoder\'s achieved GFLOP/s (its FLOPs over its median time) over the GEMM '
-                  f'peak of the same precision; node vs engine: node frames/s (lockstep over DDS, {flight}) over '
-                  '1 / median push (the pushes timed before and after the node run, pooled).'
+                  f'peak of the same precision (int8: OpenVINO\'s int8 matrix product); node vs engine: the median '
+                  f'over the node\'s rounds (lockstep over DDS, {flight}) of its frames/s over 1 / median push of the '
+                  'engine timed just before that round.'
                   + (f' FLOPs per frame: {counted}.' if counted else '')]
     if doc.get('variants'):
         lines += ['', *variants_table(doc['variants'])]

@@ -222,7 +222,7 @@ FILTER_PRECISION = 'fp64'
 def filter_precision(requested: str) -> Precision:
     """What the inertial filter runs in for any ``precision`` asked: float64, and why."""
     check_precision(requested)
-    note = '' if requested == 'fp32' else f' (precision {requested} does not apply: bf16 makes no sense for it)'
+    note = '' if requested == 'fp32' else f' (precision {requested} does not apply: no network runs in it)'
     return Precision(FILTER_PRECISION, requested, f'the inertial filter is not a network: it runs in float64{note}')
 
 
