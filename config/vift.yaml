@@ -34,6 +34,10 @@ vift_node:
     # rotation of the IMU frame in the body frame VIFT was trained in (x forward, y left, z up, as KITTI OXTS), [qx,
     # qy, qz, qw]; applied to every IMU sample
     imu_orientation: [0.0, 0.0, 0.0, 1.0]
+    # the camera's optical centre in the IMU frame, [x, y, z] [m, body axes: x forward, y left, z up, after
+    # imu_orientation]: the filters (and the fallback) report that point's pose, not the IMU's; networks report the
+    # camera's motion themselves and ignore it. 0: the camera at the IMU
+    camera_position_in_imu: [0.0, 0.0, 0.0]
     # pose of base_frame in odom_frame at the first frame of every trajectory (start, ~/reset, a time jump back), [x,
     # y, z, yaw] [m, rad]; roll and pitch come from gravity where the model estimates it (the filters). All zero: odom
     # is the base frame at the first frame. ~/set_pose moves the pose later (docs/node.md#setting-the-pose)
@@ -49,6 +53,10 @@ vift_node:
     gyroscope_noise_density: 0.0
     # gyroscope bias random walk [rad/s^2/sqrt(Hz)]; 0: the checkpoint's
     gyroscope_random_walk: 0.0
+    # take the white-noise densities from the covariances the IMU driver fills in sensor_msgs/Imu (per-sample
+    # variances: density = sqrt(variance / rate), after 50 messages); the two *_noise_density parameters win where
+    # set; messages saying unknown (-1) are skipped
+    imu_noise_from_message: false
     # height of the camera over the road [m] for the road-plane speed of visual-inertial filters (vio-ekf-rendered);
     # 0: the checkpoint's (KITTI's 1.65)
     camera_height: 0.0

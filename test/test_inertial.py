@@ -146,6 +146,24 @@ def test_push_api_and_errors():
     assert engine.push(0.2, np.repeat(rows, 4, axis=0)[:41]).rel_pose.shape == (6,)  # a 400 Hz interval
 
 
+def test_a_camera_offset_reports_the_cameras_pose_from_the_imus():
+    """A car turning on the spot at 1 rad/s for 1.5 s: the filter's state is the same with and without
+    set_camera_offset, and the pose it reports moves by (R - I) r for a camera r = 1 m ahead of the IMU."""
+    rows = np.zeros((11, 6))
+    rows[:, 2], rows[:, 5] = G, 1.0
+    plain, moved = InertialOdometry(), InertialOdometry()
+    assert moved.set_camera_offset([1.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match='camera offset'):
+        moved.set_camera_offset([1.0, np.nan, 0.0])
+    for k in range(16):
+        a, b = plain.push(0.1 * k, None if k == 0 else rows), moved.push(0.1 * k, None if k == 0 else rows)
+    np.testing.assert_allclose(b.pose[:3, :3], a.pose[:3, :3], atol=1e-12)
+    offset_in_camera = R_CAM_IMU @ np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(b.pose[:3, 3] - a.pose[:3, 3], a.pose[:3, :3] @ offset_in_camera - offset_in_camera,
+                               atol=1e-12)
+    assert np.linalg.norm(b.pose[:3, 3] - a.pose[:3, 3]) > 1.0  # turned by about 1.5 rad: a metre and more
+
+
 @pytest.mark.skipif(not (KITTI / 'imus' / '07.mat').is_file(), reason='KITTI data not present')
 def test_real_kitti_stretch_without_ground_truth():
     from vift_ros.data import KittiSequence

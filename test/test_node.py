@@ -735,6 +735,46 @@ def test_the_imu_noise_parameters_replace_the_checkpoints_in_every_filter(ros_do
         log.read_text()
 
 
+def test_imu_noise_from_the_messages_covariances_reaches_the_filter(ros, kitti_root, capfd) -> None:
+    """imu_noise_from_message: a 100 Hz driver filling per-sample variances (acceleration 4e-4, angular velocity
+    9e-6 on the diagonal) gives the filter densities sqrt(variance / rate), 2e-3 and 3e-4, after 50 messages; a set
+    accelerometer_noise_density wins; messages saying unknown (-1) count for nothing."""
+    seq = KittiSequence(kitti_root, '07')
+    frame_ns = T0_NS + np.round(seq.times[:9] * 1e5).astype(np.int64) * 10_000
+    imu_ns, imu = imu_row_times(frame_ns), seq.imu[:81]
+    node = ros.start_vift(model_path='default', imu_noise_from_message=True, accelerometer_noise_density=0.05)
+    before = node.engine.config
+    odom = ros.subscribe(Odometry, '/odom')
+    sensors = Sensors(ros)
+    ros.wait_matched(sensors.imu)
+    for k, (stamp, row) in enumerate(zip(imu_ns, imu)):
+        msg = numpy_to_imu(int(stamp), row[:3], row[3:])
+        if k >= 10:  # the first ten say unknown
+            msg.linear_acceleration_covariance = [4e-4, 0.0, 0.0, 0.0, 4e-4, 0.0, 0.0, 0.0, 4e-4]
+            msg.angular_velocity_covariance = [9e-6, 0.0, 0.0, 0.0, 9e-6, 0.0, 0.0, 0.0, 9e-6]
+        else:
+            msg.angular_velocity_covariance[0] = -1.0
+        sensors.imu.publish(msg)
+        if k and k % 10 == 0:
+            odom.wait_for(k // 10, what=f'odometry of step {k // 10}')
+    log = _wait_for_log(capfd, "IMU noise from the messages' covariances", [])
+    assert 'gyroscope_noise_density 0.000' in log and '(set by parameter: accelerometer_noise_density)' in log
+    rate = 1e9 / np.median(np.diff(imu_ns[10:60]))
+    assert node.engine.config.gyro_noise == pytest.approx(np.sqrt(9e-6 / rate), rel=1e-9)
+    assert node.engine.config.accel_noise == 0.05 and before.gyro_noise != node.engine.config.gyro_noise
+    assert node.engine.state.config is node.engine.config  # the running filter took it
+
+
+def test_camera_position_in_imu_reaches_every_filter_and_is_named_where_ignored(ros, visual_ckpt, capfd) -> None:
+    node = ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, camera_position_in_imu=[1.5, 0.0, 0.3])
+    np.testing.assert_array_equal(node._fallback.camera_offset, [1.5, 0.0, 0.3])  # the filter that bridges
+    ros.remove(node)
+    ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, fallback_model_path='none',
+                   camera_position_in_imu=[1.5, 0.0, 0.3])
+    log = _wait_for_log(capfd, 'camera_position_in_imu is set but ignored', [])
+    assert "the fallback report the camera's pose from the IMU's" in log
+
+
 def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, tmp_path) -> None:
     log = tmp_path / 'missing.log'
     proc = start_process('vift_node', '--ros-args', '-p', 'model_path:=/nonexistent/vift.pt', log=log)

@@ -83,6 +83,15 @@ class OdometryEngine(Protocol):
     def bridge(self, stamp: float, imu: Any) -> EngineResult:
         """A frame without an image; only where ``bridges_dropouts``."""
 
+    def set_camera_offset(self, offset: np.ndarray) -> bool:
+        """Where the camera's optical centre sits in the IMU frame (3,) [m, body axes]: a filter then reports that
+        point's pose, not the IMU's; False (nothing changes) for an engine that reports the camera's motion itself
+        (a network)."""
+
+    def set_imu_noise(self, values: Mapping[str, float]) -> bool:
+        """The IMU noise of the engine's filter from the next frame on (Kalibr names:
+        :data:`vift_ros.filter.config.IMU_NOISE`); False (nothing changes) for an engine without a filter."""
+
 
 class EngineDefaults:
     """The members an engine without the matching ability shares: no bridging, no camera, torch's threads."""
@@ -101,6 +110,12 @@ class EngineDefaults:
 
     def set_camera(self, camera_matrix: np.ndarray, image_size: tuple[int, int] | None = None,
                    height: float | None = None) -> bool:
+        return False
+
+    def set_imu_noise(self, values: Mapping[str, float]) -> bool:
+        return False
+
+    def set_camera_offset(self, offset: np.ndarray) -> bool:
         return False
 
     def bridge(self, stamp: float, imu: Any) -> EngineResult:

@@ -202,6 +202,12 @@ class FusedOdometry(EngineDefaults):
     def network_engine(self) -> StreamingVIO:
         return self.visual
 
+    def set_imu_noise(self, values) -> bool:
+        return self.inertial.set_imu_noise(values)
+
+    def set_camera_offset(self, offset) -> bool:
+        return self.inertial.set_camera_offset(offset)
+
     @property
     def start_up(self) -> np.ndarray | None:
         return self.inertial.start_up

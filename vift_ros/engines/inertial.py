@@ -118,6 +118,7 @@ class InertialOdometry(EngineDefaults):
         self.history = int(history)
         self.imu_len = ROWS_PER_INTERVAL
         self.imu_own_rate = True  # any number of evenly spaced rows per interval: every IMU sample integrated
+        self.camera_offset = np.zeros(3)  # the camera's optical centre in the IMU frame (body axes, m)
         self.update_counts: dict[str, list[int]] = {}  # cue -> [accepted, rejected], over resets
         self.reset()
 
@@ -143,6 +144,21 @@ class InertialOdometry(EngineDefaults):
     def start_up(self) -> np.ndarray | None:
         """Up (against gravity) in the first frame's camera axes: the filter's world is local-level."""
         return None if self._ref_rot_cam is None else self._ref_rot_cam[2].copy()
+
+    def set_camera_offset(self, offset: np.ndarray) -> bool:
+        """The camera's optical centre in the IMU frame (3,) [m, body axes]: the poses are that point's from the
+        next frame on; ValueError unless 3 finite numbers."""
+        offset = np.asarray(offset, dtype=np.float64)
+        if offset.shape != (3,) or not np.all(np.isfinite(offset)):
+            raise ValueError(f'camera offset must be 3 finite numbers [x, y, z] (m), got {offset.tolist()}')
+        self.camera_offset = offset.copy()
+        return True
+
+    def set_imu_noise(self, values: Mapping[str, float]) -> bool:
+        """The IMU noise (Kalibr names) from the next push on; ValueError (nothing changes) for a bad name or value."""
+        self.config = self.config.with_imu_noise(values)
+        self.state.config = self.config
+        return True
 
     # ------------------------------------------------------------------------------------------------ helpers
     def _record(self, tau: float, w: np.ndarray, f: np.ndarray) -> None:
@@ -173,7 +189,7 @@ class InertialOdometry(EngineDefaults):
         rot, pos = self._state_at(tau)
         T = np.eye(4)
         T[:3, :3] = rot @ R_CAM_IMU.T
-        T[:3, 3] = pos
+        T[:3, 3] = pos + rot @ self.camera_offset
         return T
 
     def check_rows(self, imu) -> np.ndarray:

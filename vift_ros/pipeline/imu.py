@@ -17,6 +17,38 @@ NS_PER_S = 1_000_000_000
 SAMPLES_PER_INTERVAL = 11
 
 
+MESSAGE_NOISE_SAMPLES = 50  # Imu messages with covariances read before their noise is taken
+
+
+class MessageNoise:
+    """White-noise densities from the per-sample variances a driver puts in ``sensor_msgs/Imu``: once
+    ``MESSAGE_NOISE_SAMPLES`` messages carried them, ``density = sqrt(variance / rate)`` (the discrete-to-continuous
+    rule of Kalibr's ``imu.yaml``), the variance the median over the messages of the mean of the three axes, the rate
+    one over the median interval of their stamps."""
+
+    def __init__(self) -> None:
+        self._stamps: list[int] = []
+        self._variances: dict[str, list[float]] = {'accelerometer_noise_density': [], 'gyroscope_noise_density': []}
+
+    def add(self, stamp_ns: int, acc_variance: float | None, gyro_variance: float | None) -> dict[str, float] | None:
+        """Count one message (a variance None: the message does not know it); the densities known, by Kalibr name,
+        once enough messages carried one (else None)."""
+        if acc_variance is None and gyro_variance is None:
+            return None
+        self._stamps.append(int(stamp_ns))
+        for name, value in (('accelerometer_noise_density', acc_variance), ('gyroscope_noise_density', gyro_variance)):
+            if value is not None:
+                self._variances[name].append(float(value))
+        if len(self._stamps) < MESSAGE_NOISE_SAMPLES:
+            return None
+        intervals = np.diff(np.sort(np.asarray(self._stamps, dtype=np.int64)))
+        intervals = intervals[intervals > 0]
+        if not len(intervals):
+            return None
+        rate = NS_PER_S / float(np.median(intervals))
+        return {name: float(np.sqrt(np.median(values) / rate)) for name, values in self._variances.items() if values}
+
+
 class ImuError(ValueError):
     """Base class of the errors raised by :class:`ImuBuffer`."""
 

@@ -107,14 +107,26 @@ class OdometryPipeline:
         self._t_base_camera = np.eye(4) if t_base_camera is None else np.asarray(t_base_camera, dtype=np.float64)
         self._initial_pose = initial_pose
         self._requested: PoseRequest | None = None  # ~/set_pose, applied at the next output
+        self._imu_noise: dict[str, float] | None = None  # applied to the filters before the next step
 
     def request_pose(self, request: PoseRequest) -> None:
         """Put the next output at ``request`` (a later request replaces one not yet applied); call under the lock."""
         self._requested = request
 
+    def set_imu_noise(self, values: dict[str, float]) -> None:
+        """The IMU noise (Kalibr names) of every filter run here (the model's, the fallback's) from the next step
+        on; call under the lock."""
+        self._imu_noise = dict(values)
+
     def infer(self, step: Step) -> FrameOdometry | None:
         """The model's odometry of ``step``; on a bridge step, or where the model gives none after bridging, the
         fallback's; moved where a :class:`PoseRequest` says."""
+        with self._lock:
+            noise, self._imu_noise = self._imu_noise, None
+        if noise is not None:  # here, between two steps of the worker: never in the middle of a push
+            for engine in (self.engine, self.fallback):
+                if engine is not None:
+                    engine.set_imu_noise(noise)
         odometry = self._infer(step)
         if odometry is None:
             return None

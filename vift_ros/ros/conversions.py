@@ -80,6 +80,18 @@ def imu_to_numpy(msg: Imu) -> tuple[int, np.ndarray, np.ndarray]:
     return stamp_to_ns(msg.header.stamp), np.array([a.x, a.y, a.z]), np.array([w.x, w.y, w.z])
 
 
+def imu_variances(msg: Imu) -> tuple[float | None, float | None]:
+    """The per-sample variances of an Imu message's acceleration and angular velocity, each the mean of its
+    covariance's diagonal; None where the driver does not know it (``covariance[0] == -1``, all zero, or not a
+    finite positive diagonal)."""
+    def variance(covariance) -> float | None:
+        diagonal = np.asarray(covariance, dtype=np.float64)[[0, 4, 8]]
+        if diagonal[0] == -1.0 or not np.all(np.isfinite(diagonal)) or np.any(diagonal <= 0):
+            return None
+        return float(diagonal.mean())
+    return variance(msg.linear_acceleration_covariance), variance(msg.angular_velocity_covariance)
+
+
 def numpy_to_imu(stamp_ns: int, acc, gyro, frame_id: str = 'imu_link') -> Imu:
     """An Imu message without orientation (``orientation_covariance[0] = -1``)."""
     msg = Imu()

@@ -33,6 +33,7 @@ from std_srvs.srv import Trigger
 from vift_ros.checkpoints import kind_of
 from vift_ros.engines.vift import resolve_device
 from vift_ros.geometry import quaternion_to_matrix
+from vift_ros.pipeline.imu import MessageNoise
 from vift_ros.pipeline.odometry import CovariancePriors, FrameOdometry, OdometryPipeline, in_base_frame
 from vift_ros.pipeline.scheduler import Event, FrameScheduler, Step
 from vift_ros.pipeline.setup import EngineSetupError, LoadedEngines, load_engines
@@ -41,6 +42,7 @@ from vift_ros.ros.conversions import (
     extrinsic_to_matrix,
     image_to_numpy,
     imu_to_numpy,
+    imu_variances,
     ns_to_stamp,
     odometry_message,
     pose_request,
@@ -110,6 +112,7 @@ class VIFTNode(Node):
             self.get_logger().warning(line)
         if not cfg.num_threads and self.engine.default_threads:  # 1 for an inertial-only VIFT network
             torch.set_num_threads(self.engine.default_threads)
+        self._place_camera(np.asarray(cfg.camera_position_in_imu, dtype=np.float64))
         self._model_camera = model_camera(self.model.metadata)
         self._camera_warned = False
         self._camera_set = False  # the engine has the camera matrix (fused VIO: road-plane speed)
@@ -135,6 +138,7 @@ class VIFTNode(Node):
         self._diagnostics.info['precision'] = self.engine.precision.name
         if not self.inertial:
             self._diagnostics.info['model_camera'] = self._model_camera.describe() if self._model_camera else 'unknown'
+        self._message_noise = MessageNoise() if cfg.imu_noise_from_message and runs_a_filter else None
         self._stop = False
         self._logged: dict[str, float] = {}  # scheduler event reason -> last logged
         self._path: deque = deque(maxlen=cfg.path_max_size)  # worker only
@@ -167,6 +171,20 @@ class VIFTNode(Node):
         for line in loaded.notes:
             self.get_logger().info(line)
         return loaded
+
+    def _place_camera(self, offset: np.ndarray) -> None:
+        """camera_position_in_imu to every filter run (the model's, the fallback's), logged; named as ignored where
+        no engine takes it."""
+        if not np.any(offset):
+            return
+        taken = [name for name, engine in (('the model', self.engine), ('the fallback', self._fallback))
+                 if engine is not None and engine.set_camera_offset(offset)]
+        if taken:
+            self.get_logger().info(f'camera_position_in_imu {offset.tolist()} m: {" and ".join(taken)} report the '
+                                   "camera's pose from the IMU's")
+        else:
+            self.get_logger().warning('parameter camera_position_in_imu is set but ignored: the model reports the '
+                                      "camera's motion itself (a network) and no filter runs beside it")
 
     def _make_tf_broadcaster(self):
         if not self.config.publish_tf:
@@ -203,13 +221,35 @@ class VIFTNode(Node):
         # An inertial-only model steps on the IMU: one sample per callback, so the worker takes each step it
         # completes before the next (a burst would overflow the frame queue). Otherwise take the whole burst.
         queued = () if self.inertial else take_queued(self._imu_sub, self.config.imu_queue_depth)
-        samples = [imu_to_numpy(m) for m in (msg, *queued)]
+        messages = (msg, *queued)
+        samples = [imu_to_numpy(m) for m in messages]
+        if self._message_noise is not None:
+            self._take_message_noise(messages, [stamp for stamp, _, _ in samples])
         with self._cond:
             now = time.monotonic()
             for stamp, acc, gyro in samples:
                 self._diagnostics.received('imu', now)
                 self._log(self._scheduler.add_imu(stamp, self._r_body_imu @ acc, self._r_body_imu @ gyro))
             self._cond.notify_all()
+
+    def _take_message_noise(self, messages, stamps: list[int]) -> None:
+        """imu_noise_from_message: the densities of the messages' covariances, once known, to every filter."""
+        for message, stamp in zip(messages, stamps):
+            values = self._message_noise.add(stamp, *imu_variances(message))
+            if values is not None:
+                break
+        else:
+            return
+        self._message_noise = None
+        explicit = self.config.imu_noise  # the parameters set win
+        taken = {name: value for name, value in values.items() if name not in explicit}
+        if taken:
+            with self._cond:
+                self._pipeline.set_imu_noise(taken)
+        self.get_logger().info(f'{self.config.imu_topic}: IMU noise from the messages\' covariances: '
+                               + ', '.join(f'{name} {value:.3g}' for name, value in taken.items())
+                               + (f" (set by parameter: {', '.join(sorted(set(values) - set(taken)))})"
+                                  if set(values) - set(taken) else ''))
 
     def _on_image(self, msg: Image | CompressedImage) -> None:
         received = time.monotonic()

@@ -68,6 +68,11 @@ class NodeConfig:
     imu_orientation: list = _param([0.0, 0.0, 0.0, 1.0],
                                    'rotation of the IMU frame in the body frame VIFT was trained in (x forward, '
                                    'y left, z up, as KITTI OXTS), [qx, qy, qz, qw]; applied to every IMU sample')
+    camera_position_in_imu: list = _param([0.0, 0.0, 0.0],
+                                          "the camera's optical centre in the IMU frame, [x, y, z] [m, body axes: "
+                                          'x forward, y left, z up, after imu_orientation]: the filters (and the '
+                                          'fallback) report that point\'s pose, not the IMU\'s; networks report the '
+                                          "camera's motion themselves and ignore it. 0: the camera at the IMU")
     initial_pose: list = _param([0.0, 0.0, 0.0, 0.0],
                                 'pose of base_frame in odom_frame at the first frame of every trajectory (start, '
                                 '~/reset, a time jump back), [x, y, z, yaw] [m, rad]; roll and pitch come from '
@@ -82,6 +87,10 @@ class NodeConfig:
                                                    "checkpoint's")
     gyroscope_noise_density: float = _param(0.0, "gyroscope white noise [rad/s/sqrt(Hz)]; 0: the checkpoint's")
     gyroscope_random_walk: float = _param(0.0, "gyroscope bias random walk [rad/s^2/sqrt(Hz)]; 0: the checkpoint's")
+    imu_noise_from_message: bool = _param(False, 'take the white-noise densities from the covariances the IMU driver '
+                                                 'fills in sensor_msgs/Imu (per-sample variances: density = '
+                                                 'sqrt(variance / rate), after 50 messages); the two *_noise_density '
+                                                 'parameters win where set; messages saying unknown (-1) are skipped')
     camera_height: float = _param(0.0, 'height of the camera over the road [m] for the road-plane speed of '
                                        "visual-inertial filters (vio-ekf-rendered); 0: the checkpoint's (KITTI's 1.65)")
     camera_info_topic: str = _param('/camera/camera_info', 'sensor_msgs/CameraInfo input, optional (visual-inertial '
@@ -153,6 +162,8 @@ class NodeConfig:
         for name in IMU_NOISE:
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise bad(name, "0 (the checkpoint's value) or a positive number")
+        if not np.all(np.isfinite(self.camera_position_in_imu)):
+            raise bad('camera_position_in_imu', '3 finite numbers [x, y, z] (m)')
         if not np.all(np.isfinite(self.initial_pose)):
             raise bad('initial_pose', '4 finite numbers [x, y, z, yaw]')
         if not np.isfinite(self.imu_time_offset):
@@ -392,7 +403,8 @@ def ignored_parameters(node: Node, modality: str, has_network: bool, own_covaria
     if not road_plane:
         why['camera_height'] = 'the model measures no road-plane speed'
     if not runs_a_filter:
-        why.update(dict.fromkeys(IMU_NOISE, 'no filter runs (a VIFT network without a fallback learnt its own noise)'))
+        why.update(dict.fromkeys((*IMU_NOISE, 'imu_noise_from_message'),
+                                 'no filter runs (a VIFT network without a fallback learnt its own noise)'))
     return [f'parameter {name} is set but ignored: {why[name]}' for name in _overrides(node) if name in why]
 
 
