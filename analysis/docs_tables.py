@@ -205,9 +205,10 @@ def _speed_targets(data: Loaded) -> str:
     rows.append(['node RSS growth from frame 100 to the last < 5 %',
                  *_verdict(growth, growth is not None and growth < 5, f'{growth:+.1f} %' if growth is not None
                            else '')])
-    realtime = doc.get('realtime')
-    fraction = None if not realtime else realtime.get('fraction')
-    rows.append(['real time at rate 1 (paper size, auto): odometry for >= 95 % of the frames',
+    realtime = data['bench_realtime.json'].get('realtime')
+    fraction = None if not realtime else realtime.get('model_fraction')
+    rows.append([f"real time at rate 1 (paper size, {realtime['precision'] if realtime else 'n/a'}): the model's own "
+                 'odometry for >= 95 % of the frames',
                  *_verdict(fraction, fraction is not None and fraction >= 0.95,
                            f'{100 * fraction:.0f} %' if fraction is not None else '')])
     lines = ['| target | this run | verdict |', '|---|---|---|']
@@ -248,9 +249,11 @@ TABLES = {t.name: t for t in (
           '`vift_eval --real-snippets --json docs/results/real_snippets.json` (10 s)'),
     Table('speed', ('bench_quick.json',), _speed,
           '`vift_bench --quick --json docs/results/bench_quick.json` (about 3 min on 2 cores)'),
-    Table('speed-targets', ('bench_quick.json',), _speed_targets,
-          '`vift_bench --quick --json docs/results/bench_quick.json` (no long or real-time run: those targets say '
-          '"not measured"; `vift_bench --json` runs them)'),
+    Table('speed-targets', ('bench_quick.json', 'bench_realtime.json'), _speed_targets,
+          '`vift_bench --quick --json docs/results/bench_quick.json` (no long run: its target says "not measured"; '
+          '`vift_bench --json` runs it) and `vift_bench --models random --precision int8 --no-node --no-variants '
+          '--realtime 60 --long-frames 0 --long-model random --long-precision int8 --json '
+          'docs/results/bench_realtime.json` (a 10 Hz rendered camera + IMU at rate 1; 2 min)'),
     Table('soak', ('soak.json', 'soak_vio.json'), _soak,
           '`tools/soak.py --json docs/results/soak.json` (20 s) and `vift_render_kitti --kitti-root data/kitti '
           '--sequences 05 --frames 1000:2000 --seed 11 --out out/render_05_s11`, then `tools/soak.py --model '

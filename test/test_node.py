@@ -401,6 +401,40 @@ def test_a_forward_clock_jump_restarts_the_vio_window_once(ros, visual_ckpt, str
     assert resets in ('frame gap: 1', 'IMU gap: 1') and _diag_values(status)['bridged_frames'] == '0', resets
 
 
+def test_a_silent_imu_leaves_the_vio_on_its_images_until_it_returns(ros, gray51_root) -> None:
+    """vio-ekf-rendered on the 51 real frames of 06: the IMU stops for 2 s (frames 15-34) while the images go on;
+    the odometry goes on from the images alone (diagnosed), and the frame the IMU covers again starts a new window
+    on it, the pose carrying on: every frame but the first and that one answered, every value finite."""
+    stream, silent = kitti_stream(gray51_root, 51), range(15, 35)
+    ros.start_vift(model_path='vio-ekf-rendered', max_imu_wait=0.5, diagnostics_period=0.2, image_qos='reliable',
+                   image_queue_depth=60, max_queue=60)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros, image_qos=QoSProfile(depth=60))
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
+    for k in range(51):
+        sensors.frame(stream, k, imu=k not in silent)
+        if 0 < k < silent.stop:
+            odom.wait_for(k, what=f'odometry of frame {k}')
+        elif k > silent.stop + 1:  # the IMU is back at frame 35, or 36 if image 35 came before its IMU
+            odom.wait_for(k - 2, what=f'odometry of frame {k}')
+    time.sleep(0.5)
+    stamps = [stamp_to_ns(m.header.stamp) for m in odom.messages]
+    returned = next(k for k in (silent.stop, silent.stop + 1) if int(stream.frame_ns[k]) not in stamps)
+    answered = [k for k in range(1, 51) if k != returned]
+    assert stamps == stream.frame_ns[answered].tolist()
+    _check_resumed_after_jump(odom.messages, int(stream.frame_ns[silent.stop]))  # increasing, finite
+    x = [odometry_to_matrix(m)[1][0, 3] for m in odom.messages]
+    moved = x[answered.index(silent.stop - 1)] - x[answered.index(silent.start - 1)]
+    assert 5.0 < moved < 50.0, moved  # the car went on (about 24 m in truth), from the images alone
+    status = diag.wait_until(lambda a: _diag_values(a)['frames_published'] == str(len(answered)), what='final counts')
+    values = _diag_values(status)
+    assert values['resets'] == 'IMU returned: 1, IMU silent: 1'
+    assert values['visual_only_frames'] == str(returned - silent.start)
+    assert any(a.status[0].message.startswith('IMU silent: odometry from the images alone') for a in diag.messages)
+
+
 def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> None:
     # fallback_model_path:=none: no bridging (test_bridge.py), the lost frame only restarts the window
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2,

@@ -244,7 +244,7 @@ def _render_long(opts: BenchOptions, frames: int) -> tuple[Path | None, str]:
     root = opts.render_dir
     seq = root / 'sequences' / '05'
     if (seq / 'image_2').is_dir() and len(list((seq / 'image_2').glob('*.png'))) >= frames:
-        return root, f'rendered KITTI 05 frames 0-{frames - 1} (vift_ros.render, seed 3; reused {root})'
+        return root, f'rendered KITTI 05 frames 0-{frames - 1} (vift_ros.render, seed 3; reused {_shown(root)})'
     try:
         from vift_ros.render import render_kitti
     except Exception as err:  # noqa: BLE001 - the renderer needs OpenGL; without it the real frames are looped

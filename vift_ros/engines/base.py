@@ -42,16 +42,18 @@ class OdometryEngine(Protocol):
     """A streaming odometry engine (module docstring). ``modality``: 'visual_inertial' | 'inertial' | 'visual';
     ``window``: latents (``None`` for the filter); ``precision``: what it runs in and why; ``default_threads``:
     torch threads when the user sets none (``None``: torch's default); ``bridges_dropouts``: :meth:`bridge` steps on
-    the IMU alone through a camera drop-out; ``camera_note``: why the last frame had no image measurement (``None``:
-    nothing to say); ``camera_height``: the road plane's camera height over the road (m; ``None``: the engine
-    measures no road plane); ``network_engine``: the StreamingVIO that runs its network (``None``: none);
-    ``update_counts``: per measurement cue ``[accepted, rejected]`` filter updates since construction (empty for an
-    engine that is not a filter); ``start_up``: the up direction (unit, against gravity) in the first frame's camera
-    axes as the engine estimates it (``None``: it does not know gravity, or no frame yet)."""
+    the IMU alone through a camera drop-out; ``steps_on_images``: :meth:`visual_step` steps on the images alone
+    while the IMU is silent; ``camera_note``: why the last frame had no image measurement (``None``: nothing to
+    say); ``camera_height``: the road plane's camera height over the road (m; ``None``: the engine measures no road
+    plane); ``network_engine``: the StreamingVIO that runs its network (``None``: none); ``update_counts``: per
+    measurement cue ``[accepted, rejected]`` filter updates since construction (empty for an engine that is not a
+    filter); ``start_up``: the up direction (unit, against gravity) in the first frame's camera axes as the engine
+    estimates it (``None``: it does not know gravity, or no frame yet)."""
 
     modality: str
     imu_len: int
     imu_own_rate: bool
+    steps_on_images: bool
     window: int | None
     precision: Precision
     applies_time_offset: bool
@@ -83,6 +85,10 @@ class OdometryEngine(Protocol):
     def bridge(self, stamp: float, imu: Any) -> EngineResult:
         """A frame without an image; only where ``bridges_dropouts``."""
 
+    def visual_step(self, stamp: float, image: Any, encoding: str | None = None) -> EngineResult | None:
+        """A frame while the IMU is silent, from the image alone; only where ``steps_on_images`` (a network that
+        sees images without needing the IMU). The next push starts a new window (the caller resets first)."""
+
     def set_camera_offset(self, offset: np.ndarray) -> bool:
         """Where the camera's optical centre sits in the IMU frame (3,) [m, body axes]: a filter then reports that
         point's pose, not the IMU's; False (nothing changes) for an engine that reports the camera's motion itself
@@ -97,6 +103,7 @@ class EngineDefaults:
     """The members an engine without the matching ability shares: no bridging, no camera, torch's threads."""
 
     bridges_dropouts = False
+    steps_on_images = False  # no visual_step: the engine needs the IMU for every frame
     imu_own_rate = False  # takes exactly imu_len rows per interval (a network)
     default_threads: int | None = None
     camera_note: str | None = None
@@ -114,6 +121,9 @@ class EngineDefaults:
 
     def set_imu_noise(self, values: Mapping[str, float]) -> bool:
         return False
+
+    def visual_step(self, stamp: float, image: Any, encoding: str | None = None) -> EngineResult | None:
+        raise NotImplementedError(f'{type(self).__name__} needs the IMU for every frame (steps_on_images False)')
 
     def set_camera_offset(self, offset: np.ndarray) -> bool:
         return False

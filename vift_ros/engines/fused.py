@@ -263,6 +263,21 @@ class FusedOdometry(EngineDefaults):
             raise ValueError('imu (n, 6) of the interval since the previous frame is required')
         return stamp, self.inertial.check_rows(imu)
 
+    steps_on_images = True  # its network is visual-only
+
+    def visual_step(self, stamp: float, image, encoding: str | None = None):
+        """A frame while the IMU is silent: the network's relative pose alone (no filter step; the standstill
+        detector and the road plane start again). The filter waits: the next frame with IMU follows a reset."""
+        started = time.perf_counter()
+        if isinstance(image, FusedImage):
+            image = image.visual
+        seen = self.visual.visual_step(stamp, image, encoding)
+        for part in (self.disparity, self.ground):  # no step may span the IMU's silence
+            if part is not None:
+                part.push(None)
+        self._last_grey = None
+        return None if seen is None else dataclasses.replace(seen, latency_s=time.perf_counter() - started)
+
     def bridge(self, stamp: float, imu) -> InertialStepResult:
         """A frame without an image (a camera drop-out; ``imu`` (n, 6) of the interval since the previous frame):
         the filter steps on the IMU alone, and the network, the standstill detector and the road plane start again

@@ -146,6 +146,7 @@ class StreamingVIO(EngineDefaults):
         self.modality = config.modality
         self.applies_time_offset = False  # the caller shifts the IMU stamps (vift_ros.engines.base)
         self.visual = config.uses_images
+        self.steps_on_images = self.modality == 'visual'  # a visual-only network checks the IMU rows, never uses them
         # An inertial-only network is about 20 MFLOP a frame: split over threads it only adds OpenMP barriers, which
         # a loaded machine turns into 100x (measured 1.5 ms a frame on 1 thread, 200 ms on 2).
         self.default_threads = None if self.visual else 1
@@ -258,6 +259,13 @@ class StreamingVIO(EngineDefaults):
         """One encoder pass on the frame pair now in the encoder input and ``imu`` (1, imu_len, 6) float32 on the
         engine's device: the latent (latent_dim,), nothing else changes (what ``vift_bench`` times as the encoder)."""
         return self._encode(imu)
+
+    def visual_step(self, stamp: float, image, encoding: str | None = None) -> StepResult | None:
+        """A frame without IMU (a visual-only network never uses it): :meth:`push` with zero rows."""
+        if not self.steps_on_images:
+            raise NotImplementedError(f'a {self.modality} network needs the IMU for every frame')
+        return self.push(stamp, imu=None if self._last_stamp is None else np.zeros((self.imu_len, 6)), image=image,
+                         encoding=encoding)
 
     @torch.inference_mode()
     def push(self, stamp: float, imu: np.ndarray | torch.Tensor | None = None,

@@ -168,6 +168,8 @@ class OdometryPipeline:
                        anchored=(line, disagrees))
 
     def _infer(self, step: Step) -> FrameOdometry | None:
+        if step.visual:
+            return self._visual_step(step)
         frame, result = step.frame, None
         self._fallback_stepped = False
         if self._bridges_itself and (step.bridged or (step.imu is None and step.fallback_imu is not None)):
@@ -214,6 +216,21 @@ class OdometryPipeline:
         r_origin = camera_pose[:3, :3] @ self._engine_origin[:3, :3].T
         return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=True,
                               start_up=self.engine.start_up)
+
+    def _visual_step(self, step: Step) -> FrameOdometry | None:
+        """A visual step (the IMU is silent): the engine's motion from the image alone, chained onto the last pose;
+        its first frame, after a drop-out of the images too, only starts the network's window."""
+        frame = step.frame
+        result = self.engine.visual_step(frame.stamp_ns / NS_PER_S, frame.pixels, frame.encoding or None)
+        if result is None:
+            return None
+        with self._lock:
+            camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64)),
+                                                 visual=True)
+            frames = self._scheduler.frames_in_trajectory
+        r_origin = camera_pose[:3, :3] @ np.asarray(result.pose, dtype=np.float64)[:3, :3].T
+        return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=False,
+                              start_up=None)
 
     def finish(self, step: Step) -> None:
         """Step the fallback on ``step`` where :meth:`infer` has not (after the model's odometry is out)."""

@@ -27,10 +27,15 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
   step is dropped ('bridged over'); the next one restarts the window from the bridged pose, with the rows since the
   last bridge step in ``Step.fallback_imu`` (the inertial engine runs on: ``fallback_imu`` is ``imu`` for every other
   frame, and None when the inertial engine must restart too).
+- A silent IMU (``visual_steps``, an engine that steps on images alone): a frame the IMU has not covered within
+  ``max_imu_wait_s`` is handed out as a visual step (``Step.visual``, no rows; counted as one 'IMU silent' restart),
+  and so is every later one after ``SILENT_IMU_GRACE_S``, until the IMU covers a frame again: that frame starts a
+  new window ('IMU returned'). No camera drop-out is bridged meanwhile. The caller chains the visual steps' motion
+  with :meth:`FrameScheduler.bridge`.
 - A window restart continues the pose from the last one (``odom`` stays continuous); a trajectory restart
   (:meth:`FrameScheduler.reset` or a backwards time jump) starts again at identity. :meth:`FrameScheduler.re_anchor`
-  moves the trajectory (a requested pose). The first pose chained after
-  either (not after the very first window) is flagged: :attr:`FrameScheduler.after_restart`.
+  moves the trajectory (a requested pose). The first pose chained after either (not after the very first window)
+  is flagged: :attr:`FrameScheduler.after_restart`.
 
 Drops and restarts are counted in :attr:`FrameScheduler.counts` under stable reason keys and returned as
 :class:`Event` for the log. Not thread-safe: the caller serialises all calls.
@@ -52,6 +57,7 @@ SKIPPED_FRAME_RATIO = 1.6  # an interval this much above the usual one means a f
 HISTORY = 20  # recent intervals kept to estimate the usual frame interval and IMU sample period
 MIN_HISTORY = 3  # intervals needed before the estimate is used
 STEP_HYSTERESIS = 0.75  # IMU periods: how far the step ratio must move before the periods per step change
+SILENT_IMU_GRACE_S = 0.05  # while the IMU is silent, how long a frame waits for it (its callback may come second)
 BRIDGE_RATIO = 1.5  # no image for this many usual intervals (on the IMU clock): bridge the camera drop-out
 TRAINED_FRAME_INTERVAL_NS = NS_PER_S // 10  # VIFT and every packaged model were trained on KITTI's 10 Hz frames
 
@@ -71,6 +77,7 @@ class SchedulerConfig:
     imu_time_offset_ns: int = 0  # added to every IMU stamp (negative: the IMU stamps are late)
     bridge: bool = False  # bridge camera drop-outs with inertial steps (visual-inertial models)
     frame_interval_ns: int | None = None  # thin faster images to this interval (the model's); None: every image
+    visual_steps: bool = False  # a silent IMU: frames go on as visual steps (an engine that steps on images alone)
 
     def __post_init__(self) -> None:
         if self.max_queue < 1:
@@ -109,7 +116,8 @@ class Step:
     frame starts a new window (reset the model first). ``new_trajectory``: the first frame since a trajectory
     (re)start; ``restart``: the rule (frame gap, IMU gap or missing) that restarts the window at this frame, if any.
     ``fallback_imu``: the rows for an inertial engine run alongside (None: restart it); ``bridged``: a bridge step of
-    a camera drop-out (``frame.pixels`` None; only the inertial engine runs)."""
+    a camera drop-out (``frame.pixels`` None; only the inertial engine runs); ``visual``: a visual step (the IMU is
+    silent: the image alone)."""
 
     frame: Frame
     imu: np.ndarray | None
@@ -118,6 +126,7 @@ class Step:
     restart: Event | None = None
     fallback_imu: np.ndarray | None = None
     bridged: bool = False
+    visual: bool = False
 
 
 @dataclass(frozen=True)
@@ -133,6 +142,7 @@ class Counts:
 
     skipped: int = 0
     bridged: int = 0  # poses chained from an inertial engine (FrameScheduler.bridge)
+    visual: int = 0  # poses chained from the images alone while the IMU was silent (FrameScheduler.bridge)
     drops: dict[str, int] = field(default_factory=dict)
     resets: dict[str, int] = field(default_factory=dict)
 
@@ -143,7 +153,7 @@ class Counts:
         self.resets[reason] = self.resets.get(reason, 0) + 1
 
     def copy(self) -> Counts:
-        return Counts(self.skipped, self.bridged, dict(self.drops), dict(self.resets))
+        return Counts(self.skipped, self.bridged, self.visual, dict(self.drops), dict(self.resets))
 
 
 class FrameScheduler:
@@ -168,6 +178,7 @@ class FrameScheduler:
         self._prev_ns: int | None = None  # last frame handed out in the current window
         self._intervals: deque[int] = deque(maxlen=HISTORY)
         self._bridge_ns: int | None = None  # stamp of the last bridge step while the camera is out
+        self._imu_silent = False  # visual steps are handed out (visual_steps: the IMU stopped covering the frames)
         self._leads: deque[int] = deque(maxlen=HISTORY)  # how far the IMU was ahead of each arriving image
         self._last_arrival_ns: int | None = None  # frame interval matching: the last image that was not dropped
         self._arrivals: deque[int] = deque(maxlen=HISTORY)  # intervals between arriving images
@@ -190,6 +201,11 @@ class FrameScheduler:
     def bridging(self) -> bool:
         """A camera drop-out is being bridged (bridge steps were handed out since the last image)."""
         return self._bridge_ns is not None
+
+    @property
+    def imu_silent(self) -> bool:
+        """Frames go on as visual steps: the IMU stopped covering them (``visual_steps``)."""
+        return self._imu_silent
 
     @property
     def pending(self) -> int:
@@ -285,6 +301,12 @@ class FrameScheduler:
                 return self._hand_out(None, restart=gap)
         last_imu = self.imu.last_stamp
         if last_imu is not None and last_imu >= frame.stamp_ns:
+            if self._imu_silent:  # the IMU is back: the engine starts a new window on it
+                self._imu_silent = False
+                self._restart_window('IMU returned')
+                return self._hand_out(None, restart=Event('IMU returned', f'frame {frame.stamp_ns} ns: the IMU '
+                                                                          'covers the frames again; the window '
+                                                                          'restarts on it'))
             try:
                 rows = self._interval_rows(self._prev_ns, frame.stamp_ns)
             except ImuError as err:
@@ -296,6 +318,10 @@ class FrameScheduler:
             self._intervals.append(interval)
             return self._hand_out(rows, interval, fallback_imu=rows)
         waited = self._clock() - frame.received
+        if self.config.visual_steps:
+            limit = min(SILENT_IMU_GRACE_S, self.config.max_imu_wait_s) if self._imu_silent else \
+                self.config.max_imu_wait_s
+            return self._visual_step(interval, last_imu) if waited >= limit else Wait(limit - waited)
         if waited < self.config.max_imu_wait_s:
             return Wait(self.config.max_imu_wait_s - waited)
         self._pending.popleft()
@@ -329,12 +355,15 @@ class FrameScheduler:
         transform = np.asarray(transform, dtype=np.float64)
         self._origin, self._last_pose = transform @ self._origin, transform @ self._last_pose
 
-    def bridge(self, rel_pose: np.ndarray) -> np.ndarray:
-        """Camera pose of a bridged frame: the inertial engine's relative pose (4, 4) chained onto the last pose; the
-        next window starts there."""
+    def bridge(self, rel_pose: np.ndarray, visual: bool = False) -> np.ndarray:
+        """Camera pose of a bridged frame: the inertial engine's relative pose (4, 4) (``visual``: the images' alone,
+        a visual step) chained onto the last pose; the next window starts there."""
         self._last_pose = self._origin = self._last_pose @ np.asarray(rel_pose, dtype=np.float64)
         self.frames_in_trajectory += 1
-        self.counts.bridged += 1
+        if visual:
+            self.counts.visual += 1
+        else:
+            self.counts.bridged += 1
         self.after_restart = False
         return self._last_pose
 
@@ -357,7 +386,7 @@ class FrameScheduler:
         anchor = self._prev_ns if self._bridge_ns is None else self._bridge_ns
         nominal = self._nominal_ns()
         last_imu = self.imu.last_stamp
-        if (not self.config.bridge or anchor is None or nominal is None or last_imu is None
+        if (not self.config.bridge or self._imu_silent or anchor is None or nominal is None or last_imu is None
                 or len(self._leads) < MIN_HISTORY):
             return None
         stamp_ns = anchor + nominal
@@ -377,6 +406,23 @@ class FrameScheduler:
         self._bridge_ns = stamp_ns
         self.imu.prune(stamp_ns)
         return Step(Frame(stamp_ns, None, '', self._clock()), None, nominal, False, restart, rows, bridged=True)
+
+    def _visual_step(self, interval: int, last_imu: int | None) -> Step:
+        """The next frame as a visual step (the IMU is silent; ``visual_steps``); the first one counts a restart."""
+        restart = None
+        if not self._imu_silent:
+            self._imu_silent = True
+            self.counts.restart('IMU silent')
+            latest = f'latest IMU {last_imu} ns' if last_imu is not None else 'no IMU received'
+            restart = Event('IMU silent', f'frame {self._pending[0].stamp_ns} ns: the IMU did not cover it within '
+                                          f'max_imu_wait={self.config.max_imu_wait_s} s ({latest}): odometry from '
+                                          'the images alone until it returns')
+        self._intervals.append(interval)
+        frame = self._pending.popleft()
+        self._prev_ns = frame.stamp_ns
+        step = Step(frame, None, interval, self._new_trajectory, restart, visual=True)
+        self._new_trajectory = False
+        return step
 
     def _resume(self, frame: Frame) -> Step | Wait | Event:
         """The first image after bridge steps: dropped within half an interval of the last one, else a new window

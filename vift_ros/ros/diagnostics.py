@@ -2,7 +2,8 @@
 
 Level and message: WARN ``waiting for data: nothing on TOPIC`` while a needed input has been silent for the
 node's ``stale_input_timeout`` (the IMU; an image topic only while no camera drop-out is bridged); WARN ``inertial
-fallback: ...`` while a camera drop-out is bridged by the inertial engine; WARN ``degraded: REASON xN, ...`` when
+fallback: ...`` while a camera drop-out is bridged by the inertial engine; WARN ``IMU silent: ...`` while frames go on
+from the images alone; WARN ``degraded: REASON xN, ...`` when
 frames were dropped or the window restarted since the last message; else OK ``warming up`` (window filling) or
 ``tracking``.
 """
@@ -81,6 +82,7 @@ class NodeDiagnostics:
             'dropped_frames': str(sum(totals.drops.values())),
             'skipped_frames': str(totals.skipped),
             'bridged_frames': str(totals.bridged),
+            'visual_only_frames': str(totals.visual),
             'drops': ', '.join(f'{k}: {v}' for k, v in sorted(totals.drops.items())) or 'none',
             'resets': ', '.join(f'{k}: {v}' for k, v in sorted(totals.resets.items())) or 'none',
             'imu_rejected_non_finite': str(scheduler.imu.counters.rejected_non_finite),
@@ -100,6 +102,9 @@ class NodeDiagnostics:
                   scheduler: FrameScheduler) -> tuple[bytes, str]:
         silent = {kind: topic for kind, topic in self._topics.items()
                   if kind not in self._last_input or now - self._last_input[kind] > self._stale_after}
+        if scheduler.imu_silent:
+            return DiagnosticStatus.WARN, (f'IMU silent: odometry from the images alone ({scheduler.counts.visual} '
+                                           'frames so far)')
         if scheduler.bridging and 'imu' not in silent:
             return DiagnosticStatus.WARN, (f'inertial fallback: camera drop-out bridged on the IMU '
                                            f'({scheduler.counts.bridged} frames bridged so far)')

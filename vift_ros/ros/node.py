@@ -126,7 +126,8 @@ class VIFTNode(Node):
         self._cond = threading.Condition()
         self._scheduler = FrameScheduler(cfg.scheduler(self.engine.imu_len, self.inertial,
                                                        shift_imu=not self.engine.applies_time_offset,
-                                                       bridge=bridges, imu_own_rate=self.engine.imu_own_rate),
+                                                       bridge=bridges, imu_own_rate=self.engine.imu_own_rate,
+                                                       visual_steps=self.engine.steps_on_images),
                                          time.monotonic)
         self._pipeline = OdometryPipeline(self.engine, self._scheduler, self._cond, self._fallback,
                                           self._t_base_camera, cfg.initial_request)

@@ -215,17 +215,18 @@ class NodeConfig:
         return self.image_topic if self.image_transport == 'raw' else self.image_topic.rstrip('/') + '/compressed'
 
     def scheduler(self, imu_len: int, inertial: bool, shift_imu: bool = True, bridge: bool = False,
-                  imu_own_rate: bool = False) -> SchedulerConfig:
+                  imu_own_rate: bool = False, visual_steps: bool = False) -> SchedulerConfig:
         """The frame scheduler's limits from these parameters (stamps in int ns); ``shift_imu`` False when the engine
         applies ``imu_time_offset`` itself (the inertial filter); ``bridge``: a fallback engine bridges drop-outs;
-        ``imu_own_rate``: the engine integrates the IMU at its own rate."""
+        ``imu_own_rate``: the engine integrates the IMU at its own rate; ``visual_steps``: it steps on images alone
+        while the IMU is silent."""
         def ns(seconds: float) -> int:
             return round(seconds * NS_PER_S)
         return SchedulerConfig(
             max_queue=self.max_queue, max_frame_gap_ns=ns(self.max_frame_gap),
             min_frame_interval_ns=ns(self.min_frame_interval), max_imu_wait_s=self.max_imu_wait,
             imu=ImuBufferConfig(horizon_ns=ns(self.imu_buffer_sec), max_gap_ns=ns(self.max_imu_gap)),
-            imu_len=imu_len, imu_own_rate=imu_own_rate,
+            imu_len=imu_len, imu_own_rate=imu_own_rate, visual_steps=visual_steps,
             inertial_step_ns=ns(1.0 / self.inertial_rate) if inertial else None,
             imu_time_offset_ns=ns(self.imu_time_offset) if shift_imu else 0, bridge=bridge,
             frame_interval_ns=TRAINED_FRAME_INTERVAL_NS if not inertial and self.min_frame_interval == 0 else None)
