@@ -12,8 +12,9 @@ vift_node:
     num_threads: 0
     # numeric precision of a VIFT network: 'fp32', 'bf16' (the image encoder in bfloat16, poses still float64; fast on
     # CPUs with AMX or AVX512-BF16 and on CUDA, emulated and slow elsewhere), 'int8' (the image encoder quantized by
-    # NNCF on rendered frames and run by OpenVINO on the CPU; seconds to build at start) or 'auto' (bf16 where the
-    # hardware has it, else fp32; the choice and why are logged). The inertial filter always runs in float64
+    # NNCF on rendered frames and run by OpenVINO on the CPU; seconds to build at start) or 'auto' (the fastest
+    # vift_bench measured on this CPU, if it saved a table; else bf16 where the hardware has it, else fp32; the choice
+    # and why are logged). The inertial filter always runs in float64
     precision: fp32
     # sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)
     image_topic: /camera/image_raw

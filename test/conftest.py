@@ -1,12 +1,20 @@
-"""Shared fixtures: paths to the real KITTI data shipped in data/, and DDS isolation for ROS tests."""
+"""Shared fixtures: paths to the real KITTI data shipped in data/, and DDS isolation for ROS tests.
+
+Every test (and every process it starts) sees its own empty precision table: ``precision:=auto`` then follows the
+hardware rule, whatever ``vift_bench`` measured on the machine (``vift_ros.engines.precision.table_path``).
+"""
 from __future__ import annotations
 
+import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from vift_ros.processes import claim_domain, isolated_ros_env
+
+os.environ['VIFT_ROS_PRECISION_TABLE'] = str(Path(tempfile.mkdtemp(prefix='vift_ros_tests_')) / 'precision.json')
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / 'data'

@@ -150,6 +150,7 @@ def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
         assert entry['precision'] in entry['node_precision']
         if doc['machine']['gemm_gflops'].get(entry['precision']):
             assert entry['encoder_vs_peak'] > 0
+    assert 'precision_table' not in doc  # only the paper-size network's times make auto's table
     assert out.with_suffix('.md').read_text() == format_report(doc)
     assert '| random-lite | bf16 |' in printed and 'vio-rendered: no file' in printed
 

@@ -7,6 +7,7 @@ over the largest magnitude), relative poses within ``POSE_ATOL`` (rad, m per fra
 """
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -25,7 +26,9 @@ from vift_ros.engines.precision import (
     check_precision,
     cpu_info,
     resolve_precision,
+    save_measured,
 )
+from vift_ros.engines.int8 import int8_missing
 from vift_ros.engines.vift import StreamingVIO
 from vift_ros.model import VIFT, VIFTConfig
 
@@ -299,3 +302,24 @@ def test_int8_and_fp32_agree_on_the_real_frames_with_a_trained_network(gray51_ro
     assert len({float(f.float().std()) for f in frames}) == 3  # the camera moves: three different frames
     with pytest.raises(ValueError, match='pairs of shape'):
         encoder(torch.zeros(1, 6, 8, 8))
+
+
+def test_auto_follows_the_table_vift_bench_measured_on_this_cpu(tmp_path, monkeypatch) -> None:
+    """With this machine's measured encoder times, auto picks the fastest precision that runs here and says why;
+    bf16 counts only where native, another machine's entry or a broken file changes nothing."""
+    monkeypatch.setenv('VIFT_ROS_PRECISION_TABLE', str(tmp_path / 'table.json'))
+    assert 'no vift_bench table' in resolve_precision('auto', 'cpu', cpu=AVX2).reason
+    save_measured({'fp32': 135.0, 'int8': 46.0}, 'vift_bench --quick', cpu=AVX2)
+    save_measured({'fp32': 30.0, 'bf16': 12.0, 'int8': 11.0}, 'vift_bench', cpu=AMX)
+    chosen = resolve_precision('auto', 'cpu', cpu=AVX2)
+    expected = 'fp32' if int8_missing() else 'int8'
+    assert chosen.name == expected and 'measured on this CPU' in chosen.reason and 'fp32 135.0 ms' in chosen.reason
+    assert resolve_precision('auto', 'cpu', cpu=AMX).name == ('bf16' if int8_missing() else 'int8')
+    save_measured({'fp32': 30.0, 'bf16': 12.0}, 'vift_bench', cpu=AVX512_BF16)
+    assert resolve_precision('auto', 'cpu', cpu=AVX512_BF16).name == 'bf16'
+    emulated = CpuInfo(AVX512_BF16.model, AVX512_BF16.flags, 'AVX2', 'AVX2')  # ONEDNN_MAX_CPU_ISA=AVX2: no bf16
+    save_measured({'fp32': 30.0, 'bf16': 12.0}, 'vift_bench', cpu=emulated)
+    assert resolve_precision('auto', 'cpu', cpu=emulated).name == 'fp32'
+    assert len(json.loads((tmp_path / 'table.json').read_text())) == 4  # one entry per machine key
+    (tmp_path / 'table.json').write_text('{not json')
+    assert 'no vift_bench table' in resolve_precision('auto', 'cpu', cpu=AVX2).reason

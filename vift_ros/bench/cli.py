@@ -58,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--long-model', default='random', help='model of the long and real-time runs (default random)')
     parser.add_argument('--long-precision', default='auto', choices=PRECISIONS,
                         help='precision of the long and real-time runs (default auto)')
+    parser.add_argument('--no-precision-table', action='store_true',
+                        help='do not save the paper-size encoder times for precision:=auto (by default saved in '
+                             '~/.cache/vift_ros/precision_table.json or $VIFT_ROS_PRECISION_TABLE)')
     parser.add_argument('--render-dir', type=Path,
                         help='KITTI root the long stretch of 05 is rendered into, reused when there '
                              '(default out/bench/render_05)')
@@ -79,7 +82,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                            gemm_size=args.gemm_size, node=not args.no_node, lockstep_depth=args.lockstep_depth,
                            variants=args.variants,
                            compile=args.compile, long_frames=args.long_frames, realtime_s=args.realtime,
-                           long_model=args.long_model, long_precision=args.long_precision, render_dir=args.render_dir)
+                           long_model=args.long_model, long_precision=args.long_precision, render_dir=args.render_dir,
+                           precision_table=not args.no_precision_table)
     try:
         doc = run_bench(options)
     except (RuntimeError, ValueError, OSError) as err:

@@ -64,7 +64,9 @@ def gemm_gflops(dtype: torch.dtype, size: int = 4096, repeats: int = 5, device: 
 
 def bf16_measurable(device: torch.device) -> bool:
     """Whether the bf16 peak is worth measuring: native bf16 on this CPU (or CUDA device)."""
-    return resolve_precision('auto', device).name == 'bf16'
+    if device.type == 'cuda':
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return cpu_info().native_bf16
 
 
 def gemm_peaks(device: torch.device, gemm_size: int = 4096, repeats: int = 5) -> dict:
@@ -93,6 +95,10 @@ def machine_info(device: torch.device | str = 'cpu', gemm_size: int = 4096, repe
         'auto_precision': {'precision': auto.name, 'reason': auto.reason},
         'load_average_start': list(os.getloadavg()) if hasattr(os, 'getloadavg') else None,
         'gemm_size': gemm_size,
+        # oneDNN's instruction-set limit (torch's convolutions, OpenVINO's int8) and MKL's (torch's GEMM), when set:
+        # e.g. ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 measures an AVX2-only CPU's code paths here
+        'isa_limit': {name: os.environ[name] for name in ('ONEDNN_MAX_CPU_ISA', 'MKL_ENABLE_INSTRUCTIONS')
+                      if name in os.environ} or None,
     }
     info['gemm_gflops'] = peaks = gemm_peaks(device, gemm_size, repeats)
     if peaks['bf16'] is None:

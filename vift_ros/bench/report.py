@@ -23,12 +23,14 @@ def machine_line(machine: dict) -> str:
     peaks = machine['gemm_gflops']
     bf16 = f"{peaks['bf16']:.0f} GFLOP/s" if peaks.get('bf16') else 'not measured (no native bf16)'
     int8 = f"{peaks['int8']:.0f} GOP/s (OpenVINO)" if peaks.get('int8') else 'not measured'
+    limit = machine.get('isa_limit')
+    limit_text = ('; instruction sets limited by ' + ', '.join(f'{k}={v}' for k, v in limit.items())) if limit else ''
     load = machine.get('load_average_start')
     load_text = f"; load average at the start {load[0]:.2f}" if load else ''
     return (f"{machine['cpu']} ({flags}; torch CPU capability {machine['torch_cpu_capability']}), "
             f"{machine['threads']} torch threads of {machine['cpu_count']} CPUs, torch {machine['torch']}; GEMM "
             f"{machine['gemm_size']}² peak measured in this run: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {bf16}, "
-            f"int8 {int8}"
+            f"int8 {int8}{limit_text}"
             f"{load_text}; `precision:=auto` -> {machine['auto_precision']['precision']} "
             f"({machine['auto_precision']['reason']})")
 

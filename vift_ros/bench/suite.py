@@ -13,6 +13,7 @@ import torch
 from vift_ros.bench import node as nodes
 from vift_ros.bench import timing as engines
 from vift_ros.bench.machine import gemm_peaks, machine_info
+from vift_ros.engines.precision import resolve_precision, save_measured
 from vift_ros.engines.vift import resolve_device
 
 REPO = Path(__file__).resolve().parents[2]
@@ -26,7 +27,7 @@ class BenchOptions:
     """What to measure. ``None`` sizes take the ``quick`` or full defaults (:meth:`resolved`)."""
 
     models: list[str] = field(default_factory=lambda: list(engines.DEFAULT_MODELS))
-    precisions: list[str] = field(default_factory=lambda: ['fp32', 'bf16'])
+    precisions: list[str] = field(default_factory=lambda: ['fp32', 'bf16', 'int8'])
     quick: bool = False
     device: str = 'cpu'
     threads: int = 0
@@ -47,6 +48,7 @@ class BenchOptions:
     sequence: str = '06'
     kitti_root: Path = KITTI_ROOT       # ground truth and IMU the long bag is rendered along
     render_dir: Path | None = None      # where the long stretch is rendered (kept for the next run)
+    precision_table: bool = True        # save the paper-size encoder times for precision:=auto (save_measured)
 
     def resolved(self) -> 'BenchOptions':
         quick = self.quick
@@ -140,11 +142,28 @@ def run_bench(options: BenchOptions) -> dict:
         finally:
             if claim is not None:
                 claim.release()
+    if opts.precision_table:
+        _save_precision_table(doc)
     log('machine: GEMM peaks again ...')
     _take_higher_peaks(doc, gemm_peaks(device, opts.gemm_size, 3 if opts.quick else 5))
     doc['machine']['load_average_end'] = list(os.getloadavg()) if hasattr(os, 'getloadavg') else None
     doc['elapsed_s'] = time.monotonic() - started
     return doc
+
+
+def _save_precision_table(doc: dict) -> None:
+    """The paper-size encoder's median time per precision that ran as asked, for ``precision:=auto`` on this
+    machine (``vift_ros.engines.precision.save_measured``), where at least two were measured."""
+    entries = doc['models'].get('random', {})
+    times = {p: e['encoder_ms']['median'] for p, e in entries.items()
+             if 'skipped' not in e and e.get('precision') == p and e.get('encoder_ms', {}).get('median')}
+    if len(times) < 2:
+        return
+    path = save_measured(times, 'vift_bench ' + ' '.join(sys.argv[1:]))
+    auto = resolve_precision('auto', 'cpu')
+    doc['precision_table'] = {'path': _shown(path), 'encoder_ms': times, 'auto': auto.name}
+    log(f'precision table: {_shown(path)} ({", ".join(f"{p} {ms:.1f} ms" for p, ms in times.items())}): '
+        f'precision:=auto now picks {auto.name} on this CPU')
 
 
 def _take_higher_peaks(doc: dict, again: dict) -> None:

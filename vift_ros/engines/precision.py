@@ -1,10 +1,13 @@
 """Numeric precision of the VIFT engine (``fp32`` | ``bf16`` | ``int8`` | ``auto``) and the bf16 form of the image
 encoder. ``int8``: the image encoder quantized and run by OpenVINO (:mod:`vift_ros.engines.int8`) where OpenVINO
-and NNCF are installed and the device is the CPU, else fp32 with the reason; ``auto`` never picks it.
+and NNCF are installed and the device is the CPU, else fp32 with the reason.
 
-``auto`` picks bf16 where the hardware computes it natively: a CPU with AMX-BF16 or AVX512-BF16 (``/proc/cpuinfo``
-flags ``amx_bf16`` / ``avx512_bf16``), or a CUDA device that supports it; anywhere else fp32, and
-:attr:`Precision.reason` says why (an AVX2-only CPU would emulate bf16 and run slower than fp32).
+``auto`` on a CPU for which ``vift_bench`` saved a measured table (:func:`save_measured`: the paper-size encoder's
+median time per precision, keyed by :func:`machine_key`, in :func:`table_path`) picks the fastest precision of that
+table that runs here (bf16 only where native, int8 only with OpenVINO and NNCF). Without a table it picks bf16
+where the hardware computes it natively: a CPU with AMX-BF16 or AVX512-BF16 (``/proc/cpuinfo`` flags ``amx_bf16`` /
+``avx512_bf16``), or a CUDA device that supports it; anywhere else fp32. :attr:`Precision.reason` says which rule
+and why (an AVX2-only CPU would emulate bf16 and run slower than fp32).
 
 bf16 applies to the image encoder only, which holds nearly all the FLOPs (15.5 GFLOP per pair at paper size against
 about 0.25 GFLOP for the pose transformer over a window). :class:`FoldedImageEncoder` is an inference copy of it:
@@ -23,6 +26,7 @@ The inertial filter (``InertialFilter``, the packaged default) is not a network:
 from __future__ import annotations
 
 import copy
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +40,7 @@ PRECISIONS = ('fp32', 'bf16', 'int8', 'auto')
 BF16_CPU_FLAGS = ('amx_bf16', 'avx512_bf16')  # native bf16 dot products (AMX tiles, AVX512 VDPBF16PS)
 REPORTED_FLAGS = ('avx2', 'avx512f', 'avx512_bf16', 'amx_bf16')
 CPUINFO = Path('/proc/cpuinfo')
+TABLE_ENV = 'VIFT_ROS_PRECISION_TABLE'  # the measured table's path, if not the default
 
 
 @dataclass(frozen=True)
@@ -46,10 +51,15 @@ class CpuInfo:
     model: str
     flags: frozenset[str]
     capability: str
+    isa_limit: str | None = None  # ONEDNN_MAX_CPU_ISA, where set: oneDNN uses nothing above it
 
     @property
     def bf16_flags(self) -> list[str]:
-        """The flags of :data:`BF16_CPU_FLAGS` this CPU has."""
+        """The flags of :data:`BF16_CPU_FLAGS` this CPU has and oneDNN may use (none under an instruction-set limit
+        below bf16, e.g. ``ONEDNN_MAX_CPU_ISA=AVX2``)."""
+        limit = (self.isa_limit or '').upper()
+        if limit and limit != 'ALL' and 'BF16' not in limit and 'AMX' not in limit:
+            return []
         return [flag for flag in BF16_CPU_FLAGS if flag in self.flags]
 
     @property
@@ -80,7 +90,7 @@ def cpu_info(path: str | os.PathLike = CPUINFO) -> CpuInfo:
         capability = str(torch.backends.cpu.get_cpu_capability())
     except Exception:  # noqa: BLE001 - an informative field only
         capability = 'unknown'
-    return CpuInfo(model, flags, capability)
+    return CpuInfo(model, flags, capability, os.environ.get('ONEDNN_MAX_CPU_ISA'))
 
 
 @dataclass(frozen=True)
@@ -95,6 +105,50 @@ class Precision:
     @property
     def dtype(self) -> torch.dtype:
         return torch.bfloat16 if self.name == 'bf16' else torch.float32
+
+
+def table_path() -> Path:
+    """Where ``vift_bench`` saves the measured precision table: ``$VIFT_ROS_PRECISION_TABLE``, else
+    ``$XDG_CACHE_HOME/vift_ros/precision_table.json`` (``~/.cache`` by default)."""
+    if os.environ.get(TABLE_ENV):
+        return Path(os.environ[TABLE_ENV])
+    cache = Path(os.environ.get('XDG_CACHE_HOME') or Path.home() / '.cache')
+    return cache / 'vift_ros' / 'precision_table.json'
+
+
+def machine_key(cpu: CpuInfo | None = None) -> str:
+    """What a measured table is valid for: the CPU model and flags that matter, instruction-set limits, torch."""
+    cpu = cpu or cpu_info()
+    flags = ','.join(flag for flag, present in cpu.reported_flags().items() if present) or 'none'
+    values = {'ONEDNN_MAX_CPU_ISA': cpu.isa_limit, 'MKL_ENABLE_INSTRUCTIONS': os.environ.get('MKL_ENABLE_INSTRUCTIONS')}
+    limits = ','.join(f'{name}={value}' for name, value in values.items() if value) or 'none'
+    return f'{cpu.model} | {flags} | isa limit {limits} | torch {torch.__version__}'
+
+
+def save_measured(encoder_ms: dict[str, float], command: str, cpu: CpuInfo | None = None) -> Path:
+    """Record the paper-size encoder's median time (ms) per precision measured on this machine (``vift_bench``),
+    replacing this machine's earlier entry; the file is written whole (a temporary file renamed over it)."""
+    path = table_path()
+    try:
+        table = json.loads(path.read_text())
+    except (OSError, ValueError):
+        table = {}
+    table[machine_key(cpu)] = {'encoder_ms': {k: float(v) for k, v in encoder_ms.items()}, 'command': command}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + '.partial')
+    partial.write_text(json.dumps(table, indent=1, sort_keys=True) + '\n')
+    partial.replace(path)
+    return path
+
+
+def measured_encoder_ms(cpu: CpuInfo | None = None) -> dict[str, float] | None:
+    """This machine's entry of the measured table (precision -> encoder ms), or None (no table, no entry, or a file
+    that cannot be read)."""
+    try:
+        entry = json.loads(table_path().read_text()).get(machine_key(cpu))
+        return {str(k): float(v) for k, v in entry['encoder_ms'].items()} if entry else None
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        return None
 
 
 def check_precision(value: str) -> str:
@@ -136,10 +190,32 @@ def resolve_precision(requested: str | Precision, device: str | torch.device = '
         neither = ' nor '.join(BF16_CPU_FLAGS)
         return Precision('bf16', requested, f'bf16 as requested, but the CPU has neither {neither} (torch CPU '
                                             f'capability {cpu.capability}): bf16 is emulated there, slower than fp32')
+    measured = _by_measurement(cpu)
+    if measured is not None:
+        return measured
+    untimed = ' (no vift_bench table for this CPU: run vift_bench to let auto choose by measurement)'
     if native:
-        return Precision('bf16', requested, f'auto -> bf16: the CPU has {", ".join(native)}')
+        return Precision('bf16', requested, f'auto -> bf16: the CPU has {", ".join(native)}{untimed}')
     return Precision('fp32', requested, f'auto -> fp32: the CPU has neither {" nor ".join(BF16_CPU_FLAGS)} (torch CPU '
-                                        f'capability {cpu.capability}), so bf16 would be emulated and slower than fp32')
+                                        f'capability {cpu.capability}), so bf16 would be emulated and slower than '
+                                        f'fp32{untimed}')
+
+
+def _by_measurement(cpu: CpuInfo) -> Precision | None:
+    """``auto`` from this CPU's measured table: the fastest precision that runs here, or None without a table."""
+    from vift_ros.engines.int8 import int8_missing
+
+    times = measured_encoder_ms(cpu)
+    if not times:
+        return None
+    runs = {'fp32': True, 'bf16': cpu.native_bf16, 'int8': not int8_missing()}
+    usable = {name: ms for name, ms in times.items() if runs.get(name)}
+    if not usable:
+        return None
+    best = min(usable, key=usable.get)
+    shown = ', '.join(f'{name} {ms:.1f} ms' for name, ms in sorted(usable.items(), key=lambda item: item[1]))
+    return Precision(best, 'auto', f'auto -> {best}: the fastest paper-size image encoder vift_bench measured on this '
+                                   f'CPU ({shown}; {table_path()})')
 
 
 def _int8(device: torch.device) -> Precision:

@@ -53,8 +53,9 @@ class NodeConfig:
                                     "bfloat16, poses still float64; fast on CPUs with AMX or AVX512-BF16 and on CUDA, "
                                     "emulated and slow elsewhere), 'int8' (the image encoder quantized by NNCF on "
                                     "rendered frames and run by OpenVINO on the CPU; seconds to build at start) or "
-                                    "'auto' (bf16 where the hardware has it, else fp32; the choice and why are "
-                                    "logged). The inertial filter always runs in float64")
+                                    "'auto' (the fastest vift_bench measured on this CPU, if it saved a table; else "
+                                    "bf16 where the hardware has it, else fp32; the choice and why are logged). The "
+                                    "inertial filter always runs in float64")
     image_topic: str = _param('/camera/image_raw', 'sensor_msgs/Image input (mono8, rgb8, bgr8, rgba8, bgra8)')
     image_transport: str = _param('raw', "'raw' (sensor_msgs/Image on image_topic) or 'compressed' "
                                          "(sensor_msgs/CompressedImage, JPEG or PNG, on image_topic/compressed)")
