@@ -275,6 +275,20 @@ def test_int8_runs_where_openvino_can_and_says_why_not_elsewhere(monkeypatch) ->
     assert inertial_only.precision.name == 'fp32' and 'no image encoder' in inertial_only.precision.reason
 
 
+def test_an_int8_encoder_the_runtime_cannot_run_here_falls_back_to_fp32_with_the_reason(monkeypatch) -> None:
+    """OpenVINO's error at the build-time inference (as its CPU plugin gives under ONEDNN_MAX_CPU_ISA=AVX2 on an
+    AVX-512 machine) makes the engine run fp32, saying why, instead of failing at the first frame."""
+    import vift_ros.engines.int8 as int8
+
+    def cannot(self, pair) -> None:
+        raise RuntimeError("Exception from node.cpp:823:\n[CPU] Convolution node with name 'conv0' is not initialized")
+    monkeypatch.setattr(int8.Int8ImageEncoder, '_smoke', cannot)
+    engine = StreamingVIO(VIFT(VIFTConfig.lite()).eval(), precision='int8')
+    assert engine.precision.name == 'fp32' and engine.precision.requested == 'int8'
+    assert engine.precision.reason == ("int8 -> fp32: OpenVINO could not run the int8 image encoder on this CPU ([CPU] "
+                                       "Convolution node with name 'conv0' is not initialized)")
+
+
 INT8_TRANS_ATOL = 0.05  # m per frame interval: 4 % of the 1.15 m a frame the car moves here (measured 0.022)
 INT8_ROT_ATOL = 0.02  # degrees per frame interval
 

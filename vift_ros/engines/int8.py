@@ -75,6 +75,10 @@ def calibration_pairs(size: tuple[int, int], count: int = CALIBRATION_PAIRS) -> 
     return [torch.cat([a, b])[None].numpy() for a, b in zip(frames[:-1], frames[1:])]
 
 
+class Int8Unavailable(RuntimeError):
+    """OpenVINO could not build or run the int8 encoder on this CPU (the engine then runs fp32 and says why)."""
+
+
 class Int8ImageEncoder:
     """The BatchNorm-folded image encoder (:class:`~vift_ros.engines.precision.FoldedImageEncoder` in float32)
     quantized to int8 (module docstring) for (1, 6, ``height``, ``width``) pairs, compiled for ``threads`` CPU threads
@@ -101,9 +105,20 @@ class Int8ImageEncoder:
         quantized = nncf.quantize(model, nncf.Dataset(calibration), preset=nncf.QuantizationPreset.MIXED,
                                   subset_size=len(calibration), ignored_scope=nncf.IgnoredScope(names=kept))
         settings = {'PERFORMANCE_HINT': 'LATENCY', 'INFERENCE_NUM_THREADS': int(threads)}
-        self.compiled = ov.Core().compile_model(quantized, 'CPU', settings)
-        self._request = self.compiled.create_infer_request()
         self.shape = (1, 6, height, width)
+        try:
+            self.compiled = ov.Core().compile_model(quantized, 'CPU', settings)
+            self._request = self.compiled.create_infer_request()
+            self._smoke(calibration[0])
+        except RuntimeError as err:  # OpenVINO's errors are RuntimeErrors: one clear reason, not its stack
+            first = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
+            raise Int8Unavailable(f'OpenVINO could not run the int8 image encoder on this CPU ({first})') from None
+
+    def _smoke(self, pair: np.ndarray) -> None:
+        """One inference at build time, so that a CPU or runtime that cannot run it fails here, not at a frame."""
+        self._request.infer({0: pair})
+        if not np.all(np.isfinite(self._request.get_output_tensor(0).data)):
+            raise RuntimeError('the int8 encoder gave a non-finite latent')
 
     def __call__(self, pair: torch.Tensor) -> torch.Tensor:
         if tuple(pair.shape) != self.shape:
@@ -139,5 +154,6 @@ def int8_gemm_gops(size: int = 2048, repeats: int = 5, threads: int | None = Non
     return 2.0 * size ** 3 / statistics.median(times) / 1e9
 
 
-__all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEED', 'INT8_PACKAGES', 'Int8ImageEncoder', 'calibration_frames',
+__all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEED', 'INT8_PACKAGES', 'Int8ImageEncoder', 'Int8Unavailable',
+           'calibration_frames',
            'calibration_pairs', 'int8_gemm_gops', 'int8_missing']

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from vift_ros.engines.base import EngineDefaults
+from vift_ros.engines.int8 import Int8Unavailable
 from vift_ros.engines.onednn import prepacked_pose_net
 from vift_ros.engines.precision import Precision, engine_image_encoder, resolve_precision
 from vift_ros.geometry import pose6_to_matrix
@@ -156,7 +157,11 @@ class StreamingVIO(EngineDefaults):
         self._image_encoder = None
         if self.visual:
             height, width = self.image_size
-            self._image_encoder = engine_image_encoder(model, self.precision, self.device)
+            try:
+                self._image_encoder = engine_image_encoder(model, self.precision, self.device)
+            except Int8Unavailable as err:  # the runtime cannot run it on this CPU: fp32, and why
+                self.precision = Precision('fp32', self.precision.requested, f'int8 -> fp32: {err}')
+                self._image_encoder = engine_image_encoder(model, self.precision, self.device)
             if self._image_encoder is not None:  # the encoder's dtype and memory format (channels_last for oneDNN)
                 dtype = self._image_encoder.dtype
                 self._pair = torch.empty(1, 6, height, width, dtype=dtype, device=self.device,

@@ -176,8 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument('--device', default='cpu', help='cpu or cuda (default: cpu)')
     model.add_argument('--precision', choices=PRECISIONS, default='fp32',
                        help="the streaming engine's precision, as the node's precision parameter: fp32, bf16 (the "
-                            "image encoder in bfloat16) or auto (bf16 where the CPU has AMX or AVX512-BF16, or on "
-                            "CUDA); the offline protocol stays fp32, the inertial filter float64 (default: fp32)")
+                            "image encoder in bfloat16), int8 (the image encoder quantized, run by OpenVINO) or auto "
+                            "(as the node chooses it: vift_bench's measured table, else bf16 where native); the "
+                            "offline protocol stays fp32, the inertial filter float64 (default: fp32)")
     model.add_argument('--imu-time-offset', type=float, metavar='S', default=KITTI_MAT_IMU_TIME_OFFSET_S,
                        help='IMU time offset of the data given to the inertial filter (s; default '
                             f'{KITTI_MAT_IMU_TIME_OFFSET_S}: the KITTI .mat IMU is late against the ground truth)')
