@@ -148,6 +148,23 @@ def _soak(data: Loaded) -> str:
     return _table(head, rows)
 
 
+INT8_RUNS = ('vio-rendered', 'vio-ekf-rendered')  # the trained lite networks: fp32 and int8 runs on one world
+
+
+def _int8_accuracy(data: Loaded) -> str:
+    """int8 against fp32 per trained lite network on the unseen rendered world (target: t_rel within 0.2 points)."""
+    head = ['model', 't_rel fp32 (%)', 't_rel int8 (%)', 'difference (points)', 'r_rel fp32', 'r_rel int8',
+            'ATE fp32 (m)', 'ATE int8 (m)', 'within 0.2 points']
+    rows = []
+    for model in INT8_RUNS:
+        fp32 = data[f'vio_05_s11/{model}.json']['sequences']['05']
+        int8 = data[f'vio_05_s11_int8/{model}.json']['sequences']['05']
+        delta = int8['t_rel'] - fp32['t_rel']
+        rows.append([f'`{model}`', fp32['t_rel'], int8['t_rel'], delta, fp32['r_rel'], int8['r_rel'], fp32['ate'],
+                     int8['ate'], 'met' if abs(delta) <= 0.2 else '**missed**'])
+    return _table(head, rows)
+
+
 def _measured(doc: dict, model: str, precision: str) -> dict | None:
     entry = doc['models'].get(model, {}).get(precision)
     return None if entry is None or 'skipped' in entry else entry
@@ -259,6 +276,10 @@ TABLES = {t.name: t for t in (
           '--sequences 05 --frames 1000:2000 --seed 11 --out out/render_05_s11`, then `tools/soak.py --model '
           'vio-ekf-rendered --kitti-root out/render_05_s11 --camera image_2 --work out/soak_vio --json '
           'docs/results/soak_vio.json` (3 min)'),
+    Table('int8-accuracy', tuple(f'vio_05_s11{suffix}/{m}.json' for m in INT8_RUNS for suffix in ('', '_int8')),
+          _int8_accuracy,
+          f'{_VIO} (fp32), and the same `vift_eval` with `--precision int8 --json '
+          'docs/results/vio_05_s11_int8/M.json` for M = vio-rendered, vio-ekf-rendered (int8)'),
     Table('checkpoints', ('checkpoints.json',), _checkpoints,
           '`tools/docs_tables.py --export-checkpoints` (from the packaged checkpoints\' metadata)'),
 )}
