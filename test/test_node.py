@@ -807,6 +807,7 @@ def test_camera_position_in_imu_reaches_every_filter_and_is_named_where_ignored(
                    camera_position_in_imu=[1.5, 0.0, 0.3])
     log = _wait_for_log(capfd, 'camera_position_in_imu is set but ignored', [])
     assert "the fallback report the camera's pose from the IMU's" in log
+    assert 'extrinsics from the parameters: camera_extrinsic [' in log and '(TF is not read)' in log
 
 
 def test_unloadable_model_and_bad_parameter_exit_with_a_clear_error(ros_domain, tmp_path) -> None:

@@ -113,6 +113,9 @@ class VIFTNode(Node):
         if not cfg.num_threads and self.engine.default_threads:  # 1 for an inertial-only VIFT network
             torch.set_num_threads(self.engine.default_threads)
         self._place_camera(np.asarray(cfg.camera_position_in_imu, dtype=np.float64))
+        self.get_logger().info(f'extrinsics from the parameters: camera_extrinsic {list(cfg.camera_extrinsic)}, '
+                               f'imu_orientation {list(cfg.imu_orientation)}, camera_position_in_imu '
+                               f'{list(cfg.camera_position_in_imu)} (TF is not read)')
         self._model_camera = model_camera(self.model.metadata)
         self._camera_warned = False
         self._camera_set = False  # the engine has the camera matrix (fused VIO: road-plane speed)
