@@ -265,7 +265,7 @@ TABLES = {t.name: t for t in (
     Table('real-snippets', ('real_snippets.json',), _real_snippets,
           '`vift_eval --real-snippets --json docs/results/real_snippets.json` (10 s)'),
     Table('speed', ('bench_quick.json',), _speed,
-          '`vift_bench --quick --json docs/results/bench_quick.json` (about 3 min on 2 cores)'),
+          '`vift_bench --quick --json docs/results/bench_quick.json` (about 7 min on 2 cores)'),
     Table('speed-targets', ('bench_quick.json', 'bench_realtime.json'), _speed_targets,
           '`vift_bench --quick --json docs/results/bench_quick.json` (no long run: its target says "not measured"; '
           '`vift_bench --json` runs it) and `vift_bench --models random --precision int8 --no-node --no-variants '

@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__.split('\n\n')[0],
         epilog='Examples:\n'
                '  vift_bench --json out/bench.json          # the full run (about 15 min on 2 cores)\n'
-               '  vift_bench --quick --json out/quick.json  # every key, fewer repeats, no long runs (< 3 min)\n'
+               '  vift_bench --quick --json out/quick.json  # every key, fewer repeats, no long runs (about 7 min)\n'
                '  vift_bench --models random --precision bf16 --no-node\n'
                'Exit status: 0 on success, 1 when a measurement failed, 2 for bad options.')
     parser.add_argument('--models', nargs='+', default=list(DEFAULT_MODELS), metavar='M',
