@@ -165,6 +165,19 @@ def _int8_accuracy(data: Loaded) -> str:
     return _table(head, rows)
 
 
+def _int8_agreement(data: Loaded) -> str:
+    """``tools/precision_agreement.py``: per model, the reduced precision's latent and per-frame pose against fp32."""
+    doc = data['int8_agreement.json']
+    head = ['model', 'input (h x w)', 'precision', 'frames', 'latent relative error (median / max)',
+            'latent cosine (min)', 'translation error per frame, max (mm)', 'rotation error per frame, max (deg)',
+            'fp32 motion per frame (m)']
+    rows = [[f'`{name}`', '{} x {}'.format(*r['image_size']), r['precision'], r['frames'],
+             f"{r['latent_relative_error']['median']:.4f} / {r['latent_relative_error']['max']:.4f}",
+             f"{r['latent_cosine']['min']:.5f}", f"{1e3 * r['translation_m']['max']:.2f}",
+             f"{r['rotation_deg']['max']:.4f}", r['translation_per_frame_fp32_m']] for name, r in doc['models'].items()]
+    return _table(head, rows) + f"\nOn {doc['frames']}.\n"
+
+
 def _measured(doc: dict, model: str, precision: str) -> dict | None:
     entry = doc['models'].get(model, {}).get(precision)
     return None if entry is None or 'skipped' in entry else entry
@@ -280,6 +293,8 @@ TABLES = {t.name: t for t in (
           _int8_accuracy,
           f'{_VIO} (fp32), and the same `vift_eval` with `--precision int8 --json '
           'docs/results/vio_05_s11_int8/M.json` for M = vio-rendered, vio-ekf-rendered (int8)'),
+    Table('int8-agreement', ('int8_agreement.json',), _int8_agreement,
+          '`tools/precision_agreement.py --json docs/results/int8_agreement.json` (15 s)'),
     Table('checkpoints', ('checkpoints.json',), _checkpoints,
           '`tools/docs_tables.py --export-checkpoints` (from the packaged checkpoints\' metadata)'),
 )}

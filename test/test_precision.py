@@ -337,3 +337,15 @@ def test_auto_follows_the_table_vift_bench_measured_on_this_cpu(tmp_path, monkey
     assert len(json.loads((tmp_path / 'table.json').read_text())) == 4  # one entry per machine key
     (tmp_path / 'table.json').write_text('{not json')
     assert 'no vift_bench table' in resolve_precision('auto', 'cpu', cpu=AVX2).reason
+
+
+def test_the_precision_agreement_study_compares_int8_with_fp32_on_real_frames(gray51_root: Path) -> None:
+    """analysis.precision_agreement (tools/precision_agreement.py): the two engines on the same real frames."""
+    from analysis.precision_agreement import agreement
+
+    seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 5))
+    result = agreement(load_model('vio-rendered'), seq, 'int8')
+    assert (result['precision'], result['reference'], result['frames']) == ('int8', 'fp32', 4)
+    assert 0 < result['latent_relative_error']['median'] <= result['latent_relative_error']['max'] < 0.2
+    assert result['translation_m']['max'] < INT8_TRANS_ATOL and result['rotation_deg']['max'] < INT8_ROT_ATOL
+    assert result['translation_per_frame_fp32_m'] > 0.5  # the car moves: the errors are against a real motion

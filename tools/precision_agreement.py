@@ -1,0 +1,71 @@
+#!/usr/bin/env python3
+"""int8 (or bf16) against fp32 for VIFT networks on the real grey frames of 06: latent and per-frame pose agreement.
+
+    tools/precision_agreement.py --json docs/results/int8_agreement.json     # random paper size, vio-rendered
+    tools/precision_agreement.py --models runs/official.pt --precision int8  # imported official weights
+
+Each model runs through the streaming engine twice on the same frames (fp32, then --precision); see
+analysis/precision_agreement.py for what is compared. No training and no evaluation data is involved: the int8
+encoder is calibrated on rendered frames (vift_ros.engines.int8).
+"""
+import argparse
+import json
+import platform
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from analysis.precision_agreement import agreement  # noqa: E402
+from vift_ros.checkpoints import load_model  # noqa: E402
+from vift_ros.data import KittiSequence  # noqa: E402
+from vift_ros.engines.precision import cpu_info  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='precision_agreement', description=__doc__.split('\n\n')[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=__doc__.split('\n\n', 1)[1])
+    parser.add_argument('--models', nargs='+', default=['random', 'vio-rendered'],
+                        help="packaged models or checkpoint paths (default: random (paper size) vio-rendered)")
+    parser.add_argument('--precision', default='int8', choices=['int8', 'bf16'], help='against fp32 (default int8)')
+    parser.add_argument('--root', type=Path, default=REPO / 'data' / 'kitti_gray51',
+                        help='KITTI root of the real frames (default data/kitti_gray51)')
+    parser.add_argument('--sequence', default='06', help='sequence (default 06)')
+    parser.add_argument('--frames', type=int, default=21, help='frames from the first (default 21)')
+    parser.add_argument('--json', type=Path, metavar='OUT', help='write the result here')
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    seq = KittiSequence(args.root, args.sequence, camera='image_0', frames=(0, args.frames))
+    cpu = cpu_info()
+    doc = {'command': 'tools/precision_agreement.py ' + ' '.join(argv if argv is not None else sys.argv[1:]),
+           'frames': f'{args.root.name} {args.sequence}, frames 0-{args.frames - 1} (image_0)',
+           'machine': {'cpu': cpu.model, 'flags': cpu.reported_flags(), 'python': platform.python_version()},
+           'models': {}}
+    for name in args.models:
+        try:
+            model = load_model(name)
+        except (OSError, ValueError) as err:
+            print(f'precision_agreement: {name}: {err}', file=sys.stderr)
+            return 2
+        result = agreement(model, seq, args.precision)
+        doc['models'][name] = result
+        print(f"{name} ({result['precision']} vs fp32, {result['frames']} frames): latent relative error median "
+              f"{result['latent_relative_error']['median']:.4f}, max {result['latent_relative_error']['max']:.4f}; "
+              f"per frame translation max {result['translation_m']['max']:.4f} m (fp32 moves "
+              f"{result['translation_per_frame_fp32_m']:.3f} m), rotation max {result['rotation_deg']['max']:.4f} deg",
+              flush=True)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(doc, indent=1) + '\n')
+        print(f'precision_agreement: wrote {args.json}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
