@@ -24,8 +24,8 @@ as estimated in ``odom``; the motion between frames and the covariances are unch
 """
 from __future__ import annotations
 
-import threading
 import math
+import threading
 from dataclasses import dataclass, replace
 from typing import Any
 
