@@ -121,8 +121,8 @@ def test_bad_inputs_are_refused_and_change_nothing() -> None:
         engine.bridge(stamps[0], imu[:11])
     with pytest.raises(ValueError, match='imu'):
         engine.bridge(stamps[1], imu[:5, :4])
-    with pytest.raises(ValueError, match='nothing to bridge'):
-        fused().engine(0.0).bridge(stamps[0], imu[:11])
+    starting = fused().engine(0.0)  # a camera that has not started: the filter starts on the IMU alone
+    assert starting.bridge(stamps[0], None) is None and starting.bridge(stamps[1], imu[:11]).rel_pose.shape == (6,)
     reference = fused().engine(0.0)
     reference.push(stamps[0], image=images[0])
     np.testing.assert_allclose(engine.push(stamps[1], imu[:11], image=images[1]).rel_pose,

@@ -94,11 +94,13 @@ class Sensors:
         for stamp, row in zip(stamps, rows):
             self.imu.publish(numpy_to_imu(int(stamp), row[:3], row[3:]))
 
-    def frame(self, stream, k: int, stamp_offset_ns: int = 0, imu: bool = True) -> None:
+    def frame(self, stream, k: int, stamp_offset_ns: int = 0, imu: bool = True, image: bool = True) -> None:
         if imu:
             prev = stream.frame_ns[k - 1] if k else None
             idx = stream.imu_between(prev, stream.frame_ns[k])
             self.imu_samples(stream.imu_ns[idx] + stamp_offset_ns, stream.imu[idx])
+        if not image:
+            return
         self.image.publish(numpy_to_image(stream.images[k], 'mono8', int(stream.frame_ns[k]) + stamp_offset_ns,
                                           'camera_optical'))
 
@@ -435,6 +437,33 @@ def test_a_silent_imu_leaves_the_vio_on_its_images_until_it_returns(ros, gray51_
     assert any(a.status[0].message.startswith('IMU silent: odometry from the images alone') for a in diag.messages)
 
 
+def test_a_vio_answers_on_the_imu_until_its_camera_starts(ros, gray51_root) -> None:
+    """vio-ekf-rendered with its camera starting 1.1 s after the IMU (frames 0-10 IMU only, real 06): after
+    max_imu_wait without an image, odometry on the IMU alone from its first sample, every 0.1 s, then from the first
+    image on the fused filter carries on (no restart variance), stamps increasing, every value finite."""
+    stream, first_image = kitti_stream(gray51_root, 21), 11
+    ros.start_vift(model_path='vio-ekf-rendered', diagnostics_period=0.2, image_qos='reliable', max_imu_wait=0.5)
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros, image_qos=QoSProfile(depth=30))
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
+    for k in range(first_image):
+        sensors.frame(stream, k, imu=True, image=False)
+    start_ns = int(stream.frame_ns[first_image])
+    before = odom.wait_for(8, what='odometry on the IMU alone')  # steps at 0.1 s .. 0.9 s after the first sample
+    for k in range(first_image, 21):
+        sensors.frame(stream, k)
+        odom.wait_until(lambda m, k=k: stamp_to_ns(m.header.stamp) == stream.frame_ns[k], what=f'frame {k}')
+    stamps = [stamp_to_ns(m.header.stamp) for m in odom.messages]
+    assert stamps[:len(before)] == [int(stream.frame_ns[0]) + j * 100_000_000 for j in range(1, len(before) + 1)]
+    assert stamps[-10:] == stream.frame_ns[first_image:21].tolist()
+    _check_resumed_after_jump(odom.messages, start_ns)  # increasing, finite
+    assert all(np.reshape(m.pose.covariance, (6, 6)).max() < 1e5 for m in odom.messages)  # never a restart
+    status = diag.wait_until(lambda a: _diag_values(a)['frames_published'] == str(len(stamps)), what='final counts')
+    assert _diag_values(status)['resets'] == 'camera not started: 1'
+
+
 def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> None:
     # fallback_model_path:=none: no bridging (test_bridge.py), the lost frame only restarts the window
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2,
@@ -549,12 +578,17 @@ def test_default_filter_model_equals_the_offline_engine_with_its_covariances(ros
                                                                                           (6, 6))[0, 0]
 
 
-def _wait_for_log(capfd, text: str, seen: list[str]) -> str:
-    """The captured stderr so far (appended to ``seen``) once ``text`` is in it."""
+def _wait_for_log(capfd, text: str, seen: list[str], resend=None) -> str:
+    """The captured stderr so far (appended to ``seen``) once ``text`` is in it; ``resend()`` every second meanwhile
+    (a sample sent just after discovery can be lost, and a log line is all that says it arrived)."""
     deadline = time.monotonic() + DEADLINE_S
+    next_send = time.monotonic() + 1.0
     while not any(text in chunk for chunk in seen):
         assert time.monotonic() < deadline, f'no log line with {text!r}'
         seen.append(capfd.readouterr().err)
+        if resend is not None and time.monotonic() > next_send:
+            resend()
+            next_send += 1.0
         time.sleep(0.02)
     return ''.join(seen)
 
@@ -586,10 +620,12 @@ def test_initial_pose_and_set_pose_move_the_odometry(ros, kitti_root, capfd) -> 
     logs: list[str] = []
     for k in range(1, frames):
         if k == request_at:
-            set_pose.publish(_pose_message('map', [0.0, 0.0, 0.0], 0.0))
-            _wait_for_log(capfd, "header.frame_id 'map'", logs)
-            set_pose.publish(_pose_message('odom', [1.0, 2.0, 3.0], -1.0, roll=np.radians(8.0)))
-            _wait_for_log(capfd, 'request taken', logs)
+            refused = _pose_message('map', [0.0, 0.0, 0.0], 0.0)
+            set_pose.publish(refused)
+            _wait_for_log(capfd, "header.frame_id 'map'", logs, lambda: set_pose.publish(refused))
+            valid = _pose_message('odom', [1.0, 2.0, 3.0], -1.0, roll=np.radians(8.0))
+            set_pose.publish(valid)  # a repeat before the next frame replaces it: the same request
+            _wait_for_log(capfd, 'request taken', logs, lambda: set_pose.publish(valid))
         sensors.imu_samples(imu_ns[10 * k - 9:10 * k + 1], imu[10 * k - 9:10 * k + 1])
         odom.wait_for(k, what=f'odometry of frame {k}')
     log = _wait_for_log(capfd, '~/set_pose: frame', logs)

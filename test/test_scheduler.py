@@ -559,3 +559,38 @@ def test_config_is_checked() -> None:
         SchedulerConfig(bridge=True, inertial_step_ns=100 * MS)
     with pytest.raises(ValueError, match='frame_interval_ns must be positive and for image frames'):
         SchedulerConfig(frame_interval_ns=100 * MS, inertial_step_ns=100 * MS)
+
+
+def test_before_the_camera_starts_the_imu_steps_alone_then_the_first_image_takes_over() -> None:
+    """bridge: 1 s of IMU and no image: the first step at the first sample (it starts the inertial engine), one
+    every trained frame interval after it; then the first image resumes from the last of them, with the rows since,
+    and starts the model's window. Nothing of this before max_imu_wait_s has passed on the clock."""
+    clock = FakeClock()
+    s = make(clock, bridge=True)
+    feed_imu(s, imu_grid(0, 1000))
+    wait = s.next()  # a burst of IMU taken at once: an image may still come; ask again when max_imu_wait_s is over
+    assert isinstance(wait, Wait) and wait.timeout_s == pytest.approx(0.5)
+    clock.t += 0.5  # max_imu_wait_s later on the clock
+    before = steps(s)
+    assert [st.frame.stamp_ns - T0 for st in before] == [k * 100 * MS for k in range(10)]
+    assert all(st.bridged and st.frame.pixels is None for st in before)
+    assert before[0].new_trajectory and before[0].fallback_imu is None and before[0].restart.reason == \
+        'camera not started'
+    assert all(st.fallback_imu.shape == (11, 6) and st.interval_ns == 100 * MS for st in before[1:])
+    np.testing.assert_allclose(before[3].fallback_imu, signal(imu_grid(200, 300)), atol=1e-9)
+    for k in range(3):
+        frame_at(s, 1005 + 100 * k)
+    feed_imu(s, imu_grid(1010, 1300))
+    after = steps(s)
+    first = after[0]
+    assert not first.bridged and first.imu is None and first.frame.stamp_ns == T0 + 1005 * MS
+    since = np.array([T0 + 900 * MS + 105 * MS * k // 10 for k in range(11)])  # the rows since the last IMU step
+    np.testing.assert_allclose(first.fallback_imu, signal(since), atol=1e-6)
+    assert [st.imu is not None for st in after] == [False, True, True]
+    assert s.counts.resets == {'camera not started': 1}
+
+
+def test_the_imu_alone_before_the_camera_is_only_for_bridging_schedulers() -> None:
+    s = make()  # bridge False (a model without a fallback): no odometry before images, as before
+    feed_imu(s, imu_grid(0, 1000))
+    assert isinstance(s.next(), Wait) and s.counts.resets == {}

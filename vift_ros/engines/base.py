@@ -82,8 +82,8 @@ class OdometryEngine(Protocol):
         """The intrinsics of the input images and the camera's ``height`` over the road (m; None: the model's);
         False (nothing changes) where the engine has no use for them."""
 
-    def bridge(self, stamp: float, imu: Any) -> EngineResult:
-        """A frame without an image; only where ``bridges_dropouts``."""
+    def bridge(self, stamp: float, imu: Any) -> EngineResult | None:
+        """A frame without an image; only where ``bridges_dropouts``; None for the first frame (the filter starts)."""
 
     def visual_step(self, stamp: float, image: Any, encoding: str | None = None) -> EngineResult | None:
         """A frame while the IMU is silent, from the image alone; only where ``steps_on_images`` (a network that

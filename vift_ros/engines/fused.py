@@ -278,20 +278,20 @@ class FusedOdometry(EngineDefaults):
         self._last_grey = None
         return None if seen is None else dataclasses.replace(seen, latency_s=time.perf_counter() - started)
 
-    def bridge(self, stamp: float, imu) -> InertialStepResult:
-        """A frame without an image (a camera drop-out; ``imu`` (n, 6) of the interval since the previous frame):
-        the filter steps on the IMU alone, and the network, the standstill detector and the road plane start again
-        at the next image. ValueError (nothing changes) before a first frame, for a bad stamp or bad rows."""
+    def bridge(self, stamp: float, imu) -> InertialStepResult | None:
+        """A frame without an image (a camera drop-out, or a camera that has not started; ``imu`` (n, 6) of the
+        interval since the previous frame): the filter steps on the IMU alone, and the network, the standstill
+        detector and the road plane start again at the next image. The first frame (no ``imu``) starts the filter:
+        None. ValueError (nothing changes) for a bad stamp or bad rows."""
         started = time.perf_counter()
-        if self.inertial.last_stamp is None:
-            raise ValueError('nothing to bridge from: push a first frame with an image')
         stamp, imu = self._checked(stamp, imu)
         self.visual.reset()
         for part in (self.disparity, self.ground):  # no step may span the drop-out
             if part is not None:
                 part.push(None)
         self._last_grey = self.last_speed = self.last_disparity = self.last_ground = None
-        return dataclasses.replace(self.inertial.push(stamp, imu), latency_s=time.perf_counter() - started)
+        result = self.inertial.push(stamp, imu)
+        return None if result is None else dataclasses.replace(result, latency_s=time.perf_counter() - started)
 
 
 @dataclasses.dataclass

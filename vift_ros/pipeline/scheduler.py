@@ -26,7 +26,10 @@ previous frame, resampled by an :class:`ImuBuffer`. The rules:
   The drop-out counts one window restart ('camera drop-out'). An image within half an interval of the last bridge
   step is dropped ('bridged over'); the next one restarts the window from the bridged pose, with the rows since the
   last bridge step in ``Step.fallback_imu`` (the inertial engine runs on: ``fallback_imu`` is ``imu`` for every other
-  frame, and None when the inertial engine must restart too).
+  frame, and None when the inertial engine must restart too). Before the first image (the camera has not started:
+  the IMU has run ``BRIDGE_RATIO`` trained frame intervals and ``max_imu_wait_s`` has passed on the clock since the
+  first sample) the same bridge steps run from the first IMU sample, every trained frame interval ('camera not
+  started'); the first image resumes from them.
 - A silent IMU (``visual_steps``, an engine that steps on images alone): a frame the IMU has not covered within
   ``max_imu_wait_s`` is handed out as a visual step (``Step.visual``, no rows; counted as one 'IMU silent' restart),
   and so is every later one after ``SILENT_IMU_GRACE_S``, until the IMU covers a frame again: that frame starts a
@@ -179,6 +182,10 @@ class FrameScheduler:
         self._intervals: deque[int] = deque(maxlen=HISTORY)
         self._bridge_ns: int | None = None  # stamp of the last bridge step while the camera is out
         self._imu_silent = False  # visual steps are handed out (visual_steps: the IMU stopped covering the frames)
+        self._camera_started = False  # an image was queued (bridge: IMU-only steps until then)
+        self._imu_start_ns: int | None = None  # the first IMU sample's stamp (the steps before the camera start there)
+        self._imu_start_wall: float | None = None  # when it was taken (scheduler clock)
+        self._wake_after: float | None = None  # s: ask again then, though no input comes (the camera's start wait)
         self._leads: deque[int] = deque(maxlen=HISTORY)  # how far the IMU was ahead of each arriving image
         self._last_arrival_ns: int | None = None  # frame interval matching: the last image that was not dropped
         self._arrivals: deque[int] = deque(maxlen=HISTORY)  # intervals between arriving images
@@ -236,6 +243,8 @@ class FrameScheduler:
             last = None
         if not self.imu.add(stamp_ns, acc, gyro):
             return events
+        if self._imu_start_ns is None:
+            self._imu_start_ns, self._imu_start_wall = stamp_ns, self._clock()
         if self.inertial:
             for step_ns in self._inertial_steps(stamp_ns, last):
                 events += self._enqueue(Frame(step_ns, None, '', self._clock()))
@@ -263,7 +272,7 @@ class FrameScheduler:
         if last is not None and stamp_ns - last < limit:
             self.counts.skipped += 1  # rate limiting (min_frame_interval or frame interval matching), not a problem
             return events
-        self._last_image_ns, self._imu_jumped = stamp_ns, False
+        self._last_image_ns, self._imu_jumped, self._camera_started = stamp_ns, False, True
         if self.imu.last_stamp is not None:
             self._leads.append(max(0, self.imu.last_stamp - stamp_ns))
         return events + self._enqueue(Frame(stamp_ns, pixels, encoding, self._clock()))
@@ -280,11 +289,12 @@ class FrameScheduler:
     def next(self) -> Step | Wait | Event:
         """The next decision: a frame to process, a wait, or a dropped frame (IMU timeout; ask again at once)."""
         self._apply_resets()
+        self._wake_after = None
         bridge = self._bridge_step()
         if bridge is not None:
             return bridge
         if not self._pending:
-            return Wait(None)
+            return Wait(self._wake_after)
         frame = self._pending[0]
         if self._bridge_ns is not None:
             return self._resume(frame)
@@ -383,6 +393,8 @@ class FrameScheduler:
 
     def _bridge_step(self) -> Step | Event | None:
         """The next bridge step once the camera is out (module docstring), an IMU-gap restart, or None."""
+        if self.config.bridge and not self._camera_started:
+            return self._step_before_camera()
         anchor = self._prev_ns if self._bridge_ns is None else self._bridge_ns
         nominal = self._nominal_ns()
         last_imu = self.imu.last_stamp
@@ -423,6 +435,47 @@ class FrameScheduler:
         step = Step(frame, None, interval, self._new_trajectory, restart, visual=True)
         self._new_trajectory = False
         return step
+
+    def _step_before_camera(self) -> Step | Event | None:
+        """A bridge step while no image has come yet (module docstring): the first at the first IMU sample, once the
+        IMU has run ``BRIDGE_RATIO`` frame intervals and ``max_imu_wait_s`` has passed on the clock without an image
+        (a burst of IMU taken before the first image is no camera that has not started), then one every trained
+        frame interval."""
+        interval = self.config.frame_interval_ns or TRAINED_FRAME_INTERVAL_NS
+        last_imu, start = self.imu.last_stamp, self._imu_start_ns
+        if last_imu is None or start is None or self._pending:
+            return None
+        if self._bridge_ns is None:
+            if last_imu < start + round(BRIDGE_RATIO * interval):
+                return None
+            waited = self._clock() - self._imu_start_wall
+            if waited < self.config.max_imu_wait_s:
+                self._wake_after = self.config.max_imu_wait_s - waited
+                return None
+            self.counts.restart('camera not started')
+            self._bridge_ns = start
+            event = Event('camera not started', f'no image {(last_imu - start) / NS_PER_S:.3f} s after the first IMU '
+                                                f'sample: odometry on the IMU every {interval / NS_PER_S:.3f} s '
+                                                'until the camera starts')
+            return Step(Frame(start, None, '', self._clock()), None, None, self._take_new_trajectory(), event, None,
+                        bridged=True)
+        stamp_ns = self._bridge_ns + interval
+        if last_imu < stamp_ns + round((BRIDGE_RATIO - 1) * interval):
+            return None
+        try:
+            rows = self._interval_rows(self._bridge_ns, stamp_ns)
+        except ImuError as err:  # a gap: the steps start again at the next sample
+            self._bridge_ns, self._imu_start_ns, self._imu_start_wall = None, last_imu, self._clock()
+            self.counts.restart('IMU gap')
+            return Event('IMU gap', f'before the camera started, at {stamp_ns} ns: {err}; the IMU-only steps start '
+                                    'again')
+        self._bridge_ns = stamp_ns
+        self.imu.prune(stamp_ns)
+        return Step(Frame(stamp_ns, None, '', self._clock()), None, interval, False, None, rows, bridged=True)
+
+    def _take_new_trajectory(self) -> bool:
+        new, self._new_trajectory = self._new_trajectory, False
+        return new
 
     def _resume(self, frame: Frame) -> Step | Wait | Event:
         """The first image after bridge steps: dropped within half an interval of the last one, else a new window
