@@ -415,9 +415,13 @@ class FrameScheduler:
             self._restart_window('camera drop-out')
             restart = Event('camera drop-out', f'no image {(last_imu - anchor) / NS_PER_S:.3f} s after the last '
                                                f'frame: bridging on the IMU every {nominal / NS_PER_S:.3f} s')
+        return self._bridge_step_at(stamp_ns, nominal, rows, restart)
+
+    def _bridge_step_at(self, stamp_ns: int, interval: int, rows: np.ndarray, restart: Event | None = None) -> Step:
+        """The bridge step at ``stamp_ns`` with ``rows`` since the last one; the IMU before it is let go."""
         self._bridge_ns = stamp_ns
         self.imu.prune(stamp_ns)
-        return Step(Frame(stamp_ns, None, '', self._clock()), None, nominal, False, restart, rows, bridged=True)
+        return Step(Frame(stamp_ns, None, '', self._clock()), None, interval, False, restart, rows, bridged=True)
 
     def _visual_step(self, interval: int, last_imu: int | None) -> Step:
         """The next frame as a visual step (the IMU is silent; ``visual_steps``); the first one counts a restart."""
@@ -432,9 +436,7 @@ class FrameScheduler:
         self._intervals.append(interval)
         frame = self._pending.popleft()
         self._prev_ns = frame.stamp_ns
-        step = Step(frame, None, interval, self._new_trajectory, restart, visual=True)
-        self._new_trajectory = False
-        return step
+        return Step(frame, None, interval, self._take_new_trajectory(), restart, visual=True)
 
     def _step_before_camera(self) -> Step | Event | None:
         """A bridge step while no image has come yet (module docstring): the first at the first IMU sample, once the
@@ -469,11 +471,10 @@ class FrameScheduler:
             self.counts.restart('IMU gap')
             return Event('IMU gap', f'before the camera started, at {stamp_ns} ns: {err}; the IMU-only steps start '
                                     'again')
-        self._bridge_ns = stamp_ns
-        self.imu.prune(stamp_ns)
-        return Step(Frame(stamp_ns, None, '', self._clock()), None, interval, False, None, rows, bridged=True)
+        return self._bridge_step_at(stamp_ns, interval, rows)
 
     def _take_new_trajectory(self) -> bool:
+        """Whether the step being handed out is the trajectory's first (then no later one is)."""
         new, self._new_trajectory = self._new_trajectory, False
         return new
 
@@ -592,6 +593,4 @@ class FrameScheduler:
         if imu is None:
             self._restarted, self._started = self._started, True
         self._prev_ns = frame.stamp_ns
-        step = Step(frame, imu, interval_ns, self._new_trajectory, restart, fallback_imu)
-        self._new_trajectory = False
-        return step
+        return Step(frame, imu, interval_ns, self._take_new_trajectory(), restart, fallback_imu)
