@@ -105,6 +105,16 @@ class Sensors:
                                           'camera_optical'))
 
 
+def _listen(ros: Harness, image_qos=BEST_EFFORT) -> tuple:
+    """``/odom`` and ``/diagnostics`` collectors and the test's sensors, both ends matched."""
+    odom = ros.subscribe(Odometry, '/odom')
+    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
+    sensors = Sensors(ros, image_qos=image_qos)
+    ros.wait_matched(sensors.image)
+    ros.wait_matched(sensors.imu)
+    return odom, diag, sensors
+
+
 def test_best_effort_images_give_one_odometry_per_frame(ros, visual_ckpt, stream) -> None:
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1)
     odom = ros.subscribe(Odometry, '/odom')
@@ -299,11 +309,7 @@ def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_c
     # max_imu_wait: the harness's long default, so that frame 1 waits for its IMU however slow the machine is.
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2, image_qos='reliable',
                    min_frame_interval=0.05)
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros, image_qos=QoSProfile(depth=10))
     sensors.frame(stream, 0)
     sensors.frame(stream, 1, imu=False)  # image first
     # A marker 10 ms after frame 1, skipped by min_frame_interval: once it is counted, frame 1 has been received
@@ -324,11 +330,7 @@ def test_image_before_its_imu_waits_and_uncovered_image_is_dropped(ros, visual_c
 
 def test_backwards_time_jump_restarts_the_trajectory(ros, visual_ckpt, stream) -> None:
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, max_frame_gap=0.3, diagnostics_period=0.2)
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros)
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros)
     for loop in range(2):  # a looping bag: the same 5 frames twice
         for k in range(5):
             sensors.frame(stream, k)
@@ -386,11 +388,7 @@ def test_a_forward_clock_jump_restarts_the_vio_window_once(ros, visual_ckpt, str
     """A visual model with the inertial fallback: images and IMU both jump 7 s ahead after frame 3; the IMU that
     runs ahead is not taken for a camera drop-out."""
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2)
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros)
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros)
     for k in range(8):
         sensors.frame(stream, k, stamp_offset_ns=JUMP_NS if k >= 4 else 0)
         if k not in (0, 4):
@@ -410,11 +408,7 @@ def test_a_silent_imu_leaves_the_vio_on_its_images_until_it_returns(ros, gray51_
     stream, silent = kitti_stream(gray51_root, 51), range(15, 35)
     ros.start_vift(model_path='vio-ekf-rendered', max_imu_wait=0.5, diagnostics_period=0.2, image_qos='reliable',
                    image_queue_depth=60, max_queue=60)
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros, image_qos=QoSProfile(depth=60))
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros, image_qos=QoSProfile(depth=60))
     for k in range(51):
         sensors.frame(stream, k, imu=k not in silent)
         if 0 < k < silent.stop:
@@ -443,11 +437,7 @@ def test_a_vio_answers_on_the_imu_until_its_camera_starts(ros, gray51_root) -> N
     image on the fused filter carries on (no restart variance), stamps increasing, every value finite."""
     stream, first_image = kitti_stream(gray51_root, 21), 11
     ros.start_vift(model_path='vio-ekf-rendered', diagnostics_period=0.2, image_qos='reliable', max_imu_wait=0.5)
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros, image_qos=QoSProfile(depth=30))
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros, image_qos=QoSProfile(depth=30))
     for k in range(first_image):
         sensors.frame(stream, k, imu=True, image=False)
     start_ns = int(stream.frame_ns[first_image])
@@ -468,11 +458,7 @@ def test_frame_lost_upstream_restarts_the_window(ros, visual_ckpt, stream) -> No
     # fallback_model_path:=none: no bridging (test_bridge.py), the lost frame only restarts the window
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2,
                    fallback_model_path='none')
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros)
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros)
     for k in range(8):
         if k == 5:  # lost: 0.2 s between frames 4 and 6 is well below max_frame_gap, but twice the usual interval
             idx = stream.imu_between(stream.frame_ns[4], stream.frame_ns[5])
@@ -653,11 +639,7 @@ def test_initial_pose_and_set_pose_move_the_odometry(ros, kitti_root, capfd) -> 
 def test_bad_images_are_refused_and_counted(ros, visual_ckpt, stream, capfd) -> None:
     ros.start_vift(model_path=visual_ckpt, device='cpu', num_threads=1, diagnostics_period=0.2, image_qos='reliable',
                    image_queue_depth=20, max_queue=20)  # images are sent back to back: none may overflow the queue
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros, image_qos=QoSProfile(depth=10))
     for k in range(3):
         bad = numpy_to_image(stream.images[k], 'mono8', int(stream.frame_ns[k]))
         bad.encoding = '16UC1'
@@ -690,11 +672,7 @@ def test_queue_overflow_drops_oldest_frames_and_restarts_window(ros, visual_ckpt
         return original(*args, **kwargs)
 
     node.engine.push = slow_first
-    odom = ros.subscribe(Odometry, '/odom')
-    diag = ros.subscribe(DiagnosticArray, '/diagnostics')
-    sensors = Sensors(ros, image_qos=QoSProfile(depth=10))
-    ros.wait_matched(sensors.image)
-    ros.wait_matched(sensors.imu)
+    odom, diag, sensors = _listen(ros, image_qos=QoSProfile(depth=10))
     sensors.frame(stream, 0)
     assert busy.wait(DEADLINE_S)
     for k in range(1, 6):  # queue: [1] [1 2] [3] [3 4] [5]: frames 1-4 dropped, 5 starts a new window
