@@ -192,14 +192,7 @@ class OdometryPipeline:
             return self._odometry(step, camera_pose, result, r_origin, frames, restarted and not carried,
                                   bridged=False, start_up=self.engine.start_up)
         fallback = self._step_fallback(step)
-        if fallback is None:
-            return None
-        with self._lock:
-            camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(fallback.rel_pose, dtype=np.float64)))
-            frames = self._scheduler.frames_in_trajectory
-        r_origin = camera_pose[:3, :3] @ fallback.pose[:3, :3].T  # the fallback's start axes in the trajectory's
-        return self._odometry(step, camera_pose, fallback, r_origin, frames, restarted=False, bridged=True,
-                              start_up=self.fallback.start_up)
+        return None if fallback is None else self._chained(step, fallback, self.fallback.start_up)
 
     def _bridge_by_engine(self, step: Step) -> FrameOdometry | None:
         """A bridge step, or the first image after bridge steps, through an engine that bridges itself: its motion
@@ -209,28 +202,26 @@ class OdometryPipeline:
                   self.engine.push(stamp, imu=step.fallback_imu, image=frame.pixels, encoding=frame.encoding or None))
         if result is None:
             return None
-        with self._lock:
-            camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64)))
-            frames = self._scheduler.frames_in_trajectory
         self._engine_origin = np.asarray(result.pose, dtype=np.float64)
-        r_origin = camera_pose[:3, :3] @ self._engine_origin[:3, :3].T
-        return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=True,
-                              start_up=self.engine.start_up)
+        return self._chained(step, result, self.engine.start_up)
 
     def _visual_step(self, step: Step) -> FrameOdometry | None:
         """A visual step (the IMU is silent): the engine's motion from the image alone, chained onto the last pose;
         its first frame, after a drop-out of the images too, only starts the network's window."""
         frame = step.frame
         result = self.engine.visual_step(frame.stamp_ns / NS_PER_S, frame.pixels, frame.encoding or None)
-        if result is None:
-            return None
+        return None if result is None else self._chained(step, result, None, visual=True)
+
+    def _chained(self, step: Step, result, start_up: np.ndarray | None, visual: bool = False) -> FrameOdometry:
+        """``result``'s relative pose chained onto the last pose (a bridge step, or ``visual``: a visual step); its
+        engine's start axes in the trajectory's from its own pose."""
         with self._lock:
             camera_pose = self._scheduler.bridge(pose6_to_matrix(np.asarray(result.rel_pose, dtype=np.float64)),
-                                                 visual=True)
+                                                 visual=visual)
             frames = self._scheduler.frames_in_trajectory
         r_origin = camera_pose[:3, :3] @ np.asarray(result.pose, dtype=np.float64)[:3, :3].T
-        return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=False,
-                              start_up=None)
+        return self._odometry(step, camera_pose, result, r_origin, frames, restarted=False, bridged=not visual,
+                              start_up=start_up)
 
     def finish(self, step: Step) -> None:
         """Step the fallback on ``step`` where :meth:`infer` has not (after the model's odometry is out)."""
