@@ -14,6 +14,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 
 from analysis.inertial_study import SequenceData, calibrate_scales, nees_parts
 from vift_ros.data import KittiSequence
@@ -71,11 +72,12 @@ class ReplayedDisparity:
 
 
 class ReplayedGround:
-    """The road-plane protocol (``push``, ``step``, ``reset``) over precomputed speeds and standard deviations
-    (N-1,) (NaN: no step): ``step`` after push ``k`` returns interval ``k - 1``, whatever the filter predicts."""
+    """The road-plane protocol (``push``, ``step``, ``reset``) over precomputed speeds, standard deviations and
+    contrasts (N-1,) (NaN speed: no step): ``step`` after push ``k`` returns interval ``k - 1``, whatever the
+    filter predicts."""
 
-    def __init__(self, speed: np.ndarray, sigma: np.ndarray) -> None:
-        self.speed, self.sigma = np.asarray(speed, dtype=np.float64), np.asarray(sigma, dtype=np.float64)
+    def __init__(self, speed: np.ndarray, sigma: np.ndarray, contrast: np.ndarray) -> None:
+        self.speed, self.sigma, self.contrast = (np.asarray(a, dtype=np.float64) for a in (speed, sigma, contrast))
         self.reset()
 
     def reset(self) -> None:
@@ -84,25 +86,27 @@ class ReplayedGround:
     def push(self, grey) -> None:
         self._k += 1
 
-    def step(self, rotation, dt, predicted_speed, turn_rate=0.0) -> GroundStep | None:
+    def step(self, rotation, dt, predicted_speed, turn_rate=0.0, forward=None) -> GroundStep | None:
         k = self._k - 1
         if k < 0 or np.isnan(self.speed[k]):
             return None
-        return GroundStep(np.array([0.0, 0.0, self.speed[k] * dt]), float(self.speed[k]), float(self.sigma[k]), 0)
+        return GroundStep(np.array([0.0, 0.0, self.speed[k] * dt]), float(self.speed[k]), float(self.sigma[k]), 0,
+                          float(self.contrast[k]))
 
 
 def ground_steps(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, disparity: np.ndarray | None,
                  noise: SpeedNoise, imu_time_offset: float) -> dict[str, np.ndarray]:
-    """The road plane's ``ground_speed`` / ``ground_sigma`` (N-1,) over the images of ``seq`` (the camera of its
-    ``calib.txt``), from one run of the fused filter with the network's steps ``rel`` and ``noise`` (which sets how
-    the filter predicts the speed the road plane starts from), for :class:`ReplayedGround`."""
+    """The road plane's ``ground_speed`` / ``ground_sigma`` / ``ground_contrast`` (N-1,) over the images of ``seq``
+    (the camera of its ``calib.txt``), from one run of the fused filter with the network's steps ``rel`` and
+    ``noise`` (which sets how the filter predicts the speed the road plane starts from), for
+    :class:`ReplayedGround`."""
     if noise.ground_scale <= 0:
         raise ValueError(f'{noise}: ground steps need a ground_scale > 0')
     engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise,
                            ReplayedDisparity(disparity) if noise.still_below > 0 else None)
     engine.set_camera(seq.projection[:, :3])
     run = run_fused(engine, seq.load_image, seq.imu, seq.times)
-    return {'ground_speed': run['ground_speed'], 'ground_sigma': run['ground_sigma']}
+    return {key: run[key] for key in ('ground_speed', 'ground_sigma', 'ground_contrast')}
 
 
 def visual_steps(model, seq: KittiSequence) -> np.ndarray:
@@ -153,7 +157,7 @@ def score(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, noise: 
         raise ValueError(f'{noise}: the road-plane speed needs the ground steps of {seq.sequence}')
     engine = FusedOdometry(inertial.engine(imu_time_offset), ReplayedVisual(rel), noise,
                            ReplayedDisparity(disparity) if noise.still_below > 0 else None,
-                           ReplayedGround(ground['ground_speed'], ground['ground_sigma'])
+                           ReplayedGround(ground['ground_speed'], ground['ground_sigma'], ground['ground_contrast'])
                            if noise.ground_scale > 0 else None)
     run = run_fused(engine, lambda k: None, seq.imu, seq.times)
     metrics = evaluate(seq.poses, chain_poses(run['rel'], start=seq.poses[0]))
@@ -163,12 +167,13 @@ def score(inertial: InertialFilter, seq: KittiSequence, rel: np.ndarray, noise: 
 def noise_grid(bases: Iterable[float], per_speeds: Iterable[float], stops: Iterable[float],
                scale_sigmas: Iterable[float] = (0.0,), scale_walks: Iterable[float] = (0.0,),
                stills: Iterable[float] = (0.0,), ground_scales: Iterable[float] = (0.0,),
-               ground_floors: Iterable[float] = (0.0,), ground_gates: Iterable[float] = (0.0,)) -> list[SpeedNoise]:
-    """Every combination (a scale walk only with a scale sigma; a ground floor, which must be > 0, and gate only
-    with a ground scale: without one they are 0)."""
+               ground_floors: Iterable[float] = (0.0,), ground_gates: Iterable[float] = (0.0,),
+               ground_contrasts: Iterable[float] = (0.0,)) -> list[SpeedNoise]:
+    """Every combination (a scale walk only with a scale sigma; a ground floor, which must be > 0, gate and
+    contrast only with a ground scale: without one they are 0)."""
     combos = itertools.product(bases, per_speeds, stops, scale_sigmas, scale_walks, stills, ground_scales,
-                               ground_floors, ground_gates)
-    grid = [values if values[6] > 0 else (*values[:7], 0.0, 0.0) for values in combos
+                               ground_floors, ground_gates, ground_contrasts)
+    grid = [values if values[6] > 0 else (*values[:7], 0.0, 0.0, 0.0) for values in combos
             if (values[3] > 0 or values[4] == 0) and (values[6] == 0 or values[7] > 0)]
     return [SpeedNoise(*values) for values in dict.fromkeys(grid)]
 
@@ -203,5 +208,49 @@ def covariance_scales(model: VisualInertialFilter, sequences: Sequence[KittiSequ
     return {'scales': calibrate_scales(list(parts.values()), current), 'sequences': parts}
 
 
+def road_plane_noise(model: VisualInertialFilter, sequences: Sequence[KittiSequence], imu_time_offset: float,
+                     ground_scale: float = 1.0) -> dict:
+    """The road plane's ``ground_floor`` and ``ground_contrast`` (with ``ground_scale`` fixed) that fit its errors
+    against the true speed on ``sequences`` (rendered validation worlds), the steps of one run of the real fused
+    engine of ``model``: maximum likelihood of a Gaussian with the std of :func:`ground_measurement`, each step's
+    squared normalised error clipped at 9 (the filter's gate rejects beyond). Returns ``{'ground_floor',
+    'ground_contrast', 'ground_scale', 'steps', 'mean_clipped_z2'}``."""
+    errors, sigmas, speeds, contrasts = [], [], [], []
+    for seq in sequences:
+        engine = model.engine(imu_time_offset)
+        engine.set_camera(seq.projection[:, :3])
+        run = run_fused(engine, seq.load_image, seq.imu, seq.times)
+        true = np.diff(trajectory_distances(seq.poses)) / np.diff(np.asarray(seq.times))
+        used = ~np.isnan(run['ground_speed']) & (run['ground_contrast'] > 0) & (true > 0.5)
+        errors.append(run['ground_speed'][used] - true[used])
+        sigmas.append(run['ground_sigma'][used])
+        speeds.append(np.abs(run['ground_speed'][used]))
+        contrasts.append(run['ground_contrast'][used])
+    return {**fit_road_plane_noise(*(np.concatenate(parts) for parts in (errors, sigmas, speeds, contrasts)),
+                                   ground_scale=ground_scale), 'ground_scale': ground_scale}
+
+
+def fit_road_plane_noise(errors: np.ndarray, fit_sigmas: np.ndarray, speeds: np.ndarray, contrasts: np.ndarray,
+                         ground_scale: float = 1.0) -> dict:
+    """Maximum likelihood of ``ground_floor`` and ``ground_contrast`` for road-plane ``errors`` (m/s) with the std
+    ``floor + ground_scale * fit_sigma + ground_contrast * |speed| / contrast``, the squared normalised errors
+    clipped at 9: ``{'ground_floor', 'ground_contrast', 'steps', 'mean_clipped_z2'}``."""
+    e, fit, v, c = (np.asarray(a, dtype=np.float64) for a in (errors, fit_sigmas, speeds, contrasts))
+    if len(e) == 0 or np.any(c <= 0):
+        raise ValueError('road-plane errors with contrasts > 0 are needed')
+
+    def std(params: np.ndarray) -> np.ndarray:
+        return np.exp(params[0]) + ground_scale * fit + np.exp(params[1]) * np.abs(v) / c
+
+    def loss(params: np.ndarray) -> float:
+        sigma = std(params)
+        return float(np.sum(np.log(sigma) + 0.5 * np.minimum((e / sigma) ** 2, 9.0)))
+
+    best = minimize(loss, np.log([0.3, 0.05]), method='Nelder-Mead').x
+    return {'ground_floor': float(np.exp(best[0])), 'ground_contrast': float(np.exp(best[1])), 'steps': int(len(e)),
+            'mean_clipped_z2': float(np.mean(np.minimum((e / std(best)) ** 2, 9.0)))}
+
+
 __all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedGround', 'ReplayedVisual', 'covariance_scales', 'disparities',
-           'disparity_table', 'ground_steps', 'noise_grid', 'score', 'study', 'visual_steps']
+           'disparity_table', 'fit_road_plane_noise', 'ground_steps', 'noise_grid', 'road_plane_noise', 'score',
+           'study', 'visual_steps']

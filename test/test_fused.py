@@ -277,6 +277,24 @@ def test_the_accelerometer_corrects_the_scale_of_a_biased_speed_sensor() -> None
     assert scale == 1.0 and abs(estimated - 1.1 * true) < 0.03 * true
 
 
+def test_the_road_plane_noise_fit_recovers_the_noise_errors_were_drawn_with() -> None:
+    """Errors drawn with std 0.3 + fit's + 0.04 x speed / contrast (contrasts 0.1-5): the fit gives back the floor and
+    the contrast term within 15 %."""
+    from analysis.fused_study import fit_road_plane_noise
+
+    rng = np.random.default_rng(3)
+    n = 4000
+    fit, speed = rng.uniform(0.01, 0.2, n), rng.uniform(3, 15, n)
+    contrast = np.exp(rng.uniform(np.log(0.1), np.log(5), n))
+    errors = rng.normal(0.0, 0.3 + fit + 0.04 * speed / contrast)
+    result = fit_road_plane_noise(errors, fit, speed, contrast)
+    assert result['ground_floor'] == pytest.approx(0.3, rel=0.15)
+    assert result['ground_contrast'] == pytest.approx(0.04, rel=0.15)
+    assert result['steps'] == n and 0.8 < result['mean_clipped_z2'] < 1.2
+    with pytest.raises(ValueError, match='contrast'):
+        fit_road_plane_noise(errors[:3], fit[:3], speed[:3], np.array([1.0, 0.0, 1.0]))
+
+
 def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rendered) -> None:
     """``fused_study`` runs the network and the road plane once and replays their steps: the same scores as the fused
     engine running them live; one row per grid setting, the scale walk only with a scale."""

@@ -70,7 +70,9 @@ def test_no_step_without_two_frames_of_one_size_or_below_walking_pace(road) -> N
     ground.push(grey)
     assert ground.step(np.eye(3), 0.1, 0.3) is None
     step = ground.step(np.eye(3), 0.1, 5.0)  # the same frame twice: the car stood
-    assert step is not None and step.speed < 0.3
+    assert step is not None and abs(step.speed) < 0.3
+    with pytest.raises(ValueError, match='forward'):
+        ground.step(np.eye(3), 0.1, 5.0, forward=np.zeros(3))
 
 
 @pytest.mark.parametrize('matrix', [np.eye(2), np.diag([0.0, 1.0, 1.0]), np.full((3, 3), np.nan)])
@@ -132,36 +134,87 @@ def test_the_noise_needs_a_floor_for_the_road_plane() -> None:
 def _drive(metric_speed, frames: int = 56, yaw_rate: float = 0.0) -> tuple[float, list[np.ndarray]]:
     """The default filter on a car at a steady speed on a level road (IMU: gravity and ``yaw_rate`` rad/s, no
     centripetal force), ``metric_speed(k, rotation, filter_speed)`` measuring frame ``k``. Returns the final speed
-    and the rotations the filter passed."""
+    and the rotations and forward axes the filter passed."""
     config = dataclasses.replace(load_model('default').config, speed_gate=False)
     engine = InertialOdometry(config)
     imu = np.zeros((11, 6))
     imu[:, 2], imu[:, 5] = 9.81, yaw_rate
-    rotations = []
+    rotations, forwards = [], []
     engine.push(0.0)
     out = None
     for k in range(1, frames):
-        def measure(rotation, filter_speed, k=k):
+        def measure(rotation, filter_speed, forward, k=k):
             rotations.append(rotation)
+            forwards.append(forward)
             return metric_speed(k, rotation, filter_speed)
         out = engine.push(0.1 * k, imu, metric_speed=measure)
-    return out.speed, rotations
+    return out.speed, rotations, forwards
 
 
 def test_the_filter_takes_the_metric_speed_and_its_gate_rejects_outliers() -> None:
-    speed, rotations = _drive(lambda k, rotation, filter_speed: (10.0, 0.2, None))
+    speed, rotations, _ = _drive(lambda k, rotation, filter_speed: (10.0, 0.2, None))
     assert abs(speed - 10.0) < 0.1 and all(np.allclose(r, np.eye(3), atol=1e-6) for r in rotations)
     # every 5th frame reads 30 m/s (the last one too): without a gate (inf) it drags the speed up; the measurement's
     # own gate and the filter's default chi-square test (None) reject it
     outliers = lambda gate: lambda k, rotation, filter_speed: (30.0 if k % 5 == 0 else 10.0, 0.2, gate)  # noqa: E731
-    ungated, _ = _drive(outliers(float('inf')))
-    gated, _ = _drive(outliers(9.0))
-    default, _ = _drive(outliers(None))
+    ungated = _drive(outliers(float('inf')))[0]
+    gated = _drive(outliers(9.0))[0]
+    default = _drive(outliers(None))[0]
     assert ungated > 13.0 and abs(gated - 10.0) < 0.1 and abs(default - 10.0) < 0.1
 
 
-def test_the_metric_speed_gets_the_camera_rotation_of_the_interval() -> None:
-    """Turning left at 0.1 rad/s: each 0.1 s interval the camera (y down) turns 0.01 rad about its -y axis."""
-    _, rotations = _drive(lambda k, rotation, filter_speed: None, frames=20, yaw_rate=0.1)
-    for rotation in rotations[2:]:
+def test_the_metric_speed_gets_the_camera_rotation_and_the_direction_of_travel_of_the_interval() -> None:
+    """Turning left at 0.1 rad/s: each 0.1 s interval the camera (y down, z ahead) turns 0.01 rad about its -y axis,
+    and halfway through it the car points 0.005 rad left of where the camera looked at its start."""
+    _, rotations, forwards = _drive(lambda k, rotation, filter_speed: None, frames=20, yaw_rate=0.1)
+    for rotation, forward in zip(rotations[2:], forwards[2:]):
         np.testing.assert_allclose(so3_log(rotation), [0.0, -0.01, 0.0], atol=2e-4)
+        np.testing.assert_allclose(forward, [-np.sin(0.005), 0.0, np.cos(0.005)], atol=2e-4)
+
+
+def test_the_road_plane_reads_a_reversing_car_as_a_negative_speed(road) -> None:
+    """The frames played backwards (the car reversing along the same street): the same speeds, negative, from a
+    search started on the filter's negative prediction (within 8 %: it reads about 6 % fast backwards, 1 % forwards)."""
+    ground = GroundSpeed(half_intrinsics(road.projection[:, :3]))
+    poses, times = road.poses, np.asarray(road.times)
+    last = road.num_frames - 1
+    ground.push(grey_half(road.load_image(last), 'rgb8'))
+    ratios = []
+    for k in range(last - 1, -1, -1):
+        dt = times[k + 1] - times[k]
+        rotation = poses[k + 1][:3, :3].T @ poses[k][:3, :3]
+        true = np.linalg.norm(poses[k + 1][:3, 3] - poses[k][:3, 3]) / dt
+        ground.push(grey_half(road.load_image(k), 'rgb8'))
+        step = ground.step(rotation, dt, -0.8 * true)
+        ratios.append(step.speed / -true)
+        assert step.translation[2] < 0  # the new camera behind the previous one
+    assert abs(np.median(ratios) - 1.0) < 0.08 and np.abs(np.array(ratios) - 1.0).max() < 0.12
+
+
+def test_a_road_whose_image_does_not_change_with_the_speed_measures_nothing(road) -> None:
+    """Contrast: high on the rendered street; about 0 on a textureless road (one grey level) and on lane lines along
+    the direction of travel only (columns of a fixed pattern), where any speed fits; the filter then gets no
+    measurement."""
+    K = half_intrinsics(road.projection[:, :3])
+    ground = GroundSpeed(K)
+    for k in range(3):
+        ground.push(grey_half(road.load_image(k), 'rgb8'))
+        if k:
+            step = ground.step(np.eye(3), 0.1, 9.0)
+            assert step.contrast > 0.3
+    noise = SpeedNoise(ground_scale=1.0, ground_floor=0.4, ground_contrast=0.025)
+    height, width = grey_half(road.load_image(0), 'rgb8').shape
+    lines = np.zeros((height, width), np.uint8)
+    ys, xs = np.mgrid[0:height, 0:width]
+    vanishing = K[0, 2] + (xs - K[0, 2]) / np.maximum(ys - K[1, 2], 1.0) * 40.0  # lines through the vanishing point
+    lines[(np.floor(vanishing / 12.0) % 2 == 0) & (ys > K[1, 2])] = 200
+    for image in (np.full((height, width), 128, np.uint8), lines):
+        ground = GroundSpeed(K)
+        ground.push(image)
+        ground.push(image.copy())
+        step = ground.step(np.eye(3), 0.1, 9.0)
+        assert step is not None and not step.contrast > 0.02
+        assert ground_measurement(dataclasses.replace(step, contrast=min(step.contrast, 0.0)), noise) is None
+    step = GroundStep(np.zeros(3), 8.0, 0.05, 1000, contrast=0.5)
+    assert ground_measurement(step, noise) == pytest.approx((8.0, 0.4 + 0.05 + 0.025 * 8.0 / 0.5, None))
+    assert ground_measurement(dataclasses.replace(step, contrast=float('nan')), noise) is None

@@ -6,10 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from vift_ros.data import KittiSequence, read_calib
 from vift_ros.eval.cli import main as eval_main
-from vift_ros.eval.snippets import SNIPPETS, build_snippet, real_snippets
+from vift_ros.eval.snippets import SNIPPETS, build_snippet, constant_motion_intervals, format_report, real_snippets
 
 
 def test_a_grey_snippet_is_a_three_channel_camera_with_p2_from_p0(repo_root, tmp_path) -> None:
@@ -34,6 +35,25 @@ def test_the_report_scores_every_snippet_and_counts_the_filter_updates(repo_root
         assert network['nees'] is None and network['update_counts'] == {}
     # the inertial filter on 06 (straight, at 12 m/s from frame 0): its initial speed is a guess, its path short
     assert report['snippets']['06 grey']['models']['inertial']['length_ratio'] == pytest.approx(0.76, abs=0.02)
+    # KITTI's ground truth turns at one rate over the first 13 intervals of 00 (all 9 of the snippet) and 11 of 06,
+    # and travels 13-18 degrees above the camera's axis at the start of 08
+    assert [entry['constant_gt_intervals'] for entry in report['snippets'].values()] == [11, 1, 9, 1]
+    assert [round(entry['gt_travel_above_axis_deg']) for entry in report['snippets'].values()] == [1, 1, 2, 17]
+    table = format_report(report)
+    assert '- 00 colour: the ground truth turns at one constant rate over the first 9 of its 9 intervals.' in table
+    assert "- 08 colour: the ground truth travels up to 17.4° above the camera's optical axis." in table
+    assert '- 01 grey' not in table
+
+
+def test_constant_motion_is_told_from_a_motion_that_changes() -> None:
+    """Five intervals turning 0.1 degree each about z: all constant; the fourth turning 0.13: three."""
+    angles = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
+    poses = np.repeat(np.eye(4)[None], 6, axis=0)
+    poses[:, :3, :3] = Rotation.from_euler('z', angles[:, None], degrees=True).as_matrix()
+    assert constant_motion_intervals(poses) == 5
+    angles[4:] += 0.03
+    poses[:, :3, :3] = Rotation.from_euler('z', angles[:, None], degrees=True).as_matrix()
+    assert constant_motion_intervals(poses) == 3
 
 
 def test_cli_writes_the_report_and_refuses_other_modes_options(repo_root, tmp_path, capsys) -> None:

@@ -6,6 +6,7 @@ setting of the grid replays its steps through the fused filter; prints t_rel / r
         --base 0.3 1 2 --per-speed 0 0.05 0.1 --stop-below 0 1 --still-below 0 0.5 --json out/fused_study.json
     tools/fused_study.py --disparity-table --data R1:00 R1:08    # to choose --still-below
     tools/fused_study.py --calibrate-covariance vio-ekf-rendered --data V7/00:00 ...   # output covariance scales
+    tools/fused_study.py --calibrate-road-plane vio-ekf-rendered --data V7/00:00 ...   # the road plane's noise
     ... --ground-scale 3 --ground-floor 1 2 --ground-gate 0 9    # with the road-plane speed
 """
 from __future__ import annotations
@@ -62,17 +63,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--ground-floor', nargs='+', type=float, default=[1.0], help='... plus this (m/s)')
     parser.add_argument('--ground-gate', nargs='+', type=float, default=[0.0],
                         help='... rejected above this NIS (0: never)')
+    parser.add_argument('--ground-contrast', nargs='+', type=float, default=[0.0],
+                        help="... plus this times the speed over the fit's contrast (0: the contrast unused)")
     parser.add_argument('--disparity-table', action='store_true',
                         help="only print how the standstill detector's disparity follows the true speed on --data "
                              '(to choose --still-below) and exit')
     parser.add_argument('--calibrate-covariance', metavar='CHECKPOINT',
                         help='only print (and --json) the output covariance scales that bring the mean NEES of this '
                              'fused VIO on --data (validation worlds) to 1, and exit')
+    parser.add_argument('--calibrate-road-plane', metavar='CHECKPOINT',
+                        help="only print (and --json) the road plane's ground_floor and ground_contrast fitted to its "
+                             'errors on --data (validation worlds) by this fused VIO, and exit')
     parser.add_argument('--imu-time-offset', type=float, default=KITTI_MAT_IMU_TIME_OFFSET_S)
     parser.add_argument('--json', type=Path, help='write every row here')
     args = parser.parse_args(argv)
     if args.disparity_table:
         return print_disparity_table(parser, args.data)
+    if args.calibrate_road_plane:
+        model = load_model(args.calibrate_road_plane)
+        if not isinstance(model, VisualInertialFilter):
+            parser.error(f'--calibrate-road-plane {args.calibrate_road_plane}: not a fused VIO checkpoint')
+        sequences = [open_sequence(parser, item, 'image_2') for item in args.data]
+        result = fused_study.road_plane_noise(model, tqdm(sequences, desc='fused VIO', unit='seq'),
+                                              args.imu_time_offset)
+        print(json.dumps(result, indent=2))
+        if args.json:
+            args.json.write_text(json.dumps(result, indent=2) + '\n')
+        return 0
     if args.calibrate_covariance:
         model = load_model(args.calibrate_covariance)
         if not isinstance(model, VisualInertialFilter):
@@ -90,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     if isinstance(visual, VisualInertialFilter):  # a packaged fused VIO: its network, as stored
         visual = visual.visual
     grid = fused_study.noise_grid(args.base, args.per_speed, args.stop_below, args.scale_sigma, args.scale_walk,
-                                  args.still_below, args.ground_scale, args.ground_floor, args.ground_gate)
+                                  args.still_below, args.ground_scale, args.ground_floor, args.ground_gate,
+                                  args.ground_contrast)
     with_ground = [noise for noise in grid if noise.ground_scale > 0]
     sequences = []
     for item in tqdm(args.data, desc='visual network, road plane', unit='seq'):
@@ -106,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         cells = ' '.join(f"{name} {v['t_rel']:.2f}/{v['r_rel']:.2f}" for name, v in row['sequences'].items())
         print(f"base {row['base']:g} per_speed {row['per_speed']:g} stop_below {row['stop_below']:g} scale_sigma "
               f"{row['scale_sigma']:g} scale_walk {row['scale_walk']:g} still_below {row['still_below']:g} "
-              f"ground {row['ground_scale']:g} {row['ground_floor']:g} {row['ground_gate']:g}: "
+              f"ground {row['ground_scale']:g} {row['ground_floor']:g} {row['ground_gate']:g} "
+              f"{row['ground_contrast']:g}: "
               f"mean t_rel {row['t_rel']:.2f} r_rel {row['r_rel']:.2f} | {cells}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + '\n')

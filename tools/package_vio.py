@@ -42,6 +42,9 @@ def main() -> int:
     parser.add_argument('--ground', nargs=3, type=float, default=(0.0, 0.0, 0.0), metavar=('SCALE', 'FLOOR', 'GATE'),
                         help="with --speed-noise: the road-plane speed measured too, std FLOOR m/s + SCALE x its "
                              "fit's, rejected above NIS GATE (0: never); default 0 0 0: off")
+    parser.add_argument('--ground-contrast', type=float, default=0.0, metavar='K',
+                        help="with --ground: its std grows by K x the speed over the fit's contrast, no measurement "
+                             'where the contrast is not above 0 (default 0: the contrast unused)')
     parser.add_argument('--covariance', nargs=3, type=float, metavar=('ROT', 'TRANS', 'POS'),
                         help='with --refit: new output covariance scales (tools/fused_study.py '
                              '--calibrate-covariance); needs --covariance-on')
@@ -55,7 +58,8 @@ def main() -> int:
             parser.error('--refit needs --speed-noise and --tuned-on')
         try:
             noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below,
-                               ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2])
+                               ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2],
+                               ground_contrast=args.ground_contrast)
             covariance = (None if args.covariance is None else
                           dict(zip(('cov_scale_rot', 'cov_scale_trans', 'cov_scale_pos'), args.covariance)))
             path = refit_fused(args.refit, args.out or Path('vift_ros/checkpoints/packaged/vio_ekf_rendered.pt'), noise,
@@ -76,7 +80,8 @@ def main() -> int:
         if fused:
             tuned = {'noise_tuned_on': args.tuned_on} if args.tuned_on else {}
             noise = SpeedNoise(*args.speed_noise, *args.scale, still_below=args.still_below,
-                               ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2])
+                               ground_scale=args.ground[0], ground_floor=args.ground[1], ground_gate=args.ground[2],
+                               ground_contrast=args.ground_contrast)
             path = package_fused(args.run, out, trained_on, noise, args.storage, {**extra, **tuned})
         else:
             path = package_run(args.run, out, trained_on, args.storage, extra)

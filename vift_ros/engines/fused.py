@@ -46,8 +46,10 @@ class SpeedNoise:
     previous frame moved less than this (median, pixels of the half-size grey frame; :mod:`standstill`) the car
     stands: the speed measured is 0 (std ``STILL_SIGMA``), whatever the network reads. (A zero-velocity update,
     which also zeroes the turn rate, cost rotation accuracy on the validation world.) ``ground_scale`` > 0: the
-    road-plane speed (:mod:`ground`) is measured too, std ``ground_floor + ground_scale`` times its fit's, and
-    rejected where its NIS exceeds ``ground_gate`` (0: never)."""
+    road-plane speed (:mod:`ground`) is measured too, std ``ground_floor + ground_scale`` times its fit's ``+
+    ground_contrast`` times the speed over the fit's :attr:`~vift_ros.vision.road_plane.GroundStep.contrast` (a road
+    whose image hardly changes with the speed tells it badly; a contrast not above 0 tells nothing: no measurement),
+    and rejected where its NIS exceeds ``ground_gate`` (0: never)."""
 
     base: float = 1.0
     per_speed: float = 0.1
@@ -58,10 +60,12 @@ class SpeedNoise:
     ground_scale: float = 0.0
     ground_floor: float = 0.0
     ground_gate: float = 0.0
+    ground_contrast: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.base > 0 and min(self.per_speed, self.stop_below, self.scale_sigma, self.scale_walk,
-                                      self.still_below, self.ground_scale, self.ground_floor, self.ground_gate) >= 0
+                                      self.still_below, self.ground_scale, self.ground_floor, self.ground_gate,
+                                      self.ground_contrast) >= 0
                 and (self.ground_scale == 0 or self.ground_floor > 0)):
             raise ValueError(f'speed noise needs base > 0, the rest >= 0 and ground_floor > 0 with a ground_scale; '
                              f'got {self}')
@@ -81,9 +85,15 @@ def visual_cues(speed: float, noise: SpeedNoise, disparity: float | None = None)
                 speed_scaled=noise.scale_sigma > 0, source='visual_speed')
 
 
-def ground_measurement(step: GroundStep, noise: SpeedNoise) -> tuple[float, float, float | None]:
-    """The filter's metric speed measurement from a road-plane step: ``(speed, std, NIS gate or None)``."""
-    return step.speed, noise.ground_floor + noise.ground_scale * step.sigma, noise.ground_gate or None
+def ground_measurement(step: GroundStep, noise: SpeedNoise) -> tuple[float, float, float | None] | None:
+    """The filter's metric speed measurement from a road-plane step: ``(speed, std, NIS gate or None)``; None
+    where ``noise.ground_contrast`` is set and the step's contrast is not above 0 (or unknown)."""
+    sigma = noise.ground_floor + noise.ground_scale * step.sigma
+    if noise.ground_contrast > 0:
+        if not step.contrast > 0:
+            return None
+        sigma += noise.ground_contrast * abs(step.speed) / step.contrast
+    return step.speed, sigma, noise.ground_gate or None
 
 
 def _size(image) -> tuple[int, int] | None:
@@ -244,8 +254,9 @@ class FusedOdometry(EngineDefaults):
         self.last_speed, self.last_disparity, self.last_ground = speed, disparity, None
         cues = visual_cues(speed, self.noise, disparity)
 
-        def road_speed(rotation: np.ndarray, filter_speed: float) -> tuple[float, float, float | None] | None:
-            step = ground.step(rotation, dt, abs(filter_speed), float(so3_log(rotation)[1]) / dt)
+        def road_speed(rotation: np.ndarray, filter_speed: float, forward: np.ndarray
+                       ) -> tuple[float, float, float | None] | None:
+            step = ground.step(rotation, dt, filter_speed, float(so3_log(rotation)[1]) / dt, forward)
             self.last_ground = step
             return None if step is None else ground_measurement(step, self.noise)
 
@@ -324,12 +335,12 @@ def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: n
     """The engine over a whole sequence, one push per frame: ``images(k)`` the raw frame ``k``, ``imu``
     (10(N-1)+1, 6), ``stamps`` (N,). Returns ``rel`` (N-1, 6), ``rel_cov`` (N-1, 6, 6), ``pos_cov`` (N-1, 3, 3),
     ``speed`` (N-1,) the filter's, ``visual_speed`` (N-1,) the network's (m/s), ``disparity`` (N-1,) the
-    standstill detector's (pixels) and ``ground_speed`` / ``ground_sigma`` (N-1,) the road plane's (m/s); NaN where
-    off or unknown."""
+    standstill detector's (pixels) and ``ground_speed`` / ``ground_sigma`` (N-1,) the road plane's (m/s) with its
+    ``ground_contrast``; NaN where off or unknown."""
     n = len(stamps)
     rel, rel_cov, pos_cov = np.zeros((n - 1, 6)), np.zeros((n - 1, 6, 6)), np.zeros((n - 1, 3, 3))
     speed, visual_speed, disparity = np.zeros(n - 1), np.zeros(n - 1), np.full(n - 1, np.nan)
-    ground_speed, ground_sigma = np.full(n - 1, np.nan), np.full(n - 1, np.nan)
+    ground_speed, ground_sigma, ground_contrast = (np.full(n - 1, np.nan) for _ in range(3))
     engine.reset()
     engine.push(stamps[0], image=images(0))
     for k in tqdm(range(1, n), desc='frames', unit='frame', leave=False, disable=not progress):
@@ -339,9 +350,11 @@ def run_fused(engine: FusedOdometry, images: Callable[[int], np.ndarray], imu: n
         if engine.last_disparity is not None:
             disparity[k - 1] = engine.last_disparity
         if engine.last_ground is not None:
-            ground_speed[k - 1], ground_sigma[k - 1] = engine.last_ground.speed, engine.last_ground.sigma
+            step = engine.last_ground
+            ground_speed[k - 1], ground_sigma[k - 1], ground_contrast[k - 1] = step.speed, step.sigma, step.contrast
     return {'rel': rel, 'rel_cov': rel_cov, 'pos_cov': pos_cov, 'speed': speed, 'visual_speed': visual_speed,
-            'disparity': disparity, 'ground_speed': ground_speed, 'ground_sigma': ground_sigma}
+            'disparity': disparity, 'ground_speed': ground_speed, 'ground_sigma': ground_sigma,
+            'ground_contrast': ground_contrast}
 
 
 __all__ = ['STILL_SIGMA', 'FusedImage', 'FusedOdometry', 'SpeedNoise', 'VisualInertialFilter',

@@ -73,7 +73,7 @@ def network_rows(rows: np.ndarray, n: int = ROWS_PER_INTERVAL) -> np.ndarray:
     return (integral(hi) - integral(lo)) / (hi - lo)[:, None]
 
 
-MetricSpeed = Callable[[np.ndarray, float], RoadPlaneSpeed | None]
+MetricSpeed = Callable[[np.ndarray, float, np.ndarray], RoadPlaneSpeed | None]
 
 
 @dataclass(frozen=True)
@@ -232,7 +232,8 @@ class InertialOdometry(EngineDefaults):
         ``image`` / ``encoding`` are accepted for the engine protocol and ignored. ``cues``: measurements from
         outside (e.g. a visual speed) that replace what the learned cues give for this interval.
         ``metric_speed``: called once the interval's IMU is integrated, with the camera's rotation over the interval
-        (3, 3; the new camera frame in the previous one's axes) and the filter's forward speed (m/s); it returns a
+        (3, 3; the new camera frame in the previous one's axes), the filter's forward speed (m/s, signed) and the
+        car's forward axis halfway through the interval in the previous camera's axes (3,); it returns a
         forward speed measurement ``(speed m/s, std, NIS gate or None)`` or None (e.g. from the road plane, which
         needs the rotation)."""
         started = time.perf_counter()
@@ -295,8 +296,10 @@ class InertialOdometry(EngineDefaults):
             updated = True
         measured = None
         if metric_speed is not None and not stopped:
-            rotation = self._prev_T[:3, :3].T @ self._camera_pose(stamp - c.imu_time_offset)[:3, :3]
-            measured = metric_speed(rotation, e.forward_speed)
+            previous = self._prev_T[:3, :3].T
+            rotation = previous @ self._camera_pose(stamp - c.imu_time_offset)[:3, :3]
+            halfway = self._state_at(0.5 * (t0 + stamp) - c.imu_time_offset)[0]
+            measured = metric_speed(rotation, e.forward_speed, previous @ halfway @ e.C[0])
         if measured is not None:
             update_road_plane(e, measured)
             updated = True

@@ -7,7 +7,12 @@ channels and ``P2 := P0``, as a colour model sees a grey camera), 00 and 08 colo
 :func:`build_snippet` lays each out as a KITTI root; :func:`score_snippet` streams a model through its engine from
 frame 0 as the node does (the filters with the ``.mat`` data's IMU time offset, VIFT networks with none) and
 reports ATE, end error, path-length ratio, the worst per-frame rotation error, NEES (``None`` without covariances)
-and the filter's accepted / rejected updates per cue.
+and the filter's accepted / rejected updates per cue. Each snippet also checks its ground truth: over how many of
+its first intervals it turns at one constant rate (:func:`constant_motion_intervals`: KITTI's poses do so over the
+first 13 intervals of 00 and 11 of 06, where the gyro sees the rate change by up to 1 degree/s) and how far above
+the camera's optical axis it travels (:func:`travel_above_axis`: within 2.6 degrees on 99 % of the frames of 00,
+01, 05 and 06, 13-18 degrees over the first frames of 08), so that errors and NEES against it are read as what
+they are.
 """
 from __future__ import annotations
 
@@ -20,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 import scipy.io
+from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from vift_ros.checkpoints import kind_of, load_model, make_engine
@@ -30,6 +36,7 @@ from vift_ros.eval.metrics import ate, nees, update_counts
 from vift_ros.geometry import chain_poses, relative_poses, rotation_angle
 
 MODELS = ('inertial', 'vio-ekf-rendered', 'vio-rendered')
+TRAVEL_OFF_AXIS_DEG = 5.0  # a camera on a car moves within 2.6 degrees of its optical axis (p99, KITTI 00 01 05 06)
 
 
 @dataclass(frozen=True)
@@ -86,6 +93,27 @@ def build_snippet(data: Path, snippet: Snippet, out: Path) -> Path:
     return root
 
 
+def constant_motion_intervals(poses: np.ndarray, tolerance_deg: float = 5e-3) -> int:
+    """How many leading frame intervals of ``poses`` (N, 4, 4) turn by one rotation: each relative rotation within
+    ``tolerance_deg`` of the one before (a real car's changes by 0.03-0.4 degrees from one 0.1 s interval to the
+    next); 1 where the rotation rate changes from the start."""
+    rel = relative_poses(poses)[:, :3, :3]
+    change = Rotation.from_matrix(np.swapaxes(rel[:-1], 1, 2) @ rel[1:]).magnitude()  # accurate near 0, unlike arccos
+    moved = np.flatnonzero(np.degrees(change) > tolerance_deg)
+    return int(moved[0]) + 1 if len(moved) else len(rel)
+
+
+def travel_above_axis(poses: np.ndarray, min_step: float = 0.3) -> float:
+    """The largest angle (degrees) by which a frame interval of ``poses`` (N, 4, 4; camera axes, y down) moves above
+    (or below: negative) the camera's optical axis, over intervals longer than ``min_step`` m; NaN without one."""
+    t = relative_poses(poses)[:, :3, 3]
+    moved = np.linalg.norm(t, axis=1) > min_step
+    if not moved.any():
+        return float('nan')
+    angles = np.degrees(np.arctan2(-t[moved, 1], t[moved, 2]))
+    return float(angles[np.argmax(np.abs(angles))])
+
+
 def _path_length(poses: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
 
@@ -123,7 +151,10 @@ def real_snippets(data: str | Path, out: str | Path, models: Sequence[str] = MOD
     report: dict[str, Any] = {'models': list(models), 'snippets': {}}
     for snippet in tqdm(SNIPPETS, desc='snippets', unit='snippet', disable=not progress):
         root = build_snippet(data, snippet, out)
-        entry = {'sequence': snippet.sequence, 'camera': snippet.camera, 'frames': snippet.frames, 'models': {}}
+        gt = KittiSequence(root, snippet.sequence, camera=None).poses
+        entry = {'sequence': snippet.sequence, 'camera': snippet.camera, 'frames': snippet.frames, 'models': {},
+                 'constant_gt_intervals': constant_motion_intervals(gt),
+                 'gt_travel_above_axis_deg': travel_above_axis(gt)}
         for name, model in loaded.items():
             entry['models'][name] = score_snippet(model, root, snippet.sequence)
         entry['path_m'] = next(iter(entry['models'].values()))['path_m']
@@ -132,19 +163,30 @@ def real_snippets(data: str | Path, out: str | Path, models: Sequence[str] = MOD
 
 
 def format_report(report: dict[str, Any]) -> str:
-    """Markdown: one row per snippet and model."""
+    """Markdown: one row per snippet and model, then a line for each snippet whose ground truth turns at a constant
+    rate over more than one interval or travels more than 5 degrees off the camera's optical axis."""
     def cell(value: Any, digits: int = 2) -> str:
         return 'n/a' if value is None else f'{value:.{digits}f}'
 
     lines = ['| snippet | path (m) | model | ATE (m) | ATE (% of path) | end error (m) | length ratio | worst frame '
              'rotation error (°) | NEES | updates rejected / accepted |', '|' + '---|' * 10]
+    notes = []
     for name, entry in report['snippets'].items():
         for model, m in entry['models'].items():
             counts = ', '.join(f"{cue} {c['rejected']}/{c['accepted']}" for cue, c in m['update_counts'].items())
             lines.append(f"| {name} | {cell(entry['path_m'], 1)} | {model} | {cell(m['ate_m'])} | "
                          f"{cell(m['ate_pct_of_path'], 1)} | {cell(m['end_error_m'])} | {cell(m['length_ratio'])} | "
                          f"{cell(m['max_rotation_error_deg'])} | {cell(m['nees'])} | {counts or 'n/a'} |")
-    return '\n'.join(lines) + '\n'
+        said = []
+        if entry['constant_gt_intervals'] > 1:
+            said.append(f"turns at one constant rate over the first {entry['constant_gt_intervals']} of its "
+                        f"{entry['frames'] - 1} intervals")
+        if abs(entry['gt_travel_above_axis_deg']) > TRAVEL_OFF_AXIS_DEG:
+            said.append(f"travels up to {entry['gt_travel_above_axis_deg']:.1f}° above the camera's optical axis")
+        if said:
+            notes.append(f"- {name}: the ground truth {' and '.join(said)}.")
+    return '\n'.join(lines) + '\n' + ('\n' + '\n'.join(notes) + '\n' if notes else '')
 
 
-__all__ = ['MODELS', 'SNIPPETS', 'Snippet', 'build_snippet', 'format_report', 'real_snippets', 'score_snippet']
+__all__ = ['MODELS', 'SNIPPETS', 'TRAVEL_OFF_AXIS_DEG', 'Snippet', 'build_snippet', 'constant_motion_intervals',
+           'format_report', 'real_snippets', 'score_snippet', 'travel_above_axis']

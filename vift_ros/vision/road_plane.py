@@ -2,13 +2,16 @@
 
 Between two frames the road is a plane seen from two poses, so its image moves by the homography
 ``K (R + t n^T / d) K^-1`` (``X_k = R X_{k-1} + t``, plane ``n . X = d`` in the earlier camera's axes, ``d`` the camera
-height). :class:`GroundSpeed` keeps the last two frames, takes ``R`` from the gyro and aligns the road region of the
-earlier half-size grey frame with the new one directly: Gauss-Newton on the photometric error with Huber weights,
-the translation ``t`` and two tilts of ``n`` free (the tilts held near their running mean by a prior), with the
-warp's exact derivatives, first on a quarter-size level from the best of a few candidate speeds, then on every
-second road pixel of the half-size frame (every pixel and more iterations measured no better). It returns ``|t|``
-over the interval with a standard deviation from the fit. The road region is the ground ahead (``near`` to ``far``
-metres) within ``half_width`` of the arc the car turns along.
+height). :class:`GroundSpeed` keeps the last two frames, takes ``R`` from the gyro and the direction of travel from
+the filter (the car moves along its forward axis: a car cannot slide sideways), and aligns the road region of the
+earlier half-size grey frame with the new one directly: Gauss-Newton on the photometric error with Huber weights, the
+signed distance travelled along that direction and two tilts of ``n`` free (the tilts held near their running mean
+by a prior), with the warp's exact derivatives, first on a quarter-size level from the best of a few candidate
+speeds, then on every second road pixel of the half-size frame (every pixel and more iterations measured no better).
+It returns the signed speed (negative: reversing) with a standard deviation from the fit. The road region is the
+ground ahead (``near`` to ``far`` metres) within ``half_width`` of the arc the car turns along. (With the
+translation's direction free too, weak road texture let the fit slide sideways or backwards: on the first second of
+KITTI 01 it read 2-5 m/s of a true 9.6.)
 
 Tracked corners cannot do this: the road's texture is weak, and close to the car its image is stretched so much
 from one frame to the next that a fixed window tracks it badly (a test on rendered frames missed the plane's motion
@@ -69,13 +72,17 @@ class GroundConfig:
 @dataclass(frozen=True)
 class GroundStep:
     """One frame interval: ``translation`` (3,) the new camera's position in the previous camera's axes (m),
-    ``speed`` its length over the interval (m/s) and ``sigma`` that speed's standard deviation from the fit (m/s);
-    ``pixels`` the road pixels used."""
+    ``speed`` the signed speed along the direction of travel (m/s; negative: backwards) and ``sigma`` its standard
+    deviation from the fit (m/s); ``pixels`` the road pixels used; ``contrast`` how well the road's texture fixes
+    the distance: the mean absolute photometric error 25 % short of and beyond the fitted distance, relative to the
+    error at it, minus 1 (near 0: a road whose image hardly changes with the speed, such as lane lines along the
+    direction of travel on smooth asphalt)."""
 
     translation: np.ndarray
     speed: float
     sigma: float
     pixels: int
+    contrast: float = float('nan')
 
 
 @dataclass
@@ -200,50 +207,71 @@ class GroundSpeed:
         h, w = level.image.shape
         return (u > 1) & (u < w - 2) & (v > 1) & (v < h - 2)
 
-    def _search(self, prev: _Level, cur: _Level, R: np.ndarray, start: np.ndarray, region) -> np.ndarray:
-        """The candidate start (``start`` with its forward motion scaled by each ``search`` factor) whose warp
-        leaves the smallest median absolute photometric error."""
+    def _search(self, prev: _Level, cur: _Level, R: np.ndarray, start: np.ndarray, basis: np.ndarray,
+                region) -> np.ndarray:
+        """The candidate start (``start``'s distance scaled by each ``search`` factor, and each of the
+        ``search_speeds`` in the direction of ``start``) whose warp leaves the smallest median absolute photometric
+        error."""
         x, y, rays = region
-        factors = np.asarray(self.config.search)
-        if self.config.search_speeds and start[2] != 0:
-            factors = np.concatenate([factors, np.asarray(self.config.search_speeds) * self._dt / -start[2]])
-        candidates = np.repeat(start[None], len(factors), axis=0)
-        candidates[:, 2] *= factors
-        warps = [_warp(p, R, prev.K, rays, self.config.height) for p in candidates]
+        distances = start[0] * np.asarray(self.config.search)
+        if self.config.search_speeds:
+            distances = np.concatenate([distances, np.sign(start[0]) * np.asarray(self.config.search_speeds)
+                                        * self._dt])
+        candidates = np.repeat(start[None], len(distances), axis=0)
+        candidates[:, 0] = distances
+        warps = [_warp(_expanded(p, basis), R, prev.K, rays, self.config.height) for p in candidates]
         u, v = np.stack([w.u for w in warps]), np.stack([w.v for w in warps])
         inside = self._inside(u, v, cur)
         error = np.abs(_sample(cur.image, u, v) - prev.image[y, x])
         cost = [np.median(e[m]) if m.sum() >= self.config.min_pixels else np.inf for e, m in zip(error, inside)]
         return candidates[int(np.argmin(cost))]
 
-    def _align(self, prev: _Level, cur: _Level, R: np.ndarray, params: np.ndarray, region):
-        """Gauss-Newton from ``params`` (t (3), two tilts); returns the parameters, the translation covariance
-        (3, 3) and the pixels used, or None where too few road pixels land in the new frame."""
+    def _align(self, prev: _Level, cur: _Level, R: np.ndarray, params: np.ndarray, basis: np.ndarray, region):
+        """Gauss-Newton from ``params`` (the distance along ``basis``, two tilts); returns the parameters, the
+        distance's variance and the pixels used, or None where too few road pixels land in the new frame."""
         c = self.config
         x, y, rays = region
         template = prev.image[y, x].astype(np.float64)
         params = params.copy()
         for _ in range(c.iterations):
-            warp = _warp(params, R, prev.K, rays, c.height)
+            full = _expanded(params, basis)
+            warp = _warp(full, R, prev.K, rays, c.height)
             inside = self._inside(warp.u, warp.v, cur)
             if inside.sum() < c.min_pixels:
                 return None
             r = _sample(cur.image, warp.u, warp.v) - template
-            J = _jacobian(warp, params, prev.K, rays, c.height, _sample(cur.grad_x, warp.u, warp.v),
-                          _sample(cur.grad_y, warp.u, warp.v))
+            J5 = _jacobian(warp, full, prev.K, rays, c.height, _sample(cur.grad_x, warp.u, warp.v),
+                           _sample(cur.grad_y, warp.u, warp.v))
+            J = np.stack([basis @ J5[:3], J5[3], J5[4]])
             scale = 1.4826 * float(np.median(np.abs(r[inside]))) + 1e-6
             weight = inside * np.minimum(1.0, 2.0 * scale / (np.abs(r) + 1e-9))  # Huber
             weighted = J * weight
             A, b = weighted @ J.T, weighted @ r
-            prior = c.tilt_prior * np.trace(A[:3, :3]) / 3.0 * 1e-2
-            A[3:, 3:] += prior * np.eye(2)
-            b[3:] += prior * (params[3:] - self.tilt)
-            delta = -np.linalg.solve(A + 1e-9 * np.eye(5), b)
+            prior = c.tilt_prior * float(weight @ (J5[:3] ** 2).sum(axis=0)) / 3.0 * 1e-2
+            A[1:, 1:] += prior * np.eye(2)
+            b[1:] += prior * (params[1:] - self.tilt)
+            delta = -np.linalg.solve(A + 1e-9 * np.eye(3), b)
             params += delta
-            if np.abs(delta[:3]).max() < 1e-4:  # 0.1 mm
+            if abs(delta[0]) < 1e-4:  # 0.1 mm
                 break
-        cov = scale * scale * np.linalg.inv(A + 1e-9 * np.eye(5))
-        return params, cov[:3, :3], int(inside.sum())
+        cov = scale * scale * np.linalg.inv(A + 1e-9 * np.eye(3))
+        return params, float(cov[0, 0]), int(inside.sum())
+
+    def _contrast(self, prev: _Level, cur: _Level, R: np.ndarray, params: np.ndarray, basis: np.ndarray,
+                  region) -> float:
+        """:attr:`GroundStep.contrast` of the fit ``params``."""
+        x, y, rays = region
+        template = prev.image[y, x]
+        errors = []
+        for factor in (0.75, 1.0, 1.25):
+            trial = np.array([params[0] * factor, *params[1:]])
+            warp = _warp(_expanded(trial, basis), R, prev.K, rays, self.config.height)
+            inside = self._inside(warp.u, warp.v, cur)
+            if inside.sum() < self.config.min_pixels:
+                return float('nan')
+            errors.append(float(np.mean(np.abs(_sample(cur.image, warp.u[inside], warp.v[inside])
+                                               - template[inside]))))
+        return 0.5 * (errors[0] + errors[2]) / max(errors[1], 1e-6) - 1.0
 
     def push(self, grey: np.ndarray | None) -> None:
         """A new frame (half-size grey; ``None``: missing, so that no step spans the gap)."""
@@ -251,38 +279,48 @@ class GroundSpeed:
         self._current = None if grey is None else (_level(grey, *self._intrinsics[0], self.config.stride),
                                                    _level(cv2.pyrDown(grey), *self._intrinsics[1]))
 
-    def step(self, rotation: np.ndarray, dt: float, predicted_speed: float, turn_rate: float = 0.0
-             ) -> GroundStep | None:
+    def step(self, rotation: np.ndarray, dt: float, predicted_speed: float, turn_rate: float = 0.0,
+             forward: np.ndarray | None = None) -> GroundStep | None:
         """The step between the last two frames pushed: ``rotation`` (3, 3) the camera's over the interval (the new
-        camera frame in the previous one's axes, from the gyro), ``dt`` (s), ``predicted_speed`` (m/s) where the
-        search starts, ``turn_rate`` (rad/s, about the camera's y axis) bends the road region. ``None`` without two
-        frames of one size, below a predicted 0.5 m/s (the plane's motion too small to tell its scale) or where the
-        road region leaves the image."""
+        camera frame in the previous one's axes, from the gyro), ``dt`` (s), ``predicted_speed`` (m/s, signed along
+        ``forward``) where the search starts, ``turn_rate`` (rad/s, about the camera's y axis) bends the road region,
+        ``forward`` (3,) the direction of travel in the previous camera's axes (None: its optical axis). ``None``
+        without two frames of one size, below a predicted 0.5 m/s (the plane's motion too small to tell its scale)
+        or where the road region leaves the image."""
         c, previous, current = self.config, self._previous, self._current
         if previous is None or current is None or previous[0].image.shape != current[0].image.shape:
             return None
-        if not (dt > 0 and predicted_speed >= 0.5):
+        if not (dt > 0 and abs(predicted_speed) >= 0.5):
             return None
+        direction = np.array([0.0, 0.0, 1.0]) if forward is None else np.asarray(forward, dtype=np.float64)
+        norm = float(np.linalg.norm(direction))
+        if not (np.all(np.isfinite(direction)) and direction.shape == (3,) and norm > 0):
+            raise ValueError(f'forward must be a finite non-zero (3,) direction, got {forward!r}')
+        direction = direction / norm
         R = np.asarray(rotation, dtype=np.float64).T
+        basis = -R @ direction  # t = -R X_k of the new camera's position X_k = distance * direction
         self._dt = dt
-        curvature = turn_rate / max(predicted_speed, 1.0)
-        start = np.array([0.0, 0.0, -predicted_speed * dt, *self.tilt])
+        curvature = turn_rate / max(abs(predicted_speed), 1.0)
+        start = np.array([predicted_speed * dt, *self.tilt])
         coarse = self._region(previous[1], curvature)
-        start = self._search(previous[1], current[1], R, start, coarse)
-        coarse_fit = self._align(previous[1], current[1], R, start, coarse)
+        start = self._search(previous[1], current[1], R, start, basis, coarse)
+        coarse_fit = self._align(previous[1], current[1], R, start, basis, coarse)
         if coarse_fit is None:
             return None
-        fit = self._align(previous[0], current[0], R, coarse_fit[0], self._region(previous[0], curvature))
+        fit = self._align(previous[0], current[0], R, coarse_fit[0], basis, self._region(previous[0], curvature))
         if fit is None:
             return None
-        params, cov, pixels = fit
-        t = params[:3]
-        length = float(np.linalg.norm(t))
-        direction = t / max(length, 1e-9)
-        speed = length / dt
-        if speed > c.tilt_min_speed:
-            self.tilt = c.tilt_memory * self.tilt + (1.0 - c.tilt_memory) * params[3:]
-        return GroundStep(-R.T @ t, speed, float(np.sqrt(direction @ cov @ direction)) / dt, pixels)
+        params, variance, pixels = fit
+        contrast = self._contrast(previous[0], current[0], R, params, basis, self._region(previous[0], curvature))
+        speed = float(params[0]) / dt
+        if abs(speed) > c.tilt_min_speed:
+            self.tilt = c.tilt_memory * self.tilt + (1.0 - c.tilt_memory) * params[1:]
+        return GroundStep(params[0] * direction, speed, math.sqrt(variance) / dt, pixels, contrast)
+
+
+def _expanded(params: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """The warp's five parameters (``t`` (3), two tilts) of a distance along ``basis`` and two tilts."""
+    return np.concatenate([params[0] * basis, params[1:]])
 
 
 __all__ = ['CAMERA_HEIGHTS', 'GroundConfig', 'GroundSpeed', 'GroundStep', 'check_camera_height', 'half_intrinsics']
