@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +24,7 @@ from vift_ros.engines.offline import run_streaming
 from vift_ros.engines.precision import Precision
 from vift_ros.eval.metrics import evaluate, trajectory_distances
 from vift_ros.geometry import chain_poses
+from vift_ros.render.camera_effects import CameraEffects
 from vift_ros.vision.road_plane import GroundStep
 from vift_ros.vision.standstill import Disparity, grey_half
 
@@ -192,65 +193,148 @@ def study(inertial: InertialFilter, sequences: Sequence[tuple], noises: Sequence
     return rows
 
 
+def seen_through_cameras(sequences: Sequence[KittiSequence], camera_seed: int | None
+                         ) -> list[tuple[KittiSequence, Callable[[int], np.ndarray], dict | None]]:
+    """Each sequence with its frame loader and camera settings: with a ``camera_seed``, sequence ``i`` seen through
+    the camera :meth:`CameraEffects.sample` draws from ``(camera_seed, i)`` (its noise drawn per frame, in order);
+    without, as rendered (settings None)."""
+    seen = []
+    for index, seq in enumerate(sequences):
+        if camera_seed is None:
+            seen.append((seq, seq.load_image, None))
+            continue
+        rng = np.random.default_rng([camera_seed, index])
+        camera = CameraEffects.sample(rng)
+        seen.append((seq, lambda k, camera=camera, rng=rng, load=seq.load_image: camera.apply(load(k), rng),
+                     dataclasses.asdict(camera)))
+    return seen
+
+
 def covariance_scales(model: VisualInertialFilter, sequences: Sequence[KittiSequence],
-                      imu_time_offset: float) -> dict:
+                      imu_time_offset: float, camera_seed: int | None = None) -> dict:
     """The output covariance scales (``cov_scale_rot`` / ``_trans`` / ``_pos`` of the filter's configuration) that
-    bring the mean per-dof NEES of the real fused engine on ``sequences`` (rendered validation worlds) to 1:
-    ``{'scales': {...}, 'sequences': {name: NEES parts before}}``."""
-    parts = {}
-    for seq in sequences:
+    bring the mean per-dof NEES of the real fused engine on ``sequences`` (rendered validation worlds; with
+    ``camera_seed`` seen through cameras as :func:`seen_through_cameras`) to 1: ``{'scales': {...}, 'sequences':
+    {name: NEES parts before}, 'cameras': [...]}``."""
+    parts, cameras = {}, []
+    for seq, load, camera in seen_through_cameras(sequences, camera_seed):
         engine = model.engine(imu_time_offset)
         engine.set_camera(seq.projection[:, :3])
-        run = run_fused(engine, seq.load_image, seq.imu, seq.times)
+        run = run_fused(engine, load, seq.imu, seq.times)
         parts[str(seq.root)] = nees_parts(SequenceData(seq.sequence, seq.imu, seq.times, seq.poses), run)
+        cameras.append(camera)
     config = model.filter.config
     current = {key: getattr(config, key) for key in ('cov_scale_rot', 'cov_scale_trans', 'cov_scale_pos')}
-    return {'scales': calibrate_scales(list(parts.values()), current), 'sequences': parts}
+    return {'scales': calibrate_scales(list(parts.values()), current), 'sequences': parts, 'cameras': cameras}
 
 
-def road_plane_noise(model: VisualInertialFilter, sequences: Sequence[KittiSequence], imu_time_offset: float,
-                     ground_scale: float = 1.0) -> dict:
-    """The road plane's ``ground_floor`` and ``ground_contrast`` (with ``ground_scale`` fixed) that fit its errors
-    against the true speed on ``sequences`` (rendered validation worlds), the steps of one run of the real fused
-    engine of ``model``: maximum likelihood of a Gaussian with the std of :func:`ground_measurement`, each step's
-    squared normalised error clipped at 9 (the filter's gate rejects beyond). Returns ``{'ground_floor',
-    'ground_contrast', 'ground_scale', 'steps', 'mean_clipped_z2'}``."""
-    errors, sigmas, speeds, contrasts = [], [], [], []
-    for seq in sequences:
+def measurement_noise(model: VisualInertialFilter, sequences: Sequence[KittiSequence], imu_time_offset: float,
+                      camera_seed: int | None = None) -> dict:
+    """The noise of the fused VIO's two speed measurements fitted to their errors against the true speed on
+    ``sequences`` (rendered validation worlds), from one run of the real fused engine of ``model`` on each: the road
+    plane's ``ground_floor`` and ``ground_contrast`` (its fit's std taken at face value; :func:`fit_road_plane_noise`)
+    and the network's ``base`` and ``per_speed`` (:func:`fit_speed_noise`), each per frame as if the errors were
+    independent; then, as they are not (a speed error persists over frames), each measurement's ``filter`` values:
+    those times :func:`ar1_inflation` of its normalised errors, the std of a white measurement with the same
+    long-run effect on the filter. ``camera_seed``: each sequence seen through a camera as
+    :func:`seen_through_cameras` (real cameras differ from the renderer's). Returns ``{'road_plane': {...},
+    'visual_speed': {...}, 'cameras': [settings per sequence or None]}``."""
+    ground: list[list[np.ndarray]] = [[], [], [], []]
+    visual: list[list[np.ndarray]] = [[], []]
+    cameras = []
+    for seq, load, camera in seen_through_cameras(sequences, camera_seed):
+        cameras.append(camera)
         engine = model.engine(imu_time_offset)
         engine.set_camera(seq.projection[:, :3])
-        run = run_fused(engine, seq.load_image, seq.imu, seq.times)
+        run = run_fused(engine, load, seq.imu, seq.times)
         true = np.diff(trajectory_distances(seq.poses)) / np.diff(np.asarray(seq.times))
-        used = ~np.isnan(run['ground_speed']) & (run['ground_contrast'] > 0) & (true > 0.5)
-        errors.append(run['ground_speed'][used] - true[used])
-        sigmas.append(run['ground_sigma'][used])
-        speeds.append(np.abs(run['ground_speed'][used]))
-        contrasts.append(run['ground_contrast'][used])
-    return {**fit_road_plane_noise(*(np.concatenate(parts) for parts in (errors, sigmas, speeds, contrasts)),
-                                   ground_scale=ground_scale), 'ground_scale': ground_scale}
+        unused = np.isnan(run['ground_speed']) | ~(run['ground_contrast'] > 0) | (true <= 0.5)
+        for part, values in zip(ground, (run['ground_speed'] - true, run['ground_sigma'], np.abs(run['ground_speed']),
+                                         run['ground_contrast'])):
+            part.append(np.where(unused, np.nan, values))  # NaN keeps the frames in step for the autocorrelation
+        visual[0].append(np.where(true > 0.5, run['visual_speed'] - true, np.nan))
+        visual[1].append(np.abs(run['visual_speed']))
+
+    def used(parts: list[np.ndarray], keep: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate([values[~np.isnan(k)] for values, k in zip(parts, keep)])
+
+    road = fit_road_plane_noise(*(used(part, ground[0]) for part in ground))
+    road_std = [road['ground_floor'] + fit + road['ground_contrast'] * v / np.where(c > 0, c, np.nan)
+                for fit, v, c in zip(*ground[1:])]
+    rho, factor = ar1_inflation([e / sigma for e, sigma in zip(ground[0], road_std)])
+    road.update(lag1_autocorrelation=rho, inflation=factor,
+                filter={'ground_scale': factor, 'ground_floor': road['ground_floor'] * factor,
+                        'ground_contrast': road['ground_contrast'] * factor})
+    speed = fit_speed_noise(*(used(part, visual[0]) for part in visual))
+    rho, factor = ar1_inflation([e / (speed['base'] + speed['per_speed'] * v) for e, v in zip(*visual)])
+    speed.update(lag1_autocorrelation=rho, inflation=factor,
+                 filter={'base': speed['base'] * factor, 'per_speed': speed['per_speed'] * factor})
+    return {'road_plane': road, 'visual_speed': speed, 'cameras': cameras}
 
 
-def fit_road_plane_noise(errors: np.ndarray, fit_sigmas: np.ndarray, speeds: np.ndarray, contrasts: np.ndarray,
-                         ground_scale: float = 1.0) -> dict:
-    """Maximum likelihood of ``ground_floor`` and ``ground_contrast`` for road-plane ``errors`` (m/s) with the std
-    ``floor + ground_scale * fit_sigma + ground_contrast * |speed| / contrast``, the squared normalised errors
-    clipped at 9: ``{'ground_floor', 'ground_contrast', 'steps', 'mean_clipped_z2'}``."""
-    e, fit, v, c = (np.asarray(a, dtype=np.float64) for a in (errors, fit_sigmas, speeds, contrasts))
-    if len(e) == 0 or np.any(c <= 0):
-        raise ValueError('road-plane errors with contrasts > 0 are needed')
+def ar1_inflation(normalised: Sequence[np.ndarray], limit: float = 3.0) -> tuple[float, float]:
+    """``(rho, sqrt((1 + rho) / (1 - rho)))``: the lag-1 autocorrelation of normalised errors (one array per
+    sequence, frame after frame, NaN where there is no measurement; pairs of consecutive frames with both, each
+    error within ``limit``, which the filter's gate would reject beyond), clipped to [0, 0.99], and the factor by
+    which an AR(1) error's long-run std exceeds its per-frame std."""
+    first, second = [], []
+    for z in normalised:
+        z = np.where(np.abs(z) <= limit, z, np.nan)
+        both = ~np.isnan(z[:-1]) & ~np.isnan(z[1:])
+        first.append(z[:-1][both])
+        second.append(z[1:][both])
+    a, b = np.concatenate(first), np.concatenate(second)
+    if len(a) < 3:
+        raise ValueError('the autocorrelation needs at least 3 pairs of consecutive measurements')
+    rho = float(np.clip(np.corrcoef(a, b)[0, 1], 0.0, 0.99))
+    return rho, float(np.sqrt((1.0 + rho) / (1.0 - rho)))
 
-    def std(params: np.ndarray) -> np.ndarray:
-        return np.exp(params[0]) + ground_scale * fit + np.exp(params[1]) * np.abs(v) / c
+
+OUTLIER_FRACTION, OUTLIER_WIDTH = 0.02, 100.0  # the noise fits' outlier model: 2 % uniform over 100 m/s
+
+
+def _robust_gaussian_fit(errors: np.ndarray, std, start: Sequence[float]) -> tuple[np.ndarray, float]:
+    """Maximum likelihood of the log-parameters of ``std(params)`` for zero-mean Gaussian ``errors`` with a
+    :data:`OUTLIER_FRACTION` of outliers uniform over :data:`OUTLIER_WIDTH` (which the filter's gate rejects; a
+    plain Gaussian would let a few of them set the std, and a clipped one has no maximum): the parameters and the
+    mean squared normalised error of those within 3 std."""
+    floor = OUTLIER_FRACTION / OUTLIER_WIDTH
 
     def loss(params: np.ndarray) -> float:
         sigma = std(params)
-        return float(np.sum(np.log(sigma) + 0.5 * np.minimum((e / sigma) ** 2, 9.0)))
+        inlier = (1.0 - OUTLIER_FRACTION) * np.exp(-0.5 * (errors / sigma) ** 2) / (np.sqrt(2.0 * np.pi) * sigma)
+        return float(-np.sum(np.log(inlier + floor)))
 
-    best = minimize(loss, np.log([0.3, 0.05]), method='Nelder-Mead').x
-    return {'ground_floor': float(np.exp(best[0])), 'ground_contrast': float(np.exp(best[1])), 'steps': int(len(e)),
-            'mean_clipped_z2': float(np.mean(np.minimum((e / std(best)) ** 2, 9.0)))}
+    best = np.exp(minimize(loss, np.log(start), method='Nelder-Mead').x)
+    z = errors / std(np.log(best))
+    return best, float(np.mean(z[np.abs(z) <= 3.0] ** 2))
 
 
-__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedGround', 'ReplayedVisual', 'covariance_scales', 'disparities',
-           'disparity_table', 'fit_road_plane_noise', 'ground_steps', 'noise_grid', 'road_plane_noise', 'score',
-           'study', 'visual_steps']
+def fit_speed_noise(errors: np.ndarray, speeds: np.ndarray) -> dict:
+    """Maximum likelihood of the network's speed noise ``base + per_speed * |speed|`` for its ``errors`` (m/s):
+    ``{'base', 'per_speed', 'steps', 'mean_inlier_z2'}`` (:func:`_robust_gaussian_fit`)."""
+    e, v = np.asarray(errors, dtype=np.float64), np.abs(np.asarray(speeds, dtype=np.float64))
+    if len(e) == 0:
+        raise ValueError('speed errors are needed')
+    (base, per_speed), z2 = _robust_gaussian_fit(e, lambda p: np.exp(p[0]) + np.exp(p[1]) * v, (0.5, 0.02))
+    return {'base': float(base), 'per_speed': float(per_speed), 'steps': int(len(e)), 'mean_inlier_z2': z2}
+
+
+def fit_road_plane_noise(errors: np.ndarray, fit_sigmas: np.ndarray, speeds: np.ndarray, contrasts: np.ndarray
+                         ) -> dict:
+    """Maximum likelihood of ``ground_floor`` and ``ground_contrast`` for road-plane ``errors`` (m/s) with the std
+    ``floor + fit_sigma + ground_contrast * |speed| / contrast`` (:func:`_robust_gaussian_fit`):
+    ``{'ground_floor', 'ground_contrast', 'steps', 'mean_inlier_z2'}``."""
+    e, fit, v, c = (np.asarray(a, dtype=np.float64) for a in (errors, fit_sigmas, speeds, contrasts))
+    if len(e) == 0 or np.any(c <= 0):
+        raise ValueError('road-plane errors with contrasts > 0 are needed')
+    (floor, contrast), z2 = _robust_gaussian_fit(
+        e, lambda p: np.exp(p[0]) + fit + np.exp(p[1]) * np.abs(v) / c, (0.3, 0.05))
+    return {'ground_floor': float(floor), 'ground_contrast': float(contrast), 'steps': int(len(e)),
+            'mean_inlier_z2': z2}
+
+
+__all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedGround', 'ReplayedVisual', 'ar1_inflation', 'covariance_scales',
+           'disparities',
+           'disparity_table', 'fit_road_plane_noise', 'fit_speed_noise', 'ground_steps', 'measurement_noise',
+           'noise_grid', 'score', 'seen_through_cameras', 'study', 'visual_steps']

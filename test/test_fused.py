@@ -290,9 +290,44 @@ def test_the_road_plane_noise_fit_recovers_the_noise_errors_were_drawn_with() ->
     result = fit_road_plane_noise(errors, fit, speed, contrast)
     assert result['ground_floor'] == pytest.approx(0.3, rel=0.15)
     assert result['ground_contrast'] == pytest.approx(0.04, rel=0.15)
-    assert result['steps'] == n and 0.8 < result['mean_clipped_z2'] < 1.2
+    assert result['steps'] == n and 0.8 < result['mean_inlier_z2'] < 1.2
     with pytest.raises(ValueError, match='contrast'):
         fit_road_plane_noise(errors[:3], fit[:3], speed[:3], np.array([1.0, 0.0, 1.0]))
+
+
+def test_the_measurement_noise_of_the_real_fused_engine_on_rendered_frames(rendered) -> None:
+    """``measurement_noise`` runs the real engine (road plane on) through a drawn camera: both fits and their
+    inflation come out finite and positive, and the camera's settings are reported."""
+    from analysis.fused_study import measurement_noise
+
+    model = fused(SpeedNoise(ground_scale=1.0, ground_floor=0.5, ground_gate=9.0, ground_contrast=0.05))
+    result = measurement_noise(model, [KittiSequence(rendered, '05')], 0.0, camera_seed=1)
+    road, speed = result['road_plane'], result['visual_speed']
+    assert road['steps'] >= 10 and road['ground_floor'] > 0 and road['ground_contrast'] > 0
+    assert road['inflation'] >= 1 and road['filter']['ground_scale'] == road['inflation']
+    assert speed['steps'] == 12 and speed['filter']['base'] == pytest.approx(speed['base'] * speed['inflation'])
+    assert len(result['cameras']) == 1 and set(result['cameras'][0]) >= {'grey', 'gamma', 'jpeg_quality'}
+
+
+def test_the_ar1_inflation_of_a_persistent_error() -> None:
+    """An AR(1) error with lag-1 correlation 0.8 (two sequences, gaps where nothing was measured): rho within 0.05
+    and the long-run factor sqrt(9) = 3; white errors: rho about 0, factor 1."""
+    from analysis.fused_study import ar1_inflation
+
+    rng = np.random.default_rng(4)
+    runs = []
+    for _ in range(2):
+        z = np.zeros(3000)
+        for k in range(1, len(z)):
+            z[k] = 0.8 * z[k - 1] + rng.normal(0.0, 0.6)
+        z[rng.random(len(z)) < 0.1] = np.nan
+        runs.append(z)
+    rho, factor = ar1_inflation(runs)
+    assert rho == pytest.approx(0.8, abs=0.05) and factor == pytest.approx(3.0, rel=0.15)
+    rho, factor = ar1_inflation([rng.normal(size=3000)])
+    assert rho < 0.05 and factor < 1.06
+    with pytest.raises(ValueError, match='consecutive'):
+        ar1_inflation([np.array([1.0, np.nan, 1.0])])
 
 
 def test_the_noise_study_replays_the_network_through_the_real_fused_engine(rendered) -> None:

@@ -3,6 +3,7 @@ projection (markers where P2 puts them, native and scaled), the root read back b
 vift_kitti_to_bag, --frames slicing, a path kept clear of objects on the loops of 00, and clear errors."""
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 from pathlib import Path
@@ -17,6 +18,7 @@ from vift_ros.bag.reader import read_bag
 from vift_ros.data.kitti import KittiSequence, read_calib, read_imu_mat, read_poses
 from vift_ros.processes import console_script
 from vift_ros.render import cli
+from vift_ros.render.camera_effects import CameraEffects
 from vift_ros.render.gl import Renderer, create_context
 from vift_ros.render.root import NATIVE_SIZES, RenderError, render_kitti, shipped_calib
 from vift_ros.render.world import MARGIN, Material, generate_world, marker_world, road_path
@@ -55,6 +57,23 @@ def test_seed_changes_the_images_never_the_motion(rendered, kitti_root, tmp_path
             assert other[name] != data, name
         else:
             assert other[name] == data, name
+
+
+def test_camera_effects_change_the_images_as_their_camera_says_and_repeat(rendered, kitti_root, tmp_path) -> None:
+    """``camera_effects``: the same frames seen through a drawn camera (its settings in camera.json), the same bytes
+    again for the same seed, the motion untouched."""
+    seen = _files(_render(kitti_root, tmp_path / 'camera', camera_effects=2))
+    camera = CameraEffects(**json.loads(seen.pop('sequences/04/camera.json')))
+    assert camera == CameraEffects.sample(np.random.default_rng([2, 4]))
+    plain = _files(rendered)
+    assert sorted(seen) == sorted(plain)
+    for name, data in plain.items():
+        assert (seen[name] != data) == name.endswith('.png'), name
+    image = cv2.imread(str(tmp_path / 'camera' / 'sequences' / '04' / 'image_2' / '000000.png'))
+    assert np.array_equal(image[..., 0], image[..., 2]) == camera.grey
+    again = _files(_render(kitti_root, tmp_path / 'again', camera_effects=2))
+    again.pop('sequences/04/camera.json')
+    assert again == seen
 
 
 def test_rendered_root_reads_back_as_a_kitti_sequence(rendered) -> None:

@@ -6,7 +6,7 @@ setting of the grid replays its steps through the fused filter; prints t_rel / r
         --base 0.3 1 2 --per-speed 0 0.05 0.1 --stop-below 0 1 --still-below 0 0.5 --json out/fused_study.json
     tools/fused_study.py --disparity-table --data R1:00 R1:08    # to choose --still-below
     tools/fused_study.py --calibrate-covariance vio-ekf-rendered --data V7/00:00 ...   # output covariance scales
-    tools/fused_study.py --calibrate-road-plane vio-ekf-rendered --data V7/00:00 ...   # the road plane's noise
+    tools/fused_study.py --calibrate-noise vio-ekf-rendered --camera-effects 1 --data V7/00:00 ...  # measurement noise
     ... --ground-scale 3 --ground-floor 1 2 --ground-gate 0 9    # with the road-plane speed
 """
 from __future__ import annotations
@@ -71,21 +71,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--calibrate-covariance', metavar='CHECKPOINT',
                         help='only print (and --json) the output covariance scales that bring the mean NEES of this '
                              'fused VIO on --data (validation worlds) to 1, and exit')
-    parser.add_argument('--calibrate-road-plane', metavar='CHECKPOINT',
-                        help="only print (and --json) the road plane's ground_floor and ground_contrast fitted to its "
-                             'errors on --data (validation worlds) by this fused VIO, and exit')
+    parser.add_argument('--calibrate-noise', metavar='CHECKPOINT',
+                        help="only print (and --json) the road plane's ground_floor and ground_contrast and the "
+                             "network's speed base and per_speed fitted to their errors on --data (validation worlds) "
+                             'by this fused VIO, and exit')
+    parser.add_argument('--camera-effects', type=int, metavar='SEED',
+                        help='with --calibrate-noise or --calibrate-covariance: each --data sequence seen through a '
+                             'camera drawn from '
+                             'vift_ros.render.camera_effects.RANGES with this seed (grey, exposure, gamma, noise, '
+                             'blur, vignetting, JPEG)')
     parser.add_argument('--imu-time-offset', type=float, default=KITTI_MAT_IMU_TIME_OFFSET_S)
     parser.add_argument('--json', type=Path, help='write every row here')
     args = parser.parse_args(argv)
     if args.disparity_table:
         return print_disparity_table(parser, args.data)
-    if args.calibrate_road_plane:
-        model = load_model(args.calibrate_road_plane)
+    if args.calibrate_noise:
+        model = load_model(args.calibrate_noise)
         if not isinstance(model, VisualInertialFilter):
-            parser.error(f'--calibrate-road-plane {args.calibrate_road_plane}: not a fused VIO checkpoint')
+            parser.error(f'--calibrate-noise {args.calibrate_noise}: not a fused VIO checkpoint')
         sequences = [open_sequence(parser, item, 'image_2') for item in args.data]
-        result = fused_study.road_plane_noise(model, tqdm(sequences, desc='fused VIO', unit='seq'),
-                                              args.imu_time_offset)
+        result = fused_study.measurement_noise(model, tqdm(sequences, desc='fused VIO', unit='seq'),
+                                               args.imu_time_offset, camera_seed=args.camera_effects)
         print(json.dumps(result, indent=2))
         if args.json:
             args.json.write_text(json.dumps(result, indent=2) + '\n')
@@ -96,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f'--calibrate-covariance {args.calibrate_covariance}: not a fused VIO checkpoint')
         sequences = [open_sequence(parser, item, 'image_2') for item in args.data]
         result = fused_study.covariance_scales(model, tqdm(sequences, desc='fused VIO', unit='seq'),
-                                               args.imu_time_offset)
+                                               args.imu_time_offset, args.camera_effects)
         print(json.dumps(result, indent=2))
         if args.json:
             args.json.write_text(json.dumps(result, indent=2) + '\n')

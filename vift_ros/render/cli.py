@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--size', type=_argument(parse_size), metavar='WxH',
                         help='image size; the intrinsics in calib.txt are scaled to it (default: the sequence\'s '
                              'own, 1241x376 for 00-02, 1242x375 for 03, 1226x370 for 04-10)')
+    parser.add_argument('--camera-effects', type=int, metavar='SEED',
+                        help='see every sequence through a camera drawn with this seed (grey or colour, exposure, '
+                             'gamma, sensor noise, motion blur, vignetting, JPEG; vift_ros.render.camera_effects; '
+                             'its settings in sequences/XX/camera.json); default: the frames as rendered')
     parser.add_argument('--overwrite', action='store_true', help='replace an existing non-empty --out')
     parser.add_argument('--quiet', action='store_true', help='no progress bar and no summary')
     return parser
@@ -51,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         summaries = render_kitti(args.kitti_root, args.sequences, args.out, seed=args.seed, frames=args.frames,
-                                 size=args.size, overwrite=args.overwrite, progress=not args.quiet)
+                                 size=args.size, overwrite=args.overwrite, progress=not args.quiet,
+                                 camera_effects=args.camera_effects)
     except (RenderError, ContextError) as err:
         print(f'{PROG}: error: {err}', file=sys.stderr)
         return 2

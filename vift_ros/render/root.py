@@ -4,18 +4,21 @@ Input (``kitti_root``): ``poses/XX.txt``, ``sequences/XX/times.txt``, ``imus/XX.
 the package (``vift_ros/data/calib``). Output: ``sequences/XX/{image_2/NNNNNN.png, times.txt, calib.txt}``,
 ``poses/XX.txt``, ``imus/XX.mat``. Times and pose lines are copied verbatim (a frame selection keeps their values,
 renumbers the images from 0), the IMU rows are the real ones (the whole file byte for byte, or rows ``10 A`` ..
-``10 (B - 1)`` of a selection ``A:B``). The root is built in a hidden ``.NAME.*.partial`` folder next to ``out`` and
-renamed when complete; a failure leaves nothing.
+``10 (B - 1)`` of a selection ``A:B``). With ``camera_effects`` (a seed) every sequence is seen through a camera drawn
+by :meth:`~vift_ros.render.camera_effects.CameraEffects.sample` (grey, exposure, gamma, noise, blur, vignetting,
+JPEG; its settings in ``sequences/XX/camera.json``). The root is built in a hidden ``.NAME.*.partial`` folder next
+to ``out`` and renamed when complete; a failure leaves nothing.
 """
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import tempfile
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -33,6 +36,7 @@ from vift_ros.data.kitti import (
     read_calib,
     select_frames,
 )
+from vift_ros.render.camera_effects import CameraEffects
 from vift_ros.render.gl import Renderer, create_context
 from vift_ros.render.world import generate_world
 
@@ -165,7 +169,7 @@ def _load(root: Path, sequence: str, frames: tuple[int | None, int | None] | Non
 
 
 def _render_sequence(ctx: moderngl.Context, item: _Input, root: Path, seed: int, size: tuple[int, int] | None,
-                     bar: tqdm) -> SequenceSummary:
+                     bar: tqdm, camera_effects: int | None = None) -> SequenceSummary:
     started = time.perf_counter()
     native = NATIVE_SIZES[item.sequence]
     width, height = size or native
@@ -182,6 +186,11 @@ def _render_sequence(ctx: moderngl.Context, item: _Input, root: Path, seed: int,
     rows = range(IMU_ROWS_PER_FRAME * frames.start, IMU_ROWS_PER_FRAME * (frames.stop - 1) + 1)
     (root / 'imus' / f'{item.sequence}.mat').write_bytes(_imu_bytes(item.seq.imu_path, item.seq.imu, rows, whole))
 
+    camera = None
+    if camera_effects is not None:
+        noise = np.random.default_rng([camera_effects, int(item.sequence)])
+        camera = CameraEffects.sample(noise)
+        (folder / 'camera.json').write_text(json.dumps(asdict(camera), indent=2) + '\n')
     world = generate_world(item.seq.poses, seed=(seed, int(item.sequence)))
     renderer = Renderer(ctx, world, calib['P2'], width, height)
     ring = 2 * PNG_WORKERS + 1
@@ -195,6 +204,8 @@ def _render_sequence(ctx: moderngl.Context, item: _Input, root: Path, seed: int,
                     pending[slot].result()
                 renderer.render(item.seq.poses[frame], world.hidden[frame])
                 renderer.read_into(buffers[slot])
+                if camera is not None:  # the buffer is BGR, as PNG writing takes it
+                    buffers[slot][...] = camera.apply(buffers[slot][..., ::-1], noise)[..., ::-1]
                 pending[slot] = pool.submit(_write_png, folder / 'image_2' / f'{k:06d}.png', buffers[slot])
                 bar.update(1)
             for job in pending:
@@ -207,7 +218,8 @@ def _render_sequence(ctx: moderngl.Context, item: _Input, root: Path, seed: int,
 
 def render_kitti(kitti_root: str | Path, sequences: list[str], out: str | Path, *, seed: int = 0,
                  frames: tuple[int | None, int | None] | None = None, size: tuple[int, int] | None = None,
-                 overwrite: bool = False, progress: bool = False) -> list[SequenceSummary]:
+                 overwrite: bool = False, progress: bool = False, camera_effects: int | None = None
+                 ) -> list[SequenceSummary]:
     """Render ``sequences`` of ``kitti_root`` into the KITTI root ``out`` (see the module docstring). ``frames``
     = (start, stop) applies to every sequence; ``size`` = (width, height), default each sequence's own."""
     root, out = Path(kitti_root), Path(out)
@@ -227,7 +239,7 @@ def render_kitti(kitti_root: str | Path, sequences: list[str], out: str | Path, 
         built.mkdir()
         with tqdm(total=sum(len(i.frames) for i in inputs), unit='frame', disable=not progress,
                   desc=f'render -> {out.name}') as bar:
-            summaries = [_render_sequence(ctx, item, built, seed, size, bar) for item in inputs]
+            summaries = [_render_sequence(ctx, item, built, seed, size, bar, camera_effects) for item in inputs]
         if out.exists():
             os.replace(out, staging / 'previous')
         os.replace(built, out)

@@ -210,13 +210,13 @@ class GroundSpeed:
     def _search(self, prev: _Level, cur: _Level, R: np.ndarray, start: np.ndarray, basis: np.ndarray,
                 region) -> np.ndarray:
         """The candidate start (``start``'s distance scaled by each ``search`` factor, and each of the
-        ``search_speeds`` in the direction of ``start``) whose warp leaves the smallest median absolute photometric
-        error."""
+        ``search_speeds`` forwards and backwards, so that a prediction of the wrong sign cannot trap the fit either)
+        whose warp leaves the smallest median absolute photometric error."""
         x, y, rays = region
         distances = start[0] * np.asarray(self.config.search)
         if self.config.search_speeds:
-            distances = np.concatenate([distances, np.sign(start[0]) * np.asarray(self.config.search_speeds)
-                                        * self._dt])
+            speeds = np.asarray(self.config.search_speeds) * self._dt
+            distances = np.concatenate([distances, speeds, -speeds])
         candidates = np.repeat(start[None], len(distances), axis=0)
         candidates[:, 0] = distances
         warps = [_warp(_expanded(p, basis), R, prev.K, rays, self.config.height) for p in candidates]
