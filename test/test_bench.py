@@ -179,3 +179,11 @@ def test_soak_answers_every_frame_of_a_real_imu_stream_without_restart(tmp_path,
     assert (doc['frames'], doc['answered'], doc['timeouts'], doc['window_restarts']) == (150, 149, 0, 0)
     assert doc['node_counts']['published'] == 149 and doc['rss_end_mb'] > 0 and doc['rss_mb']
     assert doc['stream'] == 'kitti 05, frames 0-149, IMU (no images)'
+
+
+def test_results_name_paths_relative_to_the_repository_or_the_home_folder() -> None:
+    from vift_ros.bench.suite import REPO, _shown
+
+    assert _shown(REPO / 'docs' / 'results' / 'x.json') == 'docs/results/x.json'
+    cache = Path.home() / '.cache' / 'vift_ros' / 'precision_table.json'
+    assert _shown(cache) == '~/.cache/vift_ros/precision_table.json'

@@ -99,11 +99,15 @@ def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict,
 
 
 def _shown(path: Path) -> str:
-    """A path as the JSON records it: relative to the repository when inside it (no machine paths in results)."""
-    try:
-        return str(Path(path).resolve().relative_to(REPO))
-    except ValueError:
-        return str(path)
+    """A path as the JSON records it (no machine paths in results): relative to the repository when inside it,
+    ``~/...`` under the home folder, else as given."""
+    resolved = Path(path).resolve()
+    for base, prefix in ((REPO, ''), (Path.home().resolve(), '~/')):
+        try:
+            return prefix + str(resolved.relative_to(base))
+        except ValueError:
+            continue
+    return str(path)
 
 
 def run_bench(options: BenchOptions) -> dict:
