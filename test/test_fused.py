@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -381,3 +383,18 @@ def test_the_camera_height_comes_from_the_checkpoint_or_set_camera_and_scales_th
         with pytest.raises(ValueError, match='camera height'):
             model.engine(0.0).set_camera(seq.projection[:, :3], None, bad)
     assert fused(SpeedNoise()).engine(0.0).camera_height is None  # no road plane: nothing to set
+
+
+def test_the_calibration_tool_writes_its_json_and_refuses_other_models(repo_root, rendered, tmp_path) -> None:
+    """tools/fused_study.py --calibrate-noise on the packaged fused VIO through drawn cameras: the JSON written; a
+    VIFT network instead: one error naming the option and the model."""
+    out = tmp_path / 'noise.json'
+    tool = [sys.executable, str(repo_root / 'tools' / 'fused_study.py')]
+    done = subprocess.run([*tool, '--calibrate-noise', 'vio-ekf-rendered', '--camera-effects', '1', '--data',
+                           f'{rendered}:05', '--json', str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(out.read_text())
+    assert set(result) == {'road_plane', 'visual_speed', 'cameras'} and result['visual_speed']['steps'] == 12
+    refused = subprocess.run([*tool, '--calibrate-covariance', 'vio-rendered', '--data', f'{rendered}:05'],
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and '--calibrate-covariance vio-rendered: not a fused VIO' in refused.stderr

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -41,6 +42,20 @@ def print_disparity_table(parser: argparse.ArgumentParser, data: list[str]) -> i
     for row in fused_study.disparity_table(sequences):
         low, high = row['speed']
         print(f"| {low:g}-{high:g} | {row['frames']} | {' / '.join(f'{v:.2f}' for v in row['percentiles'])} |")
+    return 0
+
+
+def calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace, option: str, checkpoint: str,
+              study: Callable[[VisualInertialFilter, Iterable[KittiSequence]], dict]) -> int:
+    """One calibration of a fused VIO checkpoint on --data: printed, and written to --json where given."""
+    model = load_model(checkpoint)
+    if not isinstance(model, VisualInertialFilter):
+        parser.error(f'{option} {checkpoint}: not a fused VIO checkpoint')
+    sequences = [open_sequence(parser, item, 'image_2') for item in args.data]
+    result = study(model, tqdm(sequences, desc='fused VIO', unit='seq'))
+    print(json.dumps(result, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + '\n')
     return 0
 
 
@@ -86,27 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.disparity_table:
         return print_disparity_table(parser, args.data)
     if args.calibrate_noise:
-        model = load_model(args.calibrate_noise)
-        if not isinstance(model, VisualInertialFilter):
-            parser.error(f'--calibrate-noise {args.calibrate_noise}: not a fused VIO checkpoint')
-        sequences = [open_sequence(parser, item, 'image_2') for item in args.data]
-        result = fused_study.measurement_noise(model, tqdm(sequences, desc='fused VIO', unit='seq'),
-                                               args.imu_time_offset, camera_seed=args.camera_effects)
-        print(json.dumps(result, indent=2))
-        if args.json:
-            args.json.write_text(json.dumps(result, indent=2) + '\n')
-        return 0
+        return calibrate(parser, args, '--calibrate-noise', args.calibrate_noise,
+                         lambda model, seqs: fused_study.measurement_noise(model, seqs, args.imu_time_offset,
+                                                                           camera_seed=args.camera_effects))
     if args.calibrate_covariance:
-        model = load_model(args.calibrate_covariance)
-        if not isinstance(model, VisualInertialFilter):
-            parser.error(f'--calibrate-covariance {args.calibrate_covariance}: not a fused VIO checkpoint')
-        sequences = [open_sequence(parser, item, 'image_2') for item in args.data]
-        result = fused_study.covariance_scales(model, tqdm(sequences, desc='fused VIO', unit='seq'),
-                                               args.imu_time_offset, args.camera_effects)
-        print(json.dumps(result, indent=2))
-        if args.json:
-            args.json.write_text(json.dumps(result, indent=2) + '\n')
-        return 0
+        return calibrate(parser, args, '--calibrate-covariance', args.calibrate_covariance,
+                         lambda model, seqs: fused_study.covariance_scales(model, seqs, args.imu_time_offset,
+                                                                           args.camera_effects))
     if not args.visual:
         parser.error('--visual is required (but for --disparity-table)')
     visual, inertial = load_model(args.visual), load_model(args.inertial)
