@@ -9,7 +9,8 @@ zero-velocity update while the filter's own speed is low); where the corners tra
 move (:mod:`vift_ros.vision.standstill`, ``still_below``) the car stands, whatever the network reads. Given the
 camera matrix (:meth:`FusedOdometry.set_camera`), the road plane seen from the camera's known height gives a second,
 metric speed (:mod:`vift_ros.vision.road_plane`, ``ground_scale`` > 0), gated against the filter's prediction. Rotation
-comes from the gyro only: the network's rotation is not used.
+comes from the gyro, corrected only by the non-holonomic update (the speed updates do not touch the attitude); the
+network's rotation is not used.
 
 :class:`VisualInertialFilter` is the loaded checkpoint (``engine`` ``'visual_ekf'``: the filter's payload, the
 network's payload and the speed noise in one file, :func:`save_fused`); :class:`FusedOdometry` is its streaming

@@ -10,8 +10,8 @@ by a prior), with the warp's exact derivatives, first on a quarter-size level fr
 speeds, then on every second road pixel of the half-size frame (every pixel and more iterations measured no better).
 It returns the signed speed (negative: reversing) with a standard deviation from the fit. The road region is the
 ground ahead (``near`` to ``far`` metres) within ``half_width`` of the arc the car turns along. (With the
-translation's direction free too, weak road texture let the fit slide sideways or backwards: on the first second of
-KITTI 01 it read 2-5 m/s of a true 9.6.)
+translation's direction free too, weak road texture lets the fit slide sideways or backwards.) Its
+:attr:`GroundStep.contrast` tells whether the road's image changes with the speed at all.
 
 Tracked corners cannot do this: the road's texture is weak, and close to the car its image is stretched so much
 from one frame to the next that a fixed window tracks it badly (a test on rendered frames missed the plane's motion
