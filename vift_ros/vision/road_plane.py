@@ -307,11 +307,12 @@ class GroundSpeed:
         coarse_fit = self._align(previous[1], current[1], R, start, basis, coarse)
         if coarse_fit is None:
             return None
-        fit = self._align(previous[0], current[0], R, coarse_fit[0], basis, self._region(previous[0], curvature))
+        fine = self._region(previous[0], curvature)
+        fit = self._align(previous[0], current[0], R, coarse_fit[0], basis, fine)
         if fit is None:
             return None
         params, variance, pixels = fit
-        contrast = self._contrast(previous[0], current[0], R, params, basis, self._region(previous[0], curvature))
+        contrast = self._contrast(previous[0], current[0], R, params, basis, fine)
         speed = float(params[0]) / dt
         if abs(speed) > c.tilt_min_speed:
             self.tilt = c.tilt_memory * self.tilt + (1.0 - c.tilt_memory) * params[1:]
