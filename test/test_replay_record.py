@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import time
 
@@ -169,6 +170,25 @@ def test_lockstep_depth_keeps_that_many_frames_in_flight(ros, bag06_short, tmp_p
         assert (summary['frames'], summary['frames_answered']) == (frames, answered), summary
         assert summary['lockstep_timeouts'] == frames - 1 - answered
     assert 'must be at least 1' in _run('vift_replay', str(bag06_short), '--lockstep', '--lockstep-depth', '0').stderr
+
+
+def test_ctrl_c_while_lockstep_waits_for_odometry_ends_the_replay(bag06_short, ros_domain, tmp_path) -> None:
+    """No node answers: the replay waits on its odometry subscriptions; SIGINT ends it at once with status 130
+    (not after the lockstep timeout)."""
+    log = tmp_path / 'replay.log'
+    proc = start_process('vift_replay', str(bag06_short), '--lockstep', '--lockstep-timeout', '120',
+                         '--wait-for-subscribers', '0', log=log)
+    try:
+        wait_for_log(log, 'no subscriber matched', proc)  # past the set-up: the second frame is waited for next
+        time.sleep(2.0)
+        started = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 130, log.read_text()
+    assert time.monotonic() - started < 10
 
 
 def test_rate_replay_with_clock_drives_a_sim_time_inertial_node(ros, bag06_short, inertial_ckpt) -> None:

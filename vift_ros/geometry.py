@@ -234,7 +234,7 @@ def body_twist(relative: np.ndarray, dt_s: float) -> np.ndarray:
     The SE(3) logarithm divided by the interval: for constant body velocities the twist is the same in the frame at
     the start and at the end of the interval, so it is valid in the child frame at the newest stamp.
     """
-    rotvec = Rotation.from_matrix(relative[:3, :3]).as_rotvec()
+    rotvec = so3_log(relative[:3, :3])
     theta = float(np.linalg.norm(rotvec))
     k = skew(rotvec)
     if theta < 1e-6:

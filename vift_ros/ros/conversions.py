@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Pose, PoseStamped, PoseWithCovarianceStamped, TransformStamped
+from geometry_msgs.msg import Pose, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CompressedImage, Image, Imu
 
@@ -153,15 +153,6 @@ def odometry_message(stamp_ns: int, odom_frame: str, base_frame: str, t_odom_bas
 def odometry_to_matrix(msg: Odometry) -> tuple[int, np.ndarray]:
     """``(stamp_ns, T_odom_base (4, 4))`` of an Odometry message."""
     return stamp_to_ns(msg.header.stamp), pose_to_matrix(msg.pose.pose)
-
-
-def pose_stamped(stamp_ns: int, frame_id: str, transform: np.ndarray) -> PoseStamped:
-    """geometry_msgs/PoseStamped of a 4x4 transform."""
-    msg = PoseStamped()
-    msg.header.stamp = ns_to_stamp(stamp_ns)
-    msg.header.frame_id = frame_id
-    msg.pose = matrix_to_pose(transform)
-    return msg
 
 
 def transform_stamped(stamp_ns: int, parent: str, child: str, transform: np.ndarray) -> TransformStamped:

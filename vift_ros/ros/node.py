@@ -20,7 +20,7 @@ import numpy as np
 import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -46,7 +46,6 @@ from vift_ros.ros.conversions import (
     ns_to_stamp,
     odometry_message,
     pose_request,
-    pose_stamped,
     stamp_to_ns,
     transform_stamped,
 )
@@ -379,9 +378,9 @@ class VIFTNode(Node):
     def _publish(self, odometry: FrameOdometry) -> None:
         cfg, stamp_ns = self.config, odometry.stamp_ns
         base_pose, twist, pose_cov, twist_cov = in_base_frame(odometry, self._t_base_camera, self._priors)
-        self._odom_pub.publish(odometry_message(stamp_ns, cfg.odom_frame, cfg.base_frame, base_pose, twist,
-                                                pose_cov, twist_cov))
-        self._path.append(pose_stamped(stamp_ns, cfg.odom_frame, base_pose))
+        message = odometry_message(stamp_ns, cfg.odom_frame, cfg.base_frame, base_pose, twist, pose_cov, twist_cov)
+        self._odom_pub.publish(message)
+        self._path.append(PoseStamped(header=message.header, pose=message.pose.pose))  # shared: neither changes
         if self._path_pub.get_subscription_count():  # serialising 1024 poses costs ~5 ms a frame
             path = Path(poses=list(self._path))
             path.header.stamp, path.header.frame_id = ns_to_stamp(stamp_ns), cfg.odom_frame

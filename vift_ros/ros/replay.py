@@ -38,9 +38,12 @@ import numpy as np
 import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.duration import Duration
-from rclpy.executors import Executor, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerGuardCondition
+from rclpy.utilities import timeout_sec_to_nsec
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosReliability
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
@@ -173,45 +176,70 @@ def qos_from_bag(offered: list[Qos], msgtype: str) -> QoSProfile:
 
 class _OdomWaiter:
     """Records the receipt time of every Odometry stamp on a topic, and the stamps of the images the node says it
-    will not answer (``skipped_topic``: ``std_msgs/Header``, e.g. thinned to its frame interval). :meth:`wait` spins
-    ``executor`` in the calling thread until one stamp has come: the odometry is taken where it is waited for, with no
-    hand-over to another thread (which would wait for the GIL) on the latency path."""
+    will not answer (``skipped_topic``: ``std_msgs/Header``, e.g. thinned to its frame interval). :meth:`wait` waits
+    on these two subscriptions alone (an rclpy wait set, as ``rclpy.wait_for_message`` does) and takes what came in
+    the calling thread: no executor pass over every entity of the node (about 0.3 ms of Python each) and no hand-over
+    to another thread on the latency path. Nothing else may spin ``node`` meanwhile."""
 
-    def __init__(self, node: Node, topic: str, executor: Executor, skipped_topic: str | None = None) -> None:
-        self._executor = executor
+    def __init__(self, node: Node, topic: str, skipped_topic: str | None = None) -> None:
         self._seen: dict[int, float] = {}
         self._skipped: set[int] = set()
-        self.subscription = node.create_subscription(Odometry, topic, self._on_odom, QoSProfile(depth=100))
+        self.subscription = node.create_subscription(Odometry, topic, _untaken, QoSProfile(depth=100))
         self.skipped_subscription = None if not skipped_topic else node.create_subscription(
-            Header, skipped_topic, self._on_skipped, QoSProfile(depth=100))
+            Header, skipped_topic, _untaken, QoSProfile(depth=100))
+        self._subscriptions = [s for s in (self.subscription, self.skipped_subscription) if s is not None]
+        self._interrupt = SignalHandlerGuardCondition(context=node.context)
+        self._wait_set = _rclpy.WaitSet(len(self._subscriptions), 1, 0, 0, 0, 0, node.context.handle)
 
-    def _on_odom(self, msg: Odometry) -> None:
-        self._seen[stamp_to_ns(msg.header.stamp)] = time.monotonic()
+    def _take(self) -> None:
+        """Take every message queued on the two subscriptions."""
+        now = time.monotonic()
+        for subscription in self._subscriptions:
+            with subscription.handle:
+                while (taken := subscription.handle.take_message(subscription.msg_type, subscription.raw)):
+                    if subscription is self.subscription:
+                        self._seen[stamp_to_ns(taken[0].header.stamp)] = now
+                    else:
+                        self._skipped.add(stamp_to_ns(taken[0].stamp))
 
-    def _on_skipped(self, msg: Header) -> None:
-        self._skipped.add(stamp_to_ns(msg.stamp))
+    def _block(self, timeout_s: float) -> None:
+        """Wait until a message comes or ``timeout_s`` passes; KeyboardInterrupt on SIGINT."""
+        wait_set = self._wait_set
+        wait_set.clear_entities()
+        for subscription in self._subscriptions:
+            wait_set.add_subscription(subscription.handle)
+        wait_set.add_guard_condition(self._interrupt.handle)
+        wait_set.wait(timeout_sec_to_nsec(timeout_s))
+        if self._interrupt.handle.pointer in wait_set.get_ready_entities('guard_condition'):
+            raise KeyboardInterrupt
 
     def wait(self, stamp_ns: int, timeout_s: float) -> float | bool | None:
         """Receipt time (monotonic) of the odometry with ``stamp_ns``, False when the node said it skips that image,
         or None after ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
-        while stamp_ns not in self._seen:
+        while True:
+            self._take()
+            if stamp_ns in self._seen:
+                self._skipped.discard(stamp_ns)
+                return self._seen.pop(stamp_ns)
             if stamp_ns in self._skipped:
                 self._skipped.discard(stamp_ns)
                 return False
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
-            self._executor.spin_once(timeout_sec=left)
-        self._skipped.discard(stamp_ns)
-        return self._seen.pop(stamp_ns)
+            self._block(left)
+
+
+def _untaken(_msg) -> None:
+    """The callback of subscriptions whose messages are taken directly (:class:`_OdomWaiter`), never spun."""
 
 
 class BagReplayer:
     """Publishes a bag on ``node``; :meth:`run` plays it once and returns a :class:`ReplaySummary`. In lockstep the
-    replay spins ``executor`` (which holds ``node``) itself while it waits for odometry: nothing else may spin it."""
+    replay takes the odometry itself while it waits (:class:`_OdomWaiter`): nothing may spin ``node`` then."""
 
-    def __init__(self, node: Node, options: ReplayOptions, executor: Executor | None = None) -> None:
+    def __init__(self, node: Node, options: ReplayOptions) -> None:
         self.node = node
         self.options = options
         if options.rate <= 0:
@@ -251,9 +279,7 @@ class BagReplayer:
             self.clock_pub = node.create_publisher(Clock, '/clock', 10)
         self.odom = None
         if options.lockstep:
-            if executor is None:
-                raise ReplayError('lockstep needs the executor of the replay node to spin while it waits')
-            self.odom = _OdomWaiter(node, options.odom_topic, executor, options.skipped_topic)
+            self.odom = _OdomWaiter(node, options.odom_topic, options.skipped_topic)
 
     def _frame_topic(self) -> str:
         if self.options.lockstep_topic:
@@ -336,13 +362,17 @@ class BagReplayer:
 
     def _run_lockstep(self, messages: Iterable[BagMessage], bar: tqdm) -> None:
         in_flight: deque[tuple[int, float]] = deque()  # (stamp, publish time) of frames whose odometry is due
-        for before, frame in frame_groups(messages, self.frame_topic):  # read lazily: each group after the wait
+        groups = frame_groups(messages, self.frame_topic)
+        group = next(groups, None)
+        while group is not None:
+            before, frame = group
             for msg in before:
                 self._publish(msg)
                 bar.update()
             if frame is not None:
                 self._publish_frame(frame, in_flight)
                 bar.update()
+            group = next(groups, None)  # read from the bag while the node works on the frame, not after its answer
             while len(in_flight) >= self.options.lockstep_depth:
                 self._await_odometry(*in_flight.popleft())
         while in_flight:
@@ -434,8 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     try:
-        replayer = BagReplayer(node, options, executor)
-        if not options.lockstep:  # lockstep spins the executor itself while it waits for odometry
+        replayer = BagReplayer(node, options)
+        if not options.lockstep:  # lockstep takes the odometry itself while it waits
             spinner.start()
         summary = replayer.run()
     except ReplayError as err:
