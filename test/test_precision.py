@@ -349,3 +349,18 @@ def test_the_precision_agreement_study_compares_int8_with_fp32_on_real_frames(gr
     assert 0 < result['latent_relative_error']['median'] <= result['latent_relative_error']['max'] < 0.2
     assert result['translation_m']['max'] < INT8_TRANS_ATOL and result['rotation_deg']['max'] < INT8_ROT_ATOL
     assert result['translation_per_frame_fp32_m'] > 0.5  # the car moves: the errors are against a real motion
+
+
+def test_the_calibration_study_compares_int8_calibrations_against_fp32(gray51_root: Path) -> None:
+    """analysis.precision_agreement.calibration_study (tools/precision_agreement.py --calibration-study): per
+    calibration the int8 engine's t_rel and per-frame difference from the fp32 engine, with what it was calibrated
+    on; the two calibrations give different int8 encoders."""
+    from analysis.precision_agreement import calibration_study
+
+    seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 6))
+    result = calibration_study(load_model('vio-rendered'), [seq], {'one': (2, [(2027, 5)]), 'two': (2, [(2027, 6)])})
+    one, two = result['calibrations']['one'], result['calibrations']['two']
+    assert (one['pairs_per_world'], one['seeds']) == (2, [[2027, 5]]) and set(result['fp32_t_rel']) == {'06'}
+    for entry in (one, two):
+        assert 0 < entry['translation_difference_m']['median'] <= entry['translation_difference_m']['p99'] < 0.05
+    assert one['translation_difference_m'] != two['translation_difference_m']

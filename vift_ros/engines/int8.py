@@ -3,9 +3,12 @@
 OpenVINO's CPU plugin runs int8 convolutions on VNNI / AMX where the CPU has them and on AVX2's 8-bit multiplies
 (``vpmaddubsw``) elsewhere; NNCF's post-training quantization (``nncf.quantize``, the mixed preset: symmetric weights,
 asymmetric activations) chooses the scales from calibration pairs. The calibration pairs are rendered, never taken
-from evaluation data: :func:`calibration_pairs` renders a procedural street world (:mod:`vift_ros.render`, seed
-:data:`CALIBRATION_SEED`) along a synthetic 10 m/s arc with KITTI 05's camera and prepares each frame as the engine
-does. Building the encoder (render, convert, quantize, compile) takes seconds; it happens once per engine.
+from evaluation data: :func:`calibration_pairs` renders :data:`CALIBRATION_PAIRS` consecutive pairs in each of the
+procedural street worlds of :data:`CALIBRATION_SEEDS` (:mod:`vift_ros.render`) along a synthetic 10 m/s arc with KITTI
+05's camera and prepares each frame as the engine does. Six worlds of 16 pairs kept the trained lite network's
+int8 poses closer to its fp32 ones on the rendered validation tails than one world of 32 pairs or three of 32
+(``docs/results/int8_calibration.json``). Building the encoder (render, convert, quantize, compile) takes seconds;
+it happens once per engine.
 
 Kept in float: the first convolution (6 input channels, a tenth of the FLOPs, where the pixel scale is set) and the
 visual head (a fully connected layer whose output is the latent), as quantization recipes usually do.
@@ -22,8 +25,8 @@ import numpy as np
 import torch
 from torch import nn
 
-CALIBRATION_SEED = (2027, 5)
-CALIBRATION_PAIRS = 32
+CALIBRATION_SEEDS = tuple((2027, k) for k in range(5, 11))  # the calibration worlds
+CALIBRATION_PAIRS = 16  # consecutive pairs in each world
 INT8_PACKAGES = ('openvino', 'nncf')
 
 
@@ -32,9 +35,10 @@ def int8_missing() -> list[str]:
     return [name for name in INT8_PACKAGES if importlib.util.find_spec(name) is None]
 
 
-def calibration_frames(size: tuple[int, int], count: int = CALIBRATION_PAIRS + 1) -> list[torch.Tensor]:
+def calibration_frames(size: tuple[int, int], count: int = CALIBRATION_PAIRS + 1,
+                       seed: tuple[int, int] = CALIBRATION_SEEDS[0]) -> list[torch.Tensor]:
     """``count`` rendered frames, uint8 (3, H, W) at the model's input ``size`` (H, W), consecutive along a 10 m/s arc
-    (0.1 s apart) through the world of :data:`CALIBRATION_SEED`. RuntimeError where no OpenGL context opens."""
+    (0.1 s apart) through the world of ``seed``. RuntimeError where no OpenGL context opens."""
     from vift_ros.data import read_calib
     from vift_ros.render.gl import ContextError, Renderer, create_context
     from vift_ros.render.root import NATIVE_SIZES, shipped_calib
@@ -54,7 +58,7 @@ def calibration_frames(size: tuple[int, int], count: int = CALIBRATION_PAIRS + 1
         ctx = create_context()
     except ContextError as err:
         raise RuntimeError(f'int8 calibration renders its frames and needs OpenGL: {err}') from None
-    world = generate_world(poses, seed=CALIBRATION_SEED)
+    world = generate_world(poses, seed=seed)
     renderer = Renderer(ctx, world, read_calib(shipped_calib('05'))['P2'], width, height)
     frame, frames = np.empty((height, width, 3), np.uint8), []
     try:
@@ -68,11 +72,15 @@ def calibration_frames(size: tuple[int, int], count: int = CALIBRATION_PAIRS + 1
     return frames
 
 
-def calibration_pairs(size: tuple[int, int], count: int = CALIBRATION_PAIRS) -> list[np.ndarray]:
-    """``count`` encoder inputs (1, 6, H, W) float32 of consecutive rendered frames, scaled as the engine scales
-    them (uint8 / 255 - 0.5)."""
-    frames = [frame.float().div(255.0).sub(0.5) for frame in calibration_frames(size, count + 1)]
-    return [torch.cat([a, b])[None].numpy() for a, b in zip(frames[:-1], frames[1:])]
+def calibration_pairs(size: tuple[int, int], count: int = CALIBRATION_PAIRS,
+                      seeds: tuple[tuple[int, int], ...] = CALIBRATION_SEEDS) -> list[np.ndarray]:
+    """``count`` encoder inputs (1, 6, H, W) float32 of consecutive rendered frames in each world of ``seeds``,
+    scaled as the engine scales them (uint8 / 255 - 0.5)."""
+    pairs = []
+    for seed in seeds:
+        frames = [frame.float().div(255.0).sub(0.5) for frame in calibration_frames(size, count + 1, seed)]
+        pairs += [torch.cat([a, b])[None].numpy() for a, b in zip(frames[:-1], frames[1:])]
+    return pairs
 
 
 class Int8Unavailable(RuntimeError):
@@ -82,19 +90,20 @@ class Int8Unavailable(RuntimeError):
 class Int8ImageEncoder:
     """The BatchNorm-folded image encoder (:class:`~vift_ros.engines.precision.FoldedImageEncoder` in float32)
     quantized to int8 (module docstring) for (1, 6, ``height``, ``width``) pairs, compiled for ``threads`` CPU threads
-    (latency hint: one request at a time). Called like the other encoders: ``encoder(pair)`` -> latent (1, visual_dim)
-    float32."""
+    (latency hint: one request at a time), calibrated on ``calibration`` (pairs as :func:`calibration_pairs` makes
+    them; default its own). Called like the other encoders: ``encoder(pair)`` -> latent (1, visual_dim) float32."""
 
     dtype = torch.float32
     memory_format = torch.contiguous_format  # OpenVINO takes NCHW: the engine writes its pairs so, no copy a frame
 
-    def __init__(self, folded: nn.Module, height: int, width: int, threads: int) -> None:
+    def __init__(self, folded: nn.Module, height: int, width: int, threads: int,
+                 calibration: list[np.ndarray] | None = None) -> None:
         import nncf
         import openvino as ov
 
         nncf.set_log_level(logging.ERROR)  # its per-layer notes and progress bars: once per engine, not for users
 
-        calibration = calibration_pairs((height, width))
+        calibration = calibration_pairs((height, width)) if calibration is None else calibration
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter('ignore', DeprecationWarning)  # OpenVINO's converter traces with torch.jit
             model = ov.convert_model(folded.eval(), example_input=torch.from_numpy(calibration[0]))
@@ -154,6 +163,6 @@ def int8_gemm_gops(size: int = 2048, repeats: int = 5, threads: int | None = Non
     return 2.0 * size ** 3 / statistics.median(times) / 1e9
 
 
-__all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEED', 'INT8_PACKAGES', 'Int8ImageEncoder', 'Int8Unavailable',
+__all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEEDS', 'INT8_PACKAGES', 'Int8ImageEncoder', 'Int8Unavailable',
            'calibration_frames',
            'calibration_pairs', 'int8_gemm_gops', 'int8_missing']
