@@ -73,14 +73,22 @@ def calibration_frames(size: tuple[int, int], count: int = CALIBRATION_PAIRS + 1
 
 
 def calibration_pairs(size: tuple[int, int], count: int = CALIBRATION_PAIRS,
-                      seeds: tuple[tuple[int, int], ...] = CALIBRATION_SEEDS) -> list[np.ndarray]:
-    """``count`` encoder inputs (1, 6, H, W) float32 of consecutive rendered frames in each world of ``seeds``,
-    scaled as the engine scales them (uint8 / 255 - 0.5)."""
+                      seeds: tuple[tuple[int, int], ...] = CALIBRATION_SEEDS
+                      ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``count`` pairs of consecutive rendered frames (uint8 (3, H, W) each, :func:`calibration_frames`) in each world
+    of ``seeds``, kept in uint8 (the float inputs of a paper-size network's 96 pairs would hold 300 MB);
+    :func:`encoder_input` scales a pair as the engine does."""
     pairs = []
     for seed in seeds:
-        frames = [frame.float().div(255.0).sub(0.5) for frame in calibration_frames(size, count + 1, seed)]
-        pairs += [torch.cat([a, b])[None].numpy() for a, b in zip(frames[:-1], frames[1:])]
+        frames = calibration_frames(size, count + 1, seed)
+        pairs += list(zip(frames[:-1], frames[1:]))
     return pairs
+
+
+def encoder_input(pair: tuple[torch.Tensor, torch.Tensor]) -> np.ndarray:
+    """The encoder input (1, 6, H, W) float32 of a pair of uint8 frames, scaled as the engine scales them
+    (uint8 / 255 - 0.5)."""
+    return torch.cat(pair).float().div_(255.0).sub_(0.5)[None].numpy()
 
 
 class Int8Unavailable(RuntimeError):
@@ -90,35 +98,37 @@ class Int8Unavailable(RuntimeError):
 class Int8ImageEncoder:
     """The BatchNorm-folded image encoder (:class:`~vift_ros.engines.precision.FoldedImageEncoder` in float32)
     quantized to int8 (module docstring) for (1, 6, ``height``, ``width``) pairs, compiled for ``threads`` CPU threads
-    (latency hint: one request at a time), calibrated on ``calibration`` (pairs as :func:`calibration_pairs` makes
-    them; default its own). Called like the other encoders: ``encoder(pair)`` -> latent (1, visual_dim) float32."""
+    (latency hint: one request at a time), calibrated on ``calibration`` (frame pairs as :func:`calibration_pairs`
+    makes them; default its own). Called like the other encoders: ``encoder(pair)`` -> latent (1, visual_dim)
+    float32."""
 
     dtype = torch.float32
     memory_format = torch.contiguous_format  # OpenVINO takes NCHW: the engine writes its pairs so, no copy a frame
 
     def __init__(self, folded: nn.Module, height: int, width: int, threads: int,
-                 calibration: list[np.ndarray] | None = None) -> None:
+                 calibration: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> None:
         import nncf
         import openvino as ov
 
         nncf.set_log_level(logging.ERROR)  # its per-layer notes and progress bars: once per engine, not for users
 
         calibration = calibration_pairs((height, width)) if calibration is None else calibration
+        example = encoder_input(calibration[0])
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter('ignore', DeprecationWarning)  # OpenVINO's converter traces with torch.jit
-            model = ov.convert_model(folded.eval(), example_input=torch.from_numpy(calibration[0]))
+            model = ov.convert_model(folded.eval(), example_input=torch.from_numpy(example))
         convolutions = [op.get_friendly_name() for op in model.get_ordered_ops() if op.get_type_name() == 'Convolution']
         matmuls = [op.get_friendly_name() for op in model.get_ordered_ops() if op.get_type_name() == 'MatMul']
         kept = convolutions[:1] + matmuls  # the first convolution and the head stay in float
         self.kept_in_float = kept
-        quantized = nncf.quantize(model, nncf.Dataset(calibration), preset=nncf.QuantizationPreset.MIXED,
+        quantized = nncf.quantize(model, nncf.Dataset(calibration, encoder_input), preset=nncf.QuantizationPreset.MIXED,
                                   subset_size=len(calibration), ignored_scope=nncf.IgnoredScope(names=kept))
         settings = {'PERFORMANCE_HINT': 'LATENCY', 'INFERENCE_NUM_THREADS': int(threads)}
         self.shape = (1, 6, height, width)
         try:
             self.compiled = ov.Core().compile_model(quantized, 'CPU', settings)
             self._request = self.compiled.create_infer_request()
-            self._smoke(calibration[0])
+            self._smoke(example)
         except RuntimeError as err:  # OpenVINO's errors are RuntimeErrors: one clear reason, not its stack
             first = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
             raise Int8Unavailable(f'OpenVINO could not run the int8 image encoder on this CPU ({first})') from None
@@ -165,4 +175,4 @@ def int8_gemm_gops(size: int = 2048, repeats: int = 5, threads: int | None = Non
 
 __all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEEDS', 'INT8_PACKAGES', 'Int8ImageEncoder', 'Int8Unavailable',
            'calibration_frames',
-           'calibration_pairs', 'int8_gemm_gops', 'int8_missing']
+           'calibration_pairs', 'encoder_input', 'int8_gemm_gops', 'int8_missing']
