@@ -45,6 +45,21 @@ def test_the_report_scores_every_snippet_and_counts_the_filter_updates(repo_root
     assert '- 01 grey' not in table
 
 
+def test_the_report_says_how_far_the_fused_vios_speed_cues_read_from_the_truth(repo_root, tmp_path) -> None:
+    """For the fused VIO, per snippet, the network's and the road plane's median relative speed error against the
+    ground truth (the frames each measured); a VIFT network has none. On 06 both read within 10 %."""
+    report = real_snippets(repo_root / 'data', tmp_path, ['vio-ekf-rendered'], progress=False)
+    for entry in report['snippets'].values():
+        cues = entry['models']['vio-ekf-rendered']['cue_speed_error']
+        assert set(cues) == {'visual_speed', 'road_plane'}
+        assert cues['visual_speed']['frames'] == entry['frames'] - 1
+        assert 0 < cues['road_plane']['frames'] < entry['frames']
+    on_06 = report['snippets']['06 grey']['models']['vio-ekf-rendered']['cue_speed_error']
+    assert all(abs(cue['median_relative_error']) < 0.1 for cue in on_06.values())
+    assert '- 06 grey, vio-ekf-rendered: median speed error against the ground truth\'s: the network' in \
+        format_report(report)
+
+
 def test_constant_motion_is_told_from_a_motion_that_changes() -> None:
     """Five intervals turning 0.1 degree each about z: all constant; the fourth turning 0.13: three."""
     angles = np.array([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])

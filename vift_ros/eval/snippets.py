@@ -6,8 +6,9 @@ channels and ``P2 := P0``, as a colour model sees a grey camera), 00 and 08 colo
 ``data/kitti_colour10``, ``image_2`` as is), each with the real ``.mat`` IMU and ground truth of ``data/kitti``.
 :func:`build_snippet` lays each out as a KITTI root; :func:`score_snippet` streams a model through its engine from
 frame 0 as the node does (the filters with the ``.mat`` data's IMU time offset, VIFT networks with none) and
-reports ATE, end error, path-length ratio, the worst per-frame rotation error, NEES (``None`` without covariances)
-and the filter's accepted / rejected updates per cue. Each snippet also checks its ground truth: over how many of
+reports ATE, end error, path-length ratio, the worst per-frame rotation error, NEES (``None`` without covariances),
+the filter's accepted / rejected updates per cue and, for the fused VIO, how far its network's and its road plane's
+speeds read from the ground truth's. Each snippet also checks its ground truth: over how many of
 its first intervals it turns at one constant rate (:func:`constant_motion_intervals`: KITTI's poses do so over the
 first 13 intervals of 00 and 11 of 06, where the gyro sees the rate change by up to 1 degree/s) and how far above
 the camera's optical axis it travels (:func:`travel_above_axis`: within 2.6 degrees on 99 % of the frames of 00,
@@ -31,11 +32,13 @@ from tqdm import tqdm
 from vift_ros.checkpoints import kind_of, load_model, make_engine
 from vift_ros.data import KittiSequence, read_calib, read_poses, read_times
 from vift_ros.data.kitti import IMU_KEY, IMU_ROWS_PER_FRAME, KITTI_MAT_IMU_TIME_OFFSET_S, read_imu_mat
+from vift_ros.engines.fused import FusedOdometry, run_fused
 from vift_ros.engines.offline import run_engine
-from vift_ros.eval.metrics import ate, nees, update_counts
+from vift_ros.eval.metrics import ate, nees, trajectory_distances, update_counts
 from vift_ros.geometry import chain_poses, relative_poses, rotation_angle
 
 MODELS = ('inertial', 'vio-ekf-rendered', 'vio-rendered')
+CUE_NAMES = {'visual_speed': 'the network', 'road_plane': 'the road plane'}
 TRAVEL_OFF_AXIS_DEG = 5.0  # a camera on a car moves within 2.6 degrees of its optical axis (p99, KITTI 00 01 05 06)
 
 
@@ -127,7 +130,9 @@ def score_snippet(model: Any, root: Path, sequence: str) -> dict[str, Any]:
     if uses_images:
         width, height = seq.image_size
         engine.set_camera(seq.projection[:, :3], (width, height))
-    run = run_engine(engine, seq.times, seq.imu, seq.load_image if uses_images else None)
+    fused = isinstance(engine, FusedOdometry)
+    run = (run_fused(engine, seq.load_image, seq.imu, seq.times) if fused
+           else run_engine(engine, seq.times, seq.imu, seq.load_image if uses_images else None))
     gt = seq.poses
     est = chain_poses(run['rel'], start=gt[0])
     rotation_error = np.degrees(rotation_angle(relative_poses(gt), relative_poses(est)))
@@ -138,7 +143,25 @@ def score_snippet(model: Any, root: Path, sequence: str) -> dict[str, Any]:
             'length_ratio': _path_length(est) / length if length > 0 else None,
             'ate_pct_of_path': 100.0 * ate(gt, est) / length if length > 0 else None,
             'max_rotation_error_deg': float(rotation_error.max()), 'nees': nees_rel, 'nees_pose': nees_pose,
-            'update_counts': update_counts(engine)}
+            'update_counts': update_counts(engine),
+            'cue_speed_error': _cue_speed_errors(run, gt, seq.times) if fused else {}}
+
+
+def _cue_speed_errors(run: dict[str, np.ndarray], gt: np.ndarray, times: Sequence[float]) -> dict[str, dict]:
+    """How far the fused VIO's two speed measurements read from the ground truth's speed (where it moves faster than
+    0.5 m/s): per cue the frames it measured (the road plane: those with a contrast above 0, the ones it gives the
+    filter) and the median of (measured - true) / true."""
+    true = np.diff(trajectory_distances(gt)) / np.diff(np.asarray(times, dtype=np.float64))
+    cues = {'visual_speed': np.isfinite(run['visual_speed']),
+            'road_plane': np.isfinite(run['ground_speed']) & (np.nan_to_num(run['ground_contrast']) > 0)}
+    values = {'visual_speed': run['visual_speed'], 'road_plane': run['ground_speed']}
+    out = {}
+    for cue, measured in cues.items():
+        used = measured & (true > 0.5)
+        relative = (values[cue][used] - true[used]) / true[used]
+        out[cue] = {'frames': int(used.sum()),
+                    'median_relative_error': float(np.median(relative)) if used.any() else None}
+    return out
 
 
 def real_snippets(data: str | Path, out: str | Path, models: Sequence[str] = MODELS,
@@ -185,6 +208,12 @@ def format_report(report: dict[str, Any]) -> str:
             said.append(f"travels up to {entry['gt_travel_above_axis_deg']:.1f}° above the camera's optical axis")
         if said:
             notes.append(f"- {name}: the ground truth {' and '.join(said)}.")
+        for model, m in entry['models'].items():
+            cues = m.get('cue_speed_error') or {}
+            read = [f"{CUE_NAMES[cue]} {c['median_relative_error'] * 100:+.0f} % ({c['frames']} frames)"
+                    for cue, c in cues.items() if c['median_relative_error'] is not None]
+            if read:
+                notes.append(f"- {name}, {model}: median speed error against the ground truth's: {', '.join(read)}.")
     return '\n'.join(lines) + '\n' + ('\n' + '\n'.join(notes) + '\n' if notes else '')
 
 
