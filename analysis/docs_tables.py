@@ -133,6 +133,25 @@ def _speed(data: Loaded) -> str:
     return f"Machine: {machine_line(doc['machine'])}.\n\n" + '\n'.join(models_table(doc['models'])) + '\n'
 
 
+def _speed_avx2(data: Loaded) -> str:
+    """The same figures on this CPU limited to AVX2 (``vift_bench`` under ONEDNN_MAX_CPU_ISA, OV_CPU_MAX_ISA and
+    MKL_ENABLE_INSTRUCTIONS = AVX2), and the int8 encoder target judged there."""
+    doc = data['bench_avx2.json']
+    fp32, int8 = _measured(doc, 'random', 'fp32'), _measured(doc, 'random', 'int8')
+    text = f"Machine: {machine_line(doc['machine'])}.\n\n" + '\n'.join(models_table(doc['models'])) + '\n'
+    if fp32 and int8 and int8['precision'] == 'int8':
+        ratio = int8['encoder_ms']['median'] / fp32['encoder_ms']['median']
+        text += (f"\nPaper size on AVX2 code paths: int8 encoder time {ratio:.2f} x fp32 (target <= 0.5: "
+                 f"{'met' if ratio <= 0.5 else '**missed**'}).")
+    realtime = data['bench_realtime_avx2.json'].get('realtime')
+    if realtime:
+        fraction = realtime['model_fraction']
+        text += (f" A 10 Hz camera + IMU at rate 1 into the node ({realtime['model']}, {realtime['precision']}): the "
+                 f"model's own odometry for {100 * fraction:.0f} % of the frames (target >= 95 %: "
+                 f"{'met' if fraction >= 0.95 else '**missed**'}).")
+    return text + '\n'
+
+
 def _soak(data: Loaded) -> str:
     """One row per ``tools/soak.py`` run."""
     head = ['model', 'stream', 'frames', 'answered', 'window restarts', 'drops', 'RSS after warm-up (MiB)',
@@ -176,6 +195,19 @@ def _int8_agreement(data: Loaded) -> str:
              f"{r['latent_cosine']['min']:.5f}", f"{1e3 * r['translation_m']['max']:.2f}",
              f"{r['rotation_deg']['max']:.4f}", r['translation_per_frame_fp32_m']] for name, r in doc['models'].items()]
     return _table(head, rows) + f"\nOn {doc['frames']}.\n"
+
+
+def _int8_calibration(data: Loaded) -> str:
+    """``tools/precision_agreement.py --calibration-study``: per model and calibration, how close int8 stays to fp32
+    on the rendered validation tails."""
+    doc = data['int8_calibration.json']
+    head = ['model', 'calibration', 'mean abs t_rel difference int8 - fp32 (points)',
+            'translation difference per frame, median / p99 (mm)']
+    rows = [[f'`{name}`', label, entry['mean_abs_t_rel_difference'],
+             f"{1e3 * entry['translation_difference_m']['median']:.2f} / "
+             f"{1e3 * entry['translation_difference_m']['p99']:.2f}"]
+            for name, result in doc['models'].items() for label, entry in result['calibrations'].items()]
+    return _table(head, rows)
 
 
 def _measured(doc: dict, model: str, precision: str) -> dict | None:
@@ -279,6 +311,12 @@ TABLES = {t.name: t for t in (
           '`vift_eval --real-snippets --json docs/results/real_snippets.json` (10 s)'),
     Table('speed', ('bench_quick.json',), _speed,
           '`vift_bench --quick --json docs/results/bench_quick.json` (about 7 min on 2 cores)'),
+    Table('speed-avx2', ('bench_avx2.json', 'bench_realtime_avx2.json'), _speed_avx2,
+          '`OV_CPU_MAX_ISA=AVX2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 vift_bench --quick '
+          '--encoder-repeats 20 --models random vio-ekf-rendered --precision fp32 int8 --no-variants '
+          '--no-precision-table --json docs/results/bench_avx2.json` (5 min) and, under the same limits, `vift_bench '
+          '--models random --precision int8 --no-node --no-variants --no-precision-table --realtime 60 --long-frames 0 '
+          '--long-model random --long-precision int8 --json docs/results/bench_realtime_avx2.json` (3 min)'),
     Table('speed-targets', ('bench_quick.json', 'bench_realtime.json'), _speed_targets,
           '`vift_bench --quick --json docs/results/bench_quick.json` (no long run: its target says "not measured"; '
           '`vift_bench --json` runs it) and `vift_bench --models random --precision int8 --no-node --no-variants '
@@ -295,6 +333,9 @@ TABLES = {t.name: t for t in (
           'docs/results/vio_05_s11_int8/M.json` for M = vio-rendered, vio-ekf-rendered (int8)'),
     Table('int8-agreement', ('int8_agreement.json',), _int8_agreement,
           '`tools/precision_agreement.py --json docs/results/int8_agreement.json` (15 s)'),
+    Table('int8-calibration', ('int8_calibration.json',), _int8_calibration,
+          '`tools/precision_agreement.py --calibration-study out/val_s7/00:00 out/val_s7/02:02 out/val_s7/08:08 '
+          'out/val_s7/09:09 --models vio-rendered --json docs/results/int8_calibration.json` (2 min)'),
     Table('checkpoints', ('checkpoints.json',), _checkpoints,
           '`tools/docs_tables.py --export-checkpoints` (from the packaged checkpoints\' metadata)'),
 )}

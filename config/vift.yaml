@@ -2,8 +2,8 @@
 # tools/node_params.py; a test keeps it equal. Use: vift_node --ros-args --params-file config/vift.yaml
 vift_node:
   ros__parameters:
-    # checkpoint: 'default' (the packaged model the node runs by default: today 'inertial', the inertial filter),
-    # another packaged model ('inertial', 'vio-ekf-rendered', 'vio-rendered', 'vift-inertial') or a file path
+    # checkpoint: 'default' (the packaged default: 'inertial', the inertial filter), another packaged model
+    # ('inertial', 'vio-ekf-rendered', 'vio-rendered', 'vift-inertial') or a file path
     model_path: default
     # torch device: 'auto' (cuda if available), 'cpu' or 'cuda'
     device: auto

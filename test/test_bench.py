@@ -12,6 +12,7 @@ from vift_ros.bench import timing as engines
 from vift_ros.bench.cli import main
 from vift_ros.bench.node import final_counts
 from vift_ros.bench.report import format_report
+from vift_ros.bench.suite import BenchOptions
 from vift_ros.model import VIFTConfig
 from vift_ros.model.vift import encoder_flops
 
@@ -187,3 +188,11 @@ def test_results_name_paths_relative_to_the_repository_or_the_home_folder() -> N
     assert _shown(REPO / 'docs' / 'results' / 'x.json') == 'docs/results/x.json'
     cache = Path.home() / '.cache' / 'vift_ros' / 'precision_table.json'
     assert _shown(cache) == '~/.cache/vift_ros/precision_table.json'
+
+
+def test_resolved_options_keep_what_was_asked() -> None:
+    """``--no-precision-table`` and the other plain options survive the quick / full defaults."""
+    asked = BenchOptions(precision_table=False, lockstep_depth=2, node=False, threads=1, quick=True)
+    resolved = asked.resolved()
+    assert (resolved.precision_table, resolved.lockstep_depth, resolved.node, resolved.threads) == (False, 2, False, 1)
+    assert resolved.frames == 21 and BenchOptions().resolved().precision_table is True

@@ -8,6 +8,9 @@ over the largest magnitude), relative poses within ``POSE_ATOL`` (rad, m per fra
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,6 +23,7 @@ from vift_ros.data import KittiSequence
 from vift_ros.engines.onednn import PrepackedEncoder, PrepackedPoseTransformer, prepack_supported, prepacked_pose_net
 from vift_ros.engines.precision import (
     BF16_CPU_FLAGS,
+    ISA_LIMITS,
     PRECISIONS,
     CpuInfo,
     FoldedImageEncoder,
@@ -364,3 +368,28 @@ def test_the_calibration_study_compares_int8_calibrations_against_fp32(gray51_ro
     for entry in (one, two):
         assert 0 < entry['translation_difference_m']['median'] <= entry['translation_difference_m']['p99'] < 0.05
     assert one['translation_difference_m'] != two['translation_difference_m']
+
+
+_INT8_PROBE = ("from vift_ros.checkpoints import load_model, make_engine; "
+               "p = make_engine(load_model('vio-rendered'), precision='int8', imu_time_offset=0.0).precision; "
+               "print(p.name + '|' + p.reason)")
+
+
+def _int8_under(limits: dict[str, str]) -> tuple[str, str]:
+    env = {key: value for key, value in os.environ.items() if key not in ISA_LIMITS}
+    done = subprocess.run([sys.executable, '-c', _INT8_PROBE], env={**env, **limits}, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    name, reason = done.stdout.strip().splitlines()[-1].split('|', 1)
+    return name, reason
+
+
+@pytest.mark.skipif(bool(int8_missing()), reason='OpenVINO / NNCF not installed')
+def test_int8_runs_on_avx2_code_paths_when_openvino_is_limited_as_onednn_is() -> None:
+    """An AVX2-only CPU's code paths on any x86 CPU with AVX2 (what vift_bench measures under these limits): with
+    ONEDNN_MAX_CPU_ISA=AVX2 and OV_CPU_MAX_ISA=AVX2 the int8 encoder builds and runs. oneDNN's limit alone, on a CPU
+    above AVX2, leaves OpenVINO's plugin disagreeing with itself: the engine runs fp32 and names the variable."""
+    assert _int8_under({'ONEDNN_MAX_CPU_ISA': 'AVX2', 'OV_CPU_MAX_ISA': 'AVX2'})[0] == 'int8'
+    if 'avx512f' in cpu_info().flags:
+        name, reason = _int8_under({'ONEDNN_MAX_CPU_ISA': 'AVX2'})
+        assert name == 'fp32' and 'needs OV_CPU_MAX_ISA=AVX2 too' in reason, reason

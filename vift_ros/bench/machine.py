@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from vift_ros.engines.precision import cpu_info, resolve_precision
+from vift_ros.engines.precision import ISA_LIMITS, cpu_info, resolve_precision
 
 
 def in_worker_thread(function, *args, **kwargs):
@@ -95,11 +95,7 @@ def machine_info(device: torch.device | str = 'cpu', gemm_size: int = 4096, repe
         'auto_precision': {'precision': auto.name, 'reason': auto.reason},
         'load_average_start': list(os.getloadavg()) if hasattr(os, 'getloadavg') else None,
         'gemm_size': gemm_size,
-        # oneDNN's instruction-set limit (torch's convolutions) and MKL's (torch's GEMM), when set: e.g.
-        # ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 runs torch's AVX2-only code paths here. OpenVINO's CPU
-        # plugin does not follow it (its first convolution fails to initialise: the int8 engine then runs fp32)
-        'isa_limit': {name: os.environ[name] for name in ('ONEDNN_MAX_CPU_ISA', 'MKL_ENABLE_INSTRUCTIONS')
-                      if name in os.environ} or None,
+        'isa_limit': {name: os.environ[name] for name in ISA_LIMITS if name in os.environ} or None,
     }
     info['gemm_gflops'] = peaks = gemm_peaks(device, gemm_size, repeats)
     if peaks['bf16'] is None:

@@ -63,7 +63,8 @@ class BenchOptions:
             lockstep_depth=self.lockstep_depth,
             variants=pick(self.variants, False, True), compile=pick(self.compile, False, True),
             long_frames=pick(self.long_frames, 0, 1000), realtime_s=pick(self.realtime_s, 0, 60.0),
-            long_model=self.long_model, long_precision=self.long_precision, real_root=Path(self.real_root),
+            long_model=self.long_model, long_precision=self.long_precision, precision_table=self.precision_table,
+            real_root=Path(self.real_root),
             sequence=self.sequence, kitti_root=Path(self.kitti_root),
             render_dir=self.render_dir or REPO / 'out' / 'bench' / 'render_05')
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import os
 import statistics
 import time
 import warnings
@@ -131,7 +132,11 @@ class Int8ImageEncoder:
             self._smoke(example)
         except RuntimeError as err:  # OpenVINO's errors are RuntimeErrors: one clear reason, not its stack
             first = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
-            raise Int8Unavailable(f'OpenVINO could not run the int8 image encoder on this CPU ({first})') from None
+            onednn, openvino = os.environ.get('ONEDNN_MAX_CPU_ISA'), os.environ.get('OV_CPU_MAX_ISA')
+            hint = (f'; ONEDNN_MAX_CPU_ISA={onednn} needs OV_CPU_MAX_ISA={onednn} too' if onednn and openvino != onednn
+                    else '')
+            raise Int8Unavailable(f'OpenVINO could not run the int8 image encoder on this CPU ({first}{hint})'
+                                  ) from None
 
     def _smoke(self, pair: np.ndarray) -> None:
         """One inference at build time, so that a CPU or runtime that cannot run it fails here, not at a frame."""

@@ -39,6 +39,10 @@ from vift_ros.engines.onednn import PrepackedEncoder, prepack_supported
 PRECISIONS = ('fp32', 'bf16', 'int8', 'auto')
 BF16_CPU_FLAGS = ('amx_bf16', 'avx512_bf16')  # native bf16 dot products (AMX tiles, AVX512 VDPBF16PS)
 REPORTED_FLAGS = ('avx2', 'avx512f', 'avx512_bf16', 'amx_bf16')
+# Instruction-set limits, where set: oneDNN's (torch's convolutions), OpenVINO's CPU plugin's (it needs the same value
+# as oneDNN's, else its int8 convolutions fail to initialise) and MKL's (torch's GEMM). ONEDNN_MAX_CPU_ISA=AVX2
+# OV_CPU_MAX_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 runs an AVX2-only CPU's code paths on a newer one.
+ISA_LIMITS = ('ONEDNN_MAX_CPU_ISA', 'OV_CPU_MAX_ISA', 'MKL_ENABLE_INSTRUCTIONS')
 CPUINFO = Path('/proc/cpuinfo')
 TABLE_ENV = 'VIFT_ROS_PRECISION_TABLE'  # the measured table's path, if not the default
 
@@ -120,7 +124,7 @@ def machine_key(cpu: CpuInfo | None = None) -> str:
     """What a measured table is valid for: the CPU model and flags that matter, instruction-set limits, torch."""
     cpu = cpu or cpu_info()
     flags = ','.join(flag for flag, present in cpu.reported_flags().items() if present) or 'none'
-    values = {'ONEDNN_MAX_CPU_ISA': cpu.isa_limit, 'MKL_ENABLE_INSTRUCTIONS': os.environ.get('MKL_ENABLE_INSTRUCTIONS')}
+    values = {'ONEDNN_MAX_CPU_ISA': cpu.isa_limit, **{name: os.environ.get(name) for name in ISA_LIMITS[1:]}}
     limits = ','.join(f'{name}={value}' for name, value in values.items() if value) or 'none'
     return f'{cpu.model} | {flags} | isa limit {limits} | torch {torch.__version__}'
 
@@ -302,6 +306,7 @@ def filter_precision(requested: str) -> Precision:
     return Precision(FILTER_PRECISION, requested, f'the inertial filter is not a network: it runs in float64{note}')
 
 
-__all__ = ['BF16_CPU_FLAGS', 'FILTER_PRECISION', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo', 'FoldedImageEncoder',
+__all__ = ['BF16_CPU_FLAGS', 'FILTER_PRECISION', 'ISA_LIMITS', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo',
+           'FoldedImageEncoder',
            'Precision', 'check_precision', 'cpu_info', 'engine_image_encoder', 'filter_precision', 'fold_conv_bn',
            'resolve_precision']

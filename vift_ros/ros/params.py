@@ -43,7 +43,7 @@ def _param(default: Any, description: str) -> Any:
 class NodeConfig:
     """Every ROS parameter of vift_node (name, default, description); declared and logged at start-up."""
 
-    model_path: str = _param('default', "checkpoint: 'default' (the packaged model the node runs by default: today "
+    model_path: str = _param('default', "checkpoint: 'default' (the packaged default: "
                                         "'inertial', the inertial filter), another packaged model ('inertial', "
                                         "'vio-ekf-rendered', 'vio-rendered', 'vift-inertial') or a file path")
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
