@@ -111,6 +111,14 @@ class Precision:
         return torch.bfloat16 if self.name == 'bf16' else torch.float32
 
 
+def _home_relative(path: Path) -> str:
+    """``path`` as ``~/...`` when it lies under the home folder (what logs and results show), else as it is."""
+    try:
+        return '~/' + str(Path(path).resolve().relative_to(Path.home().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def table_path() -> Path:
     """Where ``vift_bench`` saves the measured precision table: ``$VIFT_ROS_PRECISION_TABLE``, else
     ``$XDG_CACHE_HOME/vift_ros/precision_table.json`` (``~/.cache`` by default)."""
@@ -219,7 +227,7 @@ def _by_measurement(cpu: CpuInfo) -> Precision | None:
     best = min(usable, key=usable.get)
     shown = ', '.join(f'{name} {ms:.1f} ms' for name, ms in sorted(usable.items(), key=lambda item: item[1]))
     return Precision(best, 'auto', f'auto -> {best}: the fastest paper-size image encoder vift_bench measured on this '
-                                   f'CPU ({shown}; {table_path()})')
+                                   f'CPU ({shown}; {_home_relative(table_path())})')
 
 
 def _int8(device: torch.device) -> Precision:
