@@ -22,7 +22,7 @@ from vift_ros.engines.fused import FusedOdometry, SpeedNoise, VisualInertialFilt
 from vift_ros.engines.inertial import InertialFilter
 from vift_ros.engines.offline import run_streaming
 from vift_ros.engines.precision import Precision
-from vift_ros.eval.metrics import evaluate, trajectory_distances
+from vift_ros.eval.metrics import evaluate, interval_speeds
 from vift_ros.geometry import chain_poses
 from vift_ros.render.camera_effects import CameraEffects
 from vift_ros.vision.road_plane import GroundStep
@@ -134,7 +134,7 @@ def disparity_table(sequences: Sequence[tuple[KittiSequence, np.ndarray]]) -> li
     per speed bin (m/s) the frames with a verdict and the disparity's 0/10/50/90/100th percentiles (pixels)."""
     speeds, values = [], []
     for seq, disparity in sequences:
-        speeds.append(np.diff(trajectory_distances(seq.poses)) / np.diff(np.asarray(seq.times)))
+        speeds.append(interval_speeds(seq.poses, seq.times))
         values.append(np.asarray(disparity)[1:])
     speed, value = np.concatenate(speeds), np.concatenate(values)
     rows = []
@@ -247,7 +247,7 @@ def measurement_noise(model: VisualInertialFilter, sequences: Sequence[KittiSequ
         engine = model.engine(imu_time_offset)
         engine.set_camera(seq.projection[:, :3])
         run = run_fused(engine, load, seq.imu, seq.times)
-        true = np.diff(trajectory_distances(seq.poses)) / np.diff(np.asarray(seq.times))
+        true = interval_speeds(seq.poses, seq.times)
         unused = np.isnan(run['ground_speed']) | ~(run['ground_contrast'] > 0) | (true <= 0.5)
         for part, values in zip(ground, (run['ground_speed'] - true, run['ground_sigma'], np.abs(run['ground_speed']),
                                          run['ground_contrast'])):
@@ -335,6 +335,5 @@ def fit_road_plane_noise(errors: np.ndarray, fit_sigmas: np.ndarray, speeds: np.
 
 
 __all__ = ['SPEED_BINS', 'ReplayedDisparity', 'ReplayedGround', 'ReplayedVisual', 'ar1_inflation', 'covariance_scales',
-           'disparities',
-           'disparity_table', 'fit_road_plane_noise', 'fit_speed_noise', 'ground_steps', 'measurement_noise',
-           'noise_grid', 'score', 'seen_through_cameras', 'study', 'visual_steps']
+           'disparities', 'disparity_table', 'fit_road_plane_noise', 'fit_speed_noise', 'ground_steps',
+           'measurement_noise', 'noise_grid', 'score', 'seen_through_cameras', 'study', 'visual_steps']

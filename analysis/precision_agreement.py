@@ -11,9 +11,8 @@ import numpy as np
 import torch
 
 from vift_ros.data import KittiSequence
-from vift_ros.engines.int8 import Int8ImageEncoder, calibration_pairs
+from vift_ros.engines.int8 import calibration_pairs
 from vift_ros.engines.offline import run_engine
-from vift_ros.engines.precision import FoldedImageEncoder
 from vift_ros.engines.vift import StreamingVIO
 from vift_ros.eval.metrics import evaluate
 from vift_ros.geometry import chain_poses, pose6_to_matrix, rotation_angle
@@ -72,12 +71,10 @@ def calibration_study(model, sequences: Sequence[KittiSequence], calibrations: d
     result = {'fp32_t_rel': {seq.sequence: t_rel(seq, fp32[seq.sequence]) for seq in sequences}, 'calibrations': {}}
     size = (int(model.config.img_h), int(model.config.img_w))
     for name, (pairs, seeds) in calibrations.items():
-        engine = StreamingVIO(model, precision='int8')
+        engine = StreamingVIO(model, precision='int8',
+                              int8_calibration=calibration_pairs(size, pairs, tuple(map(tuple, seeds))))
         if engine.precision.name != 'int8':
             raise RuntimeError(f'no int8 engine here: {engine.precision.reason}')
-        folded = FoldedImageEncoder(model.feature_net, torch.float32, channels_last=False)
-        engine._image_encoder = Int8ImageEncoder(folded, *size, torch.get_num_threads(),  # this calibration's
-                                                 calibration_pairs(size, pairs, tuple(map(tuple, seeds))))
         int8 = streamed(engine)
         per_seq = {seq.sequence: t_rel(seq, int8[seq.sequence]) for seq in sequences}
         frames = np.concatenate([np.linalg.norm(int8[k][:, 3:] - fp32[k][:, 3:], axis=1) for k in int8])

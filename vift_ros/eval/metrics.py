@@ -103,6 +103,11 @@ def trajectory_distances(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
+def interval_speeds(poses: np.ndarray, times) -> np.ndarray:
+    """The ground truth's speed (m/s) over each frame interval (N-1,): path length over the interval's time."""
+    return np.diff(trajectory_distances(poses)) / np.diff(np.asarray(times, dtype=np.float64))
+
+
 def _rotation_angle(rot: np.ndarray) -> np.ndarray:
     """Angle (rad) of rotation matrices (..., 3, 3), devkit ``rotationError``."""
     return np.arccos(np.clip((np.trace(rot, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))

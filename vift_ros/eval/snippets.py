@@ -34,7 +34,7 @@ from vift_ros.data import KittiSequence, read_calib, read_poses, read_times
 from vift_ros.data.kitti import IMU_KEY, IMU_ROWS_PER_FRAME, KITTI_MAT_IMU_TIME_OFFSET_S, read_imu_mat
 from vift_ros.engines.fused import FusedOdometry, run_fused
 from vift_ros.engines.offline import run_engine
-from vift_ros.eval.metrics import ate, nees, trajectory_distances, update_counts
+from vift_ros.eval.metrics import ate, interval_speeds, nees, update_counts
 from vift_ros.geometry import chain_poses, relative_poses, rotation_angle
 
 MODELS = ('inertial', 'vio-ekf-rendered', 'vio-rendered')
@@ -151,14 +151,14 @@ def _cue_speed_errors(run: dict[str, np.ndarray], gt: np.ndarray, times: Sequenc
     """How far the fused VIO's two speed measurements read from the ground truth's speed (where it moves faster than
     0.5 m/s): per cue the frames it measured (the road plane: those with a contrast above 0, the ones it gives the
     filter) and the median of (measured - true) / true."""
-    true = np.diff(trajectory_distances(gt)) / np.diff(np.asarray(times, dtype=np.float64))
-    cues = {'visual_speed': np.isfinite(run['visual_speed']),
-            'road_plane': np.isfinite(run['ground_speed']) & (np.nan_to_num(run['ground_contrast']) > 0)}
-    values = {'visual_speed': run['visual_speed'], 'road_plane': run['ground_speed']}
+    true = interval_speeds(gt, times)
+    measured = {'visual_speed': (run['visual_speed'], np.isfinite(run['visual_speed'])),
+                'road_plane': (run['ground_speed'],
+                               np.isfinite(run['ground_speed']) & (np.nan_to_num(run['ground_contrast']) > 0))}
     out = {}
-    for cue, measured in cues.items():
-        used = measured & (true > 0.5)
-        relative = (values[cue][used] - true[used]) / true[used]
+    for cue, (speed, valid) in measured.items():
+        used = valid & (true > 0.5)
+        relative = (speed[used] - true[used]) / true[used]
         out[cue] = {'frames': int(used.sum()),
                     'median_relative_error': float(np.median(relative)) if used.any() else None}
     return out
