@@ -13,7 +13,7 @@ import torch
 from vift_ros.bench import node as nodes
 from vift_ros.bench import timing as engines
 from vift_ros.bench.machine import gemm_peaks, machine_info
-from vift_ros.engines.precision import resolve_precision, save_measured
+from vift_ros.engines.precision import home_relative, resolve_precision, save_measured
 from vift_ros.engines.vift import resolve_device
 
 REPO = Path(__file__).resolve().parents[2]
@@ -101,14 +101,11 @@ def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict,
 
 def _shown(path: Path) -> str:
     """A path as the JSON records it (no machine paths in results): relative to the repository when inside it,
-    ``~/...`` under the home folder, else as given."""
-    resolved = Path(path).resolve()
-    for base, prefix in ((REPO, ''), (Path.home().resolve(), '~/')):
-        try:
-            return prefix + str(resolved.relative_to(base))
-        except ValueError:
-            continue
-    return str(path)
+    else as :func:`~vift_ros.engines.precision.home_relative` shows it."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return home_relative(path)
 
 
 def run_bench(options: BenchOptions) -> dict:

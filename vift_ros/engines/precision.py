@@ -111,7 +111,7 @@ class Precision:
         return torch.bfloat16 if self.name == 'bf16' else torch.float32
 
 
-def _home_relative(path: Path) -> str:
+def home_relative(path: str | os.PathLike) -> str:
     """``path`` as ``~/...`` when it lies under the home folder (what logs and results show), else as it is."""
     try:
         return '~/' + str(Path(path).resolve().relative_to(Path.home().resolve()))
@@ -227,7 +227,7 @@ def _by_measurement(cpu: CpuInfo) -> Precision | None:
     best = min(usable, key=usable.get)
     shown = ', '.join(f'{name} {ms:.1f} ms' for name, ms in sorted(usable.items(), key=lambda item: item[1]))
     return Precision(best, 'auto', f'auto -> {best}: the fastest paper-size image encoder vift_bench measured on this '
-                                   f'CPU ({shown}; {_home_relative(table_path())})')
+                                   f'CPU ({shown}; {home_relative(table_path())})')
 
 
 def _int8(device: torch.device) -> Precision:
@@ -320,4 +320,4 @@ def filter_precision(requested: str) -> Precision:
 __all__ = ['BF16_CPU_FLAGS', 'FILTER_PRECISION', 'ISA_LIMITS', 'PRECISIONS', 'REPORTED_FLAGS', 'CpuInfo',
            'FoldedImageEncoder',
            'Precision', 'check_precision', 'cpu_info', 'engine_image_encoder', 'filter_precision', 'fold_conv_bn',
-           'resolve_precision']
+           'home_relative', 'resolve_precision']
