@@ -197,16 +197,23 @@ def _int8_agreement(data: Loaded) -> str:
     return _table(head, rows) + f"\nOn {doc['frames']}.\n"
 
 
-def _int8_calibration(data: Loaded) -> str:
-    """``tools/precision_agreement.py --calibration-study``: per model and calibration, how close int8 stays to fp32
-    on the rendered validation tails."""
-    doc = data['int8_calibration.json']
-    head = ['model', 'calibration', 'mean abs t_rel difference int8 - fp32 (points)',
+def _int8_recipes(data: Loaded) -> str:
+    """``tools/precision_agreement.py --recipe-study``: per model and int8 recipe, how close int8 stays to fp32 on
+    the rendered validation tails; the engine's default recipe in bold."""
+    doc = data['int8_recipes.json']
+    head = ['model', 'calibration', 'kept in float', 'mean abs t_rel difference int8 - fp32 (points)',
             'translation difference per frame, median / p99 (mm)']
-    rows = [[f'`{name}`', label, entry['mean_abs_t_rel_difference'],
-             f"{1e3 * entry['translation_difference_m']['median']:.2f} / "
-             f"{1e3 * entry['translation_difference_m']['p99']:.2f}"]
-            for name, result in doc['models'].items() for label, entry in result['calibrations'].items()]
+    rows = []
+    for name, result in doc['models'].items():
+        for entry in result['recipes'].values():
+            worlds = len(entry['seeds'])
+            kept = ' and '.join(layer for layer, flag in (('first convolution', entry['float_first_convolution']),
+                                                          ('head', entry['float_head'])) if flag) or 'nothing'
+            calibration = f'{worlds} world{"s" * (worlds > 1)} x {entry["pairs_per_world"]} pairs'
+            rows.append([f'`{name}`', f'**{calibration}**' if entry['default'] else calibration,
+                         f'**{kept}**' if entry['default'] else kept, entry['mean_abs_t_rel_difference'],
+                         f"{1e3 * entry['translation_difference_m']['median']:.2f} / "
+                         f"{1e3 * entry['translation_difference_m']['p99']:.2f}"])
     return _table(head, rows)
 
 
@@ -333,9 +340,9 @@ TABLES = {t.name: t for t in (
           'docs/results/vio_05_s11_int8/M.json` for M = vio-rendered, vio-ekf-rendered (int8)'),
     Table('int8-agreement', ('int8_agreement.json',), _int8_agreement,
           '`tools/precision_agreement.py --json docs/results/int8_agreement.json` (15 s)'),
-    Table('int8-calibration', ('int8_calibration.json',), _int8_calibration,
-          '`tools/precision_agreement.py --calibration-study out/val_s7/00:00 out/val_s7/02:02 out/val_s7/08:08 '
-          'out/val_s7/09:09 --models vio-rendered --json docs/results/int8_calibration.json` (2 min)'),
+    Table('int8-recipes', ('int8_recipes.json',), _int8_recipes,
+          '`tools/precision_agreement.py --recipe-study out/val_s7/00:00 out/val_s7/02:02 out/val_s7/08:08 '
+          'out/val_s7/09:09 --models vio-rendered --json docs/results/int8_recipes.json` (3 min)'),
     Table('checkpoints', ('checkpoints.json',), _checkpoints,
           '`tools/docs_tables.py --export-checkpoints` (from the packaged checkpoints\' metadata)'),
 )}

@@ -1,8 +1,9 @@
 """How far a reduced-precision engine (int8, bf16) strays from fp32 on the same real frames, for any VIFT network:
 the image encoder's latent (relative L2 error, cosine similarity) and the relative pose of every frame (translation
 in m, rotation in degrees). With random weights the poses mean nothing, but their agreement does: it is what the
-official weights' architecture loses to the quantization, before any training. :func:`calibration_study` compares
-int8 calibrations by how close they keep a trained network to its fp32 self on rendered validation worlds."""
+official weights' architecture loses to the quantization, before any training. :func:`recipe_study` compares int8
+recipes (calibration, layers kept in float) by how close they keep a trained network to its fp32 self on rendered
+validation worlds."""
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -11,7 +12,7 @@ import numpy as np
 import torch
 
 from vift_ros.data import KittiSequence
-from vift_ros.engines.int8 import calibration_pairs
+from vift_ros.engines.int8 import Int8Recipe
 from vift_ros.engines.offline import run_engine
 from vift_ros.engines.vift import StreamingVIO
 from vift_ros.eval.metrics import evaluate
@@ -54,13 +55,11 @@ def agreement(model, seq: KittiSequence, precision: str = 'int8', window: int | 
             'image_size': [int(model.config.img_h), int(model.config.img_w)]}
 
 
-def calibration_study(model, sequences: Sequence[KittiSequence], calibrations: dict[str, tuple[int, Sequence]]
-                      ) -> dict:
+def recipe_study(model, sequences: Sequence[KittiSequence], recipes: dict[str, Int8Recipe]) -> dict:
     """How close the int8 engine of the VIFT network ``model`` stays to its fp32 engine on ``sequences`` (rendered
-    validation worlds, never evaluation data) for each int8 calibration of ``calibrations``: ``{name: (pairs per
-    world, world seeds)}`` (:func:`~vift_ros.engines.int8.calibration_pairs`). Per calibration and sequence the t_rel
-    (%) of both and their difference; over all frames the median and 99th percentile of the per-frame translation
-    difference (m)."""
+    validation worlds, never evaluation data) for each of ``recipes``. Per recipe and sequence the t_rel (%) of both
+    and their difference; over all frames the median and 99th percentile of the per-frame translation difference
+    (m)."""
     def streamed(engine: StreamingVIO) -> dict[str, np.ndarray]:
         return {seq.sequence: run_engine(engine, seq.times, seq.imu, seq.load_image)['rel'] for seq in sequences}
 
@@ -68,22 +67,22 @@ def calibration_study(model, sequences: Sequence[KittiSequence], calibrations: d
         return float(evaluate(seq.poses, chain_poses(rel, start=seq.poses[0]))['t_rel'])
 
     fp32 = streamed(StreamingVIO(model, precision='fp32'))
-    result = {'fp32_t_rel': {seq.sequence: t_rel(seq, fp32[seq.sequence]) for seq in sequences}, 'calibrations': {}}
-    size = (int(model.config.img_h), int(model.config.img_w))
-    for name, (pairs, seeds) in calibrations.items():
-        engine = StreamingVIO(model, precision='int8',
-                              int8_calibration=calibration_pairs(size, pairs, tuple(map(tuple, seeds))))
+    result = {'fp32_t_rel': {seq.sequence: t_rel(seq, fp32[seq.sequence]) for seq in sequences}, 'recipes': {}}
+    for name, recipe in recipes.items():
+        engine = StreamingVIO(model, precision='int8', int8_recipe=recipe)
         if engine.precision.name != 'int8':
             raise RuntimeError(f'no int8 engine here: {engine.precision.reason}')
         int8 = streamed(engine)
         per_seq = {seq.sequence: t_rel(seq, int8[seq.sequence]) for seq in sequences}
         frames = np.concatenate([np.linalg.norm(int8[k][:, 3:] - fp32[k][:, 3:], axis=1) for k in int8])
-        result['calibrations'][name] = {
-            'pairs_per_world': pairs, 'seeds': [list(seed) for seed in seeds], 't_rel': per_seq,
+        result['recipes'][name] = {
+            'pairs_per_world': recipe.pairs_per_world, 'seeds': [list(seed) for seed in recipe.seeds],
+            'float_first_convolution': recipe.float_first_convolution, 'float_head': recipe.float_head,
+            'default': recipe == Int8Recipe(), 't_rel': per_seq,
             't_rel_difference': {k: per_seq[k] - result['fp32_t_rel'][k] for k in per_seq},
             'mean_abs_t_rel_difference': float(np.mean([abs(per_seq[k] - result['fp32_t_rel'][k]) for k in per_seq])),
             'translation_difference_m': {'median': float(np.median(frames)), 'p99': float(np.percentile(frames, 99))}}
     return result
 
 
-__all__ = ['agreement', 'calibration_study']
+__all__ = ['agreement', 'recipe_study']

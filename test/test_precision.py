@@ -32,7 +32,7 @@ from vift_ros.engines.precision import (
     resolve_precision,
     save_measured,
 )
-from vift_ros.engines.int8 import int8_missing
+from vift_ros.engines.int8 import Int8Recipe, int8_missing
 from vift_ros.engines.vift import StreamingVIO
 from vift_ros.model import VIFT, VIFTConfig
 
@@ -299,8 +299,8 @@ INT8_ROT_ATOL = 0.02  # degrees per frame interval
 
 def test_int8_and_fp32_agree_on_the_real_frames_with_a_trained_network(gray51_root: Path) -> None:
     """The trained lite VIFT (vio-rendered) on real grey frames of 06: the int8 encoder (calibrated on rendered
-    frames of its own world) gives the fp32 engine's relative poses within INT8_TRANS_ATOL / INT8_ROT_ATOL, and the
-    first convolution and the head stay in float."""
+    frames of its own world) gives the fp32 engine's relative poses within INT8_TRANS_ATOL / INT8_ROT_ATOL; the first
+    convolution and the head stay in float (the default recipe)."""
     from vift_ros.engines.int8 import calibration_frames
 
     seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 13))
@@ -310,7 +310,7 @@ def test_int8_and_fp32_agree_on_the_real_frames_with_a_trained_network(gray51_ro
     int8, rel8, _ = _run(model, 'int8', images, seq, prepared=True)
     assert (fp32.precision.name, int8.precision.name) == ('fp32', 'int8')
     encoder = int8._image_encoder
-    assert len(encoder.kept_in_float) == 2 and 'convs.0' in encoder.kept_in_float[0]
+    assert encoder.recipe == Int8Recipe() and len(encoder.kept_in_float) == 2 and 'convs.0' in encoder.kept_in_float[0]
     rot = np.degrees(np.abs(rel8[:, :3] - rel32[:, :3])).max()
     trans = np.abs(rel8[:, 3:] - rel32[:, 3:]).max()
     print(f'int8 vs fp32 on real frames of 06: rotation {rot:.4f} deg, translation {trans:.4f} m per frame at most')
@@ -355,19 +355,30 @@ def test_the_precision_agreement_study_compares_int8_with_fp32_on_real_frames(gr
     assert result['translation_per_frame_fp32_m'] > 0.5  # the car moves: the errors are against a real motion
 
 
-def test_the_calibration_study_compares_int8_calibrations_against_fp32(gray51_root: Path) -> None:
-    """analysis.precision_agreement.calibration_study (tools/precision_agreement.py --calibration-study): per
-    calibration the int8 engine's t_rel and per-frame difference from the fp32 engine, with what it was calibrated
-    on; the two calibrations give different int8 encoders."""
-    from analysis.precision_agreement import calibration_study
+def test_the_recipe_study_compares_int8_recipes_against_fp32(gray51_root: Path) -> None:
+    """analysis.precision_agreement.recipe_study (tools/precision_agreement.py --recipe-study): per recipe the int8
+    engine's t_rel and per-frame difference from the fp32 engine, with what it was calibrated on and kept in float;
+    different calibrations and different float layers give different int8 encoders."""
+    from analysis.precision_agreement import recipe_study
 
     seq = KittiSequence(gray51_root, '06', camera='image_0', frames=(0, 6))
-    result = calibration_study(load_model('vio-rendered'), [seq], {'one': (2, [(2027, 5)]), 'two': (2, [(2027, 6)])})
-    one, two = result['calibrations']['one'], result['calibrations']['two']
-    assert (one['pairs_per_world'], one['seeds']) == (2, [[2027, 5]]) and set(result['fp32_t_rel']) == {'06'}
-    for entry in (one, two):
+    recipes = {'one': Int8Recipe(2, ((2027, 5),)), 'two': Int8Recipe(2, ((2027, 6),)),
+               'one, first quantized': Int8Recipe(2, ((2027, 5),), float_first_convolution=False)}
+    result = recipe_study(load_model('vio-rendered'), [seq], recipes)
+    one, two, first = (result['recipes'][name] for name in recipes)
+    assert (one['pairs_per_world'], one['seeds'], one['float_first_convolution'], one['float_head']) == \
+        (2, [[2027, 5]], True, True) and not first['float_first_convolution'] and set(result['fp32_t_rel']) == {'06'}
+    assert not any(entry['default'] for entry in (one, two, first))  # the default calibrates on six worlds
+    for entry in (one, two, first):
         assert 0 < entry['translation_difference_m']['median'] <= entry['translation_difference_m']['p99'] < 0.05
-    assert one['translation_difference_m'] != two['translation_difference_m']
+    assert len({str(entry['translation_difference_m']) for entry in (one, two, first)}) == 3
+
+
+def test_an_int8_recipe_needs_a_calibration_pair() -> None:
+    with pytest.raises(ValueError, match='at least one pair in one world, got 0 pairs in 6 worlds'):
+        Int8Recipe(0)
+    with pytest.raises(ValueError, match='got 16 pairs in 0 worlds'):
+        Int8Recipe(seeds=())
 
 
 _INT8_PROBE = ("from vift_ros.checkpoints import load_model, make_engine; "

@@ -3,15 +3,15 @@
 
     tools/precision_agreement.py --json docs/results/int8_agreement.json     # random paper size, vio-rendered
     tools/precision_agreement.py --models runs/official.pt --precision int8  # imported official weights
-    tools/precision_agreement.py --calibration-study out/val_s7/00:00 out/val_s7/02:02 out/val_s7/08:08 \
-        out/val_s7/09:09 --models vio-rendered --json docs/results/int8_calibration.json
+    tools/precision_agreement.py --recipe-study out/val_s7/00:00 out/val_s7/02:02 out/val_s7/08:08 \
+        out/val_s7/09:09 --models vio-rendered --json docs/results/int8_recipes.json
 
 Each model runs through the streaming engine twice on the same frames (fp32, then --precision); see
 analysis/precision_agreement.py for what is compared. No training and no evaluation data is involved: the int8
-encoder is calibrated on rendered frames (vift_ros.engines.int8). --calibration-study ROOT:SEQ ... compares int8
-calibrations (CALIBRATIONS: pairs per world and world seeds) on rendered validation roots (the last 10 % of 00 02
-08 09 rendered in world 7 by vift_render_kitti --frames, as docs/training.md does): t_rel of int8 against fp32, and
-the per-frame translation difference.
+encoder is calibrated on rendered frames (vift_ros.engines.int8). --recipe-study ROOT:SEQ ... compares the int8
+recipes of RECIPES (pairs per world, world seeds, layers kept in float) on rendered validation roots (the last 10 %
+of 00 02 08 09 rendered in world 7 by vift_render_kitti --frames, as docs/training.md does): t_rel of int8 against
+fp32, and the per-frame translation difference.
 """
 import argparse
 import json
@@ -21,15 +21,31 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from analysis.precision_agreement import agreement, calibration_study  # noqa: E402
+from analysis.precision_agreement import agreement, recipe_study  # noqa: E402
 from vift_ros.checkpoints import load_model  # noqa: E402
 from vift_ros.data import KittiSequence  # noqa: E402
+from vift_ros.engines.int8 import Int8Recipe  # noqa: E402
 from vift_ros.engines.precision import cpu_info  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-CALIBRATIONS = {f'{len(worlds)} world{"s" * (len(worlds) > 1)} x {pairs} pairs': (pairs, worlds) for pairs, worlds in (
-    (32, [(2027, 5)]), (32, [(2027, k) for k in range(5, 8)]), (16, [(2027, k) for k in range(5, 11)]),
-    (8, [(2027, k) for k in range(5, 17)]))}
+
+
+def _worlds(first: int, count: int) -> tuple[tuple[int, int], ...]:
+    return tuple((2027, k) for k in range(first, first + count))
+
+
+def _label(recipe: Int8Recipe) -> str:
+    worlds = len(recipe.seeds)
+    kept = [name for name, flag in (('first convolution', recipe.float_first_convolution),
+                                    ('head', recipe.float_head)) if flag]
+    return (f'{worlds} world{"s" * (worlds > 1)} x {recipe.pairs_per_world} pairs; in float: '
+            f'{" and ".join(kept) or "nothing"}')
+
+
+RECIPES = {_label(recipe): recipe for recipe in (
+    *(Int8Recipe(pairs, _worlds(5, worlds)) for pairs, worlds in ((32, 1), (32, 3), (16, 6), (8, 12))),
+    Int8Recipe(16, _worlds(5, 6), float_first_convolution=False),
+    Int8Recipe(16, _worlds(5, 6), float_first_convolution=False, float_head=False))}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,8 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help='KITTI root of the real frames (default data/kitti_gray51)')
     parser.add_argument('--sequence', default='06', help='sequence (default 06)')
     parser.add_argument('--frames', type=int, default=21, help='frames from the first (default 21)')
-    parser.add_argument('--calibration-study', nargs='+', metavar='ROOT:SEQ',
-                        help='compare the int8 calibrations of CALIBRATIONS on these rendered validation roots')
+    parser.add_argument('--recipe-study', nargs='+', metavar='ROOT:SEQ',
+                        help='compare the int8 recipes of RECIPES on these rendered validation roots')
     parser.add_argument('--json', type=Path, metavar='OUT', help='write the result here')
     return parser
 
@@ -52,8 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.calibration_study:
-        return _calibration_study(parser, args, argv)
+    if args.recipe_study:
+        return _recipe_study(parser, args, argv)
     seq = KittiSequence(args.root, args.sequence, camera='image_0', frames=(0, args.frames))
     cpu = cpu_info()
     doc = {'command': 'tools/precision_agreement.py ' + ' '.join(argv if argv is not None else sys.argv[1:]),
@@ -77,22 +93,22 @@ def main(argv=None) -> int:
     return 0
 
 
-def _calibration_study(parser: argparse.ArgumentParser, args, argv) -> int:
+def _recipe_study(parser: argparse.ArgumentParser, args, argv) -> int:
     sequences = []
-    for item in args.calibration_study:
+    for item in args.recipe_study:
         root, _, sequence = item.rpartition(':')
         if not root or not sequence:
-            parser.error(f'--calibration-study takes ROOT:SEQ, got {item!r}')
+            parser.error(f'--recipe-study takes ROOT:SEQ, got {item!r}')
         try:
             sequences.append(KittiSequence(Path(root), sequence, camera='image_2'))
         except (OSError, ValueError) as err:
-            parser.error(f'--calibration-study {item}: {err}')
+            parser.error(f'--recipe-study {item}: {err}')
     doc = {'command': 'tools/precision_agreement.py ' + ' '.join(argv if argv is not None else sys.argv[1:]),
            'machine': {'cpu': cpu_info().model, 'flags': cpu_info().reported_flags()}, 'models': {}}
     for name in args.models:
-        result = calibration_study(load_model(name), sequences, CALIBRATIONS)
+        result = recipe_study(load_model(name), sequences, RECIPES)
         doc['models'][name] = result
-        for label, entry in result['calibrations'].items():
+        for label, entry in result['recipes'].items():
             print(f"{name}, {label}: mean |t_rel int8 - fp32| {entry['mean_abs_t_rel_difference']:.3f} points, "
                   f"per-frame translation difference median {entry['translation_difference_m']['median'] * 1e3:.2f} "
                   f"mm, p99 {entry['translation_difference_m']['p99'] * 1e3:.2f} mm", flush=True)

@@ -7,11 +7,13 @@ from evaluation data: :func:`calibration_pairs` renders :data:`CALIBRATION_PAIRS
 procedural street worlds of :data:`CALIBRATION_SEEDS` (:mod:`vift_ros.render`) along a synthetic 10 m/s arc with KITTI
 05's camera and prepares each frame as the engine does. Six worlds of 16 pairs kept the trained lite network's
 int8 poses closer to its fp32 ones on the rendered validation tails than one world of 32 pairs or three of 32
-(``docs/results/int8_calibration.json``). Building the encoder (render, convert, quantize, compile) takes seconds;
+(``docs/results/int8_recipes.json``). Building the encoder (render, convert, quantize, compile) takes seconds;
 it happens once per engine.
 
-Kept in float: the first convolution (6 input channels, a tenth of the FLOPs, where the pixel scale is set) and the
-visual head (a fully connected layer whose output is the latent), as quantization recipes usually do.
+An :class:`Int8Recipe` says what the encoder is calibrated on and which layers stay in float. The default keeps the
+first convolution (6 input channels, a tenth of the FLOPs) and the visual head (the fully connected layer whose
+output is the latent) in float: on the rendered validation tails an int8 first convolution moved the int8 poses
+further from fp32 frame by frame, and an int8 head four times as far (``docs/results/int8_recipes.json``).
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import os
 import statistics
 import time
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -29,6 +32,22 @@ from torch import nn
 CALIBRATION_SEEDS = tuple((2027, k) for k in range(5, 11))  # the calibration worlds
 CALIBRATION_PAIRS = 16  # consecutive pairs in each world
 INT8_PACKAGES = ('openvino', 'nncf')
+
+
+@dataclass(frozen=True)
+class Int8Recipe:
+    """How the image encoder is quantized: :func:`calibration_pairs` with ``pairs_per_world`` pairs in each world of
+    ``seeds``, and which layers stay in float."""
+
+    pairs_per_world: int = CALIBRATION_PAIRS
+    seeds: tuple[tuple[int, int], ...] = CALIBRATION_SEEDS
+    float_first_convolution: bool = True
+    float_head: bool = True
+
+    def __post_init__(self) -> None:
+        if self.pairs_per_world < 1 or not self.seeds:
+            raise ValueError(f'an int8 recipe needs at least one pair in one world, got {self.pairs_per_world} '
+                             f'pairs in {len(self.seeds)} worlds')
 
 
 def int8_missing() -> list[str]:
@@ -98,30 +117,29 @@ class Int8Unavailable(RuntimeError):
 
 class Int8ImageEncoder:
     """The BatchNorm-folded image encoder (:class:`~vift_ros.engines.precision.FoldedImageEncoder` in float32)
-    quantized to int8 (module docstring) for (1, 6, ``height``, ``width``) pairs, compiled for ``threads`` CPU threads
-    (latency hint: one request at a time), calibrated on ``calibration`` (frame pairs as :func:`calibration_pairs`
-    makes them; default its own). Called like the other encoders: ``encoder(pair)`` -> latent (1, visual_dim)
-    float32."""
+    quantized to int8 by ``recipe`` (module docstring) for (1, 6, ``height``, ``width``) pairs, compiled for
+    ``threads`` CPU threads (latency hint: one request at a time). Called like the other encoders: ``encoder(pair)``
+    -> latent (1, visual_dim) float32."""
 
     dtype = torch.float32
     memory_format = torch.contiguous_format  # OpenVINO takes NCHW: the engine writes its pairs so, no copy a frame
 
     def __init__(self, folded: nn.Module, height: int, width: int, threads: int,
-                 calibration: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> None:
+                 recipe: Int8Recipe = Int8Recipe()) -> None:
         import nncf
         import openvino as ov
 
         nncf.set_log_level(logging.ERROR)  # its per-layer notes and progress bars: once per engine, not for users
 
-        calibration = calibration_pairs((height, width)) if calibration is None else calibration
+        calibration = calibration_pairs((height, width), recipe.pairs_per_world, recipe.seeds)
         example = encoder_input(calibration[0])
         with torch.inference_mode(), warnings.catch_warnings():
             warnings.simplefilter('ignore', DeprecationWarning)  # OpenVINO's converter traces with torch.jit
             model = ov.convert_model(folded.eval(), example_input=torch.from_numpy(example))
         convolutions = [op.get_friendly_name() for op in model.get_ordered_ops() if op.get_type_name() == 'Convolution']
         matmuls = [op.get_friendly_name() for op in model.get_ordered_ops() if op.get_type_name() == 'MatMul']
-        kept = convolutions[:1] + matmuls  # the first convolution and the head stay in float
-        self.kept_in_float = kept
+        kept = (convolutions[:1] if recipe.float_first_convolution else []) + (matmuls if recipe.float_head else [])
+        self.recipe, self.kept_in_float = recipe, kept
         quantized = nncf.quantize(model, nncf.Dataset(calibration, encoder_input), preset=nncf.QuantizationPreset.MIXED,
                                   subset_size=len(calibration), ignored_scope=nncf.IgnoredScope(names=kept))
         settings = {'PERFORMANCE_HINT': 'LATENCY', 'INFERENCE_NUM_THREADS': int(threads)}
@@ -178,6 +196,7 @@ def int8_gemm_gops(size: int = 2048, repeats: int = 5, threads: int | None = Non
     return 2.0 * size ** 3 / statistics.median(times) / 1e9
 
 
-__all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEEDS', 'INT8_PACKAGES', 'Int8ImageEncoder', 'Int8Unavailable',
+__all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEEDS', 'INT8_PACKAGES', 'Int8ImageEncoder', 'Int8Recipe',
+           'Int8Unavailable',
            'calibration_frames',
            'calibration_pairs', 'encoder_input', 'int8_gemm_gops', 'int8_missing']

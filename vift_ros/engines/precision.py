@@ -288,19 +288,18 @@ class FoldedImageEncoder(nn.Module):
         return self.head(self.convs(pair).flatten(1)).float()
 
 
-def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device, int8_calibration=None):
+def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device, int8_recipe=None):
     """The image encoder the engine runs for ``precision``: the BatchNorm-folded copy of the model's (its
     ``feature_net``) in bf16, or in fp32 (the same within 1e-7, and faster: ``vift_bench``'s encoder forms), on
     prepacked oneDNN primitives where they run; for fp32 where they do not, ``None``: the model's own modules; for
-    int8 that copy quantized and run by OpenVINO (:class:`vift_ros.engines.int8.Int8ImageEncoder`, calibrated on
-    ``int8_calibration``: frame pairs as :func:`vift_ros.engines.int8.calibration_pairs` makes them; None: its
-    own)."""
+    int8 that copy quantized and run by OpenVINO (:class:`vift_ros.engines.int8.Int8ImageEncoder`, quantized by
+    ``int8_recipe``, a :class:`vift_ros.engines.int8.Int8Recipe`; None: the default one)."""
     if precision.name == 'int8':
-        from vift_ros.engines.int8 import Int8ImageEncoder
+        from vift_ros.engines.int8 import Int8ImageEncoder, Int8Recipe
 
         folded = FoldedImageEncoder(model.feature_net, torch.float32, channels_last=False)
         return Int8ImageEncoder(folded, model.config.img_h, model.config.img_w, torch.get_num_threads(),
-                                int8_calibration)
+                                int8_recipe or Int8Recipe())
     if precision.dtype == torch.float32 and not prepack_supported(torch.float32, device):
         return None
     encoder = FoldedImageEncoder(model.feature_net, precision.dtype, channels_last=True).to(device)

@@ -125,8 +125,8 @@ class StreamingVIO(EngineDefaults):
     VIFT ones). The model is moved to ``device`` (``'cpu'``, ``'cuda'``, ``'auto'``) and put in eval mode.
     ``precision`` ``'fp32'`` (the model in float32; its image encoder BatchNorm-folded on prepacked oneDNN
     primitives where they run), ``'bf16'`` (that image encoder in bfloat16; both in
-    ``vift_ros.engines.precision``), ``'int8'`` (that image encoder quantized, calibrated on ``int8_calibration``
-    frame pairs where given, else its own: ``vift_ros.engines.int8``) or ``'auto'`` (bf16 where the hardware has
+    ``vift_ros.engines.precision``), ``'int8'`` (that image encoder quantized by ``int8_recipe`` where given, else
+    by the default :class:`~vift_ros.engines.int8.Int8Recipe`) or ``'auto'`` (bf16 where the hardware has
     it); :attr:`precision` holds the resolved one and why. The pose transformer runs in float32 on prepacked oneDNN
     linear layers where they run (``vift_ros.engines.onednn.PrepackedPoseTransformer``: its newest output only,
     equal to the model's to rounding), so the engine holds its own copy of those weights: changes to the model's
@@ -138,7 +138,7 @@ class StreamingVIO(EngineDefaults):
     """
 
     def __init__(self, model: torch.nn.Module, window: int | None = None, device: str | torch.device = 'cpu',
-                 precision: str | Precision = 'fp32', int8_calibration=None) -> None:
+                 precision: str | Precision = 'fp32', int8_recipe=None) -> None:
         self.window = int(model.config.window if window is None else window)
         if self.window < 1:
             raise ValueError(f'window must be at least 1 latent, got {window}')
@@ -159,7 +159,7 @@ class StreamingVIO(EngineDefaults):
         if self.visual:
             height, width = self.image_size
             try:
-                self._image_encoder = engine_image_encoder(model, self.precision, self.device, int8_calibration)
+                self._image_encoder = engine_image_encoder(model, self.precision, self.device, int8_recipe)
             except Int8Unavailable as err:  # the runtime cannot run it on this CPU: fp32, and why
                 self.precision = Precision('fp32', self.precision.requested, f'int8 -> fp32: {err}')
                 self._image_encoder = engine_image_encoder(model, self.precision, self.device)
