@@ -133,6 +133,23 @@ def _speed(data: Loaded) -> str:
     return f"Machine: {machine_line(doc['machine'])}.\n\n" + '\n'.join(models_table(doc['models'])) + '\n'
 
 
+def _node_time(data: Loaded) -> str:
+    """Where a lockstep frame's time goes, per model and precision of the committed run: the engine alone, the
+    engine's push inside the node, the image's callback to its odometry published, the replay's image publish to its
+    odometry received, and the whole lockstep cycle (1 / node frames/s)."""
+    head = ['model', 'precision', 'engine push (ms)', 'push in the node (ms)', 'image callback -> odometry published',
+            'image published -> odometry received', 'lockstep cycle', 'node vs engine']
+    rows = []
+    for name, precisions in data['bench_quick.json']['models'].items():
+        for requested, entry in precisions.items():
+            if not isinstance(entry, dict) or 'skipped' in entry or not entry.get('node_fps'):
+                continue
+            rows.append([name, requested, entry['push_ms']['median'], entry.get('node_push_ms'),
+                         entry.get('node_receipt_to_publish_ms'), entry['node_latency_ms']['p50'],
+                         1e3 / entry['node_fps'], entry['node_vs_engine']])
+    return _table(head, rows) + '\nMedians (ms); inside the node over its last 100 frames.\n'
+
+
 def _speed_avx2(data: Loaded) -> str:
     """The same figures on this CPU limited to AVX2 (``vift_bench`` under ONEDNN_MAX_CPU_ISA, OV_CPU_MAX_ISA and
     MKL_ENABLE_INSTRUCTIONS = AVX2), and the int8 encoder target judged there."""
@@ -317,6 +334,8 @@ TABLES = {t.name: t for t in (
     Table('real-snippets', ('real_snippets.json',), _real_snippets,
           '`vift_eval --real-snippets --json docs/results/real_snippets.json` (10 s)'),
     Table('speed', ('bench_quick.json',), _speed,
+          '`vift_bench --quick --json docs/results/bench_quick.json` (about 7 min on 2 cores)'),
+    Table('node-time', ('bench_quick.json',), _node_time,
           '`vift_bench --quick --json docs/results/bench_quick.json` (about 7 min on 2 cores)'),
     Table('speed-avx2', ('bench_avx2.json', 'bench_realtime_avx2.json'), _speed_avx2,
           '`OV_CPU_MAX_ISA=AVX2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2 vift_bench --quick '

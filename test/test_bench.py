@@ -140,6 +140,7 @@ def test_quick_json_has_every_key(tmp_path, monkeypatch, capsys) -> None:
         for key in ('engine_fps', 'node_fps', 'flops_per_frame', 'node_vs_engine'):
             assert entry[key] > 0, key
         assert entry['node_latency_ms']['p50'] > 0 and entry['node_rss_mb']['after_run'] > 0
+        assert 0 < entry['node_push_ms'] < entry['node_receipt_to_publish_ms']  # from the node's final counts
         rounds = len(entry['node_fps_rounds'])  # node and engine interleaved: node_vs_engine their median
         assert rounds == 3 and len(entry['node_vs_engine_rounds']) == 3 and len(entry['push_ms_rounds']) == 3
         assert entry['node_vs_engine'] == pytest.approx(float(np.median(entry['node_vs_engine_rounds'])))

@@ -523,6 +523,7 @@ def test_inertial_model_steps_on_the_imu_and_reports_diagnostics(ros, inertial_c
                              what='tracking status')
     values = _diag_values(status)
     assert values['dropped_frames'] == '0' and float(values['inference_latency_ms_mean']) > 0
+    assert 0 < float(values['inference_latency_ms_median']) <= float(values['inference_latency_ms_max'])
     assert values['modality'] == 'inertial'
 
 

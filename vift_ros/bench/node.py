@@ -3,8 +3,9 @@
 - :func:`lockstep_run`: one node (a model, a precision), ``vift_replay --lockstep`` of a warm-up bag, then rounds of
   the measured bag (each earlier than the last: the node restarts its trajectory at each replay's first frame), the
   caller's engine timing before each. Throughput = frames / play time of a measured replay, the median of the
-  rounds; latency = image publish -> its ``/odom`` receipt (replay's clock), pooled; the node's RSS
-  (``/proc/<pid>/status`` VmRSS) after the warm-up and after the last round.
+  rounds; latency = image publish -> its ``/odom`` receipt (replay's clock), pooled; inside the node (its final
+  counts: medians of its last 100 frames) the engine's push and the image's callback -> its odometry published; the
+  node's RSS (``/proc/<pid>/status`` VmRSS) after the warm-up and after the last round.
 - :func:`long_run`: the same on a long continuous bag cut in two (frames 0..100, then 100..N): RSS at frame 100 and
   at frame N (memory must stay flat).
 - :func:`soak_run`: one lockstep replay of one long bag, the node's RSS sampled every second while it plays; frames
@@ -150,10 +151,12 @@ def lockstep_run(model_path: str, precision: str, run_bag: Callable[[int], Path]
                 lost.append(run['lockstep_timeouts'])  # the next replay jumps back again: a new trajectory
             runs.append(run)
         rss_run = node.rss_mb
+    inside = (final_counts(node.log) or {}).get('latency_ms') or {}  # logged as the node stops
     fps = [run['frames'] / run['play_s'] if run['play_s'] > 0 else None for run in runs]
     measured = [f for f in fps if f is not None]
     return {'node_fps': float(np.median(measured)) if measured else None, 'node_fps_rounds': fps,
             'node_latency_ms': latency_summary([s for run in runs for s in run['latencies_s']]),
+            'node_push_ms': inside.get('inference'), 'node_receipt_to_publish_ms': inside.get('receipt_to_publish'),
             'node_rss_mb': {'after_warmup': rss_warm, 'after_run': rss_run},
             'node_frames': sum(run['frames'] for run in runs),
             'node_answered': sum(run['frames_answered'] for run in runs),

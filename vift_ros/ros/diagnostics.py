@@ -64,6 +64,14 @@ class NodeDiagnostics:
         self._period.odom += 1
         self._latency_s.append((inference_s, receipt_to_publish_s))
 
+    def latency_ms(self) -> dict[str, float] | None:
+        """Medians over the last LATENCY_FRAMES published frames (None before the first): ``inference`` (the
+        engine's push) and ``receipt_to_publish`` (the image's callback to its odometry published)."""
+        if not self._latency_s:
+            return None
+        median = np.median(np.asarray(self._latency_s), axis=0) * 1e3
+        return {'inference': float(median[0]), 'receipt_to_publish': float(median[1])}
+
     def report(self, now: float, scheduler: FrameScheduler) -> DiagnosticArray:
         """The status of the period that ends now (the header stamp is left to the caller)."""
         period, self._period = self._period, Period()
@@ -89,10 +97,12 @@ class NodeDiagnostics:
             'imu_rejected_out_of_order': str(scheduler.imu.counters.rejected_out_of_order),
         }
         if self._latency_s:
-            lat = np.asarray(self._latency_s)
+            lat, medians = np.asarray(self._latency_s), self.latency_ms()
             values.update({'inference_latency_ms_mean': f'{1e3 * lat[:, 0].mean():.1f}',
+                           'inference_latency_ms_median': f"{medians['inference']:.1f}",
                            'inference_latency_ms_max': f'{1e3 * lat[:, 0].max():.1f}',
-                           'receipt_to_publish_ms_mean': f'{1e3 * lat[:, 1].mean():.1f}'})
+                           'receipt_to_publish_ms_mean': f'{1e3 * lat[:, 1].mean():.1f}',
+                           'receipt_to_publish_ms_median': f"{medians['receipt_to_publish']:.1f}"})
         values.update(self.info)
         status = DiagnosticStatus(level=level, name=f'{self._name}: odometry', message=message, hardware_id='vift',
                                   values=[KeyValue(key=k, value=v) for k, v in values.items()])

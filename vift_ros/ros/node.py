@@ -408,11 +408,13 @@ class VIFTNode(Node):
         self._worker.join(timeout=30.0)
 
     def final_counts(self) -> dict:
-        """Totals since start: odometry published, images skipped, frames bridged, drops and restarts by reason."""
+        """Totals since start: odometry published, images skipped, frames bridged, drops and restarts by reason; and
+        the latency medians of the last frames (``NodeDiagnostics.latency_ms``)."""
         with self._cond:
             counts = self._scheduler.counts.copy()
             return {'published': self._diagnostics.frames_published, 'skipped': counts.skipped,
-                    'bridged': counts.bridged, 'drops': counts.drops, 'resets': counts.resets}
+                    'bridged': counts.bridged, 'drops': counts.drops, 'resets': counts.resets,
+                    'latency_ms': self._diagnostics.latency_ms()}
 
     def destroy_node(self) -> None:
         self.stop()
