@@ -197,6 +197,5 @@ def int8_gemm_gops(size: int = 2048, repeats: int = 5, threads: int | None = Non
 
 
 __all__ = ['CALIBRATION_PAIRS', 'CALIBRATION_SEEDS', 'INT8_PACKAGES', 'Int8ImageEncoder', 'Int8Recipe',
-           'Int8Unavailable',
-           'calibration_frames',
-           'calibration_pairs', 'encoder_input', 'int8_gemm_gops', 'int8_missing']
+           'Int8Unavailable', 'calibration_frames', 'calibration_pairs', 'encoder_input', 'int8_gemm_gops',
+           'int8_missing']

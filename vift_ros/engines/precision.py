@@ -34,6 +34,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from vift_ros.engines.int8 import Int8ImageEncoder, Int8Recipe
 from vift_ros.engines.onednn import PrepackedEncoder, prepack_supported
 
 PRECISIONS = ('fp32', 'bf16', 'int8', 'auto')
@@ -288,15 +289,14 @@ class FoldedImageEncoder(nn.Module):
         return self.head(self.convs(pair).flatten(1)).float()
 
 
-def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device, int8_recipe=None):
+def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.device,
+                         int8_recipe: Int8Recipe | None = None):
     """The image encoder the engine runs for ``precision``: the BatchNorm-folded copy of the model's (its
     ``feature_net``) in bf16, or in fp32 (the same within 1e-7, and faster: ``vift_bench``'s encoder forms), on
     prepacked oneDNN primitives where they run; for fp32 where they do not, ``None``: the model's own modules; for
     int8 that copy quantized and run by OpenVINO (:class:`vift_ros.engines.int8.Int8ImageEncoder`, quantized by
     ``int8_recipe``, a :class:`vift_ros.engines.int8.Int8Recipe`; None: the default one)."""
     if precision.name == 'int8':
-        from vift_ros.engines.int8 import Int8ImageEncoder, Int8Recipe
-
         folded = FoldedImageEncoder(model.feature_net, torch.float32, channels_last=False)
         return Int8ImageEncoder(folded, model.config.img_h, model.config.img_w, torch.get_num_threads(),
                                 int8_recipe or Int8Recipe())

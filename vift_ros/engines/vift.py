@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from vift_ros.engines.base import EngineDefaults
-from vift_ros.engines.int8 import Int8Unavailable
+from vift_ros.engines.int8 import Int8Recipe, Int8Unavailable
 from vift_ros.engines.onednn import prepacked_pose_net
 from vift_ros.engines.precision import Precision, engine_image_encoder, resolve_precision
 from vift_ros.geometry import pose6_to_matrix
@@ -138,7 +138,7 @@ class StreamingVIO(EngineDefaults):
     """
 
     def __init__(self, model: torch.nn.Module, window: int | None = None, device: str | torch.device = 'cpu',
-                 precision: str | Precision = 'fp32', int8_recipe=None) -> None:
+                 precision: str | Precision = 'fp32', int8_recipe: Int8Recipe | None = None) -> None:
         self.window = int(model.config.window if window is None else window)
         if self.window < 1:
             raise ValueError(f'window must be at least 1 latent, got {window}')
