@@ -8,7 +8,7 @@ vift_node:
     # torch device: 'auto' (cuda if available), 'cpu' or 'cuda'
     device: auto
     # torch CPU threads for inference; 0 = torch default (all cores), 1 for inertial-only VIFT networks (too small a
-    # frame to split)
+    # frame to split) and with precision int8 (OpenVINO's threads run the image encoder)
     num_threads: 0
     # numeric precision of a VIFT network: 'fp32', 'bf16' (the image encoder in bfloat16, poses still float64; fast on
     # CPUs with AMX or AVX512-BF16 and on CUDA, emulated and slow elsewhere), 'int8' (the image encoder quantized by

@@ -17,6 +17,7 @@ from vift_ros.data import KittiSequence
 from vift_ros.data.trajectory import read_trajectory
 from vift_ros.demo import run_demo
 from vift_ros.engines.fused import FusedOdometry, SpeedNoise, VisualInertialFilter, run_fused, visual_cues
+from vift_ros.engines.int8 import int8_missing
 from vift_ros.engines.vift import StreamingVIO
 from vift_ros.eval.evaluate import evaluate_checkpoint
 from vift_ros.geometry import chain_poses
@@ -101,6 +102,10 @@ def test_checkpoint_round_trip_and_engine_protocol(tmp_path) -> None:
     assert isinstance(engine, FusedOdometry) and engine.applies_time_offset
     assert (engine.modality, engine.imu_len, engine.window, engine.precision.name) == ('visual_inertial', 11, 4,
                                                                                        'fp32')
+    assert engine.default_threads is None
+    if not int8_missing():  # the network's choice of torch threads (StreamingVIO): one beside OpenVINO's
+        int8 = make_engine(loaded, imu_time_offset=0.0, precision='int8')
+        assert (int8.precision.name, int8.default_threads) == ('int8', 1)
     stamps, images, imu = inputs(1)
     runs = [run_fused(m.engine(0.0), lambda k: images[k], imu, stamps) for m in (model, loaded)]
     np.testing.assert_allclose(runs[0]['rel'], runs[1]['rel'], atol=1e-9)

@@ -289,6 +289,7 @@ def test_an_int8_encoder_the_runtime_cannot_run_here_falls_back_to_fp32_with_the
     monkeypatch.setattr(int8.Int8ImageEncoder, '_smoke', cannot)
     engine = StreamingVIO(VIFT(VIFTConfig.lite()).eval(), precision='int8')
     assert engine.precision.name == 'fp32' and engine.precision.requested == 'int8'
+    assert engine.default_threads is None  # torch runs the fp32 encoder on its own threads
     assert engine.precision.reason == ("int8 -> fp32: OpenVINO could not run the int8 image encoder on this CPU ([CPU] "
                                        "Convolution node with name 'conv0' is not initialized)")
 
@@ -309,6 +310,7 @@ def test_int8_and_fp32_agree_on_the_real_frames_with_a_trained_network(gray51_ro
     fp32, rel32, _ = _run(model, 'fp32', images, seq)
     int8, rel8, _ = _run(model, 'int8', images, seq, prepared=True)
     assert (fp32.precision.name, int8.precision.name) == ('fp32', 'int8')
+    assert (fp32.default_threads, int8.default_threads) == (None, 1)  # int8: OpenVINO's threads run the encoder
     encoder = int8._image_encoder
     assert encoder.recipe == Int8Recipe() and len(encoder.kept_in_float) == 2 and 'convs.0' in encoder.kept_in_float[0]
     rot = np.degrees(np.abs(rel8[:, :3] - rel32[:, :3])).max()

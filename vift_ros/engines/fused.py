@@ -139,6 +139,7 @@ class FusedOdometry(EngineDefaults):
         self.imu_own_rate = inertial.imu_own_rate  # the filter integrates every row; the network gets network_rows
         self.camera_height = check_camera_height(camera_height) if noise.ground_scale > 0 else None  # no road plane
         self.precision = visual.precision
+        self.default_threads = visual.default_threads  # torch's: the network's choice (StreamingVIO)
         self.last_speed: float | None = None
         self.last_disparity: float | None = None
         self.last_ground: GroundStep | None = None

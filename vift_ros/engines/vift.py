@@ -149,9 +149,6 @@ class StreamingVIO(EngineDefaults):
         self.applies_time_offset = False  # the caller shifts the IMU stamps (vift_ros.engines.base)
         self.visual = config.uses_images
         self.steps_on_images = self.modality == 'visual'  # a visual-only network checks the IMU rows, never uses them
-        # An inertial-only network is about 20 MFLOP a frame: split over threads it only adds OpenMP barriers, which
-        # a loaded machine turns into 100x (measured 1.5 ms a frame on 1 thread, 200 ms on 2).
-        self.default_threads = None if self.visual else 1
         self.image_size = (config.img_h, config.img_w)
         self.imu_len = config.imu_len
         self.precision = model_precision(config, precision, self.device)
@@ -172,6 +169,12 @@ class StreamingVIO(EngineDefaults):
             else:  # the model's own modules, on exactly the input encode_sequence builds
                 self._pair = torch.zeros(1, 6, height, width, dtype=torch.float32, device=self.device)
                 self._scratch = None
+        # torch's threads for the caller to set (None: its own). An inertial-only network is about 20 MFLOP a frame:
+        # split over threads it only adds OpenMP barriers, which a loaded machine turns into 100x (measured 1.5 ms a
+        # frame on 1 thread, 200 ms on 2). With int8 the image encoder runs on OpenVINO's threads (compiled for
+        # torch's count at construction) and torch keeps the small rest; on one thread it wakes no OpenMP team after
+        # each encoder pass (push 20 vs 24 ms at paper size, 12 vs 13 ms for vio-ekf-rendered, on 2 cores).
+        self.default_threads = 1 if not self.visual or self.precision.name == 'int8' else None
         self._ring = torch.zeros(2 * self.window, self.latent_dim, device=self.device)
         self._pose_net = prepacked_pose_net(model, self.window, self.device)  # None: the model's own modules
         self.reset()

@@ -109,7 +109,7 @@ class VIFTNode(Node):
                                        kind_of(self.model).is_filter, self.engine.bridges_dropouts, runs_a_filter,
                                        self.engine.camera_height is not None):
             self.get_logger().warning(line)
-        if not cfg.num_threads and self.engine.default_threads:  # 1 for an inertial-only VIFT network
+        if not cfg.num_threads and self.engine.default_threads:  # 1: inertial-only or int8 (engines.vift)
             torch.set_num_threads(self.engine.default_threads)
         self._place_camera(np.asarray(cfg.camera_position_in_imu, dtype=np.float64))
         self.get_logger().info(f'extrinsics from the parameters: camera_extrinsic {list(cfg.camera_extrinsic)}, '

@@ -48,7 +48,8 @@ class NodeConfig:
                                         "'vio-ekf-rendered', 'vio-rendered', 'vift-inertial') or a file path")
     device: str = _param('auto', "torch device: 'auto' (cuda if available), 'cpu' or 'cuda'")
     num_threads: int = _param(0, 'torch CPU threads for inference; 0 = torch default (all cores), 1 for '
-                                 'inertial-only VIFT networks (too small a frame to split)')
+                                 'inertial-only VIFT networks (too small a frame to split) and with precision int8 '
+                                 "(OpenVINO's threads run the image encoder)")
     precision: str = _param('fp32', "numeric precision of a VIFT network: 'fp32', 'bf16' (the image encoder in "
                                     "bfloat16, poses still float64; fast on CPUs with AMX or AVX512-BF16 and on CUDA, "
                                     "emulated and slow elsewhere), 'int8' (the image encoder quantized by NNCF on "
