@@ -40,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--threads', type=int, default=0, help='torch threads, here and in the node (0: default)')
     parser.add_argument('--frames', type=int, help='real frames of 06 for the engine and node runs (2-51)')
     parser.add_argument('--warmup-frames', type=int, help="real frames of the node's warm-up replay")
-    parser.add_argument('--encoder-repeats', type=int, help='timed encoder passes per model and precision')
+    parser.add_argument('--encoder-repeats', type=int,
+                        help='timed encoder passes per model and precision (round-robin over the precisions)')
     parser.add_argument('--gemm-size', type=int, help='GEMM peak matrix size')
     parser.add_argument('--no-node', action='store_true', help='engine figures only (no DDS runs)')
     parser.add_argument('--lockstep-depth', type=int, default=1, metavar='N',

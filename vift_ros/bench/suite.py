@@ -83,9 +83,8 @@ def _entry(bench: engines.BenchModel, requested: str, timing: dict, flops: dict,
     (:func:`_take_higher_peaks`); ``node_vs_engine`` the median over the node's rounds of its frames/s over the
     engine's measured just before (``node_vs_engine_rounds``)."""
     entry = {**flops, **{key: value for key, value in timing.items() if key != 'push_samples_s'}}
-    encoder_ms = timing['encoder_ms']['median']
-    achieved = flops['encoder_flops'] / (encoder_ms / 1e3) / 1e9 if flops['encoder_flops'] and encoder_ms else None
-    entry['encoder_gflops'] = achieved
+    entry['encoder_ms'] = {'median': None, 'p95': None}  # set by _measure_model (engines.time_encoders)
+    entry['encoder_gflops'] = None
     node = node or {'node_fps': None, 'node_latency_ms': {'p50': None, 'p95': None, 'max': None},
                     'node_rss_mb': {'after_warmup': None, 'after_run': None}}
     entry.update(node)
@@ -220,15 +219,14 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, tmp: Path, env
             continue
         measured[requested] = bench.precision(requested, device)
         log(f'{name} {requested}: engine ({measured[requested].reason}) ...')
-        timing = engines.time_engine(bench, requested, frames, device, opts.encoder_repeats,
-                                     opts.threads or None)
+        timing = engines.time_engine(bench, requested, frames, device, opts.threads or None)
         node, engine_rounds = None, []
         if opts.node:
             log(f'{name} {requested}: node, lockstep over DDS, {NODE_ROUNDS} rounds interleaved with the engine ...')
             run_bag, warm_bag = bags['visual' if bench.visual else 'inertial']
 
             def time_engine_again(_round: int) -> None:  # the engine alone, just before each node round
-                engine_rounds.append(engines.time_engine(bench, requested, frames, device, 0, opts.threads or None))
+                engine_rounds.append(engines.time_engine(bench, requested, frames, device, opts.threads or None))
             node = nodes.lockstep_run(bench.node_model_path, requested, run_bag, warm_bag, env, tmp, opts.device,
                                       opts.threads, opts.lockstep_timeout, opts.lockstep_depth, NODE_ROUNDS,
                                       time_engine_again)
@@ -236,6 +234,15 @@ def _measure_model(name: str, opts: BenchOptions, frames, device, tmp: Path, env
         results[requested] = entry = _entry(bench, requested, timing, flops, node, engine_rounds)
         log(f"{name} {requested}: push {entry['push_ms']['median']:.1f} ms ({entry['engine_fps']:.1f} frames/s)"
             + (f", node {entry['node_fps']:.2f} frames/s" if entry['node_fps'] else ''))
+    if measured and not bench.is_filter and opts.encoder_repeats > 0:
+        log(f'{name}: encoders of {", ".join(measured)}, {opts.encoder_repeats} rounds round-robin ...')
+        timed = engines.time_encoders(bench, list(measured), frames, device, opts.encoder_repeats,
+                                      opts.threads or None)
+        for requested, encoder_ms in timed.items():
+            entry = results[requested]
+            entry['encoder_ms'] = encoder_ms
+            entry['encoder_gflops'] = (flops['encoder_flops'] / (encoder_ms['median'] / 1e3) / 1e9
+                                       if flops['encoder_flops'] and encoder_ms['median'] else None)
     return results
 
 

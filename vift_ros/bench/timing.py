@@ -9,9 +9,11 @@ before its trained file exists, and the tiny configuration of the tests), or a c
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -140,31 +142,41 @@ def load_frames(kitti_root: Path, sequence: str, frames: int):
     return images, intervals, np.asarray(seq.times, dtype=np.float64), seq.projection[:, :3]
 
 
-def time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
+def time_engine(bench: BenchModel, requested: str, frames, device: torch.device,
                 threads: int | None = None) -> dict:
-    """Encoder and push timings of one model at one precision on ``frames`` (:func:`load_frames`), on a worker
-    thread as the node runs its engine (on a loaded machine, the same pushes on the main thread's OpenMP team were
-    measured several times slower), with the node's thread count: ``threads`` (its ``num_threads``) or
-    ``default_threads``."""
-    return in_worker_thread(_time_engine, bench, requested, frames, device, encoder_repeats, threads)
+    """Push timings of one model at one precision on ``frames`` (:func:`load_frames`), on a worker thread as the node
+    runs its engine (on a loaded machine, the same pushes on the main thread's OpenMP team were measured several
+    times slower), with the node's thread count: ``threads`` (its ``num_threads``) or ``default_threads``."""
+    return in_worker_thread(_time_engine, bench, requested, frames, device, threads)
 
 
-def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, encoder_repeats: int,
-                 threads: int | None = None) -> dict:
+def _time_engine(bench: BenchModel, requested: str, frames, device: torch.device, threads: int | None) -> dict:
+    engine = _engine(bench, requested, frames, device)
+    with _node_threads(engine, threads):
+        return _timings(bench, engine, frames, device)
+
+
+def _engine(bench: BenchModel, requested: str, frames, device: torch.device):
     engine = make_engine(bench.model, device=device, precision=requested, imu_time_offset=0.0)
     engine.set_camera(frames[3])  # as the node, from camera_info (the fused VIO's road plane)
-    wanted = threads or engine.default_threads  # as the node
-    if wanted and wanted != torch.get_num_threads():
-        restore = torch.get_num_threads()
+    return engine
+
+
+@contextlib.contextmanager
+def _node_threads(engine, threads: int | None) -> Iterator[None]:
+    """torch's threads as the node sets them for ``engine`` (``threads``, else its ``default_threads``), restored
+    after."""
+    wanted, restore = threads or engine.default_threads, torch.get_num_threads()
+    if wanted and wanted != restore:
         torch.set_num_threads(wanted)
-        try:
-            return _timings(bench, engine, frames, device, encoder_repeats)
-        finally:
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != restore:
             torch.set_num_threads(restore)
-    return _timings(bench, engine, frames, device, encoder_repeats)
 
 
-def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_repeats: int) -> dict:
+def _timings(bench: BenchModel, engine, frames, device: torch.device) -> dict:
     images, intervals, stamps, _ = frames
     pushes = []
     for image, imu, stamp in zip(images, intervals, stamps):
@@ -175,20 +187,42 @@ def _timings(bench: BenchModel, engine, frames, device: torch.device, encoder_re
         if result is not None:
             pushes.append(time.perf_counter() - started)
     push = summary_ms(pushes[1:] if len(pushes) > 2 else pushes)  # the first pass sets up oneDNN primitives
-    encoder: list[float] = []
-    if not bench.is_filter and encoder_repeats > 0:
-        imu = torch.from_numpy(np.asarray(intervals[1], dtype=np.float32))[None].to(device)
-        for _ in range(encoder_repeats + 1):
-            synchronize(device)
-            started = time.perf_counter()
-            engine.network_engine.encoder_pass(imu)
-            synchronize(device)
-            encoder.append(time.perf_counter() - started)
-        encoder = encoder[1:]
     return {'precision': engine.precision.name, 'precision_reason': engine.precision.reason,
-            'encoder_ms': summary_ms(encoder) if encoder else {'median': None, 'p95': None},
             'push_ms': push, 'engine_fps': 1e3 / push['median'] if push['median'] else None,
             'engine_frames': len(pushes), 'push_samples_s': pushes[1:] if len(pushes) > 2 else pushes}
+
+
+def time_encoders(bench: BenchModel, precisions: list[str], frames, device: torch.device, repeats: int,
+                  threads: int | None = None) -> dict[str, dict]:
+    """The encoder pass (image and inertial encoders on one frame pair, ``StreamingVIO.encoder_pass``) of one model
+    in each of ``precisions``, timed round-robin: ``repeats`` rounds of one call per precision after an untimed one,
+    so that a host whose speed drifts (shared hosts drift by 20-30 % within minutes) moves every precision alike and
+    their ratios hold. On a worker thread, each engine with the node's threads (:func:`time_engine`). ``{precision:
+    {'median', 'p95'}}`` in ms."""
+    return in_worker_thread(_time_encoders, bench, precisions, frames, device, repeats, threads)
+
+
+def _time_encoders(bench: BenchModel, precisions: list[str], frames, device: torch.device, repeats: int,
+                   threads: int | None) -> dict[str, dict]:
+    images, intervals, stamps, _ = frames
+    built = {}
+    for requested in precisions:
+        engine = built[requested] = _engine(bench, requested, frames, device)
+        with _node_threads(engine, threads):
+            for k in range(2):  # the encoder input then holds a real pair
+                engine.push(stamps[k], imu=intervals[k], image=images[k] if bench.visual else None)
+    imu = torch.from_numpy(np.asarray(intervals[1], dtype=np.float32))[None].to(device)
+    times: dict[str, list[float]] = {requested: [] for requested in precisions}
+    for rounds in range(repeats + 1):
+        for requested, engine in built.items():
+            with _node_threads(engine, threads):
+                synchronize(device)
+                started = time.perf_counter()
+                engine.network_engine.encoder_pass(imu)
+                synchronize(device)
+            if rounds:
+                times[requested].append(time.perf_counter() - started)
+    return {requested: summary_ms(samples) for requested, samples in times.items()}
 
 
 def pooled_timing(before: dict, *rounds: dict) -> dict:
@@ -209,4 +243,5 @@ def workdir(parent: str | os.PathLike | None = None) -> tempfile.TemporaryDirect
 
 
 __all__ = ['DEFAULT_MODELS', 'PACKAGED', 'RANDOM_LITE', 'BenchModel', 'SkipModel', 'load_bench_model', 'load_frames',
-           'config_flops', 'model_flops', 'pooled_timing', 'pose_flops', 'summary_ms', 'time_engine', 'workdir']
+           'config_flops', 'model_flops', 'pooled_timing', 'pose_flops', 'summary_ms', 'time_encoders', 'time_engine',
+           'workdir']
