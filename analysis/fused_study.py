@@ -41,6 +41,7 @@ class ReplayedVisual:
     modality = 'visual'
     window = None
     precision = Precision('fp32', 'fp32', 'replayed poses')
+    default_threads = None  # no torch work: torch's threads as they are
 
     def __init__(self, rel: np.ndarray) -> None:
         self.rel = np.asarray(rel, dtype=np.float64)
