@@ -127,10 +127,13 @@ def _real_snippets(data: Loaded) -> str:
     return snippet_table(data['real_snippets.json'])
 
 
-def _speed(data: Loaded) -> str:
-    """The machine line and the per-model table that ``vift_bench`` prints."""
-    doc = data['bench_quick.json']
+def _machine_and_models(doc: dict) -> str:
+    """The machine line and the per-model table that ``vift_bench`` prints, of one run."""
     return f"Machine: {machine_line(doc['machine'])}.\n\n" + '\n'.join(models_table(doc['models'])) + '\n'
+
+
+def _speed(data: Loaded) -> str:
+    return _machine_and_models(data['bench_quick.json'])
 
 
 def _node_time(data: Loaded) -> str:
@@ -155,7 +158,7 @@ def _speed_avx2(data: Loaded) -> str:
     MKL_ENABLE_INSTRUCTIONS = AVX2), and the int8 encoder target judged there."""
     doc = data['bench_avx2.json']
     fp32, int8 = _measured(doc, 'random', 'fp32'), _measured(doc, 'random', 'int8')
-    text = f"Machine: {machine_line(doc['machine'])}.\n\n" + '\n'.join(models_table(doc['models'])) + '\n'
+    text = _machine_and_models(doc)
     if fp32 and int8 and int8['precision'] == 'int8':
         ratio = int8['encoder_ms']['median'] / fp32['encoder_ms']['median']
         text += (f"\nPaper size on AVX2 code paths: int8 encoder time {ratio:.2f} x fp32 (target <= 0.5: "

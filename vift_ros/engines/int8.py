@@ -117,7 +117,8 @@ class Int8Unavailable(RuntimeError):
 
 class Int8ImageEncoder:
     """The BatchNorm-folded image encoder (:class:`~vift_ros.engines.precision.FoldedImageEncoder` in float32)
-    quantized to int8 by ``recipe`` (module docstring) for (1, 6, ``height``, ``width``) pairs, compiled for
+    quantized to int8 by ``recipe`` (None: the default :class:`Int8Recipe`; module docstring) for (1, 6, ``height``,
+    ``width``) pairs, compiled for
     ``threads`` CPU threads (latency hint: one request at a time). Called like the other encoders: ``encoder(pair)``
     -> latent (1, visual_dim) float32."""
 
@@ -125,12 +126,13 @@ class Int8ImageEncoder:
     memory_format = torch.contiguous_format  # OpenVINO takes NCHW: the engine writes its pairs so, no copy a frame
 
     def __init__(self, folded: nn.Module, height: int, width: int, threads: int,
-                 recipe: Int8Recipe = Int8Recipe()) -> None:
+                 recipe: Int8Recipe | None = None) -> None:
         import nncf
         import openvino as ov
 
         nncf.set_log_level(logging.ERROR)  # its per-layer notes and progress bars: once per engine, not for users
 
+        recipe = recipe or Int8Recipe()
         calibration = calibration_pairs((height, width), recipe.pairs_per_world, recipe.seeds)
         example = encoder_input(calibration[0])
         with torch.inference_mode(), warnings.catch_warnings():

@@ -133,7 +133,7 @@ def machine_key(cpu: CpuInfo | None = None) -> str:
     """What a measured table is valid for: the CPU model and flags that matter, instruction-set limits, torch."""
     cpu = cpu or cpu_info()
     flags = ','.join(flag for flag, present in cpu.reported_flags().items() if present) or 'none'
-    values = {'ONEDNN_MAX_CPU_ISA': cpu.isa_limit, **{name: os.environ.get(name) for name in ISA_LIMITS[1:]}}
+    values = {**{name: os.environ.get(name) for name in ISA_LIMITS}, 'ONEDNN_MAX_CPU_ISA': cpu.isa_limit}
     limits = ','.join(f'{name}={value}' for name, value in values.items() if value) or 'none'
     return f'{cpu.model} | {flags} | isa limit {limits} | torch {torch.__version__}'
 
@@ -298,8 +298,7 @@ def engine_image_encoder(model: nn.Module, precision: Precision, device: torch.d
     ``int8_recipe``, a :class:`vift_ros.engines.int8.Int8Recipe`; None: the default one)."""
     if precision.name == 'int8':
         folded = FoldedImageEncoder(model.feature_net, torch.float32, channels_last=False)
-        return Int8ImageEncoder(folded, model.config.img_h, model.config.img_w, torch.get_num_threads(),
-                                int8_recipe or Int8Recipe())
+        return Int8ImageEncoder(folded, model.config.img_h, model.config.img_w, torch.get_num_threads(), int8_recipe)
     if precision.dtype == torch.float32 and not prepack_supported(torch.float32, device):
         return None
     encoder = FoldedImageEncoder(model.feature_net, precision.dtype, channels_last=True).to(device)
